@@ -10,7 +10,7 @@
 pub mod full;
 pub mod plans;
 
-pub use full::{Frame, Policy};
+pub use full::{ExpertRunner, Frame, Policy, PolicyParts, preprocess_camera};
 
 use std::sync::Arc;
 
@@ -49,8 +49,21 @@ pub enum PolicyError {
     Quant(crate::quant::QuantError),
 }
 
+/// Which part of the observation plan is running (see
+/// [`PolicyHead::run_observation_staged`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObservationStage {
+    /// A camera's ResNet trunk.
+    Trunks,
+    /// Token projections, the encoder, the expert fusion, the K/V of M.
+    Encoder,
+    Done,
+}
+
 /// The transformer half of the policy: observation plan + denoise-step plan + DDIM.
 pub struct PolicyHead {
+    /// Per observation-plan op: does it belong to a camera trunk?
+    trunk_ops: Vec<bool>,
     dims: Dims,
     obs: CpuExecutor,
     step: CpuExecutor,
@@ -108,7 +121,17 @@ impl PolicyHead {
         let mut scheduler = DdimScheduler::new(cfg.diffusion.scheduler.clone())?;
         scheduler.set_timesteps(cfg.diffusion.inference_steps)?;
         kernels::cpu::parallel::join(|| {}, || {}); // start the kernel helper thread now
+        let trunk_ops = obs
+            .plan()
+            .ops
+            .iter()
+            .map(|op| {
+                let name = &obs.plan().tensor(op.output()).name;
+                name.starts_with("cameras.") && name.contains(".trunk.")
+            })
+            .collect();
         Ok(Self {
+            trunk_ops,
             camera_inputs: (0..dims.cameras).map(camera_name).collect(),
             expert_inputs: (0..dims.experts).map(io::expert_embed).collect(),
             ddim: DdimLoop::new(dims.chunk * dims.action),
@@ -203,13 +226,53 @@ impl PolicyHead {
         run_step(&mut self.step, &mut self.sinusoid, self.out, noisy, t, out)
     }
 
+    /// As [`run_observation`](Self::run_observation), calling `on_stage(stage)` whenever
+    /// the plan moves between a camera trunk and the rest (encoder, fusion, K/V), and once
+    /// with [`ObservationStage::Done`] at the end: a caller timestamps the calls to time
+    /// each part without this crate knowing any clock.
+    pub fn run_observation_staged(&mut self, mut on_stage: impl FnMut(ObservationStage)) {
+        let mut current = None;
+        let trunk_ops = &self.trunk_ops;
+        self.obs.run_observed(|i, _, _| {
+            let stage = if trunk_ops.get(i).copied().unwrap_or(false) {
+                ObservationStage::Trunks
+            } else {
+                ObservationStage::Encoder
+            };
+            if current != Some(stage) {
+                current = Some(stage);
+                on_stage(stage);
+            }
+        });
+        on_stage(ObservationStage::Done);
+        for pair in &self.kv {
+            for (id, name) in pair {
+                // The names come from the step plan itself, so this cannot fail.
+                let _ = self.step.set_input(name, self.obs.tensor(*id));
+            }
+        }
+    }
+
     /// The DDIM loop from `sample` (the initial noise, `[chunk, action]`), in place: after
     /// it `sample` holds the actions. Needs [`observe`](Self::observe) first.
     pub fn sample(&mut self, sample: &mut [f32]) -> Result<(), PolicyError> {
+        self.sample_observed(sample, |_| {})
+    }
+
+    /// As [`sample`](Self::sample), calling `after_step(k)` after denoising step `k`.
+    pub fn sample_observed(
+        &mut self,
+        sample: &mut [f32],
+        mut after_step: impl FnMut(usize),
+    ) -> Result<(), PolicyError> {
         let (step, sinusoid, out) = (&mut self.step, &mut self.sinusoid, self.out);
+        let mut k = 0;
         self.ddim
             .run(&self.scheduler, sample, self.options, None, |x, t, eps| {
-                run_step(step, sinusoid, out, x, t, eps)
+                let r = run_step(step, sinusoid, out, x, t, eps);
+                after_step(k);
+                k += 1;
+                r
             })
             .map_err(|e| match e {
                 LoopError::Ddim(e) => PolicyError::Ddim(e),

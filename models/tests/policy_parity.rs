@@ -353,3 +353,66 @@ fn deterministic_weights_equal_the_reference_checkpoint() {
         assert_close(&t.name, a, b);
     }
 }
+
+/// The policy taken apart as the run time's threads run it (each expert on its own, the head
+/// with the staged observation and the observed DDIM loop) gives the reference's actions,
+/// and the stage callbacks see the trunks and the encoder in turn.
+#[test]
+fn policy_parts_match_pytorch() {
+    use models::policy::{ObservationStage, preprocess_camera};
+    let cfg = ModelConfig::load("tiny").unwrap();
+    let ws = WeightSet::load(&golden_dir().join("weights.safetensors")).unwrap();
+    let mut parts = Policy::new(&cfg, &ws, &[], 7).unwrap().into_parts();
+    let bytes = frames();
+    let frames: Vec<Frame<'_>> = bytes
+        .iter()
+        .map(|b| Frame {
+            data: b,
+            height: 48,
+            width: 64,
+        })
+        .collect();
+    let mut embeds = Vec::new();
+    for (j, e) in parts.experts.iter_mut().enumerate() {
+        e.run(&frames[e.camera()]).unwrap();
+        assert_close(
+            &format!("expert {j} embed"),
+            e.embed(),
+            &golden(&format!("expert{j}_embed")),
+        );
+        assert_eq!(e.head_output().len(), cfg.experts[j].kind.out_dim());
+        embeds.push(e.embed().to_vec());
+    }
+    let mut images = vec![vec![0.0; 3 * cfg.cameras.height * cfg.cameras.width]; 4];
+    for (f, img) in frames.iter().zip(&mut images) {
+        preprocess_camera(f, &cfg, img).unwrap();
+    }
+    let head = &mut parts.head;
+    for (i, img) in images.iter().enumerate() {
+        head.set_observation_input(&io::camera_image(i), img)
+            .unwrap();
+    }
+    for (j, e) in embeds.iter().enumerate() {
+        head.set_observation_input(&io::expert_embed(j), e).unwrap();
+    }
+    head.set_observation_input(io::QPOS, &golden("input_qpos"))
+        .unwrap();
+    let mut stages = Vec::new();
+    head.run_observation_staged(|s| stages.push(s));
+    assert_eq!(stages.last(), Some(&ObservationStage::Done));
+    // Each camera's trunk, then its token projection: trunk/encoder alternate per camera.
+    let trunks = stages
+        .iter()
+        .filter(|s| **s == ObservationStage::Trunks)
+        .count();
+    assert_eq!(trunks, 4, "{stages:?}");
+    let mut actions = golden("input_noisy_actions");
+    let mut steps = Vec::new();
+    head.sample_observed(&mut actions, |k| steps.push(k))
+        .unwrap();
+    assert_eq!(
+        steps,
+        (0..cfg.diffusion.inference_steps).collect::<Vec<_>>()
+    );
+    assert_close("final actions", &actions, &golden("ddim_final_actions"));
+}

@@ -24,7 +24,8 @@ pub struct Frame<'a> {
     pub width: usize,
 }
 
-struct Expert {
+/// One expert as an expert thread runs it: preprocessing + its plan, buffers owned.
+pub struct ExpertRunner {
     exec: CpuExecutor,
     camera: usize,
     /// Preprocessed input `[3, height, width]`.
@@ -32,13 +33,71 @@ struct Expert {
     height: usize,
     width: usize,
     embed: TensorId,
+    head: TensorId,
+    mean: [f32; 3],
+    std: [f32; 3],
+}
+
+impl ExpertRunner {
+    /// The camera (index into the policy's cameras) this expert looks at.
+    pub fn camera(&self) -> usize {
+        self.camera
+    }
+
+    /// Preprocesses `frame` and runs the expert; read the results with
+    /// [`embed`](Self::embed) and [`head_output`](Self::head_output). Allocates nothing.
+    pub fn run(&mut self, frame: &Frame<'_>) -> Result<(), PolicyError> {
+        preprocess_to(
+            frame,
+            self.height,
+            self.width,
+            self.mean,
+            self.std,
+            &mut self.image,
+        )?;
+        self.exec.set_input("image", &self.image)?;
+        self.exec.run();
+        Ok(())
+    }
+
+    /// The embedding `[d_model]` the policy consumes.
+    pub fn embed(&self) -> &[f32] {
+        self.exec.tensor(self.embed)
+    }
+
+    /// The representation head's raw output (see [`crate::representation`]).
+    pub fn head_output(&self) -> &[f32] {
+        self.exec.tensor(self.head)
+    }
+
+    pub fn executor(&self) -> &CpuExecutor {
+        &self.exec
+    }
+}
+
+/// A [`Policy`] taken apart for the run time: each expert runs on its own thread, the
+/// head (trunks, encoder, DDIM) on the policy thread.
+pub struct PolicyParts {
+    pub cfg: ModelConfig,
+    pub head: PolicyHead,
+    pub experts: Vec<ExpertRunner>,
+}
+
+/// Preprocesses camera frames for the [`PolicyHead`] (trunks inside its observation plan):
+/// uint8 HWC → resized, normalised `[3, H, W]`.
+pub fn preprocess_camera(
+    frame: &Frame<'_>,
+    cfg: &ModelConfig,
+    out: &mut [f32],
+) -> Result<(), PolicyError> {
+    preprocess(frame, cfg.cameras.height, cfg.cameras.width, cfg, out)
 }
 
 /// The whole Mid-Level MoE policy on the CPU.
 pub struct Policy {
     cfg: ModelConfig,
     head: PolicyHead,
-    experts: Vec<Expert>,
+    experts: Vec<ExpertRunner>,
     /// Preprocessed camera images `[3, H, W]`.
     images: Vec<Vec<f32>>,
     noise: GaussianNoise,
@@ -78,17 +137,22 @@ impl Policy {
                 plan = Arc::new(q);
             }
             let exec = CpuExecutor::new(plan);
-            let embed = exec
-                .plan()
-                .output("embed")
-                .ok_or_else(|| PolicyError::MissingTensor("expert", "embed".into()))?;
-            experts.push(Expert {
+            let output = |name: &str| {
+                exec.plan()
+                    .output(name)
+                    .ok_or_else(|| PolicyError::MissingTensor("expert", name.into()))
+            };
+            let (embed, head) = (output("embed")?, output("head")?);
+            experts.push(ExpertRunner {
                 exec,
                 camera: e.camera,
                 image,
                 height: e.height,
                 width: e.width,
                 embed,
+                head,
+                mean: cfg.cameras.mean,
+                std: cfg.cameras.std,
             });
         }
         let head = PolicyHead::with_trunks(cfg, ws)?;
@@ -142,15 +206,7 @@ impl Policy {
             )?;
         }
         for e in &mut self.experts {
-            preprocess(
-                &frames[e.camera],
-                e.height,
-                e.width,
-                &self.cfg,
-                &mut e.image,
-            )?;
-            e.exec.set_input("image", &e.image)?;
-            e.exec.run();
+            e.run(&frames[e.camera])?;
         }
         let mut images = [&[][..]; MAX_CAMERAS];
         let mut embeds = [&[][..]; MAX_EXPERTS];
@@ -175,6 +231,15 @@ impl Policy {
     /// the action chunk `[chunk, action]` in `actions`.
     pub fn sample(&mut self, actions: &mut [f32]) -> Result<(), PolicyError> {
         self.head.sample(actions)
+    }
+
+    /// Takes the policy apart for threads of its own (see [`PolicyParts`]).
+    pub fn into_parts(self) -> PolicyParts {
+        PolicyParts {
+            cfg: self.cfg,
+            head: self.head,
+            experts: self.experts,
+        }
     }
 
     /// A whole inference: [`observe`](Self::observe), seeded Gaussian initial noise, then
@@ -202,6 +267,17 @@ fn preprocess(
     cfg: &ModelConfig,
     out: &mut [f32],
 ) -> Result<(), PolicyError> {
+    preprocess_to(f, height, width, cfg.cameras.mean, cfg.cameras.std, out)
+}
+
+fn preprocess_to(
+    f: &Frame<'_>,
+    height: usize,
+    width: usize,
+    mean: [f32; 3],
+    std: [f32; 3],
+    out: &mut [f32],
+) -> Result<(), PolicyError> {
     let want = f.height.checked_mul(f.width).and_then(|n| n.checked_mul(3));
     if f.height == 0 || f.width == 0 || want != Some(f.data.len()) {
         return Err(PolicyError::Frame {
@@ -216,6 +292,6 @@ fn preprocess(
         dst_h: height,
         dst_w: width,
     };
-    resize_normalize(&s, f.data, cfg.cameras.mean, cfg.cameras.std, out);
+    resize_normalize(&s, f.data, mean, std, out);
     Ok(())
 }
