@@ -5,5 +5,8 @@
 
 pub mod bus_cycle;
 pub mod clock;
+pub mod jitter;
 pub mod latency;
+pub mod rt;
+pub mod sync;
 pub mod ticker;
