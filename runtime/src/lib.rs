@@ -6,4 +6,5 @@
 pub mod bus_cycle;
 pub mod clock;
 pub mod latency;
+pub mod observe;
 pub mod ticker;
