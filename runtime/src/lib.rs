@@ -7,6 +7,7 @@ pub mod bus_cycle;
 pub mod clock;
 pub mod jitter;
 pub mod latency;
+pub mod observe;
 pub mod rt;
 pub mod sync;
 pub mod ticker;
