@@ -4,6 +4,8 @@
 //! chunk execution and safety layer build on these (see the README's roadmap).
 
 pub mod bus_cycle;
+pub mod chunk;
 pub mod clock;
 pub mod latency;
+pub mod safety;
 pub mod ticker;
