@@ -4,10 +4,12 @@
 //! chunk execution and safety layer build on these (see the README's roadmap).
 
 pub mod bus_cycle;
+pub mod chunk;
 pub mod clock;
 pub mod jitter;
 pub mod latency;
 pub mod observe;
 pub mod rt;
+pub mod safety;
 pub mod sync;
 pub mod ticker;
