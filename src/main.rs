@@ -7,6 +7,10 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
+/// Counts heap allocations for the run report's `allocations_after_start`.
+#[global_allocator]
+static ALLOC: runtime::alloc_count::CountingAllocator = runtime::alloc_count::CountingAllocator;
+
 fn main() -> ExitCode {
     let args = cli::Cli::parse();
     match cli::dispatch(args) {

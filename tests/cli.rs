@@ -35,7 +35,13 @@ fn temp_file(name: &str, contents: &str) -> std::path::PathBuf {
 #[test]
 fn malformed_arm_toml_names_the_line() {
     let path = temp_file("bad.toml", "name = \"x\"\nbaud_rate = [\n");
-    let out = midmoe(&["run", "--seconds", "0.1", "--arm", path.to_str().unwrap()]);
+    let out = midmoe(&[
+        "bus-cycle",
+        "--seconds",
+        "0.1",
+        "--arm",
+        path.to_str().unwrap(),
+    ]);
     assert_clean_failure(&out, "line");
 }
 
@@ -70,9 +76,9 @@ fn out_of_range_options_are_refused() {
         "return-delay",
     );
     assert_clean_failure(&midmoe(&["servo-sim", "--drop-rate", "1.5"]), "1.5");
-    assert_clean_failure(&midmoe(&["run", "--seconds=-1"]), "--seconds");
+    assert_clean_failure(&midmoe(&["bus-cycle", "--seconds=-1"]), "--seconds");
     assert_clean_failure(
-        &midmoe(&["run", "--seconds", "1", "--rate-hz", "0"]),
+        &midmoe(&["bus-cycle", "--seconds", "1", "--rate-hz", "0"]),
         "rate",
     );
 }
@@ -87,7 +93,7 @@ fn servo_sim_prints_its_device_and_stops() {
 
 #[test]
 fn run_drives_the_simulated_arm() {
-    let out = midmoe(&["run", "--seconds", "1"]);
+    let out = midmoe(&["bus-cycle", "--seconds", "1"]);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}{}", stderr(&out));
     assert!(text.contains("cycles: 50"), "{text}");

@@ -3,6 +3,7 @@
 //! that drives a servo bus at a fixed rate. The expert/policy/control threads, triple buffers,
 //! chunk execution and safety layer build on these (see the README's roadmap).
 
+pub mod alloc_count;
 pub mod bus_cycle;
 pub mod chunk;
 pub mod clock;
@@ -12,4 +13,6 @@ pub mod observe;
 pub mod rt;
 pub mod safety;
 pub mod sync;
+pub mod system;
+pub mod telemetry;
 pub mod ticker;

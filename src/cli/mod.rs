@@ -1,5 +1,6 @@
 //! Subcommands and their arguments.
 
+mod bus_cycle;
 mod model_cmds;
 mod run;
 mod scan;
@@ -25,9 +26,12 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// The main job: today the bus layer — 50 Hz sync-write + state-read cycles against the
-    /// simulated arm (or a real bus with --port), printing cycle statistics.
-    Run(run::RunArgs),
+    /// The main job: the whole policy (cameras, experts, policy, control loop, safety) driving
+    /// two arms — simulated on pseudo-terminals by default — at 50 Hz; prints the report.
+    Run(Box<run::RunArgs>),
+    /// The bus layer alone: sync-write + state-read cycles against the simulated arm (or a
+    /// real bus with --port), printing cycle statistics.
+    BusCycle(bus_cycle::BusCycleArgs),
     /// Serve a simulated servo bus on a pseudo-terminal, for any Dynamixel client.
     ServoSim(servo_sim::ServoSimArgs),
     /// Ping every servo on a bus and list what answers.
@@ -152,7 +156,8 @@ pub enum CliError {
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {
     match cli.command {
-        Command::Run(args) => run::run(args),
+        Command::Run(args) => run::run(*args),
+        Command::BusCycle(args) => bus_cycle::run(args),
         Command::ServoSim(args) => servo_sim::run(args),
         Command::Scan(args) => scan::run(args),
         Command::Schedule(args) => schedule::run(args),

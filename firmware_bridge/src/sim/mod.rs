@@ -145,12 +145,18 @@ impl SimConfig {
     }
 
     /// The servos of `arm` as its EEPROM setup describes them (shadows included), at its
-    /// baud rate, each at Present Position 2048.
+    /// baud rate, each joint resting in the middle of its joint limits (a real arm starts
+    /// in its rest pose, inside its limits; the host refuses to start otherwise).
     pub fn from_arm(arm: &ArmDescription) -> Self {
         let servos = arm
             .servo_setups()
             .into_iter()
             .map(|setup| ServoSpec {
+                initial_position: arm
+                    .joints()
+                    .get(setup.joint)
+                    .and_then(|j| j.goal_pulse_range().ok())
+                    .map_or(2048, |(lo, hi)| lo + (hi - lo) / 2),
                 secondary_id: (setup.secondary_id <= crate::protocol::MAX_ID)
                     .then_some(setup.secondary_id),
                 drive_mode: setup.drive_mode,

@@ -1,0 +1,328 @@
+//! One arm's bus thread: for every command the control thread publishes, one bus cycle —
+//! sync write the goals (unless holding), then one state read — and the state published
+//! back. Goals are converted to pulses through the arm description, which refuses anything
+//! outside the joint limits, so even a bug upstream cannot put such a goal on the bus.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread;
+use std::time::Duration;
+
+use firmware_bridge::arm::ArmDescription;
+use firmware_bridge::driver::{Driver, DriverError, ServoState, SyncReadMode};
+use firmware_bridge::transport::Transport;
+
+use super::messages::{ArmCommandKind, ArmCommandMsg, ArmStateMsg, MAX_JOINTS, ReadStatus};
+use crate::clock::Clock;
+use crate::latency::LatencyRecorder;
+use crate::sync::triple_buffer::{Reader, Writer};
+
+/// Tries per servo for the start-up ping and set-up writes (a reply lost to a busy host
+/// at start-up is not a dead servo).
+const SETUP_ATTEMPTS: u32 = 5;
+
+/// Why an arm's bus could not be brought up.
+#[derive(Debug, thiserror::Error)]
+pub enum BusSetupError {
+    #[error("arm '{arm}': servo {id} does not answer ping: {source}")]
+    Ping {
+        arm: String,
+        id: u8,
+        #[source]
+        source: DriverError,
+    },
+    #[error("arm '{arm}': cannot read the start-up state: {source}")]
+    InitialRead {
+        arm: String,
+        #[source]
+        source: DriverError,
+    },
+    #[error("arm '{arm}': cannot switch torque on: {source}")]
+    Torque {
+        arm: String,
+        #[source]
+        source: DriverError,
+    },
+    #[error(
+        "arm '{arm}': joint {joint} is at {value:.4}, outside its limits [{min:.4}, {max:.4}] — move it inside by hand (or fix the arm description) before starting"
+    )]
+    OutsideLimits {
+        arm: String,
+        joint: String,
+        value: f64,
+        min: f64,
+        max: f64,
+    },
+    #[error("arm '{arm}' has {0} joints; at most {MAX_JOINTS}", arm = .1)]
+    TooManyJoints(usize, String),
+}
+
+/// What the bus thread measured, handed back when it stops.
+#[derive(Debug)]
+pub struct BusStats {
+    pub cycle_ns: LatencyRecorder,
+    pub writes: u64,
+    pub failed_reads: u64,
+    pub bus_errors: u64,
+    /// Transaction attempts the driver repeated.
+    pub retries: u64,
+    /// The link itself failed (the run goes on reading nothing for this arm).
+    pub link_error: Option<String>,
+}
+
+/// One arm on one bus.
+pub struct ArmBus<T: Transport> {
+    driver: Driver<T>,
+    arm: ArmDescription,
+    ids: Vec<u8>,
+    write_ids: Vec<u8>,
+    mode: SyncReadMode,
+    states: [Result<ServoState, DriverError>; MAX_JOINTS],
+    goals: [(u8, i32); MAX_JOINTS],
+    torque_off_sent: bool,
+    torque_off_at_exit: bool,
+}
+
+impl<T: Transport> ArmBus<T> {
+    /// Pings every servo, reads where the arm is, writes that as the goal (so torque-on
+    /// does not jump to a stale Goal Position), and turns torque on.
+    pub fn bring_up(
+        mut driver: Driver<T>,
+        arm: ArmDescription,
+        mode: SyncReadMode,
+        torque_off_at_exit: bool,
+    ) -> Result<(Self, ArmStateMsg), BusSetupError> {
+        let name = arm.name().to_owned();
+        let n = arm.joints().len();
+        if n > MAX_JOINTS {
+            return Err(BusSetupError::TooManyJoints(n, name));
+        }
+        for id in arm.all_ids() {
+            retry(|| driver.ping(id).map(drop)).map_err(|source| BusSetupError::Ping {
+                arm: name.clone(),
+                id,
+                source,
+            })?;
+        }
+        let mut bus = Self {
+            ids: arm.read_ids(),
+            write_ids: arm.write_ids(),
+            driver,
+            arm,
+            mode,
+            states: std::array::from_fn(|_| Err(DriverError::Aborted { id: 0 })),
+            goals: [(0, 0); MAX_JOINTS],
+            torque_off_sent: false,
+            torque_off_at_exit,
+        };
+        let mut first = ArmStateMsg::new(n);
+        retry(|| {
+            bus.cycle(None, &mut first, 0);
+            match first.status {
+                ReadStatus::Ok => Ok(()),
+                _ => Err(bus.first_error()),
+            }
+        })
+        .map_err(|source| BusSetupError::InitialRead {
+            arm: name.clone(),
+            source,
+        })?;
+        for (slot, (joint, s)) in bus
+            .goals
+            .iter_mut()
+            .zip(bus.arm.joints().iter().zip(&bus.states))
+        {
+            if let Ok(s) = s {
+                *slot = (joint.id, s.position_raw);
+            }
+        }
+        let (driver, goals) = (&mut bus.driver, &bus.goals[..n]);
+        retry(|| driver.sync_write_goal_positions(goals)).map_err(|source| {
+            BusSetupError::Torque {
+                arm: name.clone(),
+                source,
+            }
+        })?;
+        let (driver, write_ids) = (&mut bus.driver, &bus.write_ids);
+        retry(|| driver.torque_enable(write_ids, true)).map_err(|source| {
+            BusSetupError::Torque {
+                arm: name.clone(),
+                source,
+            }
+        })?;
+        Ok((bus, first))
+    }
+
+    pub fn arm(&self) -> &ArmDescription {
+        &self.arm
+    }
+
+    /// Takes the first servo error of the last read (start-up only).
+    fn first_error(&mut self) -> DriverError {
+        let n = self.arm.joints().len();
+        self.states[..n]
+            .iter_mut()
+            .find(|s| s.is_err())
+            .and_then(|s| std::mem::replace(s, Err(DriverError::Aborted { id: 0 })).err())
+            .unwrap_or(DriverError::Aborted { id: 0 })
+    }
+
+    /// One cycle: optional goal write, one state read into `out`. Returns false when the
+    /// link itself is gone.
+    fn cycle(&mut self, goals: Option<&[f32]>, out: &mut ArmStateMsg, now_ns: u64) -> bool {
+        let n = self.arm.joints().len();
+        let mut link_ok = true;
+        if let Some(goals) = goals {
+            let mut refused = false;
+            for ((joint, slot), &g) in self.arm.joints().iter().zip(&mut self.goals).zip(goals) {
+                let pulses = if joint.gripper.is_some() {
+                    joint.gripper_goal_pulses(f64::from(g))
+                } else {
+                    joint.goal_pulses(f64::from(g))
+                };
+                match pulses {
+                    Ok(p) => *slot = (joint.id, p),
+                    Err(_) => refused = true,
+                }
+            }
+            // A goal the arm description refuses: write nothing this tick (never a part).
+            if refused {
+                out.bus_errors += 1;
+            } else if let Err(e) = self.driver.sync_write_goal_positions(&self.goals[..n]) {
+                out.bus_errors += 1;
+                link_ok &= !matches!(e, DriverError::Transport(_));
+            }
+        }
+        let read = self
+            .driver
+            .read_state(&self.ids, self.mode, &mut self.states[..n]);
+        if let Err(DriverError::Transport(_)) = read {
+            link_ok = false;
+        }
+        let mut status = ReadStatus::Ok;
+        for ((joint, state), pos) in self
+            .arm
+            .joints()
+            .iter()
+            .zip(&self.states[..n])
+            .zip(&mut out.positions)
+        {
+            match state {
+                Ok(s) => {
+                    if s.alert {
+                        status = ReadStatus::Alert;
+                    }
+                    let v = if joint.gripper.is_some() {
+                        joint.pulses_to_gripper_normalized(s.position_raw)
+                    } else {
+                        Ok(joint.pulses_to_radians(s.position_raw))
+                    };
+                    match v {
+                        Ok(v) => *pos = v as f32,
+                        Err(_) => status = ReadStatus::Failed,
+                    }
+                }
+                Err(_) => {
+                    if status != ReadStatus::Alert {
+                        status = ReadStatus::Failed;
+                    }
+                    out.bus_errors += 1;
+                }
+            }
+        }
+        out.status = status;
+        out.time_ns = now_ns;
+        out.joints = n;
+        link_ok
+    }
+
+    fn torque_off(&mut self) -> Result<(), DriverError> {
+        self.driver.torque_enable(&self.write_ids, false)
+    }
+}
+
+fn retry(mut f: impl FnMut() -> Result<(), DriverError>) -> Result<(), DriverError> {
+    let mut attempt = 0;
+    loop {
+        match f() {
+            Ok(()) => return Ok(()),
+            Err(e) if attempt + 1 < SETUP_ATTEMPTS && e.is_retryable() => attempt += 1,
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+/// The bus thread's loop: waits (parked) for a command, runs one cycle per command,
+/// publishes the state. Ends when `stop` is set; turns torque off then if configured.
+pub fn run_bus<T: Transport>(
+    mut bus: ArmBus<T>,
+    clock: &dyn Clock,
+    mut commands: Reader<ArmCommandMsg>,
+    mut state: Writer<ArmStateMsg>,
+    initial: ArmStateMsg,
+    stop: &AtomicBool,
+    capacity: usize,
+) -> BusStats {
+    let mut stats = BusStats {
+        cycle_ns: LatencyRecorder::with_capacity(capacity),
+        writes: 0,
+        failed_reads: 0,
+        bus_errors: 0,
+        retries: 0,
+        link_error: None,
+    };
+    let mut seq = initial.seq;
+    *state.input() = ArmStateMsg {
+        time_ns: clock.now_ns(),
+        ..initial
+    };
+    state.publish();
+    let mut last_errors = initial.bus_errors;
+    while !stop.load(Ordering::Acquire) {
+        if !commands.update() {
+            // The control thread unparks us after each publish; the timeout only bounds
+            // how long a stop request can go unnoticed.
+            thread::park_timeout(Duration::from_millis(50));
+            continue;
+        }
+        let cmd = *commands.output();
+        let began = clock.now_ns();
+        let out = state.input();
+        out.bus_errors = last_errors;
+        let link_ok = match cmd.kind {
+            ArmCommandKind::Write => {
+                stats.writes += 1;
+                bus.cycle(Some(&cmd.goals[..cmd.joints]), out, began)
+            }
+            ArmCommandKind::Hold => bus.cycle(None, out, began),
+            ArmCommandKind::TorqueOff => {
+                if !bus.torque_off_sent {
+                    bus.torque_off_sent = bus.torque_off().is_ok();
+                }
+                bus.cycle(None, out, began)
+            }
+        };
+        let done = clock.now_ns();
+        seq += 1;
+        out.seq = seq;
+        out.cmd_seq = cmd.seq;
+        out.cycle_ns = done.saturating_sub(began);
+        if out.status != ReadStatus::Ok {
+            stats.failed_reads += 1;
+        }
+        last_errors = out.bus_errors;
+        stats.cycle_ns.record(out.cycle_ns);
+        state.publish();
+        if !link_ok && stats.link_error.is_none() {
+            stats.link_error = Some(format!("arm '{}': the bus link failed", bus.arm().name()));
+        }
+    }
+    // Every fault the bus showed, recovered by a retry or not: a servo error that no
+    // retry fixed, plus every timed-out or unparseable transaction attempt.
+    let d = bus.driver.stats();
+    stats.bus_errors = last_errors + d.timeouts + d.parse_errors;
+    stats.retries = d.retries;
+    if bus.torque_off_at_exit && !bus.torque_off_sent {
+        let _ = bus.torque_off();
+    }
+    stats
+}

@@ -1,0 +1,226 @@
+//! The policy thread: takes the latest frames, joint state and expert outputs, runs the
+//! observation (trunks, encoder, fusion, K/V — once) and the DDIM loop on the cached K/V,
+//! and publishes the chunk stamped with its observation time.
+//!
+//! Staleness: each expert output's age is the policy's observation time minus the
+//! expert's. Past the bound the expert is masked (its embedding replaced by zeros) or, if
+//! configured, the policy waits up to a timeout for a fresher one and masks only then.
+//! Either way it is counted per expert.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+use models::config::ModelConfig;
+use models::ddim::{GaussianNoise, NoiseSource};
+use models::policy::plans::io;
+use models::policy::{Frame, ObservationStage, PolicyHead, preprocess_camera};
+use serde::Deserialize;
+
+use super::messages::{ChunkMsg, ExpertOutput, FrameSet, JointStateMsg};
+use crate::clock::Clock;
+use crate::latency::LatencyRecorder;
+use crate::sync::triple_buffer::{Reader, Writer};
+
+/// What to do with an expert output older than the bound.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OnStale {
+    /// Mask it (zero embedding) and go on.
+    Mask,
+    /// Wait for a fresher one, up to `wait_timeout_ms`, then mask.
+    Wait,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StalenessConfig {
+    pub max_age_ms: f64,
+    pub on_stale: OnStale,
+    pub wait_timeout_ms: f64,
+}
+
+impl Default for StalenessConfig {
+    fn default() -> Self {
+        Self {
+            max_age_ms: 500.0,
+            on_stale: OnStale::Mask,
+            wait_timeout_ms: 50.0,
+        }
+    }
+}
+
+/// Fault injection for tests and demos: from `after_ns` (relative to start) every chunk
+/// the policy publishes carries a NaN.
+#[derive(Debug, Clone, Copy)]
+pub struct NanAfter {
+    pub after_ns: u64,
+}
+
+pub struct PolicyWorker {
+    pub cfg: ModelConfig,
+    pub head: PolicyHead,
+    pub frames: Reader<FrameSet>,
+    pub joints: Reader<JointStateMsg>,
+    pub experts: Vec<Reader<ExpertOutput>>,
+    pub chunks: Writer<ChunkMsg>,
+    pub staleness: StalenessConfig,
+    pub seed: u64,
+    pub nan_after: Option<NanAfter>,
+}
+
+#[derive(Debug)]
+pub struct PolicyStats {
+    pub inferences: u64,
+    pub errors: u64,
+    pub policy_ns: LatencyRecorder,
+    pub trunks_ns: LatencyRecorder,
+    pub encoder_ns: LatencyRecorder,
+    pub ddim_step_ns: LatencyRecorder,
+    /// Per expert: staleness (ns) at each use, and masked uses.
+    pub staleness_ns: Vec<LatencyRecorder>,
+    pub masked: Vec<u64>,
+}
+
+impl PolicyWorker {
+    pub fn run(
+        mut self,
+        clock: &dyn Clock,
+        start_ns: u64,
+        stop: &AtomicBool,
+        published: &AtomicU64,
+        capacity: usize,
+    ) -> PolicyStats {
+        let k = self.experts.len();
+        let mut stats = PolicyStats {
+            inferences: 0,
+            errors: 0,
+            policy_ns: LatencyRecorder::with_capacity(capacity),
+            trunks_ns: LatencyRecorder::with_capacity(capacity),
+            encoder_ns: LatencyRecorder::with_capacity(capacity),
+            ddim_step_ns: LatencyRecorder::with_capacity(capacity * 16),
+            staleness_ns: (0..k)
+                .map(|_| LatencyRecorder::with_capacity(capacity))
+                .collect(),
+            masked: vec![0; k],
+        };
+        // Everything the loop touches, made once.
+        let cams = self.cfg.cameras.count;
+        let hw = 3 * self.cfg.cameras.height * self.cfg.cameras.width;
+        let mut images = vec![vec![0.0f32; hw]; cams];
+        let camera_names: Vec<String> = (0..cams).map(io::camera_image).collect();
+        let expert_names: Vec<String> = (0..k).map(io::expert_embed).collect();
+        let zeros = vec![0.0f32; self.cfg.transformer.d_model];
+        let qdim = self.cfg.action.dim;
+        let mut actions = vec![0.0f32; self.cfg.action.chunk * qdim];
+        let mut noise = GaussianNoise::new(self.seed);
+        let max_age = (self.staleness.max_age_ms * 1e6) as u64;
+        let wait_ns = (self.staleness.wait_timeout_ms * 1e6) as u64;
+        let mut last_frames = 0;
+        let mut seq = 0;
+        while !stop.load(Ordering::Relaxed) {
+            let now = clock.now_ns();
+            self.frames.update();
+            self.joints.update();
+            let (fs, js) = (self.frames.output(), *self.joints.output());
+            // Never condition on a made-up position: wait for a complete joint state.
+            if fs.seq == 0 || fs.seq == last_frames || js.seq == 0 || !js.complete {
+                clock.sleep_until(now + 1_000_000);
+                continue;
+            }
+            last_frames = fs.seq;
+            let obs_time = fs.time_ns;
+            let began = clock.now_ns();
+            let mut ok = true;
+            for ((frame, image), name) in fs.frames.iter().zip(&mut images).zip(&camera_names) {
+                let f = Frame {
+                    data: frame,
+                    height: fs.height,
+                    width: fs.width,
+                };
+                ok &= preprocess_camera(&f, &self.cfg, image).is_ok()
+                    && self.head.set_observation_input(name, image).is_ok();
+            }
+            // Expert outputs: fresh enough, or (after waiting, if configured) masked.
+            let wait_until = began + wait_ns;
+            for (j, (reader, name)) in self.experts.iter_mut().zip(&expert_names).enumerate() {
+                loop {
+                    reader.update();
+                    let e = reader.output();
+                    let age = if e.seq == 0 {
+                        u64::MAX
+                    } else {
+                        obs_time.saturating_sub(e.obs_time_ns)
+                    };
+                    let stale = age > max_age;
+                    if stale
+                        && self.staleness.on_stale == OnStale::Wait
+                        && clock.now_ns() < wait_until
+                        && !stop.load(Ordering::Relaxed)
+                    {
+                        clock.sleep_until(clock.now_ns() + 1_000_000);
+                        continue;
+                    }
+                    if age != u64::MAX {
+                        stats.staleness_ns[j].record(age);
+                    }
+                    let embed: &[f32] = if stale {
+                        stats.masked[j] += 1;
+                        &zeros
+                    } else {
+                        &e.embed
+                    };
+                    ok &= self.head.set_observation_input(name, embed).is_ok();
+                    break;
+                }
+            }
+            ok &= self
+                .head
+                .set_observation_input(io::QPOS, js.qpos.get(..qdim).unwrap_or(&[]))
+                .is_ok();
+            if !ok {
+                stats.errors += 1;
+                clock.sleep_until(clock.now_ns() + 1_000_000);
+                continue;
+            }
+            let (mut mark, mut stage) = (clock.now_ns(), ObservationStage::Encoder);
+            let (trunks, encoder) = (&mut stats.trunks_ns, &mut stats.encoder_ns);
+            let (mut t_trunks, mut t_encoder) = (0u64, 0u64);
+            self.head.run_observation_staged(|next| {
+                let t = clock.now_ns();
+                match stage {
+                    ObservationStage::Trunks => t_trunks += t - mark,
+                    _ => t_encoder += t - mark,
+                }
+                (mark, stage) = (t, next);
+            });
+            trunks.record(t_trunks);
+            encoder.record(t_encoder);
+            noise.fill(&mut actions);
+            let mut step_mark = clock.now_ns();
+            let steps = &mut stats.ddim_step_ns;
+            let sampled = self.head.sample_observed(&mut actions, |_| {
+                let t = clock.now_ns();
+                steps.record(t - step_mark);
+                step_mark = t;
+            });
+            if sampled.is_err() {
+                stats.errors += 1;
+                continue;
+            }
+            if let Some(n) = self.nan_after
+                && clock.now_ns().saturating_sub(start_ns) >= n.after_ns
+            {
+                actions[0] = f32::NAN;
+            }
+            let out = self.chunks.input();
+            out.actions.copy_from_slice(&actions);
+            seq += 1;
+            out.seq = seq;
+            out.obs_time_ns = obs_time;
+            self.chunks.publish();
+            stats.inferences += 1;
+            published.store(stats.inferences, Ordering::Release);
+            stats.policy_ns.record(clock.now_ns().saturating_sub(began));
+        }
+        stats
+    }
+}

@@ -1,0 +1,253 @@
+//! The run report: latency percentiles per stage, missed ticks, jitter, staleness, safety
+//! interventions, bus errors. Every recorder is preallocated and owned by the thread that
+//! records into it; the threads hand their recorders back when they stop, and only then is
+//! anything sorted, summarised or serialised.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use serde::Serialize;
+
+use crate::latency::{LatencyRecorder, Summary};
+
+/// p50 / p99 / max.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct P3 {
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+/// p50 / p99 / p99.9 / max.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct P4 {
+    pub p50: f64,
+    pub p99: f64,
+    pub p999: f64,
+    pub max: f64,
+}
+
+/// p50 / p99.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct P2 {
+    pub p50: f64,
+    pub p99: f64,
+}
+
+/// p50 / max.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct P50Max {
+    pub p50: f64,
+    pub max: f64,
+}
+
+impl From<Summary> for P3 {
+    fn from(s: Summary) -> Self {
+        Self {
+            p50: s.p50,
+            p99: s.p99,
+            max: s.max,
+        }
+    }
+}
+
+impl From<Summary> for P4 {
+    fn from(s: Summary) -> Self {
+        Self {
+            p50: s.p50,
+            p99: s.p99,
+            p999: s.p999,
+            max: s.max,
+        }
+    }
+}
+
+impl From<Summary> for P2 {
+    fn from(s: Summary) -> Self {
+        Self {
+            p50: s.p50,
+            p99: s.p99,
+        }
+    }
+}
+
+impl From<Summary> for P50Max {
+    fn from(s: Summary) -> Self {
+        Self {
+            p50: s.p50,
+            max: s.max,
+        }
+    }
+}
+
+/// One expert's figures.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct ExpertReport {
+    /// Time per run (preprocessing + the ResNet + heads), ms.
+    pub ms: P2,
+    /// How old its output was when the policy used it (policy observation time − the
+    /// expert's observation time), ms; a masked use counts with its age.
+    pub staleness_ms: P50Max,
+    pub runs: u64,
+    /// Policy inferences that masked this expert (too stale, or none yet).
+    pub masked: u64,
+}
+
+/// One arm's figures.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct ArmReport {
+    pub name: String,
+    /// Ticks that wrote goals to the bus.
+    pub writes: u64,
+    /// Ticks whose state read failed.
+    pub failed_reads: u64,
+    /// Bus faults seen on this arm, recovered by a retry or not.
+    pub bus_errors: u64,
+    /// Transaction attempts the driver repeated.
+    pub retries: u64,
+    /// Ticks with no new command because the bus thread was still busy with the last one.
+    pub bus_behind: u64,
+    /// Goal writes issued while the reads were failing (bounded by the safety layer's
+    /// `max_failed_reads`).
+    pub max_writes_while_failing: u64,
+    /// The safety layer's mode at the end.
+    pub final_mode: String,
+    /// Bus cycle (write + read) time, ms.
+    pub bus_cycle_ms: P3,
+}
+
+/// Real-time settings applied to the control thread.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct RtReport {
+    pub sched_fifo: Option<u8>,
+    pub cpu: Option<usize>,
+    pub mlockall: bool,
+    /// Why something requested was not applied.
+    pub warning: Option<String>,
+}
+
+/// Everything `midmoe run --report FILE` writes (each field is documented in the README).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct RunReport {
+    pub model: String,
+    pub backend: String,
+    pub duration_s: f64,
+    pub rate_hz: f64,
+    pub ticks: u64,
+    pub missed_ticks: u64,
+    /// Wake-up lateness of the control thread against its absolute deadlines, µs.
+    pub tick_jitter_us: P4,
+    /// The same measured by a bare `clock_nanosleep` loop in the same run (the peer).
+    pub bare_loop_jitter_us: P4,
+    /// Wall time of one control tick's work (read state, chunk playback, safety, publish), µs.
+    pub control_tick_us: P3,
+    /// CPU time of the same, µs.
+    pub control_tick_cpu_us: P3,
+    /// One whole policy inference (observation + DDIM loop), ms.
+    pub policy_ms: P3,
+    /// The camera trunks, the rest of the observation (encoder, fusion, K/V), one DDIM step, ms.
+    pub trunks_ms: P3,
+    pub encoder_ms: P3,
+    pub ddim_step_ms: P3,
+    pub chunks: u64,
+    /// Control ticks with no chunk covering the time (the arm holds).
+    pub chunks_starved: u64,
+    /// Age of the chunk in use when a tick sampled it (now − its observation time), ms.
+    pub chunk_age_ms: P3,
+    pub experts: BTreeMap<String, ExpertReport>,
+    pub safety_interventions: u64,
+    pub safety_by_kind: BTreeMap<String, u64>,
+    pub bus_errors: u64,
+    pub arms: Vec<ArmReport>,
+    /// Heap allocations in the whole process between the end of warm-up and the end of the
+    /// run (`null` when the counting allocator is not installed).
+    pub allocations_after_start: Option<u64>,
+    pub rt: RtReport,
+    /// Robustness probe: σ of the Gaussian noise added to the expert outputs (0 = off).
+    pub perturb_sigma: f32,
+}
+
+/// `recorder`'s percentiles scaled from ns.
+pub fn ms(r: &LatencyRecorder) -> Summary {
+    r.summary(1e-6)
+}
+
+pub fn us(r: &LatencyRecorder) -> Summary {
+    r.summary(1e-3)
+}
+
+impl RunReport {
+    /// The table printed at the end of a run.
+    pub fn table(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "midmoe run: model {}, backend {}, {:.1} s at {} Hz",
+            self.model, self.backend, self.duration_s, self.rate_hz
+        );
+        let _ = writeln!(
+            s,
+            "ticks {} (missed {}), chunks {} (starved ticks {}), safety interventions {}, bus errors {}, allocations after start {}",
+            self.ticks,
+            self.missed_ticks,
+            self.chunks,
+            self.chunks_starved,
+            self.safety_interventions,
+            self.bus_errors,
+            self.allocations_after_start
+                .map_or("not counted".to_owned(), |n| n.to_string())
+        );
+        let _ = writeln!(
+            s,
+            "  {:<28} {:>9} {:>9} {:>9} {:>9}",
+            "", "p50", "p99", "p99.9", "max"
+        );
+        let mut row4 = |name: &str, p: &P4| {
+            let _ = writeln!(
+                s,
+                "  {name:<28} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
+                p.p50, p.p99, p.p999, p.max
+            );
+        };
+        row4("tick jitter µs", &self.tick_jitter_us);
+        row4("bare sleep-loop jitter µs", &self.bare_loop_jitter_us);
+        let mut row3 = |name: &str, p: &P3| {
+            let _ = writeln!(
+                s,
+                "  {name:<28} {:>9.2} {:>9.2} {:>9} {:>9.2}",
+                p.p50, p.p99, "", p.max
+            );
+        };
+        row3("control tick µs", &self.control_tick_us);
+        row3("control tick CPU µs", &self.control_tick_cpu_us);
+        row3("policy ms", &self.policy_ms);
+        row3("  trunks ms", &self.trunks_ms);
+        row3("  encoder+fusion+K/V ms", &self.encoder_ms);
+        row3("  DDIM step ms", &self.ddim_step_ms);
+        row3("chunk age ms", &self.chunk_age_ms);
+        for a in &self.arms {
+            row3(&format!("bus cycle ms ({})", a.name), &a.bus_cycle_ms);
+        }
+        for (name, e) in &self.experts {
+            let _ = writeln!(
+                s,
+                "  expert {name:<21} {:>9.2} {:>9.2} ms; staleness p50 {:.1} max {:.1} ms; {} runs, masked {}",
+                e.ms.p50, e.ms.p99, e.staleness_ms.p50, e.staleness_ms.max, e.runs, e.masked
+            );
+        }
+        for a in &self.arms {
+            let _ = writeln!(
+                s,
+                "  arm {}: {} writes, {} failed reads, {} ticks waiting on the bus, final mode {}",
+                a.name, a.writes, a.failed_reads, a.bus_behind, a.final_mode
+            );
+        }
+        for (kind, n) in self.safety_by_kind.iter().filter(|(_, n)| **n > 0) {
+            let _ = writeln!(s, "  safety {kind}: {n}");
+        }
+        if let Some(w) = &self.rt.warning {
+            let _ = writeln!(s, "  real time: {w}");
+        }
+        s
+    }
+}
