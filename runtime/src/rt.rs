@@ -105,7 +105,10 @@ fn describe(err: RtError) -> Option<String> {
             errno_name(errno),
             match what {
                 FIFO => "priority must be 1..=99".to_owned(),
-                AFFINITY => format!("CPU must be below {}", cpu_count()),
+                AFFINITY => format!(
+                    "the CPU must be in this process's allowed set ({} usable; see `taskset -p`)",
+                    cpu_count()
+                ),
                 _ => hint(what).to_owned(),
             }
         )),
@@ -123,7 +126,8 @@ fn errno_name(errno: i32) -> String {
     }
 }
 
-/// CPUs this process may run on (at least 1).
+/// How many CPUs this process may use (its affinity mask and cgroup quota; at least 1).
+/// Reads cgroup files (allocates): call it at start-up, not on a hot path.
 pub fn cpu_count() -> usize {
     std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
 }
