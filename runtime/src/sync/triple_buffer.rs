@@ -34,6 +34,16 @@ struct Shared<T> {
 unsafe impl<T: Send> Sync for Shared<T> {}
 
 /// The producing end. Send (when `T: Send`), not Clone: there is one writer.
+///
+/// ```
+/// let (mut w, mut r) = runtime::sync::triple_buffer(&[0u64; 4]);
+/// std::thread::spawn(move || w.write([7; 4])).join().unwrap();
+/// assert_eq!(r.read(), &[7; 4]);
+/// // Both ends are Send (the Reader's compile-fail check below fails only for Sync).
+/// fn send<S: Send>() {}
+/// send::<runtime::sync::Reader<u32>>();
+/// send::<runtime::sync::Writer<u32>>();
+/// ```
 pub struct Writer<T> {
     shared: Arc<Shared<T>>,
     input: u8,
@@ -42,7 +52,12 @@ pub struct Writer<T> {
 }
 
 /// The consuming end. Send (when `T: Send`), not Clone: there is one reader. Not Sync, since
-/// `output(&self)` hands out `&T` and `T` need not be Sync.
+/// `output(&self)` hands out `&T` and `T` need not be Sync:
+///
+/// ```compile_fail
+/// fn sync<S: Sync>() {}
+/// sync::<runtime::sync::Reader<u32>>();
+/// ```
 pub struct Reader<T> {
     shared: Arc<Shared<T>>,
     output: u8,
