@@ -7,10 +7,13 @@ cd "$(dirname "$0")/.."
 
 say() { printf '\n== %s\n' "$*"; }
 
-# System packages: python3-venv for the DynamixelSDK peer. Installed only when missing, so
-# a developer machine is not touched needlessly.
+# System packages: python3-venv for the DynamixelSDK peer; libhdf5-dev (found through
+# pkg-config) for episode replay, the runtime's `hdf5` feature that --all-features turns on.
+# Installed only when missing, so a developer machine is not touched needlessly.
 need_pkgs=()
 python3 -c 'import venv, ensurepip' 2>/dev/null || need_pkgs+=(python3-venv)
+command -v pkg-config >/dev/null || need_pkgs+=(pkg-config)
+pkg-config --exists hdf5 2>/dev/null || [ -e /usr/include/hdf5/serial/hdf5.h ] || need_pkgs+=(libhdf5-dev)
 if ((${#need_pkgs[@]})); then
   say "installing system packages: ${need_pkgs[*]}"
   if [ "$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi

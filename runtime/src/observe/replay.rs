@@ -239,7 +239,7 @@ impl Episode {
             source,
         };
         let frame = ds
-            .read_slice::<u8, _, ndarray::Ix3>(t)
+            .read_slice::<u8, _, ndarray::Ix3>(ndarray::s![t, .., .., ..])
             .map_err(read_error)?;
         match frame.as_slice() {
             Some(bytes) if bytes.len() == want => out.copy_from_slice(bytes),

@@ -141,7 +141,7 @@ impl SyntheticCamera {
     fn draw(&self, shape: &Shape, out: &mut [u8]) {
         let (w, h) = (self.width, self.height);
         let mut fill_row = |y: usize, x0: usize, x1: usize| {
-            if y >= h {
+            if y >= h || w == 0 {
                 return;
             }
             let x1 = x1.min(w.saturating_sub(1));
