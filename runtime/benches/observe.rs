@@ -6,9 +6,11 @@
 //!   contiguous and gzip-chunked (one frame a chunk, as ALOHA's h5py writes do not compress
 //!   by default but exported data sets often do).
 //!
-//! Measured on the shared 2-core dev VM (criterion medians, one run): memcpy floor 54 µs;
-//! synthetic 93 µs a camera, 424 µs for the four; replay read_frame 231 µs contiguous,
-//! 5.6 ms gzip-chunked (four gzip cameras would not keep up with 50 Hz here).
+//! Measured on the shared 2-core dev VM (criterion medians of two runs, noisy: other jobs
+//! compile alongside): memcpy floor 53–54 µs; synthetic 78–93 µs a camera, 0.42–0.55 ms
+//! for the four; replay read_frame 114 µs contiguous (231 µs before reading straight into
+//! the caller's buffer), 5.1–5.6 ms gzip-chunked (four gzip cameras would not keep up with
+//! 50 Hz here).
 //!
 //! Run: `cargo bench -p runtime --bench observe --features hdf5`.
 

@@ -332,17 +332,30 @@ mod replay {
     }
 
     #[test]
-    fn replay_camera_rereads_only_when_the_step_changes() {
-        let ep = Arc::new(Episode::open(&data("aloha_tiny.hdf5")).unwrap());
-        let mut cam = ReplayCamera::new(ep, 1, 0).unwrap();
-        let mut out = vec![0u8; H * W * 3];
-        cam.capture(0, &mut out).unwrap();
-        let n = allocations_in(|| {
-            for within in 1..10 {
-                cam.capture(within * MS, &mut out).unwrap();
-            }
-        });
-        assert_eq!(n, 0, "captures within one step allocated {n} times");
+    fn reading_frames_allocates_nothing() {
+        for name in ["aloha_tiny.hdf5", "aloha_tiny_f32.hdf5"] {
+            let ep = Arc::new(Episode::open(&data(name)).unwrap());
+            let mut cams = ReplayCamera::all(&ep, 0);
+            let mut out = vec![0u8; H * W * 3];
+            ep.read_frame(0, 0, &mut out).unwrap();
+            let n = allocations_in(|| {
+                for t in 0..T {
+                    for c in 0..4 {
+                        ep.read_frame(c, t, &mut out).unwrap();
+                    }
+                }
+                for step in 0..T as u64 + 3 {
+                    for cam in cams.iter_mut() {
+                        cam.capture(step * ALOHA_FRAME_PERIOD_NS, &mut out).unwrap();
+                    }
+                }
+            });
+            assert_eq!(n, 0, "{name}: reading frames allocated {n} times");
+            assert!(
+                out == expected_frame(3, T - 1),
+                "{name}: the last read is right"
+            );
+        }
     }
 
     #[test]

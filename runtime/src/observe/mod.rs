@@ -7,6 +7,8 @@
 //!   episode in the ALOHA HDF5 layout.
 
 #[cfg(feature = "hdf5")]
+mod frame_reader;
+#[cfg(feature = "hdf5")]
 pub mod replay;
 pub mod synthetic;
 

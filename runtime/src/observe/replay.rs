@@ -11,16 +11,17 @@
 //! `compress`) are refused with [`ReplayError::Compressed`]; decode them first.
 //!
 //! `qpos` and `action` are read into memory (as `f32`) at open; frames are read one at a time
-//! with a hyperslab selection. hdf5-metno has no public way to read a selection into a
-//! caller's buffer, so each [`Episode::read_frame`] allocates one frame-sized array inside
-//! the crate (and takes the crate's global HDF5 lock) before copying into `out`;
-//! [`ReplayCamera`] only reads when the frame index changes.
+//! with a hyperslab selection straight into the caller's buffer (no Rust allocation; see
+//! `frame_reader` for what libhdf5 itself does). Each read takes the global HDF5 lock, so
+//! cameras replaying on several threads take turns; [`ReplayCamera`] reads only when the
+//! frame index changes.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use hdf5::types::{FloatSize, IntSize, TypeDescriptor};
 
+use super::frame_reader::FrameReader;
 use super::{ALOHA_CAMERA_NAMES, Camera, CameraError, FrameMeta, check_buffer};
 
 /// ALOHA records at 50 Hz.
@@ -88,7 +89,7 @@ pub enum ReplayError {
 #[derive(Debug)]
 pub struct Episode {
     camera_names: Vec<String>,
-    images: Vec<hdf5::Dataset>,
+    images: Vec<FrameReader>,
     len: usize,
     height: usize,
     width: usize,
@@ -163,6 +164,16 @@ impl Episode {
         let Some((_, [len, height, width])) = frame_shape else {
             return Err(ReplayError::NoCameras);
         };
+        let images = images
+            .into_iter()
+            .zip(cameras)
+            .map(|(ds, name)| {
+                FrameReader::new(ds, len, height, width).map_err(|source| ReplayError::Read {
+                    dataset: format!("observations/images/{name}"),
+                    source,
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
 
         let (qpos, dim) = read_rows(&file, QPOS, len, None)?;
         let (action, _) = read_rows(&file, ACTION, len, Some(dim))?;
@@ -217,10 +228,10 @@ impl Episode {
         row(&self.action, self.dim, t)
     }
 
-    /// Reads camera `camera`'s frame at step `t` into `out` (H*W*3 bytes, HWC RGB).
-    /// Allocates one frame inside hdf5-metno per call (see the module notes).
+    /// Reads camera `camera`'s frame at step `t` into `out` (H*W*3 bytes, HWC RGB), with no
+    /// Rust-side allocation.
     pub fn read_frame(&self, camera: usize, t: usize, out: &mut [u8]) -> Result<(), ReplayError> {
-        let ds = self.images.get(camera).ok_or(ReplayError::NoSuchCamera {
+        let reader = self.images.get(camera).ok_or(ReplayError::NoSuchCamera {
             camera,
             cameras: self.images.len(),
         })?;
@@ -234,22 +245,10 @@ impl Episode {
                 got: out.len(),
             });
         }
-        let read_error = |source| ReplayError::Read {
+        reader.read(t, out).map_err(|source| ReplayError::Read {
             dataset: format!("observations/images/{}", self.camera_names[camera]),
             source,
-        };
-        let frame = ds
-            .read_slice::<u8, _, ndarray::Ix3>(ndarray::s![t, .., .., ..])
-            .map_err(read_error)?;
-        match frame.as_slice() {
-            Some(bytes) if bytes.len() == want => out.copy_from_slice(bytes),
-            // A fresh array is standard-layout; element-wise copy covers any other case.
-            _ => {
-                for (o, v) in out.iter_mut().zip(frame.iter()) {
-                    *o = *v;
-                }
-            }
-        }
+        })?;
         Ok(())
     }
 }
