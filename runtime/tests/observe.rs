@@ -193,6 +193,11 @@ fn aloha_cameras_are_four_distinct_named_views() {
     let names: Vec<&str> = cams.iter().map(|c| c.name()).collect();
     assert_eq!(names, ALOHA_CAMERA_NAMES);
     let frames: Vec<Vec<u8>> = cams.iter_mut().map(|c| frame(c, 100 * MS)).collect();
+    // The run time holds cameras of mixed kinds as trait objects.
+    let mut boxed: Vec<Box<dyn Camera>> = cams.into_iter().map(|c| Box::new(c) as _).collect();
+    let mut out = vec![0u8; boxed[1].frame_len()];
+    boxed[1].capture(100 * MS, &mut out).unwrap();
+    assert_eq!(out, frames[1]);
     for (i, f) in frames.iter().enumerate() {
         assert_eq!(f.len(), 48 * 64 * 3);
         assert!(!frames[..i].contains(f), "camera {i} repeats another");
@@ -461,6 +466,9 @@ mod replay {
             "{e}"
         );
         assert!(e.to_string().contains("JPEG"), "{e}");
+        // ALOHA's flag alone refuses (the good files carry compress = False and open).
+        let e = open_err("bad_compress_attr.hdf5");
+        assert!(matches!(&e, ReplayError::Compressed { .. }), "{e}");
     }
 
     #[test]

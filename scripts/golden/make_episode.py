@@ -12,6 +12,7 @@ cam_right_wrist, index c = 0..3, frames 48x64, gzip-compressed chunks of one fra
     /observations/qpos[t, j]                = sin(0.3*t + 0.5*j)                 float64
     /action[t, j]                           = cos(0.2*t + 0.25*j) * 0.5 + 0.01*j  float64
     /observations/qvel, /observations/effort: zeros [T, 14] (present in ALOHA files, ignored)
+    root attributes sim = False, compress = False (as ALOHA's record_episodes.py writes them)
 
 aloha_tiny_f32.hdf5: the same with qpos/action stored as float32.
 
@@ -23,6 +24,7 @@ Bad episodes (each differs from the good one in one way), for the error tests:
   bad_camera_size.hdf5       cam_right_wrist is 40x64
   bad_qpos_width.hdf5        /action is [T, 13] while qpos is [T, 14]
   bad_compressed.hdf5        ALOHA compress=True layout: root attr compress, images [T, L] uint8
+  bad_compress_attr.hdf5     root attr compress = True over raw images (the flag alone refuses)
   bad_not_hdf5.hdf5          a text file
   bad_truncated.hdf5         the first half of aloha_tiny.hdf5
 """
@@ -60,6 +62,7 @@ def action():
 def write(path, *, float_type=np.float64, drop=(), override=None, attrs=None):
     """Writes the good episode, minus datasets in `drop`, with `override` replacing some."""
     override = override or {}
+    attrs = {"sim": False, "compress": False, **(attrs or {})}
     data = {f"observations/images/{cam}": frames(c) for c, cam in enumerate(CAMERAS)}
     data["observations/qpos"] = qpos().astype(float_type)
     data["observations/qvel"] = np.zeros((T, J), float_type)
@@ -67,7 +70,7 @@ def write(path, *, float_type=np.float64, drop=(), override=None, attrs=None):
     data["action"] = action().astype(float_type)
     data.update(override)
     with h5py.File(path, "w") as f:
-        for key, value in (attrs or {}).items():
+        for key, value in attrs.items():
             f.attrs[key] = value
         for name, value in data.items():
             if name in drop:
@@ -99,6 +102,7 @@ def main(out_dir):
         override={f"observations/images/{cam}": jpeg_like for cam in CAMERAS},
         attrs={"compress": True},
     )
+    write(p("bad_compress_attr.hdf5"), attrs={"compress": True})
     with open(p("bad_not_hdf5.hdf5"), "w") as f:
         f.write("this is a text file, not an HDF5 episode\n")
     with open(p("aloha_tiny.hdf5"), "rb") as f:
