@@ -120,7 +120,8 @@ impl Episode {
         let compress_flag = compress_attribute(&file);
 
         let mut images = Vec::with_capacity(cameras.len());
-        let mut frame_shape: Option<(String, [usize; 3])> = None;
+        // T, H, W of the first camera: the others must match it.
+        let mut frame_shape: Option<[usize; 3]> = None;
         for name in cameras {
             let dataset = format!("observations/images/{name}");
             let ds = open_dataset(&file, &dataset)?;
@@ -150,9 +151,9 @@ impl Episode {
                 return Err(wrong_shape(dataset, want, shape, "3 colour channels (RGB)"));
             }
             let thw = [shape[0], shape[1], shape[2]];
-            match &frame_shape {
-                None => frame_shape = Some((dataset, thw)),
-                Some((_, first)) if *first != thw => {
+            match frame_shape {
+                None => frame_shape = Some(thw),
+                Some(first) if first != thw => {
                     let want = vec![first[0], first[1], first[2], 3];
                     let because = "T, H, W of the first camera";
                     return Err(wrong_shape(dataset, want, shape, because));
@@ -161,7 +162,7 @@ impl Episode {
             }
             images.push(ds);
         }
-        let Some((_, [len, height, width])) = frame_shape else {
+        let Some([len, height, width]) = frame_shape else {
             return Err(ReplayError::NoCameras);
         };
         let images = images
