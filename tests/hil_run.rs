@@ -283,7 +283,10 @@ fn two_percent_bus_faults_keep_running_and_are_reported() {
         "{:?}",
         r.arms
     );
-    assert_eq!(r.bus_errors, r.arms.iter().map(|a| a.bus_errors).sum::<u64>());
+    assert_eq!(
+        r.bus_errors,
+        r.arms.iter().map(|a| a.bus_errors).sum::<u64>()
+    );
     assert_wire_clean(&run);
 }
 
