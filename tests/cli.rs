@@ -330,3 +330,134 @@ fn quantize_calibrates_int8_experts_and_reports_accuracy() {
         "expert1 is f32 in this config"
     );
 }
+
+fn report_of(path: &std::path::Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(path).expect("the report was written")).unwrap()
+}
+
+/// `midmoe run` with a config file (flags win over it): the report carries every field the
+/// README documents, with values that follow from the run.
+#[test]
+fn run_writes_the_report_from_a_config_file() {
+    let report = std::env::temp_dir().join(format!("midmoe-run-{}.json", std::process::id()));
+    let cfg = temp_file(
+        "run.toml",
+        &format!(
+            "model = \"tiny\"\ncamera_size = \"96x128\"\nreport = \"{}\"\n[run]\nduration_s = 30.0\nrate_hz = 50.0\nexpert_hz = 10.0\nblend = \"ensemble\"\n",
+            report.display()
+        ),
+    );
+    let out = midmoe(&["run", "--config", cfg.to_str().unwrap(), "--duration", "2"]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", stderr(&out));
+    assert!(text.contains("tick jitter"), "{text}");
+    let r = report_of(&report);
+    assert_eq!(r["model"], "tiny");
+    assert_eq!(r["backend"], "cpu");
+    assert_eq!(r["ticks"], 100, "--duration 2 overrides the file's 30 s");
+    for key in ["p50", "p99", "p999", "max"] {
+        assert!(r["tick_jitter_us"][key].is_number(), "{r}");
+    }
+    for key in ["p50", "p99", "max"] {
+        assert!(r["control_tick_us"][key].is_number() && r["policy_ms"][key].is_number());
+    }
+    assert!(r["policy_ms"]["p50"].as_f64().unwrap() > 0.0);
+    let experts = r["experts"].as_object().unwrap();
+    assert_eq!(experts.len(), 2);
+    for e in experts.values() {
+        assert!(
+            e["ms"]["p50"].is_number() && e["ms"]["p99"].is_number(),
+            "{e}"
+        );
+        assert!(e["staleness_ms"]["p50"].is_number() && e["staleness_ms"]["max"].is_number());
+    }
+    for key in [
+        "missed_ticks",
+        "chunks_starved",
+        "safety_interventions",
+        "bus_errors",
+    ] {
+        assert!(r[key].is_u64(), "{key}: {r}");
+    }
+    assert_eq!(r["allocations_after_start"], 0, "{r}");
+    assert!(r["chunks"].as_u64().unwrap() > 5);
+}
+
+#[test]
+fn run_refuses_bad_options() {
+    assert_clean_failure(&midmoe(&["run", "--bus", "usb:/dev/x"]), "--bus");
+    assert_clean_failure(&midmoe(&["run", "--blend", "average"]), "blend");
+    assert_clean_failure(
+        &midmoe(&["run", "--model", "tiny", "--rate", "0"]),
+        "rate_hz",
+    );
+    assert_clean_failure(&midmoe(&["run", "--camera-size", "10"]), "HEIGHTxWIDTH");
+    let bad = temp_file(
+        "bad_run.toml",
+        "[run]\nrate_hz = 50.0\nno_such_option = 1\n",
+    );
+    assert_clean_failure(
+        &midmoe(&["run", "--config", bad.to_str().unwrap()]),
+        "no_such_option",
+    );
+    // One arm's worth of joints against a 14-wide model.
+    assert_clean_failure(
+        &midmoe(&["run", "--model", "tiny", "--bus", "sim", "--duration", "1"]),
+        "14 values",
+    );
+}
+
+/// Ctrl-C (SIGINT) ends a long run cleanly: success, the table, the report file.
+#[test]
+fn run_stops_cleanly_on_sigint() {
+    let report = std::env::temp_dir().join(format!("midmoe-sigint-{}.json", std::process::id()));
+    let child = Command::new(env!("CARGO_BIN_EXE_midmoe"))
+        .args([
+            "run",
+            "--model",
+            "tiny",
+            "--camera-size",
+            "96x128",
+            "--duration",
+            "60",
+        ])
+        .arg("--report")
+        .arg(&report)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_secs(4));
+    // SAFETY: signalling our own child by its pid.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    let r = report_of(&report);
+    let ticks = r["ticks"].as_u64().unwrap();
+    assert!(ticks > 0 && ticks < 3000, "stopped early: {ticks} ticks");
+}
+
+#[cfg(feature = "hdf5")]
+#[test]
+fn run_replays_an_aloha_episode() {
+    let episode =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("runtime/tests/data/aloha_tiny.hdf5");
+    let out = midmoe(&[
+        "run",
+        "--model",
+        "tiny",
+        "--duration",
+        "1",
+        "--replay",
+        episode.to_str().unwrap(),
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", stderr(&out));
+    assert!(text.contains("4 cameras 48x64"), "{text}");
+    let bad = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("runtime/tests/data/bad_no_action.hdf5");
+    assert_clean_failure(
+        &midmoe(&["run", "--model", "tiny", "--replay", bad.to_str().unwrap()]),
+        "action",
+    );
+}

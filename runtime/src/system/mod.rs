@@ -82,7 +82,7 @@ impl Default for SystemConfig {
         Self {
             rate_hz: 50.0,
             duration_s: 10.0,
-            blend: Blend::None,
+            blend: Blend::default(),
             safety: SafetyConfig::default(),
             max_step_deg: 5.0,
             gripper_max_step: 0.1,
@@ -146,6 +146,13 @@ pub struct ReadyArm {
 pub struct RunLabels {
     pub model: String,
     pub backend: String,
+}
+
+impl SystemConfig {
+    /// Refuses what cannot run, naming the option.
+    pub fn validate(&self) -> Result<(), SystemError> {
+        check(self)
+    }
 }
 
 fn check(cfg: &SystemConfig) -> Result<(), SystemError> {
