@@ -83,7 +83,8 @@ pub struct ArmSafety {
     measured: [f32; MAX_JOINTS],
     has_measured: bool,
     /// Where the next write is rate-limited from: the last write, or (when
-    /// `reference_is_write` is false) the latest measurement clamped into the limits.
+    /// `reference_is_write` is false) the latest measurement clamped into the limits, taken
+    /// at the write.
     reference: [f32; MAX_JOINTS],
     reference_is_write: bool,
     last_write: [f32; MAX_JOINTS],
@@ -219,13 +220,6 @@ impl ArmSafety {
         self.measured[..n].copy_from_slice(position);
         self.has_measured = true;
         self.consecutive_failed = 0;
-        if !self.reference_is_write {
-            for ((reference, &measured), limit) in
-                self.reference.iter_mut().zip(position).zip(&self.limits)
-            {
-                *reference = limit.clamp(measured);
-            }
-        }
     }
 
     fn latch_torque_off(&mut self, reason: Intervention) {
@@ -242,6 +236,17 @@ impl ArmSafety {
 
     /// Clamps and rate-limits a valid target from the reference, and writes it.
     fn write_towards(&mut self, target: &[f32]) -> Command<'_> {
+        if !self.reference_is_write {
+            // (Re)starting: from the latest valid measurement, even if this tick's read failed.
+            for ((reference, &measured), limit) in self
+                .reference
+                .iter_mut()
+                .zip(&self.measured)
+                .zip(&self.limits)
+            {
+                *reference = limit.clamp(measured);
+            }
+        }
         let (mut clamped, mut rate_limited) = (false, false);
         for (j, &wanted) in target.iter().enumerate() {
             let limit = self.limits[j];

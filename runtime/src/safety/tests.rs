@@ -382,3 +382,17 @@ fn interventions_display_by_name() {
     assert!(text.contains("clamped=0"), "{text}");
     assert_eq!(a.interventions().total(), 1);
 }
+
+#[test]
+fn a_resume_on_a_failed_read_starts_from_the_latest_measurement() {
+    // Found by the property test: after a torque-off reset the first write may come on a
+    // tick whose read failed; it must still start from the measurement, not the old write.
+    let mut a = arm();
+    written(a.step(0, ArmRead::Ok(&[0.0, 0.0]), Some(&[0.125, 0.125]), Some(0)));
+    a.step(20 * MS, ArmRead::Alert, None, Some(20 * MS));
+    a.step(40 * MS, ArmRead::Ok(&[-0.5, 0.5]), None, Some(40 * MS));
+    a.reset_torque_off();
+    let now = 60 * MS;
+    let w = written(a.step(now, ArmRead::Failed, Some(&[0.0, 0.0]), Some(now)));
+    assert_eq!(w, vec![-0.375, 0.375]);
+}
