@@ -424,3 +424,124 @@ fn the_control_tick_allocates_nothing() {
         );
     }
 }
+
+mod properties {
+    //! Over random chunk shapes, blends, push and sample times: `Starved` exactly when no kept
+    //! chunk covers the time, `Fresh` names the newest covering chunk, every output is a
+    //! convex blend of what the covering chunks hold, and `Blend::None` equals the
+    //! interpolation computed here independently (in f64).
+
+    use proptest::prelude::*;
+
+    use super::*;
+
+    #[derive(Debug, Clone)]
+    enum Event {
+        /// A chunk observed `latency_ns` before now (never before the previous one).
+        Push { latency_ns: u64, values: Vec<f32> },
+        /// Time moves on by `dt_ns`, then a sample.
+        Sample { dt_ns: u64 },
+    }
+
+    fn blend() -> impl Strategy<Value = Blend> {
+        prop_oneof![
+            Just(Blend::None),
+            (-0.5f32..0.5).prop_map(|m| Blend::Ensemble { m }),
+            (0u32..8).prop_map(|ticks| Blend::CrossFade { ticks }),
+        ]
+    }
+
+    fn case() -> impl Strategy<Value = (PlayerConfig, Vec<Event>)> {
+        (1usize..4, 1usize..12, 1u64..50_000_000, blend(), 0usize..4).prop_flat_map(
+            |(dim, chunk_len, step_ns, blend, extra)| {
+                let cfg = PlayerConfig {
+                    dim,
+                    chunk_len,
+                    step_ns,
+                    blend,
+                    max_chunks: chunk_len + extra,
+                };
+                let push = (
+                    0..3 * step_ns,
+                    prop::collection::vec(-10.0f32..10.0, chunk_len * dim),
+                )
+                    .prop_map(|(latency_ns, values)| Event::Push { latency_ns, values });
+                let sample = (0..2 * step_ns).prop_map(|dt_ns| Event::Sample { dt_ns });
+                let events = prop::collection::vec(prop_oneof![1 => push, 3 => sample], 50..150);
+                (Just(cfg), events)
+            },
+        )
+    }
+
+    struct Pushed {
+        seq: u64,
+        obs_ns: u64,
+        values: Vec<f32>,
+    }
+
+    /// The chunk at `now` by the module's convention, in f64.
+    fn interpolated(cfg: &PlayerConfig, c: &Pushed, now: u64, j: usize) -> f64 {
+        let value = |i: usize| f64::from(c.values[i * cfg.dim + j]);
+        let steps = (now as f64 - c.obs_ns as f64) / cfg.step_ns as f64 - 1.0;
+        if steps <= 0.0 {
+            return value(0);
+        }
+        let i = (steps.floor() as usize).min(cfg.chunk_len - 1);
+        if i + 1 >= cfg.chunk_len {
+            return value(i);
+        }
+        value(i) + (value(i + 1) - value(i)) * (steps - i as f64)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 256, failure_persistence: None, ..ProptestConfig::default() })]
+
+        #[test]
+        fn playback_matches_the_model((cfg, events) in case()) {
+            let mut p = ChunkPlayer::new(cfg).unwrap();
+            let mut kept: Vec<Pushed> = Vec::new();
+            let mut now = 1_000_000_000u64;
+            let mut out = vec![0.0f32; cfg.dim];
+            for (seq, event) in events.iter().enumerate() {
+                match event {
+                    Event::Push { latency_ns, values } => {
+                        let newest = kept.last().map_or(0, |c| c.obs_ns);
+                        let obs_ns = now.saturating_sub(*latency_ns).max(newest);
+                        p.push(seq as u64, obs_ns, values).unwrap();
+                        kept.push(Pushed { seq: seq as u64, obs_ns, values: values.clone() });
+                        if kept.len() > cfg.max_chunks {
+                            kept.remove(0);
+                        }
+                    }
+                    Event::Sample { dt_ns } => {
+                        now += dt_ns;
+                        let end = |c: &Pushed| c.obs_ns + cfg.step_ns * cfg.chunk_len as u64;
+                        let covering: Vec<&Pushed> =
+                            kept.iter().filter(|c| c.obs_ns <= now && now <= end(c)).collect();
+                        let playback = p.sample(now, &mut out);
+                        let Some(newest) = covering.last() else {
+                            prop_assert_eq!(playback, Playback::Starved);
+                            continue;
+                        };
+                        prop_assert_eq!(
+                            playback,
+                            Playback::Fresh { chunk_seq: newest.seq, age_ns: now - newest.obs_ns }
+                        );
+                        for (j, &got) in out.iter().enumerate() {
+                            let at: Vec<f64> =
+                                covering.iter().map(|c| interpolated(&cfg, c, now, j)).collect();
+                            let low = at.iter().copied().fold(f64::INFINITY, f64::min);
+                            let high = at.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                            let got = f64::from(got);
+                            prop_assert!(got >= low - 1e-4 && got <= high + 1e-4, "{} not in [{}, {}]", got, low, high);
+                            if cfg.blend == Blend::None {
+                                let want = interpolated(&cfg, newest, now, j);
+                                prop_assert!((got - want).abs() < 1e-4, "{} vs {}", got, want);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}

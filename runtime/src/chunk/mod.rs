@@ -252,7 +252,8 @@ impl ChunkPlayer {
         let dim = self.cfg.dim;
         let step = self.cfg.step_ns;
         let chunk = &self.values[slot * self.cfg.chunk_len * dim..][..self.cfg.chunk_len * dim];
-        let since_step0 = now_ns.saturating_sub(self.meta[slot].obs_time_ns + step);
+        let step0_ns = self.meta[slot].obs_time_ns.saturating_add(step);
+        let since_step0 = now_ns.saturating_sub(step0_ns);
         let index = (since_step0 / step) as usize;
         let remainder = since_step0 % step;
         if remainder == 0 || index + 1 >= self.cfg.chunk_len {
@@ -335,3 +336,6 @@ impl ChunkPlayer {
         }
     }
 }
+
+#[cfg(test)]
+mod tests;
