@@ -4,7 +4,7 @@
 //!
 //! 1. **Hardware alert.** An [`ArmRead::Alert`] (a servo reported a hardware error) turns
 //!    torque off and latches: every later tick says [`Command::TorqueOff`] (idempotent) until
-//!    [`ArmSafety::reset_torque_off`]. The watchdog's torque-off (rule 5) latches the same way.
+//!    [`ArmSafety::reset_torque_off`]. The watchdog's torque-off (rule 4) latches the same way.
 //! 2. **Failed reads.** A failed read, or an `Ok` read of the wrong length or with a
 //!    non-finite value, counts as failed. Fewer than `max_failed_reads` in a row: carry on
 //!    from the last valid measurement. That many in a row: **stopped** — nothing is written
