@@ -222,6 +222,9 @@ fn base_config() -> SystemConfig {
         duration_s: 10.0,
         expert_hz: 20.0,
         camera_hz: 25.0,
+        // mlockall is process-wide: five runs share this test process (rt_mlockall.rs
+        // tests it on its own).
+        mlockall: false,
         ..SystemConfig::default()
     }
 }
