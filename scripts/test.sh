@@ -47,12 +47,12 @@ cargo build -p firmware_bridge --no-default-features
 say "tests"
 cargo test --workspace --all-features
 
-# The triple buffer's interleavings, model-checked by loom (runtime/tests/loom_triple_buffer.rs).
+# The triple buffer's interleavings, model-checked by loom (runtime/sync/tests/loom_triple_buffer.rs).
 # Exhaustive (no LOOM_MAX_PREEMPTIONS bound): ~34k executions, seconds in release; its own
 # target dir because --cfg loom rebuilds everything. Export LOOM_MAX_PREEMPTIONS=3 to bound it.
-say "loom model checks (runtime::sync)"
+say "loom model checks (midmoe-sync)"
 RUSTFLAGS="--cfg loom" CARGO_TARGET_DIR=target/loom \
-  cargo test -p runtime --release --test loom_triple_buffer
+  cargo test -p midmoe-sync --release --test loom_triple_buffer
 
 say "benches compile"
 cargo bench --workspace --no-run

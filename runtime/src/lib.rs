@@ -12,7 +12,8 @@ pub mod latency;
 pub mod observe;
 pub mod rt;
 pub mod safety;
-pub mod sync;
+/// The lock-free handoffs (the `midmoe-sync` crate, model-checked with loom on its own).
+pub use midmoe_sync as sync;
 pub mod system;
 pub mod telemetry;
 pub mod ticker;

@@ -16,11 +16,11 @@ use std::sync::Mutex;
 use loom::sync::Arc;
 use loom::sync::atomic::{AtomicUsize, Ordering};
 use loom::thread;
-use runtime::sync::triple_buffer;
+use midmoe_sync::triple_buffer;
 
 /// Writes `seq` into both fields of the writer's slot with a scheduling point in between,
 /// so a reader given a half-written slot would see the two fields differ.
-fn write_in_two_steps(w: &mut runtime::sync::Writer<[u64; 2]>, seq: u64, step: &AtomicUsize) {
+fn write_in_two_steps(w: &mut midmoe_sync::Writer<[u64; 2]>, seq: u64, step: &AtomicUsize) {
     w.input()[0] = seq;
     step.fetch_add(1, Ordering::Relaxed);
     w.input()[1] = seq;

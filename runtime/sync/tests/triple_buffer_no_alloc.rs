@@ -63,7 +63,7 @@ fn the_counter_counts() {
 
 #[cfg(not(loom))]
 fn one_thread_allocates_nothing() {
-    use runtime::sync::triple_buffer;
+    use midmoe_sync::triple_buffer;
 
     // An embedding-like payload: a Vec allocated once, filled in place.
     let (mut w, mut r) = triple_buffer(&vec![0.0f32; 512]);
@@ -92,7 +92,7 @@ fn one_thread_allocates_nothing() {
 fn two_threads_allocate_nothing() {
     use std::sync::{Arc, Barrier};
 
-    use runtime::sync::triple_buffer;
+    use midmoe_sync::triple_buffer;
 
     const PUBLISHES: u64 = 100_000;
     let (mut w, mut r) = triple_buffer(&vec![0u64; 256]);

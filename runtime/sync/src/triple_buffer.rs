@@ -14,7 +14,7 @@
 use std::cell::Cell;
 use std::marker::PhantomData;
 
-use super::{Arc, AtomicU8, Ordering, UnsafeCell};
+use crate::{Arc, AtomicU8, Ordering, UnsafeCell};
 
 /// Low two bits of the shared byte: the back slot's index (0..=2).
 const INDEX_MASK: u8 = 0b011;
@@ -36,13 +36,13 @@ unsafe impl<T: Send> Sync for Shared<T> {}
 /// The producing end. Send (when `T: Send`), not Clone: there is one writer.
 ///
 /// ```
-/// let (mut w, mut r) = runtime::sync::triple_buffer(&[0u64; 4]);
+/// let (mut w, mut r) = midmoe_sync::triple_buffer(&[0u64; 4]);
 /// std::thread::spawn(move || w.write([7; 4])).join().unwrap();
 /// assert_eq!(r.read(), &[7; 4]);
 /// // Both ends are Send (the Reader's compile-fail check below fails only for Sync).
 /// fn send<S: Send>() {}
-/// send::<runtime::sync::Reader<u32>>();
-/// send::<runtime::sync::Writer<u32>>();
+/// send::<midmoe_sync::Reader<u32>>();
+/// send::<midmoe_sync::Writer<u32>>();
 /// ```
 pub struct Writer<T> {
     shared: Arc<Shared<T>>,
@@ -56,7 +56,7 @@ pub struct Writer<T> {
 ///
 /// ```compile_fail
 /// fn sync<S: Sync>() {}
-/// sync::<runtime::sync::Reader<u32>>();
+/// sync::<midmoe_sync::Reader<u32>>();
 /// ```
 pub struct Reader<T> {
     shared: Arc<Shared<T>>,

@@ -5,7 +5,7 @@
 
 use std::thread;
 
-use runtime::sync::triple_buffer;
+use midmoe_sync::triple_buffer;
 
 const PUBLISHES: u64 = 1_000_000;
 
