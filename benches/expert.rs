@@ -1,16 +1,69 @@
-//! The compact expert (ResNet-18, base_width 64, 3×120×160, f32, 2 threads): trunk +
-//! pool + head + embed on the CPU executor. Compare with ONNX Runtime and PyTorch on the same
-//! machine: `scripts/bench/ort_resnet18.py --midmoe-ms <median>`.
+//! The compact expert (ResNet-18, base_width 64, 3×120×160, 2 threads): trunk + pool + head
+//! + embed on the CPU executor, f32 and int8 (calibrated on two deterministic images).
+//! Compare with ONNX Runtime and PyTorch on the same machine:
+//! `scripts/bench/expert_vs_ort.sh` (which runs this and `scripts/bench/ort_resnet18.py`).
 //!
-//! `cargo bench --bench expert` (`MIDMOE_ISA=avx2` to cap the micro-kernel at AVX2).
+//! Before criterion, prints the per-stage medians (conv1+maxpool, layer1..4, pool+heads) of
+//! `STAGE_RUNS` observed runs as `stage <precision> <name> <ms>` lines.
+//!
+//! `cargo bench --bench expert` (`MIDMOE_ISA=avx2|portable` caps the kernels,
+//! `MIDMOE_THREADS=1` runs on one thread; `-- f32` or `-- int8` picks one).
 
 use std::sync::Arc;
+use std::time::Instant;
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use models::config::ModelConfig;
 use models::exec_cpu::CpuExecutor;
 use models::expert::{expert_plan, expert_spec};
+use models::plan::{Op, Plan};
+use models::quant::{calibrate, quantize};
 use models::weights::{WeightSet, deterministic_tensor};
+
+const STAGE_RUNS: usize = 40;
+const STAGES: [&str; 6] = ["stem", "layer1", "layer2", "layer3", "layer4", "heads"];
+
+/// Stage of op `op`: by the name of the tensor it writes (`conv1`, `maxpool`, `layerN.…`).
+fn stage_of(plan: &Plan, op: &Op) -> usize {
+    let name = &plan.tensor(op.output()).name;
+    (1..=4)
+        .find(|l| name.contains(&format!("layer{l}.")))
+        .unwrap_or(if name.contains("conv1") || name.contains("maxpool") {
+            0
+        } else {
+            5
+        })
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Per-stage medians (ms) of `STAGE_RUNS` runs, timed between the observer's calls.
+fn print_stages(label: &str, plan: &Plan, ex: &mut CpuExecutor) {
+    let stage: Vec<usize> = plan.ops.iter().map(|op| stage_of(plan, op)).collect();
+    let mut runs = vec![[0f64; STAGES.len()]; STAGE_RUNS];
+    for run in runs.iter_mut() {
+        let mut last: Option<(usize, Instant)> = None;
+        ex.run_observed(|i, _, _| {
+            let now = Instant::now();
+            if let Some((j, t)) = last {
+                run[stage[j]] += (now - t).as_secs_f64() * 1e3;
+            }
+            last = Some((i, now));
+        });
+        if let Some((j, t)) = last {
+            run[stage[j]] += t.elapsed().as_secs_f64() * 1e3;
+        }
+    }
+    for (s, name) in STAGES.iter().enumerate() {
+        let mut v: Vec<f64> = runs.iter().map(|r| r[s]).collect();
+        println!("stage {label} {name} {:.3}", median(&mut v));
+    }
+    let mut total: Vec<f64> = runs.iter().map(|r| r.iter().sum()).collect();
+    println!("stage {label} total {:.3}", median(&mut total));
+}
 
 fn expert(c: &mut Criterion) {
     let cfg = ModelConfig::load("compact").expect("built-in config");
@@ -20,19 +73,33 @@ fn expert(c: &mut Criterion) {
     let ws = WeightSet::deterministic(&expert_spec(&e, d, ""));
     let plan = expert_plan(&e, d, &ws, "").expect("plan");
     let image = deterministic_tensor("input", &[3, e.height, e.width]);
-    let mut ex = CpuExecutor::new(Arc::clone(&plan));
-    ex.set_input("image", &image).expect("input");
-    ex.run();
+    let samples: Vec<Vec<(String, Vec<f32>)>> = (0..2)
+        .map(|i| {
+            let x = deterministic_tensor(&format!("calibration.{i}"), &[3, e.height, e.width]);
+            vec![("image".to_owned(), x)]
+        })
+        .collect();
+    let cal = calibrate(&plan, &samples).expect("calibration");
+    let int8_plan = Arc::new(quantize(&plan, &cal, |_| true).expect("quantise"));
     eprintln!(
-        "compact expert: {:.2} GMAC, arena {} KiB, weights {} MiB, isa {:?}",
+        "compact expert: {:.2} GMAC, arena {} KiB, weights {} MiB, isa {:?}, 1 thread {}",
         plan.macs() as f64 / 1e9,
         plan.arena_bytes() / 1024,
         plan.weight_bytes() >> 20,
-        kernels::cpu::sgemm::Isa::detect()
+        kernels::cpu::sgemm::Isa::detect(),
+        kernels::cpu::conv::single_threaded(),
     );
     let mut g = c.benchmark_group("expert");
     g.sample_size(60);
-    g.bench_function("compact_resnet18_f32_120x160", |b| b.iter(|| ex.run()));
+    for (label, p) in [("f32", &plan), ("int8", &int8_plan)] {
+        let mut ex = CpuExecutor::new(Arc::clone(p));
+        ex.set_input("image", &image).expect("input");
+        ex.run();
+        print_stages(label, p, &mut ex);
+        g.bench_function(format!("compact_resnet18_{label}_120x160"), |b| {
+            b.iter(|| ex.run())
+        });
+    }
     g.finish();
 }
 

@@ -1,8 +1,12 @@
 //! Runs a [`Plan`] on the CPU kernels over one preallocated arena. Everything is allocated
 //! in [`CpuExecutor::new`]; [`CpuExecutor::run`] allocates nothing.
+//!
+//! The plan's ops stay backend-neutral; what only the CPU kernels want (int8 weights in the
+//! micro-kernels' layout) is packed here, once, in a cache indexed by op.
 
 use std::sync::Arc;
 
+use kernels::cpu::int8_packed::{self, PackedInt8Conv};
 use kernels::cpu::{attention, conv, elementwise, int8, layout, linear, norm, pool};
 
 use crate::plan::{Op, Plan, Storage, TensorId};
@@ -29,13 +33,31 @@ pub struct CpuExecutor {
     arena: Vec<f32>,
     scratch: Vec<f32>,
     scratch_u8: Vec<u8>,
+    /// Per op: its int8 weights packed for [`int8_packed`] (`None`: other ops, or weights
+    /// the packer refused, which then run on the reference int8 kernel).
+    packed_int8: Vec<Option<PackedInt8Conv>>,
 }
 
 impl CpuExecutor {
     pub fn new(plan: Arc<Plan>) -> Self {
         let arena = vec![0.0; plan.arena_len];
         let scratch = vec![0.0; plan.scratch_len];
-        let scratch_u8 = vec![0; plan.scratch_u8_len];
+        let packed_int8: Vec<Option<PackedInt8Conv>> = plan
+            .ops
+            .iter()
+            .map(|op| match op {
+                Op::Conv2dInt8 { weights, shape, .. } => plan
+                    .quantized
+                    .get(*weights)
+                    .and_then(|w| PackedInt8Conv::new(shape, w).ok()),
+                _ => None,
+            })
+            .collect();
+        let packed_scratch = packed_int8
+            .iter()
+            .flatten()
+            .map(PackedInt8Conv::scratch_len);
+        let scratch_u8 = vec![0; packed_scratch.fold(plan.scratch_u8_len, usize::max)];
         // Start the kernels' helper thread now, so the first run that splits a kernel does not
         // allocate it.
         kernels::cpu::parallel::join(|| {}, || {});
@@ -44,6 +66,7 @@ impl CpuExecutor {
             arena,
             scratch,
             scratch_u8,
+            packed_int8,
         }
     }
 
@@ -114,11 +137,11 @@ impl CpuExecutor {
         let plan = Arc::clone(&self.plan);
         for (i, op) in plan.ops.iter().enumerate() {
             observe(i, op, self);
-            self.run_op(&plan, op);
+            self.run_op(&plan, i, op);
         }
     }
 
-    fn run_op(&mut self, plan: &Plan, op: &Op) {
+    fn run_op(&mut self, plan: &Plan, index: usize, op: &Op) {
         let arena = self.arena.as_mut_ptr();
         let arena_len = self.arena.len();
         // Read views of inputs and the one write view of the output into the same arena.
@@ -224,17 +247,29 @@ impl CpuExecutor {
                 shape,
                 act,
                 ..
-            } => int8::conv2d_int8(
-                &shape,
-                view(x),
-                &plan.quantized[weights],
-                input_quant,
-                b.map(view),
-                residual.map(view),
-                act,
-                y,
-                &mut self.scratch_u8,
-            ),
+            } => match &self.packed_int8[index] {
+                Some(packed) => int8_packed::conv2d_int8_packed(
+                    packed,
+                    view(x),
+                    input_quant,
+                    b.map(view),
+                    residual.map(view),
+                    act,
+                    y,
+                    &mut self.scratch_u8,
+                ),
+                None => int8::conv2d_int8(
+                    &shape,
+                    view(x),
+                    &plan.quantized[weights],
+                    input_quant,
+                    b.map(view),
+                    residual.map(view),
+                    act,
+                    y,
+                    &mut self.scratch_u8,
+                ),
+            },
         }
     }
 }

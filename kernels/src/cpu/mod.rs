@@ -9,6 +9,7 @@ mod conv_direct;
 pub mod elementwise;
 pub mod image;
 pub mod int8;
+pub mod int8_packed;
 pub mod layout;
 pub mod linear;
 pub mod norm;
