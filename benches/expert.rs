@@ -1,10 +1,10 @@
-//! The compact expert (ResNet-18, base_width 64, 3×120×160, 2 threads): trunk + pool + head
-//! + embed on the CPU executor, f32 and int8 (calibrated on two deterministic images).
+//! The compact expert (ResNet-18, base_width 64, 3×120×160, 2 threads): trunk, pool, head
+//! and embed on the CPU executor, f32 and int8 (calibrated on two deterministic images).
 //! Compare with ONNX Runtime and PyTorch on the same machine:
 //! `scripts/bench/expert_vs_ort.sh` (which runs this and `scripts/bench/ort_resnet18.py`).
 //!
-//! Before criterion, prints the per-stage medians (conv1+maxpool, layer1..4, pool+heads) of
-//! `STAGE_RUNS` observed runs as `stage <precision> <name> <ms>` lines.
+//! Before criterion, prints the per-stage medians and minima (conv1+maxpool, layer1..4, pool+heads) of
+//! `STAGE_RUNS` observed runs as `stage <precision> <name> <median ms> <min ms>` lines.
 //!
 //! `cargo bench --bench expert` (`MIDMOE_ISA=avx2|portable` caps the kernels,
 //! `MIDMOE_THREADS=1` runs on one thread; `-- f32` or `-- int8` picks one).
@@ -20,7 +20,7 @@ use models::plan::{Op, Plan};
 use models::quant::{calibrate, quantize};
 use models::weights::{WeightSet, deterministic_tensor};
 
-const STAGE_RUNS: usize = 40;
+const STAGE_RUNS: usize = 100;
 const STAGES: [&str; 6] = ["stem", "layer1", "layer2", "layer3", "layer4", "heads"];
 
 /// Stage of op `op`: by the name of the tensor it writes (`conv1`, `maxpool`, `layerN.…`).
@@ -57,12 +57,13 @@ fn print_stages(label: &str, plan: &Plan, ex: &mut CpuExecutor) {
             run[stage[j]] += t.elapsed().as_secs_f64() * 1e3;
         }
     }
+    // Median, then the minimum: on a shared machine the fastest run is the least disturbed.
     for (s, name) in STAGES.iter().enumerate() {
         let mut v: Vec<f64> = runs.iter().map(|r| r[s]).collect();
-        println!("stage {label} {name} {:.3}", median(&mut v));
+        println!("stage {label} {name} {:.3} {:.3}", median(&mut v), v[0]);
     }
     let mut total: Vec<f64> = runs.iter().map(|r| r.iter().sum()).collect();
-    println!("stage {label} total {:.3}", median(&mut total));
+    println!("stage {label} total {:.3} {:.3}", median(&mut total), total[0]);
 }
 
 fn expert(c: &mut Criterion) {

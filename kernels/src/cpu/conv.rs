@@ -11,7 +11,8 @@
 //!   slot (it stays in L1/L2) and runs every output channel over it;
 //! - few positions ([`Conv2dShape::is_narrow`], the deep layers: 4×5 at 120×160): each half
 //!   packs the small im2col matrix and the halves take chunks of output channels;
-//! - stride 1 with AVX-512 (layer1/layer2): no im2col at all, see `conv_direct`.
+//! - stride 1 or 2 with AVX-512 on enough positions (conv1, layer1, layer2): no im2col at
+//!   all, see `conv_direct`.
 //!
 //! [`reference_conv2d`] is the naive loop nest the fast path is tested against.
 
@@ -528,6 +529,10 @@ mod tests {
             7,
         );
         check(sh(5, 17, 40, 9, 5, 1, 2), false, true, Activation::Relu, 8);
+        // Stride-2 direct path (phase planes): conv1-like 7×7, ragged 3×3 and 1×1.
+        check(sh(3, 60, 80, 16, 7, 2, 3), true, false, Activation::Relu, 9);
+        check(sh(5, 30, 41, 13, 3, 2, 1), true, true, Activation::Relu, 10);
+        check(sh(7, 30, 40, 9, 1, 2, 0), true, false, Activation::None, 11);
     }
 
     #[test]

@@ -1,14 +1,17 @@
-//! Stride-1 convolutions without im2col (AVX-512): ResNet's layer1/layer2 3×3 convs, where
-//! packing the 9× larger im2col panels cost as much as a third of the multiply-adds.
+//! Convolutions without im2col (AVX-512): ResNet's conv1 (7×7/2), layer1/layer2 3×3 convs
+//! and the stride-2 convs of layer2, where packing the larger im2col panels cost as much as
+//! a third of the multiply-adds.
 //!
-//! The input is copied once into a zero-padded buffer `xpad[in_c][h + 2p][w + 2p]` (per
-//! half, in its scratch). On the padded width `wp`, output position `j' = oy·wp + ox` of
-//! depth index `(ic, ky, kx)` reads `xpad[ic·hp·wp + ky·wp + kx + j']`: every depth row of
-//! a 48-column panel is 48 contiguous floats at a per-depth offset (a table on the stack),
-//! so an 8×48 micro-kernel (24 accumulators: more FMAs per load than the packed path's
-//! 8×32, measured 10–14 % faster on layer1/2) reads B straight from `xpad` (the taps of a
-//! channel share cache lines). Columns `ox ≥ out_w` of the padded grid are computed and
-//! dropped (kw − 1 of every `wp`; used only where that is ≤ 10 %).
+//! The input is copied once into a zero-padded buffer (per half, in its scratch), split into
+//! `stride²` phase planes `xpad[in_c][py][px][ph][pw]` (padded row `y` → plane row
+//! `y / stride` of phase `y % stride`, columns likewise; one plane of `(h + 2p) × (w + 2p)`
+//! at stride 1). On the plane width `pw`, output position `j' = oy·pw + ox` of depth index
+//! `(ic, ky, kx)` reads `xpad[offs[(ic, ky, kx)] + j']`: every depth row of a 48-column
+//! panel is 48 contiguous floats at a per-depth offset (a table on the stack), so an 8×48
+//! micro-kernel (24 accumulators: more FMAs per load than the packed path's 8×32, measured
+//! 10–14 % faster on layer1/2) reads B straight from `xpad` (the taps of a channel share
+//! cache lines). Columns `ox ≥ out_w` of the grid are computed and dropped
+//! (`(kw − 1) / stride` of every `pw`; used only where that is ≤ 10 %).
 
 use std::arch::x86_64::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -20,23 +23,31 @@ const MR: usize = 8;
 const NR: usize = 48;
 /// Depth indices the stack offset table holds (512 channels × 3×3).
 const MAX_DEPTH: usize = 4608;
-/// Floats past `in_c·hp·wp` the last panel may read (zeroed).
+/// Floats past the planes the last panel may read (zeroed): its 48 columns plus the
+/// largest in-row tap offset, `(kw − 1) / stride` ≤ NR.
 const SLACK: usize = 2 * NR;
+
+/// Phase-plane rows and columns: `ceil((h + 2p) / stride)`, `ceil((w + 2p) / stride)`.
+const fn plane_dims(s: &Conv2dShape) -> (usize, usize) {
+    (
+        (s.in_h + 2 * s.pad).div_ceil(s.stride),
+        (s.in_w + 2 * s.pad).div_ceil(s.stride),
+    )
+}
 
 /// Whether [`run_half`] handles this shape (the ISA is checked by the caller).
 pub const fn applies(s: &Conv2dShape) -> bool {
-    let wp = s.in_w + 2 * s.pad;
-    s.stride == 1
-        && s.depth() <= MAX_DEPTH
-        && s.out_h() > 0
-        && s.out_w() > 0
-        && (wp - s.out_w()) * 10 <= wp
-        && s.out_h() * wp >= 4 * NR
+    if s.stride == 0 || s.stride > 2 || s.out_h() == 0 || s.out_w() == 0 {
+        return false;
+    }
+    let (_, pw) = plane_dims(s);
+    s.depth() <= MAX_DEPTH && s.kw <= NR && (pw - s.out_w()) * 10 <= pw && s.out_h() * pw >= 4 * NR
 }
 
-/// Scratch floats one half needs (the padded input + slack).
+/// Scratch floats one half needs (the padded phase planes + slack).
 pub const fn scratch_half(s: &Conv2dShape) -> usize {
-    s.in_c * (s.in_h + 2 * s.pad) * (s.in_w + 2 * s.pad) + SLACK
+    let (ph, pw) = plane_dims(s);
+    s.in_c * s.stride * s.stride * ph * pw + SLACK
 }
 
 /// 8×48 tile over the full depth, B row `p` at `b + offs[p]`; writes `c` (8×48, stride 48).
@@ -90,22 +101,36 @@ pub unsafe fn run_half(
     xpad: &mut [f32],
     next: &AtomicUsize,
 ) {
-    let (hp, wp) = (s.in_h + 2 * s.pad, s.in_w + 2 * s.pad);
+    let st = s.stride;
+    let (ph, pw) = plane_dims(s);
     let (m, k, ow) = (s.out_c, s.depth(), s.out_w());
     let n = s.out_h() * ow;
-    let grid = s.out_h() * wp;
+    let grid = s.out_h() * pw;
     let panels = grid.div_ceil(NR);
     if next.load(Ordering::Relaxed) >= panels {
         return;
     }
-    // Zero-padded copy (borders and slack zero, interior copied row by row).
-    let plane = hp * wp;
-    xpad[..s.in_c * plane + SLACK].fill(0.0);
+    // Zero-padded phase planes (borders and slack zero, interior copied row by row).
+    let plane = ph * pw;
+    let total = s.in_c * st * st * plane;
+    xpad[..total + SLACK].fill(0.0);
     for ic in 0..s.in_c {
         for iy in 0..s.in_h {
             let src = &x[(ic * s.in_h + iy) * s.in_w..][..s.in_w];
-            let at = ic * plane + (iy + s.pad) * wp + s.pad;
-            xpad[at..at + s.in_w].copy_from_slice(src);
+            let yp = iy + s.pad;
+            for px in 0..st {
+                // Input columns of phase px: ix + pad ≡ px (mod stride).
+                let first = (px + st - s.pad % st) % st;
+                if first >= s.in_w {
+                    continue;
+                }
+                let at = ((ic * st + yp % st) * st + px) * plane + (yp / st) * pw;
+                let at = at + (first + s.pad) / st;
+                let row = &mut xpad[at..at + (s.in_w - first).div_ceil(st)];
+                for (d, &v) in row.iter_mut().zip(src[first..].iter().step_by(st)) {
+                    *d = v;
+                }
+            }
         }
     }
     let mut offs = [0u32; MAX_DEPTH];
@@ -113,7 +138,8 @@ pub unsafe fn run_half(
     for ic in 0..s.in_c {
         for ky in 0..s.kh {
             for kx in 0..s.kw {
-                offs[d] = (ic * plane + ky * wp + kx) as u32;
+                let phase = (ic * st + ky % st) * st + kx % st;
+                offs[d] = (phase * plane + (ky / st) * pw + kx / st) as u32;
                 d += 1;
             }
         }
@@ -126,7 +152,7 @@ pub unsafe fn run_half(
         }
         let j0 = p * NR;
         for m0 in (0..m).step_by(MR) {
-            // SAFETY: rows clamped to m − 1; B reads end before in_c·plane + SLACK (the
+            // SAFETY: rows clamped to m − 1; B reads end before the planes + SLACK (the
             // largest offset plus the last panel's 48 columns, see SLACK).
             let a: [*const f32; MR] =
                 std::array::from_fn(|i| unsafe { w.add((m0 + i).min(m - 1) * k) });
@@ -135,7 +161,7 @@ pub unsafe fn run_half(
             for r in 0..rows {
                 let row = m0 + r;
                 let bias = epi.bias.and_then(|b| b.get(row)).copied().unwrap_or(0.0);
-                let (mut oy, mut ox) = (j0 / wp, j0 % wp);
+                let (mut oy, mut ox) = (j0 / pw, j0 % pw);
                 for q in 0..NR.min(grid - j0) {
                     if ox < ow {
                         let yi = row * n + oy * ow + ox;
@@ -147,7 +173,7 @@ pub unsafe fn run_half(
                         unsafe { *y.add(yi) = epi.act.apply(v) };
                     }
                     ox += 1;
-                    if ox == wp {
+                    if ox == pw {
                         ox = 0;
                         oy += 1;
                     }

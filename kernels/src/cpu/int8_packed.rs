@@ -264,12 +264,12 @@ pub fn conv2d_int8_packed_with(
     let (lo, hi) = xq[..groups * group_bytes].split_at_mut(groups / 2 * group_bytes);
     if parallel && groups > 1 {
         parallel::join(
-            || quantize_groups(w, x, aq, 0, lo),
-            || quantize_groups(w, x, aq, groups / 2, hi),
+            || quantize_groups(kernel, w, x, aq, 0, lo),
+            || quantize_groups(kernel, w, x, aq, groups / 2, hi),
         );
     } else {
-        quantize_groups(w, x, aq, 0, lo);
-        quantize_groups(w, x, aq, groups / 2, hi);
+        quantize_groups(kernel, w, x, aq, 0, lo);
+        quantize_groups(kernel, w, x, aq, groups / 2, hi);
     }
     let xq = &*xq;
     let (mr, nr) = (kernel.mr(), kernel.nr());
@@ -338,7 +338,15 @@ struct Epi<'a> {
 
 /// Quantises the channel groups from `g0` (as many as `dst` holds) into their phase planes;
 /// the reference's rounding (`((x / s + zp).clamp(0, 127) + 0.5)` truncated).
-fn quantize_groups(w: &PackedInt8Conv, x: &[f32], aq: ActivationQuant, g0: usize, dst: &mut [u8]) {
+fn quantize_groups(
+    kernel: Int8Kernel,
+    w: &PackedInt8Conv,
+    x: &[f32],
+    aq: ActivationQuant,
+    g0: usize,
+    dst: &mut [u8],
+) {
+    let fast = kernel == Int8Kernel::Vnni512;
     let s = &w.shape;
     let st = s.stride;
     let inv = 1.0 / aq.scale;
@@ -354,6 +362,17 @@ fn quantize_groups(w: &PackedInt8Conv, x: &[f32], aq: ActivationQuant, g0: usize
         for iy in 0..s.in_h {
             let yp = iy + s.pad;
             let (py, ry) = (yp % st, yp / st);
+            #[cfg(target_arch = "x86_64")]
+            if fast && st == 1 && chans == GROUP {
+                let src: [&[f32]; GROUP] = std::array::from_fn(|c| {
+                    &x[(g * GROUP + c) * plane_len + iy * s.in_w..][..s.in_w]
+                });
+                let at = (ry * w.pw + s.pad) * GROUP;
+                let row = &mut planes[at..at + s.in_w * GROUP];
+                // SAFETY: AVX-512F (the VNNI kernel runs); 4 rows of in_w, in_w words out.
+                unsafe { x86::quantize_row4(src, inv, zp, row) };
+                continue;
+            }
             for c in 0..chans {
                 let src = &x[(g * GROUP + c) * plane_len + iy * s.in_w..][..s.in_w];
                 for px in 0..st {
@@ -526,6 +545,44 @@ mod x86 {
                 for (v, &x) in r.iter().enumerate() {
                     _mm512_storeu_si512(acc.as_mut_ptr().add(i * NR_MAX + v * 16).cast(), x);
                 }
+            }
+        }
+    }
+
+    /// 4 channel rows → `dst` words (channel c in byte c), the reference's rounding 16
+    /// pixels at a time (mul, add, clamp, +0.5, truncate: no FMA, so bit-identical).
+    ///
+    /// # Safety
+    /// AVX-512F; every `src` row as long as `dst.len() / 4`.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn quantize_row4(src: [&[f32]; GROUP], inv: f32, zp: f32, dst: &mut [u8]) {
+        let len = dst.len() / GROUP;
+        let (vinv, vzp) = (_mm512_set1_ps(inv), _mm512_set1_ps(zp));
+        let (lo, hi, half) = (
+            _mm512_setzero_ps(),
+            _mm512_set1_ps(127.0),
+            _mm512_set1_ps(0.5),
+        );
+        let mut i = 0;
+        // SAFETY: i + 16 ≤ len ≤ every row's length; dst holds 4·len bytes.
+        unsafe {
+            while i + 16 <= len {
+                let mut word = _mm512_setzero_si512();
+                for (c, row) in src.iter().enumerate() {
+                    let v = _mm512_loadu_ps(row.as_ptr().add(i));
+                    let t = _mm512_add_ps(_mm512_mul_ps(v, vinv), vzp);
+                    let t = _mm512_add_ps(_mm512_min_ps(_mm512_max_ps(t, lo), hi), half);
+                    let q = _mm512_cvttps_epi32(t);
+                    let q = _mm512_sllv_epi32(q, _mm512_set1_epi32(8 * c as i32));
+                    word = _mm512_or_si512(word, q);
+                }
+                _mm512_storeu_si512(dst.as_mut_ptr().add(i * GROUP).cast(), word);
+                i += 16;
+            }
+        }
+        for p in i..len {
+            for (c, row) in src.iter().enumerate() {
+                dst[p * GROUP + c] = ((row[p] * inv + zp).clamp(0.0, 127.0) + 0.5) as u8;
             }
         }
     }
@@ -711,6 +768,9 @@ mod tests {
         );
         check(sh(64, 4, 5, 72, 3, 1, 1), true, true, Activation::Relu, 4);
         check(sh(30, 8, 10, 20, 3, 2, 1), false, true, Activation::Gelu, 5);
+        // Rows of ≥ 16 pixels with whole channel groups: the vector quantiser and full tiles.
+        check(sh(8, 6, 37, 12, 3, 1, 1), true, true, Activation::Relu, 6);
+        check(sh(12, 9, 33, 16, 1, 1, 0), true, false, Activation::None, 7);
     }
 
     #[test]
