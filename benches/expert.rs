@@ -63,7 +63,11 @@ fn print_stages(label: &str, plan: &Plan, ex: &mut CpuExecutor) {
         println!("stage {label} {name} {:.3} {:.3}", median(&mut v), v[0]);
     }
     let mut total: Vec<f64> = runs.iter().map(|r| r.iter().sum()).collect();
-    println!("stage {label} total {:.3} {:.3}", median(&mut total), total[0]);
+    println!(
+        "stage {label} total {:.3} {:.3}",
+        median(&mut total),
+        total[0]
+    );
 }
 
 fn expert(c: &mut Criterion) {

@@ -301,11 +301,12 @@ pub fn conv2d_int8_packed_with(
             } else {
                 nr
             };
+            let map = PanelMap::new(w, j0, pnr);
             let m1 = ((c + 1) * chunk).min(s.out_c);
             for m0 in (c * chunk..m1).step_by(mr) {
                 // SAFETY: items are claimed once, so this tile's outputs are written only here;
                 // `out` holds output_len (checked above).
-                unsafe { tile(kernel, w, xq, j0, pnr, m0, &epi, out) };
+                unsafe { tile(kernel, w, xq, &map, m0, &epi, out) };
             }
         }
     };
@@ -373,22 +374,25 @@ fn quantize_groups(
                 unsafe { x86::quantize_row4(src, inv, zp, row) };
                 continue;
             }
-            for c in 0..chans {
-                let src = &x[(g * GROUP + c) * plane_len + iy * s.in_w..][..s.in_w];
-                for px in 0..st {
-                    // Input columns of phase px: ix + pad ≡ px (mod stride).
-                    let first = (px + st - s.pad % st) % st;
-                    if first >= s.in_w {
-                        continue;
-                    }
-                    let plane = &mut planes[(py * st + px) * plane_bytes..][..plane_bytes];
-                    let col0 = (first + s.pad) / st;
-                    let row = &mut plane[(ry * w.pw + col0) * GROUP..];
-                    for (d, &v) in row
-                        .chunks_exact_mut(GROUP)
-                        .zip(src[first..].iter().step_by(st))
-                    {
-                        d[c] = q(v);
+            let src: [&[f32]; GROUP] = std::array::from_fn(|c| {
+                let c = (g * GROUP + c).min(s.in_c - 1);
+                &x[c * plane_len + iy * s.in_w..][..s.in_w]
+            });
+            for px in 0..st {
+                // Input columns of phase px: ix + pad ≡ px (mod stride).
+                let first = (px + st - s.pad % st) % st;
+                if first >= s.in_w {
+                    continue;
+                }
+                let plane = &mut planes[(py * st + px) * plane_bytes..][..plane_bytes];
+                let col0 = (first + s.pad) / st;
+                let row = &mut plane[(ry * w.pw + col0) * GROUP..];
+                let cols = (s.in_w - first).div_ceil(st);
+                // One 4-byte word per pixel (channels past in_c keep the zero point).
+                for (t, d) in row.chunks_exact_mut(GROUP).take(cols).enumerate() {
+                    let ix = first + t * st;
+                    for (c, row) in src.iter().enumerate().take(chans) {
+                        d[c] = q(row[ix]);
                     }
                 }
             }
@@ -405,12 +409,12 @@ unsafe fn tile(
     kernel: Int8Kernel,
     w: &PackedInt8Conv,
     xq: &[u8],
-    j0: usize,
-    nr: usize,
+    map: &PanelMap,
     m0: usize,
     epi: &Epi<'_>,
     out: SharedOut,
 ) {
+    let (j0, nr) = (map.j0, map.nr);
     let s = &w.shape;
     let m = s.out_c;
     let kq = w.offs.len() * GROUP;
@@ -436,10 +440,10 @@ unsafe fn tile(
     #[cfg(target_arch = "x86_64")]
     if kernel == Int8Kernel::Vnni512 && matches!(epi.act, Activation::None | Activation::Relu) {
         // SAFETY: AVX-512F present (VNNI implies it); as this function's contract.
-        return unsafe { x86::epilogue_avx512(w, &acc, j0, nr, m0, rows, epi, out.ptr()) };
+        return unsafe { x86::epilogue_avx512(w, &acc, map, m0, rows, epi, out.ptr()) };
     }
     // SAFETY: as this function's contract.
-    unsafe { epilogue_scalar(w, &acc, j0, nr, m0, rows, epi, out.ptr()) };
+    unsafe { epilogue_scalar(w, &acc, map, m0, rows, epi, out.ptr()) };
 }
 
 /// Portable 4 × 16: `acc[i · 32 + q]` = Σ_t Σ_c b[t][q][c] · a[i][t][c].
@@ -468,11 +472,45 @@ unsafe fn micro_portable(
     }
 }
 
-/// Grid position → (valid, output index): columns past `out_w` are dropped.
-#[inline]
-fn grid_to_output(w: &PackedInt8Conv, j: usize) -> Option<usize> {
-    let (oy, ox) = (j / w.pw, j % w.pw);
-    (oy < w.shape.out_h() && ox < w.shape.out_w()).then(|| oy * w.shape.out_w() + ox)
+/// Where a panel's grid positions land in the output, worked out once per panel (not per
+/// tile: integer division per lane cost as much as the multiply-adds of a small layer).
+struct PanelMap {
+    j0: usize,
+    nr: usize,
+    /// Per lane: its output index, or `usize::MAX` for a dropped grid column.
+    out: [usize; NR_MAX],
+    /// Per 16 lanes: the valid lanes and the output index of the first one.
+    masks: [u16; 2],
+    first: [usize; 2],
+}
+
+impl PanelMap {
+    fn new(w: &PackedInt8Conv, j0: usize, nr: usize) -> Self {
+        let (oh, ow) = (w.shape.out_h(), w.shape.out_w());
+        let mut map = Self {
+            j0,
+            nr,
+            out: [usize::MAX; NR_MAX],
+            masks: [0; 2],
+            first: [0; 2],
+        };
+        let (mut oy, mut ox) = (j0 / w.pw, j0 % w.pw);
+        for q in 0..nr {
+            if oy < oh && ox < ow {
+                let o = oy * ow + ox;
+                map.out[q] = o;
+                if map.masks[q / 16] == 0 {
+                    map.first[q / 16] = o;
+                }
+                map.masks[q / 16] |= 1 << (q % 16);
+            }
+            ox += 1;
+            if ox == w.pw {
+                (oy, ox) = (oy + 1, 0);
+            }
+        }
+        map
+    }
 }
 
 /// The reference's epilogue, element by element.
@@ -482,8 +520,7 @@ fn grid_to_output(w: &PackedInt8Conv, j: usize) -> Option<usize> {
 unsafe fn epilogue_scalar(
     w: &PackedInt8Conv,
     acc: &[i32; MR_MAX * NR_MAX],
-    j0: usize,
-    nr: usize,
+    map: &PanelMap,
     m0: usize,
     rows: usize,
     epi: &Epi<'_>,
@@ -495,10 +532,10 @@ unsafe fn epilogue_scalar(
         let correction = i32::from(epi.aq.zero_point) * w.row_sums[c];
         let scale = epi.aq.scale * w.scales[c];
         let bias = epi.bias.and_then(|b| b.get(c)).copied().unwrap_or(0.0);
-        for q in 0..nr {
-            let Some(o) = grid_to_output(w, j0 + q) else {
+        for (q, &o) in map.out.iter().enumerate().take(map.nr) {
+            if o == usize::MAX {
                 continue;
-            };
+            }
             let mut v = (acc[r * NR_MAX + q] - correction) as f32 * scale + bias;
             if let Some(res) = epi.residual.and_then(|res| res.get(c * n + o)) {
                 v += res;
@@ -511,7 +548,7 @@ unsafe fn epilogue_scalar(
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Epi, GROUP, MR_MAX, NR_MAX, PackedInt8Conv, grid_to_output};
+    use super::{Epi, GROUP, MR_MAX, NR_MAX, PackedInt8Conv, PanelMap};
     use crate::cpu::Activation;
     use std::arch::x86_64::*;
 
@@ -634,25 +671,15 @@ mod x86 {
     pub unsafe fn epilogue_avx512(
         w: &PackedInt8Conv,
         acc: &[i32; MR_MAX * NR_MAX],
-        j0: usize,
-        nr: usize,
+        map: &PanelMap,
         m0: usize,
         rows: usize,
         epi: &Epi<'_>,
         out: *mut f32,
     ) {
         let n = w.shape.out_h() * w.shape.out_w();
-        let vecs = nr / 16;
-        let mut masks = [0u16; 2];
-        let mut first = [0usize; 2];
-        for v in 0..vecs {
-            for l in (0..16).rev() {
-                if let Some(o) = grid_to_output(w, j0 + v * 16 + l) {
-                    masks[v] |= 1 << l;
-                    first[v] = o;
-                }
-            }
-        }
+        let vecs = map.nr / 16;
+        let (masks, first) = (map.masks, map.first);
         let relu = epi.act == Activation::Relu;
         // SAFETY: lanes enabled by a mask are outputs of this tile: index c·n + first + rank
         // < output_len (and the residual has output_len elements, checked by the caller).
