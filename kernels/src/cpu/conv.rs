@@ -533,6 +533,13 @@ mod tests {
         check(sh(3, 60, 80, 16, 7, 2, 3), true, false, Activation::Relu, 9);
         check(sh(5, 30, 41, 13, 3, 2, 1), true, true, Activation::Relu, 10);
         check(sh(7, 30, 40, 9, 1, 2, 0), true, false, Activation::None, 11);
+        check(
+            sh(16, 20, 24, 21, 3, 1, 1),
+            true,
+            true,
+            Activation::Gelu,
+            12,
+        );
     }
 
     #[test]

@@ -16,6 +16,7 @@
 use std::arch::x86_64::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use super::Activation;
 use super::conv::Conv2dShape;
 use super::sgemm::Epilogue;
 
@@ -151,34 +152,115 @@ pub unsafe fn run_half(
             break;
         }
         let j0 = p * NR;
+        // Valid lanes of each 16-column vector and the output index of the first one,
+        // once per panel: dropped columns sit at grid row ends, so a vector's valid lanes
+        // land on consecutive outputs (compress-stored below).
+        let mut masks = [0u16; NR / 16];
+        let mut first = [0usize; NR / 16];
+        let (mut oy, mut ox) = (j0 / pw, j0 % pw);
+        for q in 0..NR.min(grid - j0) {
+            if ox < ow {
+                if masks[q / 16] == 0 {
+                    first[q / 16] = oy * ow + ox;
+                }
+                masks[q / 16] |= 1 << (q % 16);
+            }
+            ox += 1;
+            if ox == pw {
+                (oy, ox) = (oy + 1, 0);
+            }
+        }
         for m0 in (0..m).step_by(MR) {
             // SAFETY: rows clamped to m − 1; B reads end before the planes + SLACK (the
             // largest offset plus the last panel's 48 columns, see SLACK).
             let a: [*const f32; MR] =
                 std::array::from_fn(|i| unsafe { w.add((m0 + i).min(m - 1) * k) });
             unsafe { kernel(k, &a, xpad.as_ptr().add(j0), &offs[..k], &mut tile) };
-            let rows = MR.min(m - m0);
-            for r in 0..rows {
+            for r in 0..MR.min(m - m0) {
                 let row = m0 + r;
                 let bias = epi.bias.and_then(|b| b.get(row)).copied().unwrap_or(0.0);
-                let (mut oy, mut ox) = (j0 / pw, j0 % pw);
-                for q in 0..NR.min(grid - j0) {
-                    if ox < ow {
-                        let yi = row * n + oy * ow + ox;
-                        let mut v = tile[r * NR + q] + bias;
-                        if let Some(res) = epi.residual.and_then(|res| res.get(yi)) {
-                            v += res;
-                        }
-                        // SAFETY: yi < m·n; this panel's outputs are this half's.
-                        unsafe { *y.add(yi) = epi.act.apply(v) };
-                    }
-                    ox += 1;
-                    if ox == pw {
-                        ox = 0;
-                        oy += 1;
-                    }
+                for (v, (&mask, &at)) in masks.iter().zip(&first).enumerate() {
+                    let src = &tile[r * NR + v * 16..r * NR + v * 16 + 16];
+                    // SAFETY: the enabled lanes are outputs row·n + at + rank < m·n of this
+                    // half's panel; the residual has m·n elements (checked by conv2d).
+                    unsafe { store_row(src, mask, bias, epi, y.add(row * n + at), row * n + at) };
                 }
             }
         }
     }
+}
+
+/// `act(tile + bias + residual)` for the lanes `mask` enables, stored to consecutive outputs
+/// from `dst` (output index `at`).
+///
+/// # Safety
+/// AVX-512F; `dst .. dst + popcount(mask)` writable, this half's; the residual (if any)
+/// holds `at + popcount(mask)` elements.
+#[target_feature(enable = "avx512f")]
+unsafe fn store_row(
+    src: &[f32],
+    mask: u16,
+    bias: f32,
+    epi: &Epilogue<'_>,
+    dst: *mut f32,
+    at: usize,
+) {
+    if mask == 0 {
+        return;
+    }
+    if !matches!(epi.act, Activation::None | Activation::Relu) {
+        let mut o = 0;
+        for (l, &t) in src.iter().enumerate() {
+            if mask & (1 << l) != 0 {
+                let mut v = t + bias;
+                if let Some(res) = epi.residual.and_then(|res| res.get(at + o)) {
+                    v += res;
+                }
+                // SAFETY: o < popcount(mask), see the contract.
+                unsafe { *dst.add(o) = epi.act.apply(v) };
+                o += 1;
+            }
+        }
+        return;
+    }
+    // SAFETY: src holds 16 lanes; masked lanes are in bounds by the contract.
+    unsafe {
+        let mut f = _mm512_add_ps(_mm512_loadu_ps(src.as_ptr()), _mm512_set1_ps(bias));
+        if let Some(res) = epi.residual {
+            f = _mm512_add_ps(f, expand_load(mask, res.as_ptr().add(at)));
+        }
+        if epi.act == Activation::Relu {
+            f = _mm512_max_ps(f, _mm512_setzero_ps());
+        }
+        if mask == u16::MAX {
+            _mm512_storeu_ps(dst, f);
+        } else {
+            compress_store(dst, mask, f);
+        }
+    }
+}
+
+/// The `popcount(mask)` floats at `src` into the lanes `mask` enables (zero elsewhere):
+/// a contiguous masked load and an in-register expand (the memory forms are slow).
+///
+/// # Safety
+/// AVX-512F; `src .. src + popcount(mask)` readable.
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) unsafe fn expand_load(mask: u16, src: *const f32) -> __m512 {
+    let dense = ((1u32 << mask.count_ones()) - 1) as u16;
+    // SAFETY: only the first popcount(mask) lanes are read.
+    unsafe { _mm512_maskz_expand_ps(mask, _mm512_maskz_loadu_ps(dense, src)) }
+}
+
+/// The lanes of `v` that `mask` enables, stored to consecutive floats from `dst`.
+///
+/// # Safety
+/// AVX-512F; `dst .. dst + popcount(mask)` writable.
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) unsafe fn compress_store(dst: *mut f32, mask: u16, v: __m512) {
+    let dense = ((1u32 << mask.count_ones()) - 1) as u16;
+    // SAFETY: only the first popcount(mask) lanes are written.
+    unsafe { _mm512_mask_storeu_ps(dst, dense, _mm512_maskz_compress_ps(mask, v)) }
 }

@@ -550,6 +550,7 @@ unsafe fn epilogue_scalar(
 mod x86 {
     use super::{Epi, GROUP, MR_MAX, NR_MAX, PackedInt8Conv, PanelMap};
     use crate::cpu::Activation;
+    use crate::cpu::conv_direct::{compress_store, expand_load};
     use std::arch::x86_64::*;
 
     /// AVX-512 VNNI 8 × (16·V): 8·V accumulators; per tap V B loads, 8 broadcasts.
@@ -699,7 +700,7 @@ mod x86 {
                     let mut f = _mm512_add_ps(_mm512_mul_ps(f, scale), bias);
                     let at = c * n + first[v];
                     if let Some(res) = epi.residual {
-                        f = _mm512_add_ps(f, _mm512_maskz_expandloadu_ps(m, res.as_ptr().add(at)));
+                        f = _mm512_add_ps(f, expand_load(m, res.as_ptr().add(at)));
                     }
                     if relu {
                         f = _mm512_max_ps(f, _mm512_setzero_ps());
@@ -707,7 +708,7 @@ mod x86 {
                     if m == u16::MAX {
                         _mm512_storeu_ps(out.add(at), f);
                     } else {
-                        _mm512_mask_compressstoreu_ps(out.add(at).cast(), m, f);
+                        compress_store(out.add(at), m, f);
                     }
                 }
             }
