@@ -1,18 +1,22 @@
-//! Stride-1 convolutions without im2col (AVX-512): ResNet's layer1/layer2 3×3 convs, where
-//! packing the 9× larger im2col panels cost as much as a third of the multiply-adds.
+//! Convolutions without im2col (AVX-512): ResNet's conv1 (7×7/2), layer1/layer2 3×3 convs
+//! and the stride-2 convs of layer2, where packing the larger im2col panels cost as much as
+//! a third of the multiply-adds.
 //!
-//! The input is copied once into a zero-padded buffer `xpad[in_c][h + 2p][w + 2p]` (per
-//! half, in its scratch). On the padded width `wp`, output position `j' = oy·wp + ox` of
-//! depth index `(ic, ky, kx)` reads `xpad[ic·hp·wp + ky·wp + kx + j']`: every depth row of
-//! a 48-column panel is 48 contiguous floats at a per-depth offset (a table on the stack),
-//! so an 8×48 micro-kernel (24 accumulators: more FMAs per load than the packed path's
-//! 8×32, measured 10–14 % faster on layer1/2) reads B straight from `xpad` (the taps of a
-//! channel share cache lines). Columns `ox ≥ out_w` of the padded grid are computed and
-//! dropped (kw − 1 of every `wp`; used only where that is ≤ 10 %).
+//! The input is copied once into a zero-padded buffer (per half, in its scratch), split into
+//! `stride²` phase planes `xpad[in_c][py][px][ph][pw]` (padded row `y` → plane row
+//! `y / stride` of phase `y % stride`, columns likewise; one plane of `(h + 2p) × (w + 2p)`
+//! at stride 1). On the plane width `pw`, output position `j' = oy·pw + ox` of depth index
+//! `(ic, ky, kx)` reads `xpad[offs[(ic, ky, kx)] + j']`: every depth row of a 48-column
+//! panel is 48 contiguous floats at a per-depth offset (a table on the stack), so an 8×48
+//! micro-kernel (24 accumulators: more FMAs per load than the packed path's 8×32, measured
+//! 10–14 % faster on layer1/2) reads B straight from `xpad` (the taps of a channel share
+//! cache lines). Columns `ox ≥ out_w` of the grid are computed and dropped
+//! (`(kw − 1) / stride` of every `pw`; used only where that is ≤ 10 %).
 
 use std::arch::x86_64::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use super::Activation;
 use super::conv::Conv2dShape;
 use super::sgemm::Epilogue;
 
@@ -20,23 +24,31 @@ const MR: usize = 8;
 const NR: usize = 48;
 /// Depth indices the stack offset table holds (512 channels × 3×3).
 const MAX_DEPTH: usize = 4608;
-/// Floats past `in_c·hp·wp` the last panel may read (zeroed).
+/// Floats past the planes the last panel may read (zeroed): its 48 columns plus the
+/// largest in-row tap offset, `(kw − 1) / stride` ≤ NR.
 const SLACK: usize = 2 * NR;
+
+/// Phase-plane rows and columns: `ceil((h + 2p) / stride)`, `ceil((w + 2p) / stride)`.
+const fn plane_dims(s: &Conv2dShape) -> (usize, usize) {
+    (
+        (s.in_h + 2 * s.pad).div_ceil(s.stride),
+        (s.in_w + 2 * s.pad).div_ceil(s.stride),
+    )
+}
 
 /// Whether [`run_half`] handles this shape (the ISA is checked by the caller).
 pub const fn applies(s: &Conv2dShape) -> bool {
-    let wp = s.in_w + 2 * s.pad;
-    s.stride == 1
-        && s.depth() <= MAX_DEPTH
-        && s.out_h() > 0
-        && s.out_w() > 0
-        && (wp - s.out_w()) * 10 <= wp
-        && s.out_h() * wp >= 4 * NR
+    if s.stride == 0 || s.stride > 2 || s.out_h() == 0 || s.out_w() == 0 {
+        return false;
+    }
+    let (_, pw) = plane_dims(s);
+    s.depth() <= MAX_DEPTH && s.kw <= NR && (pw - s.out_w()) * 10 <= pw && s.out_h() * pw >= 4 * NR
 }
 
-/// Scratch floats one half needs (the padded input + slack).
+/// Scratch floats one half needs (the padded phase planes + slack).
 pub const fn scratch_half(s: &Conv2dShape) -> usize {
-    s.in_c * (s.in_h + 2 * s.pad) * (s.in_w + 2 * s.pad) + SLACK
+    let (ph, pw) = plane_dims(s);
+    s.in_c * s.stride * s.stride * ph * pw + SLACK
 }
 
 /// 8×48 tile over the full depth, B row `p` at `b + offs[p]`; writes `c` (8×48, stride 48).
@@ -90,22 +102,36 @@ pub unsafe fn run_half(
     xpad: &mut [f32],
     next: &AtomicUsize,
 ) {
-    let (hp, wp) = (s.in_h + 2 * s.pad, s.in_w + 2 * s.pad);
+    let st = s.stride;
+    let (ph, pw) = plane_dims(s);
     let (m, k, ow) = (s.out_c, s.depth(), s.out_w());
     let n = s.out_h() * ow;
-    let grid = s.out_h() * wp;
+    let grid = s.out_h() * pw;
     let panels = grid.div_ceil(NR);
     if next.load(Ordering::Relaxed) >= panels {
         return;
     }
-    // Zero-padded copy (borders and slack zero, interior copied row by row).
-    let plane = hp * wp;
-    xpad[..s.in_c * plane + SLACK].fill(0.0);
+    // Zero-padded phase planes (borders and slack zero, interior copied row by row).
+    let plane = ph * pw;
+    let total = s.in_c * st * st * plane;
+    xpad[..total + SLACK].fill(0.0);
     for ic in 0..s.in_c {
         for iy in 0..s.in_h {
             let src = &x[(ic * s.in_h + iy) * s.in_w..][..s.in_w];
-            let at = ic * plane + (iy + s.pad) * wp + s.pad;
-            xpad[at..at + s.in_w].copy_from_slice(src);
+            let yp = iy + s.pad;
+            for px in 0..st {
+                // Input columns of phase px: ix + pad ≡ px (mod stride).
+                let first = (px + st - s.pad % st) % st;
+                if first >= s.in_w {
+                    continue;
+                }
+                let at = ((ic * st + yp % st) * st + px) * plane + (yp / st) * pw;
+                let at = at + (first + s.pad) / st;
+                let row = &mut xpad[at..at + (s.in_w - first).div_ceil(st)];
+                for (d, &v) in row.iter_mut().zip(src[first..].iter().step_by(st)) {
+                    *d = v;
+                }
+            }
         }
     }
     let mut offs = [0u32; MAX_DEPTH];
@@ -113,7 +139,8 @@ pub unsafe fn run_half(
     for ic in 0..s.in_c {
         for ky in 0..s.kh {
             for kx in 0..s.kw {
-                offs[d] = (ic * plane + ky * wp + kx) as u32;
+                let phase = (ic * st + ky % st) * st + kx % st;
+                offs[d] = (phase * plane + (ky / st) * pw + kx / st) as u32;
                 d += 1;
             }
         }
@@ -125,34 +152,115 @@ pub unsafe fn run_half(
             break;
         }
         let j0 = p * NR;
+        // Valid lanes of each 16-column vector and the output index of the first one,
+        // once per panel: dropped columns sit at grid row ends, so a vector's valid lanes
+        // land on consecutive outputs (compress-stored below).
+        let mut masks = [0u16; NR / 16];
+        let mut first = [0usize; NR / 16];
+        let (mut oy, mut ox) = (j0 / pw, j0 % pw);
+        for q in 0..NR.min(grid - j0) {
+            if ox < ow {
+                if masks[q / 16] == 0 {
+                    first[q / 16] = oy * ow + ox;
+                }
+                masks[q / 16] |= 1 << (q % 16);
+            }
+            ox += 1;
+            if ox == pw {
+                (oy, ox) = (oy + 1, 0);
+            }
+        }
         for m0 in (0..m).step_by(MR) {
-            // SAFETY: rows clamped to m − 1; B reads end before in_c·plane + SLACK (the
+            // SAFETY: rows clamped to m − 1; B reads end before the planes + SLACK (the
             // largest offset plus the last panel's 48 columns, see SLACK).
             let a: [*const f32; MR] =
                 std::array::from_fn(|i| unsafe { w.add((m0 + i).min(m - 1) * k) });
             unsafe { kernel(k, &a, xpad.as_ptr().add(j0), &offs[..k], &mut tile) };
-            let rows = MR.min(m - m0);
-            for r in 0..rows {
+            for r in 0..MR.min(m - m0) {
                 let row = m0 + r;
                 let bias = epi.bias.and_then(|b| b.get(row)).copied().unwrap_or(0.0);
-                let (mut oy, mut ox) = (j0 / wp, j0 % wp);
-                for q in 0..NR.min(grid - j0) {
-                    if ox < ow {
-                        let yi = row * n + oy * ow + ox;
-                        let mut v = tile[r * NR + q] + bias;
-                        if let Some(res) = epi.residual.and_then(|res| res.get(yi)) {
-                            v += res;
-                        }
-                        // SAFETY: yi < m·n; this panel's outputs are this half's.
-                        unsafe { *y.add(yi) = epi.act.apply(v) };
-                    }
-                    ox += 1;
-                    if ox == wp {
-                        ox = 0;
-                        oy += 1;
-                    }
+                for (v, (&mask, &at)) in masks.iter().zip(&first).enumerate() {
+                    let src = &tile[r * NR + v * 16..r * NR + v * 16 + 16];
+                    // SAFETY: the enabled lanes are outputs row·n + at + rank < m·n of this
+                    // half's panel; the residual has m·n elements (checked by conv2d).
+                    unsafe { store_row(src, mask, bias, epi, y.add(row * n + at), row * n + at) };
                 }
             }
         }
     }
+}
+
+/// `act(tile + bias + residual)` for the lanes `mask` enables, stored to consecutive outputs
+/// from `dst` (output index `at`).
+///
+/// # Safety
+/// AVX-512F; `dst .. dst + popcount(mask)` writable, this half's; the residual (if any)
+/// holds `at + popcount(mask)` elements.
+#[target_feature(enable = "avx512f")]
+unsafe fn store_row(
+    src: &[f32],
+    mask: u16,
+    bias: f32,
+    epi: &Epilogue<'_>,
+    dst: *mut f32,
+    at: usize,
+) {
+    if mask == 0 {
+        return;
+    }
+    if !matches!(epi.act, Activation::None | Activation::Relu) {
+        let mut o = 0;
+        for (l, &t) in src.iter().enumerate() {
+            if mask & (1 << l) != 0 {
+                let mut v = t + bias;
+                if let Some(res) = epi.residual.and_then(|res| res.get(at + o)) {
+                    v += res;
+                }
+                // SAFETY: o < popcount(mask), see the contract.
+                unsafe { *dst.add(o) = epi.act.apply(v) };
+                o += 1;
+            }
+        }
+        return;
+    }
+    // SAFETY: src holds 16 lanes; masked lanes are in bounds by the contract.
+    unsafe {
+        let mut f = _mm512_add_ps(_mm512_loadu_ps(src.as_ptr()), _mm512_set1_ps(bias));
+        if let Some(res) = epi.residual {
+            f = _mm512_add_ps(f, expand_load(mask, res.as_ptr().add(at)));
+        }
+        if epi.act == Activation::Relu {
+            f = _mm512_max_ps(f, _mm512_setzero_ps());
+        }
+        if mask == u16::MAX {
+            _mm512_storeu_ps(dst, f);
+        } else {
+            compress_store(dst, mask, f);
+        }
+    }
+}
+
+/// The `popcount(mask)` floats at `src` into the lanes `mask` enables (zero elsewhere):
+/// a contiguous masked load and an in-register expand (the memory forms are slow).
+///
+/// # Safety
+/// AVX-512F; `src .. src + popcount(mask)` readable.
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) unsafe fn expand_load(mask: u16, src: *const f32) -> __m512 {
+    let dense = ((1u32 << mask.count_ones()) - 1) as u16;
+    // SAFETY: only the first popcount(mask) lanes are read.
+    unsafe { _mm512_maskz_expand_ps(mask, _mm512_maskz_loadu_ps(dense, src)) }
+}
+
+/// The lanes of `v` that `mask` enables, stored to consecutive floats from `dst`.
+///
+/// # Safety
+/// AVX-512F; `dst .. dst + popcount(mask)` writable.
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) unsafe fn compress_store(dst: *mut f32, mask: u16, v: __m512) {
+    let dense = ((1u32 << mask.count_ones()) - 1) as u16;
+    // SAFETY: only the first popcount(mask) lanes are written.
+    unsafe { _mm512_mask_storeu_ps(dst, dense, _mm512_maskz_compress_ps(mask, v)) }
 }
