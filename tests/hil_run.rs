@@ -158,6 +158,8 @@ fn run_tiny(
         sc.faults = faults;
         sc.seed = 11 + i;
         let sim = serve_pty(sc, None).unwrap();
+        // As `midmoe run` does: the stand-in for hardware answers on time (where permitted).
+        let _ = sim.set_realtime(78);
         let inner = SerialTransport::open(sim.client_path(), arm.baud_rate()).unwrap();
         let log = Arc::new(Mutex::new(WireLog::default()));
         let t = WireCheck {

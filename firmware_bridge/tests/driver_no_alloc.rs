@@ -147,7 +147,14 @@ impl Transport for FixedBus {
 
 #[test]
 fn cycle_path_allocates_nothing() {
-    let mut driver = Driver::new(FixedBus::new(), DriverConfig::default()).unwrap();
+    // A generous host latency: the fake bus answers at once, so the deadline only matters
+    // when a loaded machine preempts this thread mid-transaction (a timeout then is the
+    // machine's, not the driver's).
+    let config = DriverConfig {
+        host_latency: Duration::from_secs(1),
+        ..DriverConfig::default()
+    };
+    let mut driver = Driver::new(FixedBus::new(), config).unwrap();
     let mut goals = ARM.map(|id| (id, 2048));
     let mut states: [Result<ServoState, DriverError>; 9] =
         std::array::from_fn(|_| Err(DriverError::Timeout { id: 0 }));

@@ -133,6 +133,10 @@ pub struct CameraConfig {
     pub mean: [f32; 3],
     #[serde(default = "default_std")]
     pub std: [f32; 3],
+    /// Run the camera trunks with int8 weights and activations, calibrated like the
+    /// experts on the frames the policy is given at load.
+    #[serde(default)]
+    pub int8_trunks: bool,
 }
 
 /// One mid-level expert.

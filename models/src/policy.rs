@@ -199,6 +199,46 @@ impl PolicyHead {
         self.run_observation()
     }
 
+    /// Quantises the camera trunks' convolutions to int8, their input ranges calibrated by
+    /// running the observation plan on `images[s][i]` (sample `s`, camera `i`, preprocessed
+    /// `[3, H, W]`; the other inputs zero, which the trunks do not read).
+    pub fn quantize_trunks(&mut self, images: &[Vec<Vec<f32>>]) -> Result<(), PolicyError> {
+        let plan = Arc::new(self.obs.plan().clone());
+        let zeros = |name: &str| {
+            let id = plan
+                .input(name)
+                .ok_or_else(|| PolicyError::MissingTensor("observation", name.into()))?;
+            Ok::<_, PolicyError>(vec![0.0; plan.tensor(id).len()])
+        };
+        let mut samples = Vec::with_capacity(images.len());
+        for set in images {
+            if set.len() != self.camera_inputs.len() {
+                return Err(PolicyError::Count {
+                    what: "calibration images",
+                    got: set.len(),
+                    want: self.camera_inputs.len(),
+                });
+            }
+            let mut sample: Vec<(String, Vec<f32>)> = self
+                .camera_inputs
+                .iter()
+                .cloned()
+                .zip(set.iter().cloned())
+                .collect();
+            for name in &self.expert_inputs {
+                sample.push((name.clone(), zeros(name)?));
+            }
+            sample.push((io::QPOS.to_owned(), zeros(io::QPOS)?));
+            samples.push(sample);
+        }
+        let cal = crate::quant::calibrate(&plan, &samples)?;
+        let q = crate::quant::quantize(&plan, &cal, |d| d.name.starts_with("cameras."))
+            .map_err(PolicyError::Quant)?;
+        // Same tensors and outputs, int8 ops in place of the trunks' f32 convolutions.
+        self.obs = CpuExecutor::new(Arc::new(q));
+        Ok(())
+    }
+
     /// Sets an observation input by name.
     pub fn set_observation_input(&mut self, name: &str, data: &[f32]) -> Result<(), PolicyError> {
         Ok(self.obs.set_input(name, data)?)

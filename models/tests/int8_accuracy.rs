@@ -106,3 +106,56 @@ fn int8_expert_tracks_f32_on_held_out_images() {
     assert!(worst_cos >= 0.999, "embedding cosine {worst_cos}");
     assert!(worst_px <= 1.0, "point error {worst_px} px");
 }
+
+/// int8 camera trunks (`int8_trunks`) against f32: the same policy, calibrated on 4 frame
+/// sets, compared on 2 held-out ones through the observation — every camera's tokens and the
+/// fused memory M.
+#[test]
+fn int8_camera_trunks_track_f32_on_held_out_frames() {
+    use models::policy::{Frame, Policy, plans::io, policy_spec};
+    let f32_cfg = ModelConfig::load("compact").unwrap();
+    let mut cfg = f32_cfg.clone();
+    // Only the camera trunks differ: experts f32 in both, so the comparison isolates them.
+    for e in &mut cfg.experts {
+        e.int8 = false;
+    }
+    let mut f32_cfg = cfg.clone();
+    cfg.cameras.int8_trunks = true;
+    f32_cfg.cameras.int8_trunks = false;
+    let ws = WeightSet::deterministic(&policy_spec(&cfg).unwrap());
+    let (h, w) = (240, 320);
+    let sets: Vec<Vec<Vec<u8>>> = (0..6)
+        .map(|s| (0..4).map(|c| frame(10 * s + c, h, w)).collect())
+        .collect();
+    fn views(set: &[Vec<u8>], h: usize, w: usize) -> Vec<Frame<'_>> {
+        set.iter()
+            .map(|d| Frame {
+                data: d,
+                height: h,
+                width: w,
+            })
+            .collect()
+    }
+    let calibration: Vec<Vec<Frame<'_>>> = sets[..4].iter().map(|s| views(s, h, w)).collect();
+    let mut q = Policy::new(&cfg, &ws, &calibration, 1).unwrap();
+    let mut f = Policy::new(&f32_cfg, &ws, &[], 1).unwrap();
+    let qpos = vec![0.1f32; cfg.action.dim];
+    let mut worst = 1.0f32;
+    for set in &sets[4..] {
+        let frames = views(set, h, w);
+        q.observe(&frames, &qpos).unwrap();
+        f.observe(&frames, &qpos).unwrap();
+        let mut names: Vec<String> = (0..4).map(|i| format!("camera{i}.tokens")).collect();
+        names.push(io::M.to_owned());
+        for name in &names {
+            let a = q.head().observation().output(name).unwrap();
+            let b = f.head().observation().output(name).unwrap();
+            let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+            let na: f32 = a.iter().map(|x| x * x).sum::<f32>().sqrt();
+            let nb: f32 = b.iter().map(|x| x * x).sum::<f32>().sqrt();
+            worst = worst.min(dot / (na * nb));
+        }
+    }
+    println!("int8 camera trunks vs f32 on held-out frames: worst cosine {worst:.6}");
+    assert!(worst >= 0.999, "cosine {worst}");
+}

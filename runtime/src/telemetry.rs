@@ -101,6 +101,8 @@ pub struct ArmReport {
     pub writes: u64,
     /// Ticks whose state read failed.
     pub failed_reads: u64,
+    /// Ticks before the policy's first chunk: the arm held its start pose.
+    pub warmup_ticks: u64,
     /// Bus faults seen on this arm, recovered by a retry or not.
     pub bus_errors: u64,
     /// Transaction attempts the driver repeated.

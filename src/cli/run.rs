@@ -329,6 +329,14 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
                 config.faults = args.faults.rates()?;
                 config.seed = args.faults.seed.wrapping_add(i as u64);
                 let sim = serve_pty(config, None).map_err(CliError::Sim)?;
+                // The simulator stands in for servos, which never wait for the host's CPU.
+                if let Some(p) = sys.fifo_priority
+                    && let Err(errno) = sim.set_realtime(p.saturating_sub(2).max(1))
+                {
+                    eprintln!(
+                        "warning: simulated bus {i}: SCHED_FIFO not permitted (errno {errno}); under load its replies may time out"
+                    );
+                }
                 let t = SerialTransport::open(sim.client_path(), arm.baud_rate())
                     .map_err(CliError::Transport)?;
                 sims.push(sim);

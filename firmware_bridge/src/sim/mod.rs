@@ -233,6 +233,11 @@ impl PtySim {
         self.pty.links().first().map(PathBuf::as_path)
     }
 
+    /// See [`SimServer::set_realtime`].
+    pub fn set_realtime(&self, priority: u8) -> Result<(), i32> {
+        self.server.set_realtime(priority)
+    }
+
     pub fn control(&self) -> &SimControl {
         self.server.control()
     }

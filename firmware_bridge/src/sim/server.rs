@@ -154,6 +154,24 @@ impl SimServer {
         &self.control
     }
 
+    /// Runs the server thread under `SCHED_FIFO` at `priority`. A simulator stands in for
+    /// hardware that never waits for the host's CPU: in the same process as a busy policy it
+    /// needs real-time priority to answer on time. Returns the errno when not permitted.
+    pub fn set_realtime(&self, priority: u8) -> Result<(), i32> {
+        use std::os::unix::thread::JoinHandleExt;
+        let Some(thread) = &self.thread else {
+            return Err(libc::ESRCH);
+        };
+        let param = libc::sched_param {
+            sched_priority: i32::from(priority),
+        };
+        // SAFETY: the pthread_t belongs to our live, not yet joined server thread; `param`
+        // is a valid sched_param.
+        let rc =
+            unsafe { libc::pthread_setschedparam(thread.as_pthread_t(), libc::SCHED_FIFO, &param) };
+        if rc == 0 { Ok(()) } else { Err(rc) }
+    }
+
     pub fn stats(&self) -> SimStats {
         self.counters.snapshot()
     }

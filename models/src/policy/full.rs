@@ -107,7 +107,8 @@ impl Policy {
     /// Builds every plan from `ws` (a whole policy checkpoint: `cameras.*`, `experts.*`,
     /// the transformer) and checks that no tensor of `ws` went unused. Experts whose config
     /// says `int8` are quantised with input ranges calibrated on `calibration` (observations
-    /// of one frame per camera); with no calibration they stay f32. `seed` seeds the
+    /// of one frame per camera); with no calibration they stay f32. The camera trunks too,
+    /// when the config says `int8_trunks`. `seed` seeds the
     /// initial DDIM noise of [`infer`](Self::infer).
     pub fn new(
         cfg: &ModelConfig,
@@ -155,7 +156,21 @@ impl Policy {
                 std: cfg.cameras.std,
             });
         }
-        let head = PolicyHead::with_trunks(cfg, ws)?;
+        let mut head = PolicyHead::with_trunks(cfg, ws)?;
+        if cfg.cameras.int8_trunks && !calibration.is_empty() {
+            let (h, w) = (cfg.cameras.height, cfg.cameras.width);
+            let mut images = Vec::with_capacity(calibration.len());
+            for frames in calibration {
+                let mut set = Vec::with_capacity(frames.len());
+                for f in frames {
+                    let mut img = vec![0.0; 3 * h * w];
+                    preprocess(f, h, w, cfg, &mut img)?;
+                    set.push(img);
+                }
+                images.push(set);
+            }
+            head.quantize_trunks(&images)?;
+        }
         if cfg.fusion != crate::config::Fusion::Moe {
             // A moe checkpoint run as an ablation: its fusion weights are not needed.
             ws.ignore_prefix("fusion.");

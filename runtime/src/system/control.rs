@@ -36,6 +36,8 @@ pub struct ArmPort {
     /// (a slow bus cycle): replacing a command not yet written would skip a goal on the wire
     /// and break the per-tick bound there.
     pub bus_behind: u64,
+    /// Ticks before the first chunk (the arm held its start pose).
+    pub warmup_ticks: u64,
     writes_while_failing: u64,
     pub max_writes_while_failing: u64,
 }
@@ -62,6 +64,7 @@ impl ArmPort {
             writes: 0,
             failed_reads: 0,
             bus_behind: 0,
+            warmup_ticks: 0,
             writes_while_failing: 0,
             max_writes_while_failing: 0,
         }
@@ -193,6 +196,18 @@ impl ControlLoop {
             arm.seq += 1;
             out.seq = arm.seq;
             out.joints = arm.joints;
+            if self.stats.chunks == 0 {
+                // Warm-up: until the policy's first chunk the arms hold their start pose
+                // (torque on, nothing written) and the safety layer's watchdog has not
+                // started — a first inference slower than the watchdog is not a failure.
+                out.kind = ArmCommandKind::Hold;
+                arm.warmup_ticks += 1;
+                arm.command.publish();
+                if let Some(t) = &arm.bus_thread {
+                    t.unpark();
+                }
+                continue;
+            }
             match arm.safety.step(now_ns, read, t, self.last_fresh_ns) {
                 Command::Write(goals) => {
                     let n = goals.len().min(MAX_JOINTS);

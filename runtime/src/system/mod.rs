@@ -508,6 +508,7 @@ pub fn run_system(
                 writes: port.writes,
                 failed_reads: port.failed_reads,
                 bus_behind: port.bus_behind,
+                warmup_ticks: port.warmup_ticks,
                 bus_errors: b.bus_errors,
                 retries: b.retries,
                 max_writes_while_failing: port.max_writes_while_failing,
