@@ -15,3 +15,5 @@
 
 pub mod arena;
 pub mod cpu;
+#[cfg(feature = "gpu")]
+pub mod gpu;
