@@ -14,6 +14,9 @@ need_pkgs=()
 python3 -c 'import venv, ensurepip' 2>/dev/null || need_pkgs+=(python3-venv)
 command -v pkg-config >/dev/null || need_pkgs+=(pkg-config)
 pkg-config --exists hdf5 2>/dev/null || [ -e /usr/include/hdf5/serial/hdf5.h ] || need_pkgs+=(libhdf5-dev)
+# The WGSL kernels' device tests run on Mesa lavapipe (Vulkan on the CPU) when no GPU exists.
+ldconfig -p 2>/dev/null | grep -q 'libvulkan\.so\.1' || need_pkgs+=(libvulkan1)
+ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 || need_pkgs+=(mesa-vulkan-drivers)
 if ((${#need_pkgs[@]})); then
   say "installing system packages: ${need_pkgs[*]}"
   if [ "$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi
@@ -34,6 +37,10 @@ if "$venv/bin/python" -c 'import dynamixel_sdk' 2>/dev/null; then
 else
   echo "WARNING: dynamixel-sdk could not be installed; the SDK interoperability test will be SKIPPED" >&2
 fi
+
+# A Vulkan adapter exists here (lavapipe at least): a missing one must fail the GPU tests,
+# not skip them.
+export MIDMOE_REQUIRE_GPU=1
 
 say "cargo fmt --check"
 cargo fmt --all -- --check

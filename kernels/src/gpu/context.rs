@@ -1,0 +1,228 @@
+//! The device every GPU kernel runs on, and the typed errors of the GPU backend.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+
+/// Why the GPU backend cannot do what was asked.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum GpuError {
+    #[error("no GPU adapter (wgpu found no Vulkan, Metal or DX12 device)")]
+    NoAdapter,
+    #[error("requesting the device failed: {0}")]
+    RequestDevice(String),
+    #[error("shader {name} failed to compile: {message}")]
+    Shader { name: String, message: String },
+    #[error("wgpu rejected {what}: {message}")]
+    Validation { what: String, message: String },
+    #[error("the device is out of memory")]
+    OutOfMemory,
+    #[error("the device was lost: {0}")]
+    DeviceLost(String),
+    #[error("mapping the readback buffer failed: {0}")]
+    Map(String),
+    #[error("a buffer of {bytes} bytes exceeds the device's limit of {limit} bytes")]
+    TooLarge { bytes: u64, limit: u64 },
+    #[error("the GPU backend does not lower op {op} yet")]
+    Unsupported { op: String },
+    #[error("the adapter has no timestamp queries, so per-kernel timing is unavailable")]
+    NoTimestamps,
+}
+
+/// Errors wgpu reported outside an error scope (its default handler would panic), and
+/// device loss. Checked after every submit: a flag read, no lock, unless something failed.
+#[derive(Debug, Default)]
+pub(crate) struct DeviceHealth {
+    failed: AtomicBool,
+    first: Mutex<Option<GpuError>>,
+}
+
+impl DeviceHealth {
+    fn record(&self, err: GpuError) {
+        let mut first = self.first.lock().unwrap_or_else(PoisonError::into_inner);
+        first.get_or_insert(err);
+        self.failed.store(true, Ordering::Release);
+    }
+
+    /// The first error recorded, if any.
+    pub(crate) fn check(&self) -> Result<(), GpuError> {
+        if !self.failed.load(Ordering::Acquire) {
+            return Ok(());
+        }
+        let first = self.first.lock().unwrap_or_else(PoisonError::into_inner);
+        Err(first
+            .clone()
+            .unwrap_or(GpuError::DeviceLost("unknown".into())))
+    }
+}
+
+/// One wgpu device and queue, with what the adapter offers.
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    /// Features enabled on `device` (a subset of the adapter's).
+    pub features: wgpu::Features,
+    /// Limits of `device`: the adapter's own, so big plans fit where the hardware allows.
+    pub limits: wgpu::Limits,
+    pub(crate) health: Arc<DeviceHealth>,
+}
+
+impl std::fmt::Debug for GpuContext {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuContext")
+            .field("adapter", &self.info.name)
+            .field("device_type", &self.info.device_type)
+            .field("backend", &self.info.backend)
+            .finish_non_exhaustive()
+    }
+}
+
+impl GpuContext {
+    /// The best adapter of the primary backends (Vulkan, Metal, DX12; `WGPU_BACKEND`
+    /// overrides), lavapipe included. Requests only the optional features the backend uses:
+    /// timestamp queries, where the adapter has them, for per-kernel timing.
+    pub fn new() -> Result<Self, GpuError> {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        desc.backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY);
+        let instance = wgpu::Instance::new(desc);
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|_| GpuError::NoAdapter)?;
+        let wanted = wgpu::Features::TIMESTAMP_QUERY
+            | wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES
+            | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS;
+        let features = adapter.features() & wanted;
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("midmoe"),
+            required_features: features,
+            required_limits: limits.clone(),
+            ..Default::default()
+        }))
+        .map_err(|e| GpuError::RequestDevice(e.to_string()))?;
+        let health = Arc::new(DeviceHealth::default());
+        let on_error = Arc::clone(&health);
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            on_error.record(error_from_wgpu("an operation", e));
+        }));
+        let on_lost = Arc::clone(&health);
+        device.set_device_lost_callback(move |reason, message| {
+            on_lost.record(GpuError::DeviceLost(format!("{reason:?}: {message}")));
+        });
+        Ok(Self {
+            device,
+            queue,
+            info: adapter.get_info(),
+            features,
+            limits,
+            health,
+        })
+    }
+
+    /// A discrete or integrated GPU — not a CPU adapter such as lavapipe/llvmpipe, and not a
+    /// virtual one.
+    pub fn is_real_gpu(&self) -> bool {
+        matches!(
+            self.info.device_type,
+            wgpu::DeviceType::DiscreteGpu | wgpu::DeviceType::IntegratedGpu
+        )
+    }
+
+    /// Errors wgpu reported out of scope, or device loss, since the context was made.
+    pub fn check_health(&self) -> Result<(), GpuError> {
+        self.health.check()
+    }
+
+    /// Fails with [`GpuError::TooLarge`] when one storage buffer of `bytes` does not fit.
+    pub fn check_storage_size(&self, bytes: u64) -> Result<(), GpuError> {
+        let limit = self
+            .limits
+            .max_buffer_size
+            .min(self.limits.max_storage_buffer_binding_size);
+        if bytes > limit {
+            Err(GpuError::TooLarge { bytes, limit })
+        } else {
+            Ok(())
+        }
+    }
+
+    /// The bind group layout every kernel uses: binding 0 the plan's `array<u32>` storage
+    /// buffer (read-write), binding 1 the kernel's uniform params.
+    pub fn kernel_bind_group_layout(&self) -> wgpu::BindGroupLayout {
+        let entry = |binding, ty| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        };
+        self.device
+            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some("midmoe kernel"),
+                entries: &[
+                    entry(0, wgpu::BufferBindingType::Storage { read_only: false }),
+                    entry(1, wgpu::BufferBindingType::Uniform),
+                ],
+            })
+    }
+
+    /// Compiles `wgsl` and builds the compute pipeline for `entry` on `layout`, with wgpu's
+    /// runtime checks on (see the module doc). Compile and validation errors come back typed.
+    pub fn create_pipeline(
+        &self,
+        name: &str,
+        wgsl: &str,
+        entry: &str,
+        layout: &wgpu::BindGroupLayout,
+    ) -> Result<wgpu::ComputePipeline, GpuError> {
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(name),
+                source: wgpu::ShaderSource::Wgsl(wgsl.into()),
+            });
+        let pipeline_layout = self
+            .device
+            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some(name),
+                bind_group_layouts: &[Some(layout)],
+                immediate_size: 0,
+            });
+        let pipeline = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(name),
+                layout: Some(&pipeline_layout),
+                module: &module,
+                entry_point: Some(entry),
+                compilation_options: Default::default(),
+                cache: None,
+            });
+        match pollster::block_on(scope.pop()) {
+            None => Ok(pipeline),
+            Some(e) => Err(GpuError::Shader {
+                name: format!("{name}::{entry}"),
+                message: e.to_string(),
+            }),
+        }
+    }
+}
+
+/// A wgpu error as a [`GpuError`]; `what` names the operation for validation errors.
+pub(crate) fn error_from_wgpu(what: &str, e: wgpu::Error) -> GpuError {
+    match e {
+        wgpu::Error::OutOfMemory { .. } => GpuError::OutOfMemory,
+        other => GpuError::Validation {
+            what: what.to_owned(),
+            message: other.to_string(),
+        },
+    }
+}
