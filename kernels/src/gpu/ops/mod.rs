@@ -1,8 +1,8 @@
 //! Kernel families: per family a `.wgsl` file in `kernels/src/wgsl/` and here its `WGSL`
 //! source, params structs (the uniform at binding 1) and dispatch functions.
 
-//DATA
-//POOL
+pub mod data;
+pub mod pool;
 
 /// Most workgroups in one dispatch dimension (WebGPU's default limit).
 pub const MAX_GROUPS_PER_DIM: u32 = 65535;
