@@ -6,6 +6,8 @@
 pub mod config;
 pub mod ddim;
 pub mod exec_cpu;
+#[cfg(feature = "gpu")]
+pub mod exec_gpu;
 pub mod expert;
 pub mod npy;
 pub mod plan;

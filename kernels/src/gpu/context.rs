@@ -24,6 +24,8 @@ pub enum GpuError {
     TooLarge { bytes: u64, limit: u64 },
     #[error("the GPU backend does not lower op {op} yet")]
     Unsupported { op: String },
+    #[error("the device did not finish within {seconds} s")]
+    Timeout { seconds: u64 },
     #[error("the adapter has no timestamp queries, so per-kernel timing is unavailable")]
     NoTimestamps,
 }

@@ -28,6 +28,9 @@ pub mod testing;
 
 pub use backend::{BackendPref, Choice, CpuReason, UnknownBackend, choose, choose_with};
 pub use context::{GpuContext, GpuError};
+// Re-exported so executors (models::exec_gpu) use exactly this wgpu.
+pub use bytemuck;
+pub use wgpu;
 
 /// f32 values as the words the kernels store (`bitcast<u32>`).
 pub fn f32_words(v: &[f32]) -> Vec<u32> {

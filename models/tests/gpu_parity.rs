@@ -1,0 +1,216 @@
+//! Plans on the WGSL backend against the CPU executor, on whatever adapter exists (Mesa
+//! lavapipe in CI; `MIDMOE_REQUIRE_GPU=1` makes a missing one fail): outputs within 1e-3 of
+//! the output's scale. Also: nothing is created on the device after load (the device's own
+//! live-object counters), per-kernel timing, and a clear error for ops not lowered.
+
+use std::sync::Arc;
+
+use kernels::gpu::{GpuContext, GpuError, testing};
+use models::exec_cpu::CpuExecutor;
+use models::exec_gpu::GpuExecutor;
+use models::plan::{Op, Plan, PlanBuilder};
+use models::weights::deterministic_tensor;
+
+/// Every input of `plan` filled deterministically (by name), both executors run, every
+/// output compared: max |gpu − cpu| ≤ 1e-3 · max(1, max |cpu|).
+fn assert_parity(what: &str, ctx: Arc<GpuContext>, plan: Arc<Plan>) -> GpuExecutor {
+    let mut cpu = CpuExecutor::new(Arc::clone(&plan));
+    let mut gpu = GpuExecutor::new(ctx, Arc::clone(&plan)).unwrap();
+    for (name, id) in &plan.inputs {
+        let data = deterministic_tensor(name, &plan.tensor(*id).shape);
+        cpu.set_input(name, &data).unwrap();
+        gpu.set_input(name, &data).unwrap();
+    }
+    cpu.run();
+    gpu.run().unwrap();
+    for (name, _) in &plan.outputs {
+        let (want, got) = (cpu.output(name).unwrap(), gpu.output(name).unwrap());
+        assert_eq!(want.len(), got.len());
+        let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+        let err = want
+            .iter()
+            .zip(got)
+            .fold(0f32, |m, (w, g)| m.max((w - g).abs()));
+        assert!(
+            err <= 1e-3 * scale,
+            "{what}: output {name}: max error {err} (scale {scale})"
+        );
+    }
+    gpu
+}
+
+/// Every op the data/pool kernels lower, on ragged shapes: a feature map pooled two ways,
+/// transposed to tokens, sliced, row-biased, concatenated, added.
+fn data_plan() -> Arc<Plan> {
+    let (c, h, w) = (5usize, 11usize, 9usize);
+    let mut b = PlanBuilder::new();
+    let x = b.input("image", &[c, h, w]);
+    let (oh, ow) = ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1);
+    let pooled = b.tensor("pooled", &[c, oh, ow]);
+    b.push(Op::MaxPool2d {
+        x,
+        y: pooled,
+        c,
+        h,
+        w,
+        k: 3,
+        stride: 2,
+        pad: 1,
+    })
+    .unwrap();
+    let gap = b.tensor("gap", &[c]);
+    b.push(Op::GlobalAvgPool {
+        x: pooled,
+        y: gap,
+        c,
+        hw: oh * ow,
+    })
+    .unwrap();
+    let tokens = b.tensor("tokens", &[oh * ow, c]);
+    b.push(Op::Transpose {
+        x: pooled,
+        y: tokens,
+        rows: c,
+        cols: oh * ow,
+    })
+    .unwrap();
+    let biased = b.tensor("biased", &[oh * ow, c]);
+    b.push(Op::AddRow {
+        x: tokens,
+        row: gap,
+        y: biased,
+        d: c,
+    })
+    .unwrap();
+    let first = b.tensor("first", &[2, c]);
+    b.push(Op::Slice {
+        x: biased,
+        y: first,
+        start: c,
+    })
+    .unwrap();
+    let extra = b.input("extra", &[3, c]);
+    let cat = b.tensor("cat", &[oh * ow + 5, c]);
+    b.push(Op::Concat {
+        parts: vec![biased, first, extra],
+        y: cat,
+    })
+    .unwrap();
+    let table = b
+        .weight(
+            "table",
+            &[oh * ow + 5, c],
+            &deterministic_tensor("table", &[oh * ow + 5, c]),
+        )
+        .unwrap();
+    let sum = b.tensor("sum", &[oh * ow + 5, c]);
+    b.push(Op::Add {
+        a: cat,
+        b: table,
+        y: sum,
+    })
+    .unwrap();
+    b.output("sum", sum);
+    b.output("gap", gap);
+    Arc::new(b.finish())
+}
+
+#[test]
+fn data_and_pool_ops_equal_the_cpu() {
+    let Some(ctx) = testing::shared_arc() else {
+        return;
+    };
+    assert_parity("data plan", Arc::clone(ctx), data_plan());
+}
+
+/// Live buffers, bind groups, pipelines, shader modules and query sets on a device of its
+/// own (other tests share theirs): the same after ten runs as after load.
+#[test]
+fn runs_create_nothing_on_the_device() {
+    if testing::shared().is_none() {
+        return;
+    }
+    let ctx = Arc::new(GpuContext::new().unwrap());
+    let counts = |ctx: &GpuContext| {
+        let h = ctx.device.get_internal_counters().hal;
+        [
+            h.buffers.read(),
+            h.bind_groups.read(),
+            h.compute_pipelines.read(),
+            h.shader_modules.read(),
+            h.query_sets.read(),
+            h.pipeline_layouts.read(),
+            h.bind_group_layouts.read(),
+        ]
+    };
+    let before_load = counts(&ctx);
+    let mut gpu = assert_parity("data plan", Arc::clone(&ctx), data_plan());
+    let loaded = counts(&ctx);
+    assert!(
+        loaded[0] > before_load[0] && loaded[1] > before_load[1],
+        "the counters see the load: {before_load:?} → {loaded:?}"
+    );
+    let created = gpu.device_objects_created();
+    let image = deterministic_tensor("image", &[5, 11, 9]);
+    for _ in 0..10 {
+        gpu.set_input("image", &image).unwrap();
+        gpu.run().unwrap();
+    }
+    ctx.device
+        .poll(kernels::gpu::wgpu::PollType::wait_indefinitely())
+        .unwrap();
+    assert_eq!(
+        counts(&ctx),
+        loaded,
+        "[buffers, bind groups, pipelines, modules, query sets, pipeline layouts, bind group layouts]"
+    );
+    assert_eq!(gpu.device_objects_created(), created);
+}
+
+#[test]
+fn per_kernel_timing_reports_every_op_or_says_why_not() {
+    let Some(ctx) = testing::shared_arc() else {
+        return;
+    };
+    let plan = data_plan();
+    let mut gpu = assert_parity("data plan", Arc::clone(ctx), Arc::clone(&plan));
+    match gpu.run_timed() {
+        Ok(per_op) => {
+            let ops: Vec<usize> = per_op.iter().map(|&(i, _)| i).collect();
+            assert_eq!(ops, (0..plan.ops.len()).collect::<Vec<_>>());
+            eprintln!("per-op GPU ns on {}: {per_op:?}", ctx.info.name);
+        }
+        Err(e) => {
+            assert_eq!(e, GpuError::NoTimestamps);
+            assert!(
+                !ctx.features
+                    .contains(kernels::gpu::wgpu::Features::TIMESTAMP_QUERY)
+            );
+        }
+    }
+    // A timed run computes the same outputs as a plain one.
+    let timed = gpu.output("sum").unwrap().to_vec();
+    gpu.run().unwrap();
+    assert_eq!(gpu.output("sum").unwrap(), timed);
+}
+
+#[test]
+fn bad_inputs_are_typed_errors() {
+    let Some(ctx) = testing::shared_arc() else {
+        return;
+    };
+    let mut gpu = GpuExecutor::new(Arc::clone(ctx), data_plan()).unwrap();
+    use models::exec_cpu::ExecError;
+    assert!(matches!(
+        gpu.set_input("nope", &[]),
+        Err(ExecError::UnknownInput(_))
+    ));
+    assert!(matches!(
+        gpu.set_input("extra", &[0.0]),
+        Err(ExecError::InputLength { .. })
+    ));
+    assert!(matches!(
+        gpu.set_input("extra", &[f32::INFINITY; 15]),
+        Err(ExecError::NonFinite { index: 0, .. })
+    ));
+}
