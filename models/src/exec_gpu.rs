@@ -12,6 +12,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::time::Duration;
 
+use kernels::gpu::ops::conv::{self, ConvOperands, int8};
 use kernels::gpu::ops::{data, pool};
 use kernels::gpu::{GpuContext, GpuError, bytemuck, wgpu};
 
@@ -52,7 +53,8 @@ struct OutputSlot {
     len: usize,
 }
 
-/// Word offsets of one int8 weight set in `mem` (see [`GpuExecutor`]'s layout).
+/// Word offsets of one int8 weight set in `mem`: the block of
+/// [`kernels::gpu::ops::conv::int8::pack_int8_weights`] at `data`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct QuantizedOffsets {
     /// `[out_c, k_padded]` i8 packed 4 per word, byte k of a word = element 4w + k.
@@ -114,22 +116,13 @@ impl GpuExecutor {
         let mut words: Vec<u32> = plan.weights.iter().map(|v| v.to_bits()).collect();
         let mut quantized = Vec::with_capacity(plan.quantized.len());
         for q in &plan.quantized {
+            let block = int8::Int8Block::of(q);
             let data = words.len() as u64;
-            words.extend(q.data.chunks(4).map(|c| {
-                let mut b = [0u8; 4];
-                for (dst, &v) in b.iter_mut().zip(c) {
-                    *dst = v as u8;
-                }
-                u32::from_le_bytes(b)
-            }));
-            let scales = words.len() as u64;
-            words.extend(q.scales.iter().map(|v| v.to_bits()));
-            let row_sums = words.len() as u64;
-            words.extend(q.row_sums.iter().map(|&v| v as u32));
+            words.extend(int8::pack_int8_weights(q));
             quantized.push(QuantizedOffsets {
                 data: word_u32(data)?,
-                scales: word_u32(scales)?,
-                row_sums: word_u32(row_sums)?,
+                scales: word_u32(data + block.scales_at as u64)?,
+                row_sums: word_u32(data + block.row_sums_at as u64)?,
             });
         }
         let arena_word = words.len() as u64;
@@ -561,7 +554,6 @@ fn word_u32(word: u64) -> Result<u32, GpuError> {
 struct Locator<'a> {
     plan: &'a Plan,
     arena_word: u64,
-    #[allow(dead_code)] // read by the int8 conv lowering once it lands
     quantized: &'a [QuantizedOffsets],
 }
 
@@ -718,8 +710,52 @@ fn lower(i: usize, op: &Op, at: &Locator, out: &mut Vec<Lowered>) -> Result<(), 
                 pool::dispatch_global_avg_pool(&p),
             );
         }
-        Op::Conv2d { .. } => return Err(unsupported("Conv2d")),
-        Op::Conv2dInt8 { .. } => return Err(unsupported("Conv2dInt8")),
+        Op::Conv2d {
+            x,
+            w,
+            b,
+            residual,
+            y,
+            ref shape,
+            act,
+        } => {
+            let operands = ConvOperands {
+                x: at.word(x) as usize,
+                w: at.word(w) as usize,
+                bias: b.map(|b| at.word(b) as usize),
+                residual: residual.map(|r| at.word(r) as usize),
+                y: at.word(y) as usize,
+            };
+            let p = conv::Conv2dParams::new(shape, &operands, act)?;
+            push(out, i, conv::WGSL, "main", &p, conv::dispatch(&p));
+        }
+        Op::Conv2dInt8 {
+            x,
+            weights,
+            input_quant,
+            b,
+            residual,
+            y,
+            ref shape,
+            act,
+        } => {
+            let q = at
+                .plan
+                .quantized
+                .get(weights)
+                .ok_or_else(|| GpuError::Unsupported {
+                    op: format!("Conv2dInt8 with int8 weight set {weights} (not in the plan)"),
+                })?;
+            let operands = ConvOperands {
+                x: at.word(x) as usize,
+                w: at.quantized[weights].data as usize,
+                bias: b.map(|b| at.word(b) as usize),
+                residual: residual.map(|r| at.word(r) as usize),
+                y: at.word(y) as usize,
+            };
+            let p = int8::Conv2dInt8Params::new(shape, q, input_quant, &operands, act)?;
+            push(out, i, int8::WGSL, "main", &p, int8::dispatch(&p));
+        }
         Op::Linear { .. } => return Err(unsupported("Linear")),
         Op::LayerNorm { .. } => return Err(unsupported("LayerNorm")),
         Op::Attention { .. } => return Err(unsupported("Attention")),

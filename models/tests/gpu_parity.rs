@@ -5,10 +5,13 @@
 
 use std::sync::Arc;
 
+use kernels::cpu::Activation;
+use kernels::cpu::conv::Conv2dShape;
 use kernels::gpu::{GpuContext, GpuError, testing};
 use models::exec_cpu::CpuExecutor;
 use models::exec_gpu::GpuExecutor;
 use models::plan::{Op, Plan, PlanBuilder};
+use models::quant::{calibrate, quantize};
 use models::weights::deterministic_tensor;
 
 /// Every input of `plan` filled deterministically (by name), both executors run, every
@@ -213,4 +216,80 @@ fn bad_inputs_are_typed_errors() {
         gpu.set_input("extra", &[f32::INFINITY; 15]),
         Err(ExecError::NonFinite { index: 0, .. })
     ));
+}
+
+/// Two ragged convs (stride 2 with bias and ReLU; 3×3 with a residual and GELU), in f32 and
+/// with int8 weights (calibrated and quantised as the CPU path does).
+#[test]
+fn convs_f32_and_int8_equal_the_cpu() {
+    let Some(ctx) = testing::shared_arc() else {
+        return;
+    };
+    let s1 = Conv2dShape {
+        in_c: 3,
+        in_h: 13,
+        in_w: 11,
+        out_c: 10,
+        kh: 3,
+        kw: 3,
+        stride: 2,
+        pad: 1,
+    };
+    let s2 = Conv2dShape {
+        in_c: 10,
+        in_h: s1.out_h(),
+        in_w: s1.out_w(),
+        out_c: 10,
+        kh: 3,
+        kw: 3,
+        stride: 1,
+        pad: 1,
+    };
+    let mut b = PlanBuilder::new();
+    let x = b.input("image", &[3, 13, 11]);
+    let tensor = |b: &mut PlanBuilder, name: &str, shape: &[usize]| {
+        b.weight(name, shape, &deterministic_tensor(name, shape))
+            .unwrap()
+    };
+    let w1 = tensor(&mut b, "convs.1.weight", &[10, 3, 3, 3]);
+    let b1 = tensor(&mut b, "convs.1.bias", &[10]);
+    let w2 = tensor(&mut b, "convs.2.weight", &[10, 10, 3, 3]);
+    let y1 = b.tensor("y1", &[10, s1.out_h(), s1.out_w()]);
+    b.push(Op::Conv2d {
+        x,
+        w: w1,
+        b: Some(b1),
+        residual: None,
+        y: y1,
+        shape: s1,
+        act: Activation::Relu,
+    })
+    .unwrap();
+    let y2 = b.tensor("y2", &[10, s2.out_h(), s2.out_w()]);
+    b.push(Op::Conv2d {
+        x: y1,
+        w: w2,
+        b: None,
+        residual: Some(y1),
+        y: y2,
+        shape: s2,
+        act: Activation::Gelu,
+    })
+    .unwrap();
+    b.output("y2", y2);
+    let plan = Arc::new(b.finish());
+    assert_parity("f32 convs", Arc::clone(ctx), Arc::clone(&plan));
+
+    let sample = vec![(
+        "image".to_owned(),
+        deterministic_tensor("image", &[3, 13, 11]),
+    )];
+    let cal = calibrate(&plan, std::slice::from_ref(&sample)).unwrap();
+    let int8 = Arc::new(quantize(&plan, &cal, |t| t.name.starts_with("convs.")).unwrap());
+    assert!(
+        int8.ops
+            .iter()
+            .all(|op| matches!(op, Op::Conv2dInt8 { .. }))
+    );
+    assert_parity("int8 convs", Arc::clone(ctx), int8);
 }
