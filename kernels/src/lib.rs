@@ -3,6 +3,7 @@
 //! - [`cpu`]: the CPU backend — and the reference every WGSL kernel is tested against. Every
 //!   kernel works on caller-provided slices (inputs `&[f32]`, output `&mut [f32]`, scratch
 //!   where needed) and allocates nothing per call.
+//! - `gpu` (feature `gpu`): the WGSL kernels on wgpu, tested against [`cpu`].
 //! - [`arena`]: gives every tensor of a plan an offset in one buffer from the tensors'
 //!   lifetimes, so memory of dead tensors is reused.
 //!
@@ -15,3 +16,5 @@
 
 pub mod arena;
 pub mod cpu;
+#[cfg(feature = "gpu")]
+pub mod gpu;

@@ -1,0 +1,257 @@
+//! Plan op `Linear` (and a standalone GELU): `y[r, o] = act(Σᵢ x[r, i] · w[o, i] + b[o])`,
+//! `x [rows, inp]`, `w [out, inp]` (PyTorch layout), `b [out]`, `y [rows, out]`, the same
+//! as [`crate::cpu::linear::linear`] with its fused [`Activation`] (GELU is the exact, erf
+//! form with the CPU's erf fit). `y` must not overlap `x`, `w` or `b`.
+//!
+//! Two entry points with one params struct, chosen at lowering ([`LinearVariant`]):
+//! [`ENTRY_REGS`] is barrier-free (each invocation a 4×4 output block in registers), the
+//! one for CPU adapters such as lavapipe where barriers are very slow; [`ENTRY_TILED`]
+//! shares 64×16 slabs of `x` and `w` in workgroup memory, for real GPUs.
+//! [`ENTRY_GELU`] is elementwise `y[i] = gelu(x[i])` with [`GeluParams`] (in place allowed).
+
+use crate::cpu::Activation;
+
+/// The shader (all three entry points).
+pub const WGSL: &str = include_str!("../../wgsl/linear.wgsl");
+pub const ENTRY_REGS: &str = "linear_regs";
+pub const ENTRY_TILED: &str = "linear_tiled";
+pub const ENTRY_GELU: &str = "gelu";
+
+/// Workgroup size of the 1-D entry points (`WG` in the shader).
+pub const WORKGROUP: u32 = 64;
+/// Output block of one invocation, per side (`TILE`).
+pub const TILE: u32 = 4;
+/// Output tile of one workgroup of [`ENTRY_TILED`], per side (`BM`).
+pub const TILED_BLOCK: u32 = 64;
+/// The most workgroups per dispatch dimension wgpu allows by default.
+pub const MAX_GROUPS_PER_DIM: u32 = 65_535;
+
+/// Uniform params of [`ENTRY_REGS`] and [`ENTRY_TILED`] (`LinearParams` in the shader).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct LinearParams {
+    pub rows: u32,
+    pub inp: u32,
+    pub out: u32,
+    pub x_off: u32,
+    pub w_off: u32,
+    pub b_off: u32,
+    pub y_off: u32,
+    /// 0: no bias (`b_off` unused).
+    pub has_bias: u32,
+    /// [`activation_code`].
+    pub act: u32,
+    pub _pad: [u32; 3],
+}
+
+impl LinearParams {
+    /// Params for `y = act(x Wᵀ + b)`; offsets in u32 words of the plan's buffer.
+    pub fn new(
+        rows: u32,
+        inp: u32,
+        out: u32,
+        x_off: u32,
+        w_off: u32,
+        b_off: Option<u32>,
+        act: Activation,
+        y_off: u32,
+    ) -> Self {
+        Self {
+            rows,
+            inp,
+            out,
+            x_off,
+            w_off,
+            b_off: b_off.unwrap_or(0),
+            y_off,
+            has_bias: u32::from(b_off.is_some()),
+            act: activation_code(act),
+            _pad: [0; 3],
+        }
+    }
+}
+
+/// The shader's code for a fused activation.
+pub const fn activation_code(act: Activation) -> u32 {
+    match act {
+        Activation::None => 0,
+        Activation::Relu => 1,
+        Activation::Gelu => 2,
+    }
+}
+
+/// Which linear entry point a plan is lowered to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LinearVariant {
+    /// Barrier-free register blocks ([`ENTRY_REGS`]).
+    Registers,
+    /// Workgroup-memory tiles ([`ENTRY_TILED`]).
+    Tiled,
+}
+
+impl LinearVariant {
+    /// Tiles on a real GPU, register blocks on CPU adapters (lavapipe, SwiftShader).
+    pub fn for_adapter(is_real_gpu: bool) -> Self {
+        if is_real_gpu {
+            Self::Tiled
+        } else {
+            Self::Registers
+        }
+    }
+
+    pub fn entry(self) -> &'static str {
+        match self {
+            Self::Registers => ENTRY_REGS,
+            Self::Tiled => ENTRY_TILED,
+        }
+    }
+
+    pub fn dispatch(self, p: &LinearParams) -> [u32; 3] {
+        match self {
+            Self::Registers => dispatch_regs(p),
+            Self::Tiled => dispatch_tiled(p),
+        }
+    }
+}
+
+/// Workgroups of [`ENTRY_REGS`]: x over 4-wide output blocks, y over 4-row blocks.
+pub fn dispatch_regs(p: &LinearParams) -> [u32; 3] {
+    [
+        p.out.div_ceil(TILE).div_ceil(WORKGROUP),
+        p.rows.div_ceil(TILE),
+        1,
+    ]
+}
+
+/// Workgroups of [`ENTRY_TILED`]: one per 64×64 output tile.
+pub fn dispatch_tiled(p: &LinearParams) -> [u32; 3] {
+    [p.out.div_ceil(TILED_BLOCK), p.rows.div_ceil(TILED_BLOCK), 1]
+}
+
+/// Uniform params of [`ENTRY_GELU`] (`GeluParams` in the shader).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct GeluParams {
+    pub n: u32,
+    pub x_off: u32,
+    /// May equal `x_off`.
+    pub y_off: u32,
+    pub _pad: u32,
+}
+
+impl GeluParams {
+    pub fn new(n: u32, x_off: u32, y_off: u32) -> Self {
+        Self {
+            n,
+            x_off,
+            y_off,
+            _pad: 0,
+        }
+    }
+}
+
+pub fn dispatch_gelu(p: &GeluParams) -> [u32; 3] {
+    dispatch_elementwise(p.n)
+}
+
+/// Workgroups for `n` elements, one per invocation, element `x + y · groups_x · 64`: up to
+/// [`MAX_GROUPS_PER_DIM`] along x, the rest along y (shaders bounds-check the excess).
+pub fn dispatch_elementwise(n: u32) -> [u32; 3] {
+    let groups = n.div_ceil(WORKGROUP);
+    let x = groups.min(MAX_GROUPS_PER_DIM);
+    [x, groups.div_ceil(x.max(1)), 1]
+}
+
+/// naga checks shared by the kernel families' unit tests (no device needed).
+#[cfg(test)]
+pub(crate) mod naga_check {
+    use naga::valid::{Capabilities, ValidationFlags, Validator};
+
+    /// Parses and validates `src` with every check and no optional capability.
+    pub fn validate(name: &str, src: &str) -> naga::Module {
+        let module = naga::front::wgsl::parse_str(src)
+            .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
+        Validator::new(ValidationFlags::all(), Capabilities::empty())
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{name}: {e:?}"));
+        module
+    }
+
+    /// The shader's struct `name` has the Rust mirror's size and only 4-byte members.
+    pub fn assert_mirrors<T>(module: &naga::Module, name: &str) {
+        let (members, span) = module
+            .types
+            .iter()
+            .find_map(|(_, ty)| match &ty.inner {
+                naga::TypeInner::Struct { members, span } if ty.name.as_deref() == Some(name) => {
+                    Some((members.len(), *span))
+                }
+                _ => None,
+            })
+            .unwrap_or_else(|| panic!("no struct {name}"));
+        assert_eq!(span as usize, std::mem::size_of::<T>(), "{name} size");
+        assert_eq!(
+            span as usize,
+            4 * members,
+            "{name}: every member is 4 bytes"
+        );
+        assert_eq!(span % 16, 0, "{name}: uniform size multiple of 16");
+    }
+
+    /// Entry point `entry` exists with workgroup size `size`.
+    pub fn assert_entry(module: &naga::Module, entry: &str, size: [u32; 3]) {
+        let ep = module
+            .entry_points
+            .iter()
+            .find(|e| e.name == entry)
+            .unwrap_or_else(|| panic!("no entry point {entry}"));
+        assert_eq!(ep.workgroup_size, size, "{entry}");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::naga_check::*;
+    use super::*;
+
+    #[test]
+    fn shader_validates_and_mirrors_params() {
+        let m = validate("linear.wgsl", WGSL);
+        assert_mirrors::<LinearParams>(&m, "LinearParams");
+        assert_mirrors::<GeluParams>(&m, "GeluParams");
+        assert_entry(&m, ENTRY_REGS, [WORKGROUP, 1, 1]);
+        assert_entry(&m, ENTRY_GELU, [WORKGROUP, 1, 1]);
+        let side = TILED_BLOCK / TILE;
+        assert_entry(&m, ENTRY_TILED, [side, side, 1]);
+    }
+
+    #[test]
+    fn dispatch_covers_ragged_shapes() {
+        for (rows, out) in [(1, 1), (5, 7), (4, 256), (81, 1024), (130, 257)] {
+            let p = LinearParams::new(rows, 3, out, 0, 0, None, Activation::None, 0);
+            let [gx, gy, gz] = dispatch_regs(&p);
+            assert!(gx * WORKGROUP * TILE >= out && (gx - 1) * WORKGROUP * TILE < out);
+            assert!(gy * TILE >= rows && (gy - 1) * TILE < rows);
+            assert_eq!(gz, 1);
+            let [tx, ty, _] = dispatch_tiled(&p);
+            assert!(tx * TILED_BLOCK >= out && (tx - 1) * TILED_BLOCK < out);
+            assert!(ty * TILED_BLOCK >= rows && (ty - 1) * TILED_BLOCK < rows);
+        }
+        for n in [1, 63, 64, 65, 64 * 65_535 + 1, u32::MAX] {
+            let [x, y, z] = dispatch_elementwise(n);
+            assert!(x <= MAX_GROUPS_PER_DIM && z == 1);
+            assert!(u64::from(x) * u64::from(y) * u64::from(WORKGROUP) >= u64::from(n));
+        }
+        assert_eq!(dispatch_elementwise(0)[0], 0);
+    }
+
+    #[test]
+    fn params_encode_bias_and_activation() {
+        let p = LinearParams::new(2, 3, 4, 10, 20, Some(30), Activation::Gelu, 40);
+        assert_eq!((p.has_bias, p.b_off, p.act), (1, 30, 2));
+        let p = LinearParams::new(2, 3, 4, 10, 20, None, Activation::Relu, 40);
+        assert_eq!((p.has_bias, p.act), (0, 1));
+        assert_eq!(LinearVariant::for_adapter(false).entry(), ENTRY_REGS);
+        assert_eq!(LinearVariant::for_adapter(true).entry(), ENTRY_TILED);
+    }
+}

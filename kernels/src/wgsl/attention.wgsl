@@ -1,0 +1,77 @@
+// Multi-head scaled dot-product attention on projected Q, K, V (no masks), on the plan's
+// one u32 buffer: q [lq, d], k, v [lk, d], head h = columns h·dh .. (h+1)·dh with
+// dh = d / heads; y [lq, d] = softmax(Q_h K_hᵀ · scale) V_h per head (scale = 1/√dh).
+// Flash style and barrier-free: one invocation per (query, head) makes one pass over the
+// keys with a running max m and sum l (online softmax), accumulating Σ p·v straight into
+// its own slice of y (rescaled when m grows), then divides by l. No score matrix.
+
+struct AttentionParams {
+    lq: u32,
+    lk: u32,
+    d: u32,
+    heads: u32,
+    q_off: u32,
+    k_off: u32,
+    v_off: u32,
+    y_off: u32,
+    scale: f32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
+@group(0) @binding(0) var<storage, read_write> mem: array<u32>;
+@group(0) @binding(1) var<uniform> p: AttentionParams;
+
+const WG: u32 = 64u;
+
+fn ld(i: u32) -> f32 {
+    return bitcast<f32>(mem[i]);
+}
+
+// Invocation x = query · heads + head.
+@compute @workgroup_size(WG)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if p.heads == 0u || p.lk == 0u || gid.x >= p.lq * p.heads {
+        return;
+    }
+    let i = gid.x / p.heads;
+    let h = gid.x % p.heads;
+    let dh = p.d / p.heads;
+    let col = h * dh;
+    let qi = p.q_off + i * p.d + col;
+    let yi = p.y_off + i * p.d + col;
+    for (var c = 0u; c < dh; c++) {
+        mem[yi + c] = 0u;
+    }
+    var m = -3.40282347e38;
+    var l = 0.0;
+    for (var j = 0u; j < p.lk; j++) {
+        let kj = p.k_off + j * p.d + col;
+        var dot = 0.0;
+        for (var c = 0u; c < dh; c++) {
+            dot += ld(qi + c) * ld(kj + c);
+        }
+        let s = dot * p.scale;
+        let vj = p.v_off + j * p.d + col;
+        if s > m {
+            // New running max: rescale what was accumulated (exp(−huge) = 0 the first time).
+            let corr = exp(m - s);
+            m = s;
+            l = l * corr + 1.0;
+            for (var c = 0u; c < dh; c++) {
+                mem[yi + c] = bitcast<u32>(ld(yi + c) * corr + ld(vj + c));
+            }
+        } else {
+            let e = exp(s - m);
+            l += e;
+            for (var c = 0u; c < dh; c++) {
+                mem[yi + c] = bitcast<u32>(ld(yi + c) + e * ld(vj + c));
+            }
+        }
+    }
+    let inv = 1.0 / l;
+    for (var c = 0u; c < dh; c++) {
+        mem[yi + c] = bitcast<u32>(ld(yi + c) * inv);
+    }
+}
