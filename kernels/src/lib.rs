@@ -3,7 +3,8 @@
 //! - [`cpu`]: the CPU backend — and the reference every WGSL kernel is tested against. Every
 //!   kernel works on caller-provided slices (inputs `&[f32]`, output `&mut [f32]`, scratch
 //!   where needed) and allocates nothing per call.
-//! - `gpu` (feature `gpu`): the WGSL kernels on wgpu, tested against [`cpu`].
+//! - `gpu` (feature `gpu`, default): the WGSL backend on wgpu — the device context, typed
+//!   errors, the kernel families and the `--backend` choice.
 //! - [`arena`]: gives every tensor of a plan an offset in one buffer from the tensors'
 //!   lifetimes, so memory of dead tensors is reused.
 //!

@@ -65,8 +65,10 @@ pub fn dispatch(p: &AttentionParams) -> [u32; 3] {
 
 #[cfg(test)]
 mod tests {
-    use super::super::linear::naga_check::*;
+    use super::super::linear::check::*;
     use super::*;
+    use crate::cpu::attention::attention;
+    use crate::gpu::testing::{self, random};
 
     #[test]
     fn shader_validates_and_mirrors_params() {
@@ -84,5 +86,43 @@ mod tests {
             dispatch(&AttentionParams::new(1, 1, 3, 1, 0, 0, 0, 0)),
             [1, 1, 1]
         );
+    }
+
+    #[test]
+    fn equals_the_cpu_on_ragged_shapes() {
+        let Some(ctx) = testing::shared() else { return };
+        // (lq, lk, d, heads, spread): lq ≠ lk, dh odd, d not a multiple of heads × 4,
+        // lq·heads past one workgroup, and peaked scores (the running-max rescale).
+        let cases = [
+            (1, 1, 4, 1, 1.0),
+            (3, 5, 6, 2, 1.0),
+            (7, 19, 20, 4, 2.0),
+            (10, 85, 24, 8, 1.0),
+            (65, 3, 9, 3, 1.0),
+            (4, 40, 8, 1, 6.0),
+        ];
+        for (n, (lq, lk, d, heads, spread)) in cases.into_iter().enumerate() {
+            let seed = 80 + 3 * n as u32;
+            let scaled =
+                |len, s| -> Vec<f32> { random(len, s).iter().map(|v| v * spread).collect() };
+            let (q, k, v) = (
+                scaled(lq * d, seed),
+                scaled(lk * d, seed + 1),
+                random(lk * d, seed + 2),
+            );
+            let mut want = vec![0.0; lq * d];
+            attention(lq, lk, d, heads, &q, &k, &v, &mut want, &mut []);
+            let got = run(ctx, WGSL, ENTRY, &[&q, &k, &v], lq * d, |o, y| {
+                let (lq, lk, d, h) = (lq as u32, lk as u32, d as u32, heads as u32);
+                let p = AttentionParams::new(lq, lk, d, h, o[0], o[1], o[2], y);
+                (p, dispatch(&p))
+            });
+            assert_close(
+                &got,
+                &want,
+                1e-4,
+                &format!("attention {lq}x{lk} d{d} h{heads}"),
+            );
+        }
     }
 }

@@ -151,7 +151,7 @@ pub fn dispatch_step(p: &DdimStepParams) -> [u32; 3] {
 
 #[cfg(test)]
 mod tests {
-    use super::super::linear::naga_check::*;
+    use super::super::linear::check::*;
     use super::*;
 
     #[test]

@@ -9,6 +9,7 @@
 //! shares 64×16 slabs of `x` and `w` in workgroup memory, for real GPUs.
 //! [`ENTRY_GELU`] is elementwise `y[i] = gelu(x[i])` with [`GeluParams`] (in place allowed).
 
+use super::groups_1d;
 use crate::cpu::Activation;
 
 /// The shader (all three entry points).
@@ -23,8 +24,6 @@ pub const WORKGROUP: u32 = 64;
 pub const TILE: u32 = 4;
 /// Output tile of one workgroup of [`ENTRY_TILED`], per side (`BM`).
 pub const TILED_BLOCK: u32 = 64;
-/// The most workgroups per dispatch dimension wgpu allows by default.
-pub const MAX_GROUPS_PER_DIM: u32 = 65_535;
 
 /// Uniform params of [`ENTRY_REGS`] and [`ENTRY_TILED`] (`LinearParams` in the shader).
 #[repr(C)]
@@ -154,17 +153,17 @@ pub fn dispatch_gelu(p: &GeluParams) -> [u32; 3] {
     dispatch_elementwise(p.n)
 }
 
-/// Workgroups for `n` elements, one per invocation, element `x + y · groups_x · 64`: up to
-/// [`MAX_GROUPS_PER_DIM`] along x, the rest along y (shaders bounds-check the excess).
+/// One invocation per element (2-D past 65 535 workgroups, as [`groups_1d`]).
 pub fn dispatch_elementwise(n: u32) -> [u32; 3] {
-    let groups = n.div_ceil(WORKGROUP);
-    let x = groups.min(MAX_GROUPS_PER_DIM);
-    [x, groups.div_ceil(x.max(1)), 1]
+    groups_1d(n, WORKGROUP)
 }
 
-/// naga checks shared by the kernel families' unit tests (no device needed).
+/// Checks shared by the transformer kernel families' unit tests: naga (no device) and a
+/// device run through `gpu::testing`.
 #[cfg(test)]
-pub(crate) mod naga_check {
+pub(crate) mod check {
+    use crate::gpu::ops::layout_mem;
+    use crate::gpu::{GpuContext, testing, words_f32};
     use naga::valid::{Capabilities, ValidationFlags, Validator};
 
     /// Parses and validates `src` with every check and no optional capability.
@@ -207,12 +206,56 @@ pub(crate) mod naga_check {
             .unwrap_or_else(|| panic!("no entry point {entry}"));
         assert_eq!(ep.workgroup_size, size, "{entry}");
     }
+
+    /// Lays `inputs` out with sentinels around them and `out_len` output words, runs
+    /// `entry` with the params `make(input offsets, y_off)` returns, asserts no word
+    /// outside the output changed, and returns the output.
+    pub fn run<P: bytemuck::Pod>(
+        ctx: &GpuContext,
+        wgsl: &str,
+        entry: &str,
+        inputs: &[&[f32]],
+        out_len: usize,
+        make: impl FnOnce(&[u32], u32) -> (P, [u32; 3]),
+    ) -> Vec<f32> {
+        let (mut mem, offs, y_off) = layout_mem(inputs, out_len);
+        let before = mem.clone();
+        let (params, groups) = make(&offs, y_off);
+        testing::run_once(
+            ctx,
+            wgsl,
+            entry,
+            bytemuck::bytes_of(&params),
+            &mut mem,
+            groups,
+        )
+        .unwrap_or_else(|e| panic!("{entry}: {e}"));
+        let (y, end) = (y_off as usize, y_off as usize + out_len);
+        assert_eq!(mem[..y], before[..y], "{entry}: inputs untouched");
+        assert_eq!(
+            mem[end..],
+            before[end..],
+            "{entry}: nothing past the output"
+        );
+        words_f32(&mem[y..end])
+    }
+
+    /// `|got − want| ≤ rel · max(|want|∞, 1e-3)` everywhere (NaN fails).
+    pub fn assert_close(got: &[f32], want: &[f32], rel: f32, what: &str) {
+        assert_eq!(got.len(), want.len(), "{what}");
+        let scale = want.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!((g - w).abs() <= rel * scale, "{what} [{i}]: {g} vs {w}");
+        }
+    }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::naga_check::*;
+    use super::check::*;
     use super::*;
+    use crate::cpu::{elementwise, linear::linear};
+    use crate::gpu::testing::{self, random};
 
     #[test]
     fn shader_validates_and_mirrors_params() {
@@ -237,12 +280,6 @@ mod tests {
             assert!(tx * TILED_BLOCK >= out && (tx - 1) * TILED_BLOCK < out);
             assert!(ty * TILED_BLOCK >= rows && (ty - 1) * TILED_BLOCK < rows);
         }
-        for n in [1, 63, 64, 65, 64 * 65_535 + 1, u32::MAX] {
-            let [x, y, z] = dispatch_elementwise(n);
-            assert!(x <= MAX_GROUPS_PER_DIM && z == 1);
-            assert!(u64::from(x) * u64::from(y) * u64::from(WORKGROUP) >= u64::from(n));
-        }
-        assert_eq!(dispatch_elementwise(0)[0], 0);
     }
 
     #[test]
@@ -253,5 +290,69 @@ mod tests {
         assert_eq!((p.has_bias, p.act), (0, 1));
         assert_eq!(LinearVariant::for_adapter(false).entry(), ENTRY_REGS);
         assert_eq!(LinearVariant::for_adapter(true).entry(), ENTRY_TILED);
+    }
+
+    #[test]
+    fn both_variants_equal_the_cpu_on_ragged_shapes() {
+        let Some(ctx) = testing::shared() else { return };
+        let acts = [Activation::None, Activation::Relu, Activation::Gelu];
+        // Not multiples of the 4×4 blocks, the 64×64 tiles or the depth slab of 16.
+        let shapes = [
+            (1, 1, 1),
+            (5, 7, 3),
+            (9, 13, 17),
+            (4, 64, 8),
+            (3, 33, 70),
+            (70, 20, 5),
+        ];
+        for (n, &(rows, inp, out)) in shapes.iter().enumerate() {
+            let x = random(rows * inp, 10 + n as u32);
+            let w = random(out * inp, 20 + n as u32);
+            let b = random(out, 30 + n as u32);
+            for (bias, act) in [(true, acts[n % 3]), (false, acts[(n + 1) % 3])] {
+                let mut want = vec![0.0; rows * out];
+                linear(
+                    rows,
+                    inp,
+                    out,
+                    &x,
+                    &w,
+                    bias.then_some(&b[..]),
+                    act,
+                    &mut want,
+                );
+                for variant in [LinearVariant::Registers, LinearVariant::Tiled] {
+                    let got = run(
+                        ctx,
+                        WGSL,
+                        variant.entry(),
+                        &[&x, &w, &b],
+                        rows * out,
+                        |o, y| {
+                            let bias = bias.then_some(o[2]);
+                            let (r, i, u) = (rows as u32, inp as u32, out as u32);
+                            let p = LinearParams::new(r, i, u, o[0], o[1], bias, act, y);
+                            (p, variant.dispatch(&p))
+                        },
+                    );
+                    let what = format!("{variant:?} {rows}x{inp}x{out} bias {bias} {act:?}");
+                    assert_close(&got, &want, 1e-4, &what);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn gelu_equals_the_cpu() {
+        let Some(ctx) = testing::shared() else { return };
+        for n in [1usize, 67, 1000] {
+            let x: Vec<f32> = random(n, 7).iter().map(|v| v * 6.0).collect();
+            let want: Vec<f32> = x.iter().map(|&v| elementwise::gelu(v)).collect();
+            let got = run(ctx, WGSL, ENTRY_GELU, &[&x], n, |o, y| {
+                let p = GeluParams::new(n as u32, o[0], y);
+                (p, dispatch_gelu(&p))
+            });
+            assert_close(&got, &want, 1e-5, &format!("gelu n {n}"));
+        }
     }
 }

@@ -84,8 +84,11 @@ pub fn dispatch_softmax(p: &SoftmaxParams) -> [u32; 3] {
 
 #[cfg(test)]
 mod tests {
-    use super::super::linear::naga_check::*;
+    use super::super::linear::check::*;
     use super::*;
+    use crate::cpu::norm::{layer_norm, softmax_rows};
+    use crate::gpu::testing::{self, random};
+    use crate::gpu::{f32_words, words_f32};
 
     #[test]
     fn shader_validates_and_mirrors_params() {
@@ -103,6 +106,72 @@ mod tests {
             assert!(x * WORKGROUP >= rows && (x - 1) * WORKGROUP < rows);
             let p = LayerNormParams::new(rows, 3, 1e-5, 0, 0, 0, 0);
             assert_eq!(dispatch_layer_norm(&p), [x, 1, 1]);
+        }
+    }
+
+    #[test]
+    fn layer_norm_equals_the_cpu() {
+        let Some(ctx) = testing::shared() else { return };
+        for (n, (rows, d)) in [(1, 1), (3, 5), (2, 37), (70, 64)].into_iter().enumerate() {
+            let seed = 40 + 3 * n as u32;
+            // An offset mean, so the two-pass variance matters.
+            let x: Vec<f32> = random(rows * d, seed)
+                .iter()
+                .map(|v| 3.0 * v + 2.0)
+                .collect();
+            let (g, b) = (random(d, seed + 1), random(d, seed + 2));
+            let mut want = vec![0.0; rows * d];
+            layer_norm(rows, d, 1e-5, &x, &g, &b, &mut want);
+            let got = run(
+                ctx,
+                WGSL,
+                ENTRY_LAYER_NORM,
+                &[&x, &g, &b],
+                rows * d,
+                |o, y| {
+                    let p = LayerNormParams::new(rows as u32, d as u32, 1e-5, o[0], o[1], o[2], y);
+                    (p, dispatch_layer_norm(&p))
+                },
+            );
+            assert_close(&got, &want, 1e-4, &format!("layer_norm {rows}x{d}"));
+        }
+    }
+
+    #[test]
+    fn softmax_equals_the_cpu_out_of_place_and_in_place() {
+        let Some(ctx) = testing::shared() else { return };
+        for (n, (rows, len)) in [(1, 1), (3, 17), (70, 5), (2, 130)].into_iter().enumerate() {
+            let x: Vec<f32> = random(rows * len, 60 + n as u32)
+                .iter()
+                .map(|v| 8.0 * v)
+                .collect();
+            let mut want = x.clone();
+            softmax_rows(rows, len, &mut want);
+            let (r, l) = (rows as u32, len as u32);
+            let got = run(ctx, WGSL, ENTRY_SOFTMAX, &[&x], rows * len, |o, y| {
+                let p = SoftmaxParams::new(r, l, o[0], y);
+                (p, dispatch_softmax(&p))
+            });
+            assert_close(&got, &want, 1e-5, &format!("softmax {rows}x{len}"));
+
+            let mut mem = vec![0x7FC0_BEEF; 3];
+            mem.extend(f32_words(&x));
+            mem.extend([0x7FC0_BEEF; 3]);
+            let before = mem.clone();
+            let p = SoftmaxParams::new(r, l, 3, 3);
+            let params = bytemuck::bytes_of(&p);
+            testing::run_once(
+                ctx,
+                WGSL,
+                ENTRY_SOFTMAX,
+                params,
+                &mut mem,
+                dispatch_softmax(&p),
+            )
+            .unwrap();
+            let end = 3 + rows * len;
+            assert_close(&words_f32(&mem[3..end]), &want, 1e-5, "softmax in place");
+            assert_eq!((&mem[..3], &mem[end..]), (&before[..3], &before[end..]));
         }
     }
 }
