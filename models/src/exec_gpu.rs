@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicU8, Ordering};
 use std::time::Duration;
 
 use kernels::gpu::ops::conv::{self, ConvOperands, int8};
-use kernels::gpu::ops::{data, pool};
+use kernels::gpu::ops::{attention, data, linear, norm, pool};
 use kernels::gpu::{GpuContext, GpuError, bytemuck, wgpu};
 
 use crate::exec_cpu::ExecError;
@@ -152,6 +152,7 @@ impl GpuExecutor {
             plan: &plan,
             arena_word,
             quantized: &quantized,
+            linear: linear::LinearVariant::for_adapter(ctx.is_real_gpu()),
         };
         let mut lowered = Vec::new();
         for (i, op) in plan.ops.iter().enumerate() {
@@ -555,6 +556,8 @@ struct Locator<'a> {
     plan: &'a Plan,
     arena_word: u64,
     quantized: &'a [QuantizedOffsets],
+    /// Tiled matmuls on real GPUs, barrier-free register blocks on CPU adapters.
+    linear: linear::LinearVariant,
 }
 
 impl Locator<'_> {
@@ -756,13 +759,92 @@ fn lower(i: usize, op: &Op, at: &Locator, out: &mut Vec<Lowered>) -> Result<(), 
             let p = int8::Conv2dInt8Params::new(shape, q, input_quant, &operands, act)?;
             push(out, i, int8::WGSL, "main", &p, int8::dispatch(&p));
         }
-        Op::Linear { .. } => return Err(unsupported("Linear")),
-        Op::LayerNorm { .. } => return Err(unsupported("LayerNorm")),
-        Op::Attention { .. } => return Err(unsupported("Attention")),
+        Op::Linear {
+            x,
+            w,
+            b,
+            y,
+            rows,
+            inp,
+            out: n_out,
+            act,
+        } => {
+            let p = linear::LinearParams::new(
+                rows as u32,
+                inp as u32,
+                n_out as u32,
+                at.off(x),
+                at.off(w),
+                b.map(|b| at.off(b)),
+                act,
+                at.off(y),
+            );
+            let variant = at.linear;
+            push(
+                out,
+                i,
+                linear::WGSL,
+                variant.entry(),
+                &p,
+                variant.dispatch(&p),
+            );
+        }
+        Op::LayerNorm {
+            x,
+            gamma,
+            beta,
+            y,
+            rows,
+            d,
+            eps,
+        } => {
+            let p = norm::LayerNormParams::new(
+                rows as u32,
+                d as u32,
+                eps,
+                at.off(x),
+                at.off(gamma),
+                at.off(beta),
+                at.off(y),
+            );
+            push(
+                out,
+                i,
+                norm::WGSL,
+                norm::ENTRY_LAYER_NORM,
+                &p,
+                norm::dispatch_layer_norm(&p),
+            );
+        }
+        Op::Attention {
+            q,
+            k,
+            v,
+            y,
+            lq,
+            lk,
+            d,
+            heads,
+        } => {
+            let p = attention::AttentionParams::new(
+                lq as u32,
+                lk as u32,
+                d as u32,
+                heads as u32,
+                at.off(q),
+                at.off(k),
+                at.off(v),
+                at.off(y),
+            );
+            push(
+                out,
+                i,
+                attention::WGSL,
+                attention::ENTRY,
+                &p,
+                attention::dispatch(&p),
+            );
+        }
     }
     Ok(())
-}
-
-fn unsupported(op: &str) -> GpuError {
-    GpuError::Unsupported { op: op.to_owned() }
 }

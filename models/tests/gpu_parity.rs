@@ -8,11 +8,14 @@ use std::sync::Arc;
 use kernels::cpu::Activation;
 use kernels::cpu::conv::Conv2dShape;
 use kernels::gpu::{GpuContext, GpuError, testing};
+use models::config::ModelConfig;
 use models::exec_cpu::CpuExecutor;
 use models::exec_gpu::GpuExecutor;
+use models::expert::{expert_plan, expert_spec};
 use models::plan::{Op, Plan, PlanBuilder};
+use models::policy::plans::{self, Cameras, Dims};
 use models::quant::{calibrate, quantize};
-use models::weights::deterministic_tensor;
+use models::weights::{WeightSet, deterministic_tensor};
 
 /// Every input of `plan` filled deterministically (by name), both executors run, every
 /// output compared: max |gpu − cpu| ≤ 1e-3 · max(1, max |cpu|).
@@ -38,7 +41,20 @@ fn assert_parity(what: &str, ctx: Arc<GpuContext>, plan: Arc<Plan>) -> GpuExecut
             err <= 1e-3 * scale,
             "{what}: output {name}: max error {err} (scale {scale})"
         );
+        assert!(
+            want.iter().any(|v| *v != 0.0),
+            "{what}: output {name} is all zeros: the comparison would prove nothing"
+        );
+        eprintln!(
+            "{what}: {name}: {} values, max error {err:.2e}, scale {scale:.3}",
+            want.len()
+        );
     }
+    eprintln!(
+        "{what}: {} ops in {} dispatches",
+        plan.ops.len(),
+        gpu.dispatch_count()
+    );
     gpu
 }
 
@@ -292,4 +308,34 @@ fn convs_f32_and_int8_equal_the_cpu() {
             .all(|op| matches!(op, Op::Conv2dInt8 { .. }))
     );
     assert_parity("int8 convs", Arc::clone(ctx), int8);
+}
+
+/// Every expert of the `tiny` model (deterministic weights), whole, on wgpu.
+#[test]
+fn tiny_experts_equal_the_cpu() {
+    let Some(ctx) = testing::shared_arc() else {
+        return;
+    };
+    let cfg = ModelConfig::load("tiny").unwrap();
+    let d = cfg.transformer.d_model;
+    for e in &cfg.experts {
+        let ws = WeightSet::deterministic(&expert_spec(e, d, ""));
+        let plan = expert_plan(e, d, &ws, "").unwrap();
+        assert_parity(&format!("{:?} expert", e.kind), Arc::clone(ctx), plan);
+    }
+}
+
+/// The `tiny` policy's observation plan (camera trunks inside) and its denoise-step plan.
+#[test]
+fn tiny_observation_and_denoise_plans_equal_the_cpu() {
+    let Some(ctx) = testing::shared_arc() else {
+        return;
+    };
+    let cfg = ModelConfig::load("tiny").unwrap();
+    let ws = WeightSet::deterministic(&models::policy::policy_spec(&cfg).unwrap());
+    let dims = Dims::of(&cfg);
+    let obs = plans::observation(&dims, &ws, Cameras::Trunks { cfg: &cfg, ws: &ws }).unwrap();
+    assert_parity("observation", Arc::clone(ctx), Arc::new(obs));
+    let step = plans::denoise(&dims, &ws, true).unwrap();
+    assert_parity("denoise step", Arc::clone(ctx), Arc::new(step));
 }
