@@ -14,7 +14,7 @@ use std::time::Duration;
 
 use kernels::gpu::ops::conv::{self, ConvOperands, int8};
 use kernels::gpu::ops::{attention, data, linear, norm, pool};
-use kernels::gpu::{GpuContext, GpuError, bytemuck, wgpu};
+use kernels::gpu::{GpuContext, GpuError, ShaderChecks, bytemuck, wgpu};
 
 use crate::exec_cpu::ExecError;
 use crate::plan::{Op, Plan, Storage, TensorId};
@@ -109,6 +109,15 @@ impl GpuExecutor {
     /// Uploads the plan and prepares every dispatch. Ops the backend does not lower yet are
     /// [`GpuError::Unsupported`]; a plan bigger than one storage binding is `TooLarge`.
     pub fn new(ctx: Arc<GpuContext>, plan: Arc<Plan>) -> Result<Self, GpuError> {
+        Self::with_checks(ctx, plan, ShaderChecks::Checked)
+    }
+
+    /// [`new`](Self::new) with the shaders' runtime checks chosen (`Checked` is `new`'s).
+    pub fn with_checks(
+        ctx: Arc<GpuContext>,
+        plan: Arc<Plan>,
+        checks: ShaderChecks,
+    ) -> Result<Self, GpuError> {
         let device = &ctx.device;
         let mut created = 0usize;
 
@@ -169,11 +178,12 @@ impl GpuExecutor {
             let index = match kernels.iter().position(|k| *k == l.kernel) {
                 Some(i) => i,
                 None => {
-                    pipelines.push(ctx.create_pipeline(
+                    pipelines.push(ctx.create_pipeline_with(
                         l.kernel.entry,
                         l.kernel.wgsl,
                         l.kernel.entry,
                         &layout,
+                        checks,
                     )?);
                     created += 1;
                     kernels.push(l.kernel);

@@ -186,13 +186,35 @@ impl GpuContext {
         entry: &str,
         layout: &wgpu::BindGroupLayout,
     ) -> Result<wgpu::ComputePipeline, GpuError> {
+        self.create_pipeline_with(name, wgsl, entry, layout, ShaderChecks::Checked)
+    }
+
+    /// [`create_pipeline`](Self::create_pipeline) with the runtime checks chosen.
+    pub fn create_pipeline_with(
+        &self,
+        name: &str,
+        wgsl: &str,
+        entry: &str,
+        layout: &wgpu::BindGroupLayout,
+        checks: ShaderChecks,
+    ) -> Result<wgpu::ComputePipeline, GpuError> {
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let module = self
-            .device
-            .create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(name),
-                source: wgpu::ShaderSource::Wgsl(wgsl.into()),
-            });
+        let desc = wgpu::ShaderModuleDescriptor {
+            label: Some(name),
+            source: wgpu::ShaderSource::Wgsl(wgsl.into()),
+        };
+        let module = match checks {
+            ShaderChecks::Checked => self.device.create_shader_module(desc),
+            // SAFETY: `ShaderChecks::TrustedKernels` is only for this crate's kernels, which
+            // bounds-check every invocation against their params and loop over bounded
+            // ranges (no infinite loops, no ray queries); the executor derives every offset
+            // and shape from a plan whose shapes `PlanBuilder` checked and sizes the buffer
+            // from that plan, so no access leaves the binding.
+            ShaderChecks::TrustedKernels => unsafe {
+                self.device
+                    .create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
+            },
+        };
         let pipeline_layout = self
             .device
             .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -218,6 +240,17 @@ impl GpuContext {
             }),
         }
     }
+}
+
+/// Which runtime checks wgpu compiles into a shader (see the module doc).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ShaderChecks {
+    /// `ShaderRuntimeChecks::checked()`: index clamping and loop bounding. The default.
+    #[default]
+    Checked,
+    /// `ShaderRuntimeChecks::unchecked()` through `create_shader_module_trusted`: for the
+    /// crate's own kernels only, which bounds-check themselves (measurement; see the doc).
+    TrustedKernels,
 }
 
 /// A wgpu error as a [`GpuError`]; `what` names the operation for validation errors.

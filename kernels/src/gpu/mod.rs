@@ -8,13 +8,16 @@
 //! Every kernel's entry point is `main` unless its file names several; a Rust `dispatch`
 //! gives the workgroup counts, and every invocation bounds-checks itself.
 //!
-//! Runtime checks: shaders are built with [`wgpu::Device::create_shader_module`], i.e.
-//! `ShaderRuntimeChecks::checked()` — wgpu/naga keep their index clamping (bounds checks)
-//! and loop bounding. Our kernels bounds-check every invocation themselves, so
-//! `create_shader_module_trusted` with `ShaderRuntimeChecks::unchecked()` would be sound
-//! for correct kernels, but a wrong offset in a plan would then read or write outside the
-//! buffer; we keep wgpu's checks on for that safety (they cost a compare and select per
-//! access, small next to the memory traffic) and use no `unsafe` here.
+//! Runtime checks: by default shaders are built with [`wgpu::Device::create_shader_module`],
+//! i.e. `ShaderRuntimeChecks::checked()` — wgpu/naga keep their index clamping (bounds
+//! checks) and loop bounding. Our kernels bounds-check every invocation themselves, so
+//! `create_shader_module_trusted` with `ShaderRuntimeChecks::unchecked()`
+//! ([`ShaderChecks::TrustedKernels`], one `unsafe` in `context.rs`) is sound for correct
+//! kernels, but a wrong offset in a plan would then read or write outside the buffer; so we
+//! keep wgpu's checks on by default, for safety. Measured on lavapipe with
+//! `cargo run -p models --example gpu_timing`: no difference beyond the noise of a loaded
+//! 2-core VM (tiny observation plan ≈ 8 ms GPU either way); measure again on a real GPU
+//! before turning them off.
 //!
 //! - [`GpuContext`]: the device; [`GpuError`]: every failure, typed.
 //! - [`testing`]: the harness kernel tests run through.
@@ -27,7 +30,7 @@ pub mod ops;
 pub mod testing;
 
 pub use backend::{BackendPref, Choice, CpuReason, UnknownBackend, choose, choose_with};
-pub use context::{GpuContext, GpuError};
+pub use context::{GpuContext, GpuError, ShaderChecks};
 // Re-exported so executors (models::exec_gpu) use exactly this wgpu.
 pub use bytemuck;
 pub use wgpu;
