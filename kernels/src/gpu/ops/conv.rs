@@ -27,9 +27,6 @@ pub const WORKGROUP: u32 = 64;
 pub const OC_TILE: usize = 4;
 pub const PX_TILE: usize = 4;
 
-/// Most workgroups one dispatch dimension may have (WebGPU's default limit).
-const MAX_GROUPS_PER_DIM: u64 = 65_535;
-
 pub(crate) const HAS_BIAS: u32 = 1;
 pub(crate) const HAS_RESIDUAL: u32 = 2;
 
@@ -89,16 +86,13 @@ pub(crate) fn dim(what: &'static str, v: usize) -> Result<u32, ParamsError> {
     })
 }
 
-/// Workgroup counts covering `invocations` with [`WORKGROUP`]-wide groups: 1-D up to
-/// 65 535 groups, then a 2-D grid (the shaders flatten `gid.y · nwg.x · WORKGROUP + gid.x`).
+/// Workgroup counts covering `invocations` (see [`super::groups_1d`]; none for none).
 pub(crate) fn grid(invocations: u64) -> [u32; 3] {
-    let groups = invocations.div_ceil(u64::from(WORKGROUP));
-    if groups == 0 {
+    if invocations == 0 {
         return [0, 0, 0];
     }
-    let x = groups.min(MAX_GROUPS_PER_DIM);
-    let y = groups.div_ceil(x).min(MAX_GROUPS_PER_DIM);
-    [x as u32, y as u32, 1]
+    // Tensors fit in u32 words (checked by the params), so their tile counts do too.
+    super::groups_1d(u32::try_from(invocations).unwrap_or(u32::MAX), WORKGROUP)
 }
 
 /// Register-tile invocations of a conv: one per 4 channels × 4 pixels.
