@@ -48,6 +48,11 @@ impl EmbeddingParams {
             t,
         }
     }
+
+    /// The uniform's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        bytemuck::bytes_of(self)
+    }
 }
 
 /// One invocation per frequency.
@@ -141,6 +146,11 @@ impl DdimStepParams {
             std_dev_t,
             _pad: 0,
         }
+    }
+
+    /// The uniform's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        bytemuck::bytes_of(self)
     }
 }
 
