@@ -1,8 +1,9 @@
 // Linear layers y = act(x Wᵀ + b) and standalone GELU, on the plan's one u32 buffer.
 // x [rows, inp], w [out, inp] (PyTorch layout), b [out], y [rows, out]; f32 as bits.
 // Two variants of the same arithmetic (select at lowering):
-// - linear_regs: barrier-free, each invocation a TILE×TILE output block in registers
-//   (what runs tolerably on CPU adapters such as lavapipe, where barriers are very slow);
+// - linear_regs: barrier-free, each invocation a 4-row × 8-output block in registers
+//   (what runs tolerably on CPU adapters such as lavapipe, where barriers are very slow;
+//   12 loads per 32 multiply-adds, measured faster there than 4×4's 8 per 16);
 // - linear_tiled: 16×16 invocations share 64×16 slabs of x and w in workgroup memory
 //   (real GPUs), each invocation still a 4×4 register block.
 
@@ -36,6 +37,8 @@ struct GeluParams {
 
 const WG: u32 = 64u;
 const TILE: u32 = 4u;
+// Outputs per invocation of linear_regs (two 4-wide halves).
+const REGS_OUTS: u32 = 8u;
 // Tiled variant: a workgroup of TW×TW invocations computes a (TW·TILE)² output tile.
 const TW: u32 = 16u;
 const BM: u32 = 64u;
@@ -90,30 +93,37 @@ fn store_block(r0: u32, o0: u32, acc: array<vec4<f32>, 4>) {
     }
 }
 
-// x: output blocks along `out`; y: row blocks.
+// x: 8-wide output blocks along `out`; y: 4-row blocks.
 @compute @workgroup_size(WG)
 fn linear_regs(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let o0 = gid.x * TILE;
+    let o0 = gid.x * REGS_OUTS;
     let r0 = gid.y * TILE;
     if o0 >= p.out || r0 >= p.rows {
         return;
     }
     // Ragged edges read a clamped (valid) row and drop it at the store.
     var xr: array<u32, 4>;
-    var wr: array<u32, 4>;
+    var wr: array<u32, 8>;
     for (var i = 0u; i < TILE; i++) {
         xr[i] = p.x_off + min(r0 + i, p.rows - 1u) * p.inp;
-        wr[i] = p.w_off + min(o0 + i, p.out - 1u) * p.inp;
     }
-    var acc: array<vec4<f32>, 4>;
+    for (var j = 0u; j < REGS_OUTS; j++) {
+        wr[j] = p.w_off + min(o0 + j, p.out - 1u) * p.inp;
+    }
+    // lo: outputs o0..o0+4, hi: o0+4..o0+8; one vec4 per row.
+    var lo: array<vec4<f32>, 4>;
+    var hi: array<vec4<f32>, 4>;
     for (var k = 0u; k < p.inp; k++) {
-        let w = vec4<f32>(ld(wr[0] + k), ld(wr[1] + k), ld(wr[2] + k), ld(wr[3] + k));
-        acc[0] += ld(xr[0] + k) * w;
-        acc[1] += ld(xr[1] + k) * w;
-        acc[2] += ld(xr[2] + k) * w;
-        acc[3] += ld(xr[3] + k) * w;
+        let wl = vec4<f32>(ld(wr[0] + k), ld(wr[1] + k), ld(wr[2] + k), ld(wr[3] + k));
+        let wh = vec4<f32>(ld(wr[4] + k), ld(wr[5] + k), ld(wr[6] + k), ld(wr[7] + k));
+        for (var i = 0u; i < TILE; i++) {
+            let x = ld(xr[i] + k);
+            lo[i] += x * wl;
+            hi[i] += x * wh;
+        }
     }
-    store_block(r0, o0, acc);
+    store_block(r0, o0, lo);
+    store_block(r0, o0 + TILE, hi);
 }
 
 var<workgroup> xs: array<array<f32, BK>, BM>;

@@ -4,7 +4,7 @@
 //! form with the CPU's erf fit). `y` must not overlap `x`, `w` or `b`.
 //!
 //! Two entry points with one params struct, chosen at lowering ([`LinearVariant`]):
-//! [`ENTRY_REGS`] is barrier-free (each invocation a 4×4 output block in registers), the
+//! [`ENTRY_REGS`] is barrier-free (each invocation a 4×8 output block in registers), the
 //! one for CPU adapters such as lavapipe where barriers are very slow; [`ENTRY_TILED`]
 //! shares 64×16 slabs of `x` and `w` in workgroup memory, for real GPUs.
 //! [`ENTRY_GELU`] is elementwise `y[i] = gelu(x[i])` with [`GeluParams`] (in place allowed).
@@ -20,8 +20,11 @@ pub const ENTRY_GELU: &str = "gelu";
 
 /// Workgroup size of the 1-D entry points (`WG` in the shader).
 pub const WORKGROUP: u32 = 64;
-/// Output block of one invocation, per side (`TILE`).
+/// Rows of one invocation's output block (`TILE`), and outputs per invocation of
+/// [`ENTRY_TILED`] (a 4×4 block).
 pub const TILE: u32 = 4;
+/// Outputs of one invocation of [`ENTRY_REGS`] (`REGS_OUTS`: a 4×8 block).
+pub const REGS_OUTS: u32 = 8;
 /// Output tile of one workgroup of [`ENTRY_TILED`], per side (`BM`).
 pub const TILED_BLOCK: u32 = 64;
 
@@ -113,10 +116,10 @@ impl LinearVariant {
     }
 }
 
-/// Workgroups of [`ENTRY_REGS`]: x over 4-wide output blocks, y over 4-row blocks.
+/// Workgroups of [`ENTRY_REGS`]: x over 8-wide output blocks, y over 4-row blocks.
 pub fn dispatch_regs(p: &LinearParams) -> [u32; 3] {
     [
-        p.out.div_ceil(TILE).div_ceil(WORKGROUP),
+        p.out.div_ceil(REGS_OUTS).div_ceil(WORKGROUP),
         p.rows.div_ceil(TILE),
         1,
     ]
@@ -273,7 +276,7 @@ mod tests {
         for (rows, out) in [(1, 1), (5, 7), (4, 256), (81, 1024), (130, 257)] {
             let p = LinearParams::new(rows, 3, out, 0, 0, None, Activation::None, 0);
             let [gx, gy, gz] = dispatch_regs(&p);
-            assert!(gx * WORKGROUP * TILE >= out && (gx - 1) * WORKGROUP * TILE < out);
+            assert!(gx * WORKGROUP * REGS_OUTS >= out && (gx - 1) * WORKGROUP * REGS_OUTS < out);
             assert!(gy * TILE >= rows && (gy - 1) * TILE < rows);
             assert_eq!(gz, 1);
             let [tx, ty, _] = dispatch_tiled(&p);
