@@ -1,9 +1,13 @@
 //! Kernel families: per family a `.wgsl` file in `kernels/src/wgsl/` and here its `WGSL`
 //! source, params structs (the uniform at binding 1) and dispatch functions.
 
+pub mod attention;
 pub mod conv;
 pub mod data;
+pub mod ddim;
 pub mod image;
+pub mod linear;
+pub mod norm;
 pub mod pool;
 
 /// Most workgroups in one dispatch dimension (WebGPU's default limit).
