@@ -352,3 +352,81 @@ fn resize_normalize_equals_the_cpu_kernel() {
         assert_close(&words_f32(&mem[y..y + out]), &want, 1e-4, &what);
     }
 }
+
+/// `groups` reshaped into a 2-D grid of `[1, x·y, 1]`: what `dispatch` returns past 65 535
+/// groups, exercised on a tiny shape (the shaders flatten `gid.y · nwg.x · 64 + gid.x`).
+fn as_column([x, y, z]: [u32; 3]) -> [u32; 3] {
+    [1, x * y, z]
+}
+
+#[test]
+fn two_dimensional_grids_cover_the_same_outputs() {
+    let Some(ctx) = testing::shared() else { return };
+    // 23·19 = 437 pixels → 110 pixel tiles × 3 channel tiles = 330 invocations: 6 groups.
+    let c = case((2, 23, 19), 9, 3, 1, 1, true, false, Activation::None);
+    let s = &c.s;
+    let (x, w, b) = (
+        random(s.input_len(), 7),
+        random(s.weight_len(), 8),
+        random(s.out_c, 9),
+    );
+    let want = cpu_conv(&c, &x, &w, &b, &[]);
+    let parts = [f32_words(&x), f32_words(&w), f32_words(&b)];
+    let refs: Vec<&[u32]> = parts.iter().map(Vec::as_slice).collect();
+    let (mut mem, offs, y) = layout(&refs, s.output_len());
+    let at = ConvOperands {
+        x: offs[0],
+        w: offs[1],
+        bias: Some(offs[2]),
+        residual: None,
+        y,
+    };
+    let p = Conv2dParams::new(s, &at, c.act).expect("params");
+    let groups = gpu_conv::dispatch(&p);
+    assert!(
+        groups[0] > 1,
+        "the 1-D grid must have several groups to reshape"
+    );
+    testing::run_once(
+        ctx,
+        gpu_conv::WGSL,
+        "main",
+        bytemuck::bytes_of(&p),
+        &mut mem,
+        as_column(groups),
+    )
+    .expect("run");
+    assert_close(
+        &words_f32(&mem[y..y + s.output_len()]),
+        &want,
+        1e-4,
+        "conv 2-D grid",
+    );
+
+    let rs = ResizeShape {
+        src_h: 9,
+        src_w: 14,
+        dst_h: 17,
+        dst_w: 23,
+    };
+    let frame: Vec<u8> = (0..9 * 14 * 3).map(|i| (i * 37 % 256) as u8).collect();
+    let out = 3 * rs.dst_h * rs.dst_w;
+    let mut want = vec![0.0; out];
+    resize_normalize(&rs, &frame, [0.5; 3], [0.25; 3], &mut want);
+    let mut packed = vec![0u32; frame_words(&rs)];
+    pack_frame(&frame, &mut packed);
+    let (mut mem, offs, y) = layout(&[&packed], out);
+    let p = ResizeParams::new(&rs, offs[0], y, [0.5; 3], [0.25; 3]).expect("params");
+    let groups = gpu_image::dispatch(&p);
+    assert!(groups[0] > 1);
+    testing::run_once(
+        ctx,
+        gpu_image::WGSL,
+        "main",
+        bytemuck::bytes_of(&p),
+        &mut mem,
+        as_column(groups),
+    )
+    .expect("run");
+    assert_close(&words_f32(&mem[y..y + out]), &want, 1e-4, "image 2-D grid");
+}
