@@ -403,6 +403,44 @@ fn two_dimensional_grids_cover_the_same_outputs() {
         "conv 2-D grid",
     );
 
+    let aq = ActivationQuant::from_range(-1.0, 1.0);
+    let q = QuantizedWeights::quantize(&w, s.out_c, s.depth());
+    let v = Int8Inputs {
+        x: &x,
+        q: &q,
+        aq,
+        b: &b,
+        r: &[],
+    };
+    let want = cpu_int8(&c, &v);
+    let parts = [f32_words(&x), pack_int8_weights(&q), f32_words(&b)];
+    let refs: Vec<&[u32]> = parts.iter().map(Vec::as_slice).collect();
+    let (mut mem, offs, y) = layout(&refs, s.output_len());
+    let at = ConvOperands {
+        x: offs[0],
+        w: offs[1],
+        bias: Some(offs[2]),
+        residual: None,
+        y,
+    };
+    let p = Conv2dInt8Params::new(s, &q, aq, &at, c.act).expect("params");
+    let groups = as_column(gpu_int8::dispatch(&p));
+    testing::run_once(
+        ctx,
+        gpu_int8::WGSL,
+        "main",
+        bytemuck::bytes_of(&p),
+        &mut mem,
+        groups,
+    )
+    .expect("run");
+    assert_close(
+        &words_f32(&mem[y..y + s.output_len()]),
+        &want,
+        1e-5,
+        "int8 2-D grid",
+    );
+
     let rs = ResizeShape {
         src_h: 9,
         src_w: 14,
