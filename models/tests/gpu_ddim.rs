@@ -177,3 +177,87 @@ fn timestep_embedding_equals_timestep_sinusoid() {
         }
     }
 }
+
+/// A toy denoiser (linear + GELU with the timestep embedding as its bias, then linear)
+/// inside a 10-step DDIM loop: the whole loop as 40 launches over one buffer, the host
+/// passing it on untouched between launches (every per-step scalar is in the precomputed
+/// params), equals `DdimLoop` on the CPU with the same model. (One submit for the loop is
+/// the executor's part; here each launch is a `run_once`.)
+#[test]
+fn whole_denoising_loop_needs_no_host_work_between_launches() {
+    use kernels::cpu::{Activation, linear::linear};
+    use kernels::gpu::ops::linear as lin;
+    use models::ddim::DdimLoop;
+    let Some(ctx) = testing::shared() else { return };
+    let (rows, d) = (5usize, 6usize);
+    let n = rows * d;
+    let mut s = DdimScheduler::new(DdimConfig::diffusion_policy(100)).unwrap();
+    s.set_timesteps(10).unwrap();
+    let w1 = random(d * d, 1);
+    let (w2, b2) = (random(d * d, 3), random(d, 4));
+    let x0 = random(n, 5);
+    let mut freqs = vec![0.0; d / 2];
+    timestep_frequencies(&mut freqs);
+
+    let mut want = x0.clone();
+    let (mut emb, mut g) = (vec![0.0; d], vec![0.0; n]);
+    DdimLoop::new(n)
+        .run(&s, &mut want, StepOptions::default(), None, |x, t, out| {
+            timestep_sinusoid(t as f32, &mut emb);
+            linear(rows, d, d, x, &w1, Some(&emb), Activation::Gelu, &mut g);
+            linear(rows, d, d, &g, &w2, Some(&b2), Activation::None, out);
+            Ok::<(), std::convert::Infallible>(())
+        })
+        .unwrap();
+
+    // Weights, then the arena: x, emb, g, eps.
+    let mut mem = Vec::new();
+    let mut place = |v: &[f32]| {
+        let off = mem.len() as u32;
+        mem.extend(f32_words(v));
+        off
+    };
+    let (f_off, w1_off, w2_off, b2_off) = (place(&freqs), place(&w1), place(&w2), place(&b2));
+    let x_off = place(&x0);
+    let (emb_off, g_off, eps_off) = (place(&[0.0; 6]), place(&[0.0; 30]), place(&[0.0; 30]));
+    let (r, dd, nn) = (rows as u32, d as u32, n as u32);
+    let variant = lin::LinearVariant::for_adapter(ctx.is_real_gpu());
+    let mut launches = 0;
+    for &t in s.timesteps() {
+        let e = EmbeddingParams::new(dd, t as f32, f_off, emb_off);
+        let groups = dispatch_embedding(&e);
+        testing::run_once(ctx, WGSL, ENTRY_EMBEDDING, e.bytes(), &mut mem, groups).unwrap();
+        let gelu = Activation::Gelu;
+        let l1 = lin::LinearParams::new(r, dd, dd, x_off, w1_off, Some(emb_off), gelu, g_off);
+        let none = Activation::None;
+        let l2 = lin::LinearParams::new(r, dd, dd, g_off, w2_off, Some(b2_off), none, eps_off);
+        for l in [l1, l2] {
+            let (entry, groups) = (variant.entry(), variant.dispatch(&l));
+            testing::run_once(ctx, lin::WGSL, entry, l.bytes(), &mut mem, groups).unwrap();
+        }
+        let step = DdimStep {
+            alpha_prod_t: s.alpha_prod(t).unwrap(),
+            alpha_prod_t_prev: s.alpha_prod_prev(s.prev_timestep(t).unwrap()).unwrap(),
+            eta: 0.0,
+            prediction: DdimPrediction::Epsilon,
+            clip_range: Some(s.config().clip_sample_range as f32),
+            use_clipped_model_output: false,
+        };
+        let p = DdimStepParams::new(&step, nn, x_off, eps_off, x_off, None);
+        testing::run_once(
+            ctx,
+            WGSL,
+            ENTRY_STEP,
+            p.bytes(),
+            &mut mem,
+            dispatch_step(&p),
+        )
+        .unwrap();
+        launches += 4;
+    }
+    assert_eq!(launches, 40);
+    let x = x_off as usize;
+    assert_close(&words_f32(&mem[x..x + n]), &want, 1e-4, "denoised sample");
+    let moved = want.iter().zip(&x0).any(|(a, b)| (a - b).abs() > 1e-2);
+    assert!(moved, "the loop changed the sample");
+}

@@ -31,6 +31,11 @@ pub struct AttentionParams {
 }
 
 impl AttentionParams {
+    /// The uniform's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        bytemuck::bytes_of(self)
+    }
+
     /// Params with the CPU's scale; `heads == 0` gives a kernel that writes nothing.
     pub fn new(
         lq: u32,

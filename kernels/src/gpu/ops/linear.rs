@@ -47,6 +47,11 @@ pub struct LinearParams {
 }
 
 impl LinearParams {
+    /// The uniform's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        bytemuck::bytes_of(self)
+    }
+
     /// Params for `y = act(x Wᵀ + b)`; offsets in u32 words of the plan's buffer.
     pub fn new(
         rows: u32,
@@ -142,6 +147,11 @@ pub struct GeluParams {
 }
 
 impl GeluParams {
+    /// The uniform's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        bytemuck::bytes_of(self)
+    }
+
     pub fn new(n: u32, x_off: u32, y_off: u32) -> Self {
         Self {
             n,

@@ -29,6 +29,11 @@ pub struct LayerNormParams {
 }
 
 impl LayerNormParams {
+    /// The uniform's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        bytemuck::bytes_of(self)
+    }
+
     pub fn new(
         rows: u32,
         d: u32,
@@ -62,6 +67,11 @@ pub struct SoftmaxParams {
 }
 
 impl SoftmaxParams {
+    /// The uniform's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        bytemuck::bytes_of(self)
+    }
+
     pub fn new(rows: u32, n: u32, x_off: u32, y_off: u32) -> Self {
         Self {
             rows,
