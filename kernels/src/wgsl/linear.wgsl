@@ -5,7 +5,7 @@
 //   (what runs tolerably on CPU adapters such as lavapipe, where barriers are very slow;
 //   12 loads per 32 multiply-adds, measured faster there than 4×4's 8 per 16);
 // - linear_tiled: 16×16 invocations share 64×16 slabs of x and w in workgroup memory
-//   (real GPUs), each invocation still a 4×4 register block.
+//   (real GPUs), each invocation a 4×4 register block strided by 16.
 
 struct LinearParams {
     rows: u32,
@@ -43,6 +43,7 @@ const REGS_OUTS: u32 = 8u;
 const TW: u32 = 16u;
 const BM: u32 = 64u;
 const BK: u32 = 16u;
+const BM_PADDED: u32 = 65u;
 
 fn ld(i: u32) -> f32 {
     return bitcast<f32>(mem[i]);
@@ -126,11 +127,14 @@ fn linear_regs(@builtin(global_invocation_id) gid: vec3<u32>) {
     store_block(r0, o0 + TILE, hi);
 }
 
-var<workgroup> xs: array<array<f32, BK>, BM>;
-var<workgroup> ws: array<array<f32, BK>, BM>;
+// k-major slabs, each row padded by one word: the slab stores (consecutive invocations,
+// consecutive m) and the reads (consecutive tx) both hit distinct banks.
+var<workgroup> xs: array<array<f32, BM_PADDED>, BK>;
+var<workgroup> ws: array<array<f32, BM_PADDED>, BK>;
 
-// Workgroup (bx, by) computes y[by·64.., bx·64..]; invocation (tx, ty) its 4×4 block at
-// rows by·64 + ty·4, outputs bx·64 + tx·4. Every invocation reaches every barrier.
+// Workgroup (bx, by) computes y[by·64.., bx·64..]; invocation (tx, ty) the 16-strided
+// 4×4 block of rows by·64 + ty + 16i and outputs bx·64 + tx + 16j (coalesced stores).
+// Every invocation reaches every barrier.
 @compute @workgroup_size(TW, TW)
 fn linear_tiled(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -139,12 +143,15 @@ fn linear_tiled(
 ) {
     let row_base = wid.y * BM;
     let out_base = wid.x * BM;
+    // acc[i][j]: row ty + 16i, output tx + 16j.
     var acc: array<vec4<f32>, 4>;
     for (var k0 = 0u; k0 < p.inp; k0 += BK) {
-        // 64×16 elements of each operand, 4 per invocation; zeros outside the matrices.
+        // 64×16 elements of each operand, 4 per invocation, consecutive k across
+        // invocations (coalesced loads); zeros outside the matrices.
         for (var e = li; e < BM * BK; e += TW * TW) {
             let m = e / BK;
-            let k = k0 + e % BK;
+            let kk = e % BK;
+            let k = k0 + kk;
             let r = row_base + m;
             let o = out_base + m;
             var xv = 0.0;
@@ -155,28 +162,35 @@ fn linear_tiled(
             if o < p.out && k < p.inp {
                 wv = ld(p.w_off + o * p.inp + k);
             }
-            xs[m][e % BK] = xv;
-            ws[m][e % BK] = wv;
+            xs[kk][m] = xv;
+            ws[kk][m] = wv;
         }
         workgroupBarrier();
         for (var k = 0u; k < BK; k++) {
-            let w = vec4<f32>(
-                ws[lid.x * TILE][k],
-                ws[lid.x * TILE + 1u][k],
-                ws[lid.x * TILE + 2u][k],
-                ws[lid.x * TILE + 3u][k],
-            );
-            acc[0] += xs[lid.y * TILE][k] * w;
-            acc[1] += xs[lid.y * TILE + 1u][k] * w;
-            acc[2] += xs[lid.y * TILE + 2u][k] * w;
-            acc[3] += xs[lid.y * TILE + 3u][k] * w;
+            let w = vec4<f32>(ws[k][lid.x], ws[k][lid.x + TW], ws[k][lid.x + 2u * TW], ws[k][lid.x + 3u * TW]);
+            acc[0] += xs[k][lid.y] * w;
+            acc[1] += xs[k][lid.y + TW] * w;
+            acc[2] += xs[k][lid.y + 2u * TW] * w;
+            acc[3] += xs[k][lid.y + 3u * TW] * w;
         }
         workgroupBarrier();
     }
-    let r0 = row_base + lid.y * TILE;
-    let o0 = out_base + lid.x * TILE;
-    if r0 < p.rows && o0 < p.out {
-        store_block(r0, o0, acc);
+    for (var i = 0u; i < TILE; i++) {
+        let r = row_base + lid.y + i * TW;
+        if r >= p.rows {
+            break;
+        }
+        for (var j = 0u; j < TILE; j++) {
+            let o = out_base + lid.x + j * TW;
+            if o >= p.out {
+                break;
+            }
+            var v = acc[i][j];
+            if p.has_bias != 0u {
+                v += ld(p.b_off + o);
+            }
+            mem[p.y_off + r * p.out + o] = bitcast<u32>(activate(v, p.act));
+        }
     }
 }
 

@@ -317,6 +317,7 @@ mod tests {
             (4, 64, 8),
             (3, 33, 70),
             (70, 20, 5),
+            (66, 40, 67),
         ];
         for (n, &(rows, inp, out)) in shapes.iter().enumerate() {
             let x = random(rows * inp, 10 + n as u32);
