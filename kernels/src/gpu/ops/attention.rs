@@ -1,7 +1,9 @@
 //! Plan op `Attention`: multi-head scaled dot-product attention on projected Q, K, V, as
 //! [`crate::cpu::attention::attention`]: `q [lq, d]`, `k, v [lk, d]`, head `h` is columns
 //! `h·dh .. (h+1)·dh` with `dh = d / heads`; `y [lq, d] = softmax(Q_h K_hᵀ / √dh) V_h` per
-//! head, no masks. `y` must not overlap `q`, `k` or `v`; `d` a multiple of `heads`.
+//! head, no masks. `y` must not overlap `q`, `k` or `v`; `d` a multiple of `heads` (else,
+//! as on the CPU, `dh = d / heads` and the last `d mod heads` columns are not attended).
+//! With `lk == 0` or `heads == 0` the kernel writes nothing (plans never build those).
 //!
 //! Flash style, barrier-free: one invocation per (query, head) makes one pass over the
 //! keys with a running max and sum (online softmax) and accumulates into its own slice of
