@@ -6,8 +6,9 @@
 //! With `lk == 0` or `heads == 0` the kernel writes nothing (plans never build those).
 //!
 //! Flash style, barrier-free: one invocation per (query, head) makes one pass over the
-//! keys with a running max and sum (online softmax) and accumulates into its own slice of
-//! `y`; no score matrix, no scratch.
+//! keys with a running max and sum (online softmax), accumulating in private memory (64
+//! columns per pass; wider heads take one pass per 64 columns); no score matrix, no
+//! scratch.
 
 /// The shader (entry point `main`).
 pub const WGSL: &str = include_str!("../../wgsl/attention.wgsl");
@@ -107,6 +108,8 @@ mod tests {
             (10, 85, 24, 8, 1.0),
             (65, 3, 9, 3, 1.0),
             (4, 40, 8, 1, 6.0),
+            // dh = 70: two column chunks of the private accumulator.
+            (3, 7, 140, 2, 1.0),
         ];
         for (n, (lq, lk, d, heads, spread)) in cases.into_iter().enumerate() {
             let seed = 80 + 3 * n as u32;
