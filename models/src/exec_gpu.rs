@@ -12,31 +12,20 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::time::Duration;
 
-use kernels::gpu::ops::conv::{self, ConvOperands, int8};
-use kernels::gpu::ops::{attention, data, linear, norm, pool};
+use kernels::gpu::ops::conv::int8;
+use kernels::gpu::ops::{ddim, linear};
 use kernels::gpu::{GpuContext, GpuError, ShaderChecks, bytemuck, wgpu};
 
 use crate::exec_cpu::ExecError;
-use crate::plan::{Op, Plan, Storage, TensorId};
+use crate::plan::{Plan, Storage, TensorId};
+
+mod denoise;
+mod lower;
+pub use denoise::{DenoiseLoop, DenoiseLoopError};
+use lower::{Kernel, Locator, lower};
 
 /// Longest a run may take before it is reported as [`GpuError::Timeout`] instead of hanging.
 pub const RUN_TIMEOUT: Duration = Duration::from_secs(120);
-
-/// A kernel entry point: its WGSL file and entry.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Kernel {
-    wgsl: &'static str,
-    entry: &'static str,
-}
-
-/// One dispatch before it is bound: kernel, params bytes, workgroup counts, and the op it
-/// belongs to (for per-kernel timing).
-struct Lowered {
-    op: usize,
-    kernel: Kernel,
-    params: Vec<u8>,
-    groups: [u32; 3],
-}
 
 struct Dispatch {
     op: usize,
@@ -47,7 +36,8 @@ struct Dispatch {
 
 /// An output's words in `mem`, in the staging buffer and in `host`.
 struct OutputSlot {
-    id: TensorId,
+    /// `None`: the denoise loop's sample.
+    id: Option<TensorId>,
     mem_word: u64,
     host_start: usize,
     len: usize,
@@ -89,6 +79,8 @@ pub struct GpuExecutor {
     map_state: Arc<AtomicU8>,
     timing: Option<Timing>,
     created: usize,
+    /// The denoise loop's sample (word, length), if built with one.
+    sample: Option<(u64, usize)>,
 }
 
 impl std::fmt::Debug for GpuExecutor {
@@ -118,6 +110,34 @@ impl GpuExecutor {
         plan: Arc<Plan>,
         checks: ShaderChecks,
     ) -> Result<Self, GpuError> {
+        match Self::build(ctx, plan, checks, None) {
+            Ok(ex) => Ok(ex),
+            Err(DenoiseLoopError::Gpu(e)) => Err(e),
+            // Only a loop has other errors; kept typed rather than asserted away.
+            Err(other) => Err(GpuError::Unsupported {
+                op: other.to_string(),
+            }),
+        }
+    }
+
+    /// A denoise-step plan with its whole DDIM loop on the device: [`run`](Self::run) takes
+    /// every step of `denoise.scheduler` in one submit, from the sample written with
+    /// [`set_sample`](Self::set_sample) (the plan's other inputs, e.g. the cached K/V, are
+    /// set as usual), and [`sample`](Self::sample) is the result.
+    pub fn with_denoise_loop(
+        ctx: Arc<GpuContext>,
+        plan: Arc<Plan>,
+        denoise: &DenoiseLoop<'_>,
+    ) -> Result<Self, DenoiseLoopError> {
+        Self::build(ctx, plan, ShaderChecks::Checked, Some(denoise))
+    }
+
+    fn build(
+        ctx: Arc<GpuContext>,
+        plan: Arc<Plan>,
+        checks: ShaderChecks,
+        denoise: Option<&DenoiseLoop<'_>>,
+    ) -> Result<Self, DenoiseLoopError> {
         let device = &ctx.device;
         let mut created = 0usize;
 
@@ -134,6 +154,28 @@ impl GpuExecutor {
                 row_sums: word_u32(data + block.row_sums_at as u64)?,
             });
         }
+        // The loop's region: the timestep frequencies (constant) and the running sample.
+        let hooks = denoise.map(|d| d.hooks(&plan)).transpose()?;
+        let region = match &hooks {
+            None => None,
+            Some(h) => {
+                let freqs = word_u32(words.len() as u64)?;
+                let start = words.len();
+                words.resize(start + h.half, 0);
+                let mut table = vec![0f32; h.half];
+                ddim::timestep_frequencies(&mut table);
+                for (w, f) in words[start..].iter_mut().zip(&table) {
+                    *w = f.to_bits();
+                }
+                let sample = word_u32(words.len() as u64)?;
+                words.resize(words.len() + h.n, 0);
+                Some(denoise::LoopRegion {
+                    freqs,
+                    sample,
+                    n: h.n as u32,
+                })
+            }
+        };
         let arena_word = words.len() as u64;
         let total_words = arena_word + plan.arena_len as u64;
         word_u32(total_words)?;
@@ -164,8 +206,13 @@ impl GpuExecutor {
             linear: linear::LinearVariant::for_adapter(ctx.is_real_gpu()),
         };
         let mut lowered = Vec::new();
-        for (i, op) in plan.ops.iter().enumerate() {
-            lower(i, op, &locate, &mut lowered)?;
+        match (denoise, &hooks, region) {
+            (Some(d), Some(h), Some(r)) => d.lower(h, r, &locate, &mut lowered)?,
+            _ => {
+                for (i, op) in plan.ops.iter().enumerate() {
+                    lower(i, op, &locate, &mut lowered)?;
+                }
+            }
         }
 
         // Pipelines, one per entry point used.
@@ -250,12 +297,21 @@ impl GpuExecutor {
         for &(_, id) in &plan.outputs {
             let len = plan.tensor(id).len();
             outputs.push(OutputSlot {
-                id,
+                id: Some(id),
                 mem_word: locate.word(id),
                 host_start: host_len,
                 len,
             });
             host_len += len;
+        }
+        if let Some(r) = region {
+            outputs.push(OutputSlot {
+                id: None,
+                mem_word: u64::from(r.sample),
+                host_start: host_len,
+                len: r.n as usize,
+            });
+            host_len += r.n as usize;
         }
         let staging = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("plan outputs"),
@@ -271,10 +327,11 @@ impl GpuExecutor {
             return Err(GpuError::Validation {
                 what: "the plan's buffers".into(),
                 message: e.to_string(),
-            });
+            }
+            .into());
         }
         if pollster::block_on(oom.pop()).is_some() {
-            return Err(GpuError::OutOfMemory);
+            return Err(GpuError::OutOfMemory.into());
         }
         ctx.check_health()?;
         Ok(Self {
@@ -292,6 +349,7 @@ impl GpuExecutor {
             map_state: Arc::new(AtomicU8::new(MAP_PENDING)),
             timing,
             created,
+            sample: region.map(|r| (u64::from(r.sample), r.n as usize)),
         })
     }
 
@@ -390,6 +448,35 @@ impl GpuExecutor {
         Ok(())
     }
 
+    /// Writes the denoise loop's starting sample (the initial noise). `InputLength` (named
+    /// `sample`) also when the executor has no loop.
+    pub fn set_sample(&mut self, data: &[f32]) -> Result<(), ExecError> {
+        let (word, want) = self.sample.unwrap_or((0, 0));
+        if data.len() != want || self.sample.is_none() {
+            return Err(ExecError::InputLength {
+                name: "sample".into(),
+                got: data.len(),
+                want,
+            });
+        }
+        if let Some(index) = data.iter().position(|v| !v.is_finite()) {
+            return Err(ExecError::NonFinite {
+                name: "sample".into(),
+                index,
+            });
+        }
+        self.ctx
+            .queue
+            .write_buffer(&self.mem, word * 4, bytemuck::cast_slice(data));
+        Ok(())
+    }
+
+    /// The denoise loop's sample after the last run (every step taken).
+    pub fn sample(&self) -> Option<&[f32]> {
+        let slot = self.outputs.iter().find(|o| o.id.is_none())?;
+        Some(&self.host[slot.host_start..slot.host_start + slot.len])
+    }
+
     /// An output of the last run.
     pub fn output(&self, name: &str) -> Option<&[f32]> {
         let id = self.plan.output(name)?;
@@ -398,7 +485,7 @@ impl GpuExecutor {
 
     /// An output of the last run, by tensor.
     pub fn output_id(&self, id: TensorId) -> Option<&[f32]> {
-        let slot = self.outputs.iter().find(|o| o.id == id)?;
+        let slot = self.outputs.iter().find(|o| o.id == Some(id))?;
         Some(&self.host[slot.host_start..slot.host_start + slot.len])
     }
 
@@ -559,302 +646,4 @@ fn word_u32(word: u64) -> Result<u32, GpuError> {
         bytes: word * 4,
         limit: u64::from(u32::MAX) * 4,
     })
-}
-
-/// Word offsets of tensors in `mem`.
-struct Locator<'a> {
-    plan: &'a Plan,
-    arena_word: u64,
-    quantized: &'a [QuantizedOffsets],
-    /// Tiled matmuls on real GPUs, barrier-free register blocks on CPU adapters.
-    linear: linear::LinearVariant,
-}
-
-impl Locator<'_> {
-    fn word(&self, id: TensorId) -> u64 {
-        match self.plan.tensor(id).storage {
-            Storage::Weight { offset } => offset as u64,
-            Storage::Activation => self.arena_word + self.plan.offsets[id.0 as usize] as u64,
-        }
-    }
-    /// The word offset as the u32 the kernels take (the whole buffer was checked to fit).
-    fn off(&self, id: TensorId) -> u32 {
-        self.word(id) as u32
-    }
-    fn len(&self, id: TensorId) -> u32 {
-        self.plan.tensor(id).len() as u32
-    }
-}
-
-fn push<P: bytemuck::Pod>(
-    out: &mut Vec<Lowered>,
-    op: usize,
-    wgsl: &'static str,
-    entry: &'static str,
-    params: &P,
-    groups: [u32; 3],
-) {
-    out.push(Lowered {
-        op,
-        kernel: Kernel { wgsl, entry },
-        params: bytemuck::bytes_of(params).to_vec(),
-        groups,
-    });
-}
-
-/// An op's dispatches.
-fn lower(i: usize, op: &Op, at: &Locator, out: &mut Vec<Lowered>) -> Result<(), GpuError> {
-    use data::{
-        AddParams, AddRowParams, CopyParams, ENTRY_ADD, ENTRY_ADD_ROW, ENTRY_COPY, ENTRY_TRANSPOSE,
-        TransposeParams,
-    };
-    match *op {
-        Op::Add { a, b, y } => {
-            let p = AddParams {
-                n: at.len(y),
-                a_off: at.off(a),
-                b_off: at.off(b),
-                y_off: at.off(y),
-            };
-            push(out, i, data::WGSL, ENTRY_ADD, &p, data::dispatch_add(&p));
-        }
-        Op::AddRow { x, row, y, d } => {
-            let p = AddRowParams {
-                n: at.len(y),
-                d: d as u32,
-                x_off: at.off(x),
-                row_off: at.off(row),
-                y_off: at.off(y),
-                _pad: [0; 3],
-            };
-            push(
-                out,
-                i,
-                data::WGSL,
-                ENTRY_ADD_ROW,
-                &p,
-                data::dispatch_add_row(&p),
-            );
-        }
-        Op::Concat { ref parts, y } => {
-            let mut y_off = at.off(y);
-            for &part in parts {
-                let p = CopyParams {
-                    n: at.len(part),
-                    x_off: at.off(part),
-                    y_off,
-                    _pad: 0,
-                };
-                if p.n > 0 {
-                    push(out, i, data::WGSL, ENTRY_COPY, &p, data::dispatch_copy(&p));
-                }
-                y_off += p.n;
-            }
-        }
-        Op::Slice { x, y, start } => {
-            let p = CopyParams {
-                n: at.len(y),
-                x_off: at.off(x) + start as u32,
-                y_off: at.off(y),
-                _pad: 0,
-            };
-            push(out, i, data::WGSL, ENTRY_COPY, &p, data::dispatch_copy(&p));
-        }
-        Op::Transpose { x, y, rows, cols } => {
-            let p = TransposeParams {
-                rows: rows as u32,
-                cols: cols as u32,
-                x_off: at.off(x),
-                y_off: at.off(y),
-            };
-            push(
-                out,
-                i,
-                data::WGSL,
-                ENTRY_TRANSPOSE,
-                &p,
-                data::dispatch_transpose(&p),
-            );
-        }
-        Op::MaxPool2d {
-            x,
-            y,
-            c,
-            h,
-            w,
-            k,
-            stride,
-            pad,
-        } => {
-            let dims = [c as u32, h as u32, w as u32];
-            let p = pool::MaxPoolParams::new(
-                dims,
-                k as u32,
-                stride as u32,
-                pad as u32,
-                at.off(x),
-                at.off(y),
-            )
-            .ok_or_else(|| GpuError::Unsupported {
-                op: format!("MaxPool2d k{k} stride {stride} pad {pad} on {h}×{w}"),
-            })?;
-            push(
-                out,
-                i,
-                pool::WGSL,
-                pool::ENTRY_MAX_POOL2D,
-                &p,
-                pool::dispatch_max_pool2d(&p),
-            );
-        }
-        Op::GlobalAvgPool { x, y, c, hw } => {
-            let p = pool::AvgPoolParams {
-                c: c as u32,
-                hw: hw as u32,
-                x_off: at.off(x),
-                y_off: at.off(y),
-            };
-            push(
-                out,
-                i,
-                pool::WGSL,
-                pool::ENTRY_GLOBAL_AVG_POOL,
-                &p,
-                pool::dispatch_global_avg_pool(&p),
-            );
-        }
-        Op::Conv2d {
-            x,
-            w,
-            b,
-            residual,
-            y,
-            ref shape,
-            act,
-        } => {
-            let operands = ConvOperands {
-                x: at.word(x) as usize,
-                w: at.word(w) as usize,
-                bias: b.map(|b| at.word(b) as usize),
-                residual: residual.map(|r| at.word(r) as usize),
-                y: at.word(y) as usize,
-            };
-            let p = conv::Conv2dParams::new(shape, &operands, act)?;
-            push(out, i, conv::WGSL, "main", &p, conv::dispatch(&p));
-        }
-        Op::Conv2dInt8 {
-            x,
-            weights,
-            input_quant,
-            b,
-            residual,
-            y,
-            ref shape,
-            act,
-        } => {
-            let q = at
-                .plan
-                .quantized
-                .get(weights)
-                .ok_or_else(|| GpuError::Unsupported {
-                    op: format!("Conv2dInt8 with int8 weight set {weights} (not in the plan)"),
-                })?;
-            let operands = ConvOperands {
-                x: at.word(x) as usize,
-                w: at.quantized[weights].data as usize,
-                bias: b.map(|b| at.word(b) as usize),
-                residual: residual.map(|r| at.word(r) as usize),
-                y: at.word(y) as usize,
-            };
-            let p = int8::Conv2dInt8Params::new(shape, q, input_quant, &operands, act)?;
-            push(out, i, int8::WGSL, "main", &p, int8::dispatch(&p));
-        }
-        Op::Linear {
-            x,
-            w,
-            b,
-            y,
-            rows,
-            inp,
-            out: n_out,
-            act,
-        } => {
-            let p = linear::LinearParams::new(
-                rows as u32,
-                inp as u32,
-                n_out as u32,
-                at.off(x),
-                at.off(w),
-                b.map(|b| at.off(b)),
-                act,
-                at.off(y),
-            );
-            let variant = at.linear;
-            push(
-                out,
-                i,
-                linear::WGSL,
-                variant.entry(),
-                &p,
-                variant.dispatch(&p),
-            );
-        }
-        Op::LayerNorm {
-            x,
-            gamma,
-            beta,
-            y,
-            rows,
-            d,
-            eps,
-        } => {
-            let p = norm::LayerNormParams::new(
-                rows as u32,
-                d as u32,
-                eps,
-                at.off(x),
-                at.off(gamma),
-                at.off(beta),
-                at.off(y),
-            );
-            push(
-                out,
-                i,
-                norm::WGSL,
-                norm::ENTRY_LAYER_NORM,
-                &p,
-                norm::dispatch_layer_norm(&p),
-            );
-        }
-        Op::Attention {
-            q,
-            k,
-            v,
-            y,
-            lq,
-            lk,
-            d,
-            heads,
-        } => {
-            let p = attention::AttentionParams::new(
-                lq as u32,
-                lk as u32,
-                d as u32,
-                heads as u32,
-                at.off(q),
-                at.off(k),
-                at.off(v),
-                at.off(y),
-            );
-            push(
-                out,
-                i,
-                attention::WGSL,
-                attention::ENTRY,
-                &p,
-                attention::dispatch(&p),
-            );
-        }
-    }
-    Ok(())
 }

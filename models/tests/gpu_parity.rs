@@ -9,12 +9,15 @@ use kernels::cpu::Activation;
 use kernels::cpu::conv::Conv2dShape;
 use kernels::gpu::{GpuContext, GpuError, testing};
 use models::config::ModelConfig;
+use models::ddim::{DdimLoop, DdimScheduler, StepOptions};
 use models::exec_cpu::CpuExecutor;
-use models::exec_gpu::GpuExecutor;
+use models::exec_gpu::{DenoiseLoop, GpuExecutor};
 use models::expert::{expert_plan, expert_spec};
 use models::plan::{Op, Plan, PlanBuilder};
+use models::policy::plans::io;
 use models::policy::plans::{self, Cameras, Dims};
 use models::quant::{calibrate, quantize};
+use models::transformer::timestep_sinusoid;
 use models::weights::{WeightSet, deterministic_tensor};
 
 /// Every input of `plan` filled deterministically (by name), both executors run, every
@@ -338,4 +341,123 @@ fn tiny_observation_and_denoise_plans_equal_the_cpu() {
     assert_parity("observation", Arc::clone(ctx), Arc::new(obs));
     let step = plans::denoise(&dims, &ws, true).unwrap();
     assert_parity("denoise step", Arc::clone(ctx), Arc::new(step));
+}
+
+/// The tiny policy's whole DDIM loop (every inference step) in one submit on wgpu, against
+/// the CPU: the denoise plan per step on CpuExecutor and the scheduler's step, from the same
+/// cached K/V and starting noise.
+#[test]
+fn tiny_ddim_loop_in_one_submit_equals_the_cpu() {
+    let Some(ctx) = testing::shared_arc() else {
+        return;
+    };
+    let cfg = ModelConfig::load("tiny").unwrap();
+    let ws = WeightSet::deterministic(&models::policy::policy_spec(&cfg).unwrap());
+    let dims = Dims::of(&cfg);
+    let plan = Arc::new(plans::denoise(&dims, &ws, true).unwrap());
+    let mut scheduler = DdimScheduler::new(cfg.diffusion.scheduler.clone()).unwrap();
+    scheduler
+        .set_timesteps(cfg.diffusion.inference_steps)
+        .unwrap();
+    assert!(scheduler.timesteps().len() > 1);
+    let options = StepOptions::default();
+    let noise = deterministic_tensor("noise", &[dims.chunk, dims.action]);
+
+    let mut cpu = CpuExecutor::new(Arc::clone(&plan));
+    let mut gpu = GpuExecutor::with_denoise_loop(
+        Arc::clone(ctx),
+        Arc::clone(&plan),
+        &DenoiseLoop {
+            scheduler: &scheduler,
+            options,
+            noisy: io::NOISY,
+            sinusoid: io::SINUSOID,
+            model_output: io::MODEL_OUTPUT,
+        },
+    )
+    .unwrap();
+    for (name, id) in &plan.inputs {
+        if name != io::NOISY && name != io::SINUSOID {
+            let data = deterministic_tensor(name, &plan.tensor(*id).shape);
+            cpu.set_input(name, &data).unwrap();
+            gpu.set_input(name, &data).unwrap();
+        }
+    }
+
+    let mut want = noise.clone();
+    let mut sinusoid = vec![0.0; dims.d];
+    DdimLoop::new(want.len())
+        .run(&scheduler, &mut want, options, None, |x, t, eps| {
+            cpu.set_input(io::NOISY, x)?;
+            timestep_sinusoid(t as f32, &mut sinusoid);
+            cpu.set_input(io::SINUSOID, &sinusoid)?;
+            cpu.run();
+            eps.copy_from_slice(cpu.output(io::MODEL_OUTPUT).unwrap());
+            Ok::<_, models::exec_cpu::ExecError>(())
+        })
+        .unwrap();
+
+    gpu.set_sample(&noise).unwrap();
+    gpu.run().unwrap();
+    let got = gpu.sample().unwrap().to_vec();
+    let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+    let err = want
+        .iter()
+        .zip(&got)
+        .fold(0f32, |m, (w, g)| m.max((w - g).abs()));
+    eprintln!(
+        "ddim loop: {} steps in {} dispatches, one submit; max error {err:.2e}, scale {scale:.3}",
+        scheduler.timesteps().len(),
+        gpu.dispatch_count()
+    );
+    assert!(err <= 1e-3 * scale, "max error {err} (scale {scale})");
+    assert!(
+        got.iter().zip(&noise).any(|(g, n)| g != n),
+        "the loop changed the sample"
+    );
+    // Runs again from a fresh sample: the same result (nothing left over between runs).
+    gpu.set_sample(&noise).unwrap();
+    gpu.run().unwrap();
+    assert_eq!(gpu.sample().unwrap(), got);
+}
+
+#[test]
+fn a_loop_it_cannot_run_is_a_typed_error() {
+    let Some(ctx) = testing::shared_arc() else {
+        return;
+    };
+    let cfg = ModelConfig::load("tiny").unwrap();
+    let ws = WeightSet::deterministic(&models::policy::policy_spec(&cfg).unwrap());
+    let plan = Arc::new(plans::denoise(&Dims::of(&cfg), &ws, true).unwrap());
+    let unset = DdimScheduler::new(cfg.diffusion.scheduler.clone()).unwrap();
+    let mut scheduler = unset.clone();
+    scheduler.set_timesteps(3).unwrap();
+    let spec = |scheduler, eta, noisy| DenoiseLoop {
+        scheduler,
+        options: StepOptions {
+            eta,
+            use_clipped_model_output: false,
+        },
+        noisy,
+        sinusoid: io::SINUSOID,
+        model_output: io::MODEL_OUTPUT,
+    };
+    use models::exec_gpu::DenoiseLoopError as E;
+    let build =
+        |s: &DenoiseLoop| GpuExecutor::with_denoise_loop(Arc::clone(ctx), Arc::clone(&plan), s);
+    assert!(
+        matches!(build(&spec(&unset, 0.0, io::NOISY)), Err(E::Ddim(_))),
+        "timesteps not set"
+    );
+    assert!(matches!(
+        build(&spec(&scheduler, 0.5, io::NOISY)),
+        Err(E::Stochastic(_))
+    ));
+    assert!(matches!(
+        build(&spec(&scheduler, 0.0, "nope")),
+        Err(E::Missing { .. })
+    ));
+    let mut plain = GpuExecutor::new(Arc::clone(ctx), Arc::clone(&plan)).unwrap();
+    assert!(plain.sample().is_none());
+    assert!(plain.set_sample(&[0.0]).is_err(), "no loop, no sample");
 }
