@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 /// Why the GPU backend cannot do what was asked.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum GpuError {
-    #[error("no GPU adapter (wgpu found no Vulkan, Metal or DX12 device)")]
+    #[error("wgpu found no Vulkan, Metal or DX12 adapter")]
     NoAdapter,
     #[error("requesting the device failed: {0}")]
     RequestDevice(String),
