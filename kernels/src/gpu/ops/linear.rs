@@ -47,6 +47,11 @@ pub struct LinearParams {
 }
 
 impl LinearParams {
+    /// The uniform's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        bytemuck::bytes_of(self)
+    }
+
     /// Params for `y = act(x Wᵀ + b)`; offsets in u32 words of the plan's buffer.
     pub fn new(
         rows: u32,
@@ -142,6 +147,11 @@ pub struct GeluParams {
 }
 
 impl GeluParams {
+    /// The uniform's bytes.
+    pub fn bytes(&self) -> &[u8] {
+        bytemuck::bytes_of(self)
+    }
+
     pub fn new(n: u32, x_off: u32, y_off: u32) -> Self {
         Self {
             n,
@@ -307,6 +317,7 @@ mod tests {
             (4, 64, 8),
             (3, 33, 70),
             (70, 20, 5),
+            (66, 40, 67),
         ];
         for (n, &(rows, inp, out)) in shapes.iter().enumerate() {
             let x = random(rows * inp, 10 + n as u32);
