@@ -41,6 +41,8 @@ fi
 # A Vulkan adapter exists here (lavapipe at least): a missing one must fail the GPU tests,
 # not skip them.
 export MIDMOE_REQUIRE_GPU=1
+# Mesa's Vulkan WSI complains on every device open without one (harmless, but noisy).
+if [ -z "${XDG_RUNTIME_DIR:-}" ]; then XDG_RUNTIME_DIR=$(mktemp -d); export XDG_RUNTIME_DIR; fi
 
 say "cargo fmt --check"
 cargo fmt --all -- --check
