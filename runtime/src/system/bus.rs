@@ -4,8 +4,6 @@
 //! outside the joint limits, so even a bug upstream cannot put such a goal on the bus.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::thread;
-use std::time::Duration;
 
 use firmware_bridge::arm::ArmDescription;
 use firmware_bridge::driver::{Driver, DriverError, ServoState, SyncReadMode};
@@ -15,6 +13,7 @@ use super::messages::{ArmCommandKind, ArmCommandMsg, ArmStateMsg, MAX_JOINTS, Re
 use crate::clock::Clock;
 use crate::latency::LatencyRecorder;
 use crate::sync::triple_buffer::{Reader, Writer};
+use crate::ticker::{OverrunPolicy, Ticker};
 
 /// Tries per servo for the start-up ping and set-up writes (a reply lost to a busy host
 /// at start-up is not a dead servo).
@@ -251,11 +250,27 @@ fn retry(mut f: impl FnMut() -> Result<(), DriverError>) -> Result<(), DriverErr
     }
 }
 
-/// The bus thread's loop: waits (parked) for a command, runs one cycle per command,
-/// publishes the state. Ends when `stop` is set; turns torque off then if configured.
+/// When the bus thread looks for the control thread's command: its own absolute-deadline
+/// ticker, `schedule.offset_ns` after each control tick, then every `POLL_NS` for at most
+/// half a period. It is never woken by the control thread: a cross-CPU wake-up costs the
+/// control tick tens of µs of CPU on a VM, a timer costs it nothing.
+#[derive(Debug, Clone, Copy)]
+pub struct BusSchedule {
+    /// The control loop's first tick.
+    pub epoch_ns: u64,
+    pub period_ns: u64,
+    pub offset_ns: u64,
+}
+
+const POLL_NS: u64 = 100_000;
+
+/// The bus thread's loop: one cycle per command, the state published after each. Ends when
+/// `stop` is set; turns torque off then if configured.
+#[allow(clippy::too_many_arguments)]
 pub fn run_bus<T: Transport>(
     mut bus: ArmBus<T>,
     clock: &dyn Clock,
+    schedule: BusSchedule,
     mut commands: Reader<ArmCommandMsg>,
     mut state: Writer<ArmStateMsg>,
     initial: ArmStateMsg,
@@ -277,11 +292,20 @@ pub fn run_bus<T: Transport>(
     };
     state.publish();
     let mut last_errors = initial.bus_errors;
+    let mut ticker = Ticker::new(
+        schedule.epoch_ns + schedule.offset_ns,
+        schedule.period_ns.max(1),
+        OverrunPolicy::SkipMissed,
+    );
     while !stop.load(Ordering::Acquire) {
-        if !commands.update() {
-            // The control thread unparks us after each publish; the timeout only bounds
-            // how long a stop request can go unnoticed.
-            thread::park_timeout(Duration::from_millis(50));
+        let tick = ticker.wait(clock);
+        let give_up = tick.deadline_ns + schedule.period_ns / 2;
+        let mut got = commands.update();
+        while !got && clock.now_ns() < give_up && !stop.load(Ordering::Relaxed) {
+            clock.sleep_until(clock.now_ns() + POLL_NS);
+            got = commands.update();
+        }
+        if !got {
             continue;
         }
         let cmd = *commands.output();

@@ -255,12 +255,13 @@ pub fn thread_cpu_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
-/// Runs `ctl` at `rate_hz` on absolute deadlines until `ticks` ticks have run or `stop` is
+/// Runs `ctl` every `period_ns` on absolute deadlines from `epoch_ns` until `ticks` ticks have run or `stop` is
 /// set. Overruns are skipped (a late tick never replays the ticks it missed: the robot
 /// moves on the current time) and counted.
 pub fn run_control<C: Clock + ?Sized>(
     ctl: &mut ControlLoop,
     clock: &C,
+    epoch_ns: u64,
     period_ns: u64,
     ticks: u64,
     stop: &AtomicBool,
@@ -273,7 +274,7 @@ pub fn run_control<C: Clock + ?Sized>(
         tick_ns: LatencyRecorder::with_capacity(capacity),
         tick_cpu_ns: LatencyRecorder::with_capacity(capacity),
     };
-    let mut ticker = Ticker::new(clock.now_ns(), period_ns, OverrunPolicy::SkipMissed);
+    let mut ticker = Ticker::new(epoch_ns, period_ns, OverrunPolicy::SkipMissed);
     while timing.ticks < ticks && !stop.load(Ordering::Relaxed) {
         let tick = ticker.wait(clock);
         timing.missed_ticks += tick.missed;

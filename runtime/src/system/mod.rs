@@ -35,7 +35,7 @@ use crate::rt::{RtRequest, apply_to_current_thread};
 use crate::safety::{ArmSafety, SafetyConfig, aloha_limits};
 use crate::sync::triple_buffer::triple_buffer;
 use crate::telemetry::{ArmReport, ExpertReport, RtReport, RunReport, ms, us};
-use bus::{ArmBus, run_bus};
+use bus::{ArmBus, BusSchedule, run_bus};
 use control::{ArmPort, ControlLoop, run_control};
 use messages::{
     ArmCommandMsg, ArmStateMsg, CameraFrame, ChunkMsg, ExpertOutput, FrameSet, JointStateMsg,
@@ -300,6 +300,9 @@ pub fn run_system(
         .collect();
     let bus_stop = AtomicBool::new(false);
     let start_ns = clock.now_ns();
+    // The control loop's first tick, late enough for every thread to have started; the
+    // bus threads run their own tickers from it (see `bus::BusSchedule`).
+    let epoch_ns = start_ns + 50_000_000;
     thread::scope(|s| -> Result<RunReport, SystemError> {
         let clock: &dyn Clock = &*clock;
         let stop: &AtomicBool = &stop;
@@ -332,9 +335,15 @@ pub fn run_system(
                 .spawn_scoped(s, move || {
                     alloc_count::count_this_thread();
                     let _ = apply_to_current_thread(bus_rt);
+                    let schedule = BusSchedule {
+                        epoch_ns,
+                        period_ns,
+                        offset_ns: 100_000,
+                    };
                     run_bus(
                         arm.bus,
                         clock,
+                        schedule,
                         cmd_rx,
                         state_tx,
                         arm.initial,
@@ -349,7 +358,7 @@ pub fn run_system(
                 n,
                 state_rx,
                 cmd_tx,
-                Some(h.thread().clone()),
+                None,
                 safety,
             ));
             bus_handles.push(h);
@@ -411,7 +420,8 @@ pub fn run_system(
                     3 * period_ns + 50_000_000,
                     capacity,
                 );
-                let timing = run_control(&mut ctl, clock, period_ns, ticks, stop, capacity);
+                let timing =
+                    run_control(&mut ctl, clock, epoch_ns, period_ns, ticks, stop, capacity);
                 (ctl, timing, outcome)
             })
             .map_err(SystemError::Spawn)?;
@@ -432,9 +442,6 @@ pub fn run_system(
             .map_err(|_| SystemError::ThreadPanicked("control"))?;
         stop.store(true, Ordering::Release);
         bus_stop.store(true, Ordering::Release);
-        for h in &bus_handles {
-            h.thread().unpark();
-        }
         let policy_stats = pol
             .join()
             .map_err(|_| SystemError::ThreadPanicked("policy"))?;
