@@ -30,18 +30,6 @@ pub enum Backend {
 }
 
 impl Backend {
-    /// The backend that runs, and why (printed by `midmoe run`).
-    pub fn resolve_explained(self) -> Result<(&'static str, &'static str), CliError> {
-        let name = self.resolve()?;
-        Ok((
-            name,
-            match self {
-                Backend::Auto => "auto: no WGSL backend in this build yet, so the CPU kernels",
-                _ => "as asked",
-            },
-        ))
-    }
-
     fn resolve(self) -> Result<&'static str, CliError> {
         match self {
             Backend::Auto | Backend::Cpu => Ok("cpu"),

@@ -278,7 +278,7 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
         )));
     }
 
-    let (backend_name, why) = backend.resolve_explained()?;
+    let (backend_name, why) = run_backend(backend)?;
     let cfg = ModelConfig::load(&model).map_err(CliError::Model)?;
     let ws = match &weights {
         Some(path) => WeightSet::load(path).map_err(|e| CliError::Weights(e.to_string()))?,
@@ -429,6 +429,30 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
         println!("report: {}", path.display());
     }
     Ok(())
+}
+
+/// The run time's policy runs on the CPU executors in this build (the WGSL kernels and
+/// `GpuExecutor` run every plan, see `midmoe bench --backend wgpu`, but the policy's threads
+/// are not wired to them yet): `auto` says what it found and why it runs on the CPU.
+fn run_backend(backend: Backend) -> Result<(&'static str, String), CliError> {
+    use kernels::gpu::{BackendPref, Choice, choose};
+    match backend {
+        Backend::Cpu => Ok(("cpu", "as asked".to_owned())),
+        Backend::Wgpu => Err(CliError::Argument(
+            "--backend wgpu: the run time's policy runs on the CPU backend in this build; the WGSL kernels run in `midmoe bench --backend wgpu`".into(),
+        )),
+        Backend::Auto => Ok((
+            "cpu",
+            match choose(BackendPref::Auto) {
+                Ok(Choice::Cpu(reason)) => format!("auto: {reason}"),
+                Ok(Choice::Wgpu(ctx)) => format!(
+                    "auto: found {} but the run time's policy runs on the CPU backend in this build",
+                    ctx.info.name
+                ),
+                Err(e) => format!("auto: no GPU ({e})"),
+            },
+        )),
+    }
 }
 
 /// Writes the report whole or not at all: a temporary file renamed over the target.
