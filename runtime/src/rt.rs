@@ -126,6 +126,26 @@ fn errno_name(errno: i32) -> String {
     }
 }
 
+/// Sets this thread's nice value (SCHED_OTHER weight; Linux applies it per thread). The run
+/// gives its expert threads a higher nice than the policy thread, so that on a busy
+/// two-core machine the policy's latency — what decides whether chunks keep up — wins.
+pub fn set_this_thread_nice(nice: i32) -> Result<(), RtError> {
+    // SAFETY: gettid has no preconditions; setpriority on our own thread id.
+    let rc = unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, nice)
+    };
+    if rc == 0 {
+        Ok(())
+    } else {
+        let errno = std::io::Error::last_os_error().raw_os_error().unwrap_or(0);
+        Err(RtError::NotPermitted {
+            what: "setpriority",
+            errno,
+        })
+    }
+}
+
 /// How many CPUs this process may use (its affinity mask and cgroup quota; at least 1).
 /// Reads cgroup files (allocates): call it at start-up, not on a hot path.
 pub fn cpu_count() -> usize {

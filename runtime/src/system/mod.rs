@@ -134,6 +134,11 @@ pub enum SystemError {
     Spawn(#[source] std::io::Error),
 }
 
+/// The experts' nice value: below the policy thread's share of a busy CPU (nice 5 ≈ a third
+/// of nice 0's weight), since the policy's latency decides whether chunks keep up and a
+/// stale expert is masked anyway.
+const EXPERT_NICE: i32 = 5;
+
 /// One arm ready to run: its bus brought up and its first state read.
 pub struct ReadyArm {
     /// What the report calls it (ALOHA: left, right).
@@ -377,6 +382,8 @@ pub fn run_system(
                 spawn("expert")
                     .spawn_scoped(s, move || {
                         alloc_count::count_this_thread();
+                        // Raising one's own nice is always permitted.
+                        let _ = crate::rt::set_this_thread_nice(EXPERT_NICE);
                         e.run(clock, start_ns, stop, runs, capacity)
                     })
                     .map_err(SystemError::Spawn)?,
