@@ -161,7 +161,12 @@ fn run_tiny(
         // As `midmoe run` does: the stand-in for hardware answers on time (where permitted).
         let _ = sim.set_realtime(78);
         let inner = SerialTransport::open(sim.client_path(), arm.baud_rate()).unwrap();
-        let log = Arc::new(Mutex::new(WireLog::default()));
+        // Sized up front: the check runs on the bus thread, whose allocations the run counts.
+        let log = Arc::new(Mutex::new(WireLog {
+            last: HashMap::with_capacity(64),
+            violations: Vec::with_capacity(64),
+            ..WireLog::default()
+        }));
         let t = WireCheck {
             inner,
             arm: arm.clone(),
