@@ -273,6 +273,8 @@ fn inspect_and_bench_report_the_tiny_model() {
         "bench",
         "--model",
         "tiny",
+        "--backend",
+        "cpu",
         "--runs",
         "2",
         "--json",
@@ -294,10 +296,6 @@ fn inspect_and_bench_report_the_tiny_model() {
             "{m}: {doc}"
         );
     }
-    assert_clean_failure(
-        &midmoe(&["bench", "--model", "tiny", "--backend", "wgpu"]),
-        "wgpu",
-    );
 }
 
 #[test]

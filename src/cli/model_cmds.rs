@@ -1,14 +1,16 @@
-//! `midmoe inspect`, `midmoe forward`, `midmoe bench`: the models on the CPU backend.
+//! `midmoe inspect`, `midmoe forward`, `midmoe bench`, `midmoe quantize`: the models' modules
+//! on the CPU kernels or (forward, bench) the WGSL backend.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::Instant;
 
 use clap::{Args, ValueEnum};
 use kernels::cpu::image::{ResizeShape, resize_normalize};
+use kernels::gpu::{BackendPref, Choice};
 use models::config::ModelConfig;
 use models::exec_cpu::CpuExecutor;
+use models::exec_gpu::GpuExecutor;
 use models::expert::expert_plan;
 use models::npy::NpyArray;
 use models::plan::Plan;
@@ -16,39 +18,52 @@ use models::policy::plans::{self, Cameras, Dims};
 use models::policy::{Frame, Policy, policy_spec};
 use models::quant;
 use models::weights::WeightSet;
-use runtime::latency::LatencyRecorder;
 
 use super::CliError;
+
+mod bench;
+pub use bench::{BenchArgs, bench};
 
 /// Which backend runs the models.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Backend {
-    /// wgpu on a real GPU, the CPU otherwise (today: the CPU — the WGSL backend is issue 5).
+    /// wgpu on a real GPU (discrete or integrated), the CPU otherwise.
     Auto,
     Cpu,
+    /// wgpu on any adapter, CPU adapters (lavapipe) included.
     Wgpu,
 }
 
 impl Backend {
-    /// The backend that runs, and why (printed by `midmoe run`).
+    /// The backend `midmoe run` uses for the policy, and why (printed by `midmoe run`). The
+    /// policy is not on the GPU executor yet, so this opens no device.
     pub fn resolve_explained(self) -> Result<(&'static str, &'static str), CliError> {
-        let name = self.resolve()?;
-        Ok((
-            name,
-            match self {
-                Backend::Auto => "auto: no WGSL backend in this build yet, so the CPU kernels",
-                _ => "as asked",
-            },
-        ))
-    }
-
-    fn resolve(self) -> Result<&'static str, CliError> {
         match self {
-            Backend::Auto | Backend::Cpu => Ok("cpu"),
+            Backend::Auto => Ok((
+                "cpu",
+                "auto: the policy runs on the CPU kernels (not yet on wgpu)",
+            )),
+            Backend::Cpu => Ok(("cpu", "as asked")),
             Backend::Wgpu => Err(CliError::Argument(
-                "the wgpu backend is not built yet; use --backend cpu".into(),
+                "the policy runs on the CPU only for now; use --backend cpu \
+                 (`midmoe bench` and `midmoe forward` run single modules on wgpu)"
+                    .into(),
             )),
         }
+    }
+
+    fn pref(self) -> BackendPref {
+        match self {
+            Backend::Auto => BackendPref::Auto,
+            Backend::Cpu => BackendPref::Cpu,
+            Backend::Wgpu => BackendPref::Wgpu,
+        }
+    }
+
+    /// Opens the device when wgpu may be used: `Auto` falls back to the CPU (the choice
+    /// says why), `Wgpu` without an adapter is an error.
+    fn choose(self) -> Result<Choice, CliError> {
+        kernels::gpu::choose(self.pref()).map_err(|e| CliError::Argument(format!("wgpu: {e}")))
     }
 }
 
@@ -211,11 +226,17 @@ fn read_npy(path: &std::path::Path) -> Result<NpyArray, CliError> {
     NpyArray::read(path).map_err(|e| CliError::Argument(format!("{}: {e}", path.display())))
 }
 
-/// Runs one module on NumPy inputs.
+/// Runs one module on NumPy inputs, on the CPU kernels or (a single plan) on wgpu.
 pub fn forward(args: ForwardArgs) -> Result<(), CliError> {
-    args.backend.resolve()?;
     let (cfg, ws) = args.model.load()?;
     if args.module == "policy" {
+        if args.backend == Backend::Wgpu {
+            return Err(CliError::Argument(
+                "module policy runs on the CPU only for now; use --backend cpu (its single \
+                 plans — expert{j}, observation, denoise_step — run on wgpu)"
+                    .into(),
+            ));
+        }
         return forward_policy(&cfg, &ws, &args);
     }
     let plan = module_plan(&cfg, &ws, &args.module)?;
@@ -234,7 +255,7 @@ pub fn forward(args: ForwardArgs) -> Result<(), CliError> {
             outs.join(", ")
         )));
     }
-    let mut ex = CpuExecutor::new(Arc::clone(&plan));
+    let mut inputs = Vec::with_capacity(plan.inputs.len());
     for ((name, id), path) in plan.inputs.iter().zip(&args.inputs) {
         let array = read_npy(path)?;
         let want = &plan.tensor(*id).shape;
@@ -248,13 +269,43 @@ pub fn forward(args: ForwardArgs) -> Result<(), CliError> {
         let values = array
             .to_f32()
             .map_err(|e| CliError::Argument(format!("{}: {e}", path.display())))?;
-        ex.set_input(name, &values)
-            .map_err(|e| CliError::Argument(e.to_string()))?;
+        inputs.push((name.as_str(), values));
     }
-    ex.run();
-    for ((name, id), path) in plan.outputs.iter().zip(&args.outputs) {
+    let choice = args.backend.choose()?;
+    if args.backend != Backend::Cpu {
+        eprintln!("backend: {choice}");
+    }
+    let input_err = |e: models::exec_cpu::ExecError| CliError::Argument(e.to_string());
+    let outputs: Vec<Vec<f32>> = match choice {
+        Choice::Wgpu(ctx) => {
+            let gpu_err = |e: kernels::gpu::GpuError| {
+                CliError::Argument(format!("{} on wgpu: {e}", args.module))
+            };
+            let mut ex = GpuExecutor::new(ctx, Arc::clone(&plan)).map_err(gpu_err)?;
+            for (name, values) in &inputs {
+                ex.set_input(name, values).map_err(input_err)?;
+            }
+            ex.run().map_err(gpu_err)?;
+            plan.outputs
+                .iter()
+                .map(|(_, id)| ex.output_id(*id).unwrap_or(&[]).to_vec())
+                .collect()
+        }
+        Choice::Cpu(_) => {
+            let mut ex = CpuExecutor::new(Arc::clone(&plan));
+            for (name, values) in &inputs {
+                ex.set_input(name, values).map_err(input_err)?;
+            }
+            ex.run();
+            plan.outputs
+                .iter()
+                .map(|(_, id)| ex.tensor(*id).to_vec())
+                .collect()
+        }
+    };
+    for (((name, id), values), path) in plan.outputs.iter().zip(&outputs).zip(&args.outputs) {
         let shape = plan.tensor(*id).shape.clone();
-        NpyArray::from_f32(&shape, ex.tensor(*id))
+        NpyArray::from_f32(&shape, values)
             .write(path)
             .map_err(|e| CliError::Argument(e.to_string()))?;
         eprintln!("{name} {shape:?} -> {}", path.display());
@@ -330,134 +381,6 @@ fn forward_policy(cfg: &ModelConfig, ws: &WeightSet, args: &ForwardArgs) -> Resu
             cfg.action.dim,
             path.display()
         );
-    }
-    Ok(())
-}
-
-#[derive(Debug, Args)]
-pub struct BenchArgs {
-    #[command(flatten)]
-    model: ModelArgs,
-    #[arg(long, value_enum, default_value_t = Backend::Auto)]
-    backend: Backend,
-    /// Timed runs per module (after 2 warm-up runs).
-    #[arg(long, default_value_t = 20)]
-    runs: usize,
-    /// Also write the figures as JSON.
-    #[arg(long, value_name = "FILE")]
-    json: Option<PathBuf>,
-}
-
-/// Per-module latency (p50, p99, max) over repeated runs after warm-up.
-pub fn bench(args: BenchArgs) -> Result<(), CliError> {
-    let backend = args.backend.resolve()?;
-    let (cfg, ws) = args.model.load()?;
-    let runs = args.runs.max(1);
-    let frames_data: Vec<Vec<u8>> = (0..cfg.cameras.count)
-        .map(|i| models::weights::deterministic_u8(&format!("bench.camera.{i}"), 480 * 640 * 3))
-        .collect();
-    let frames: Vec<Frame<'_>> = frames_data
-        .iter()
-        .map(|d| Frame {
-            data: d,
-            height: 480,
-            width: 640,
-        })
-        .collect();
-    let qpos = vec![0.0f32; cfg.action.dim];
-    let time = |name: &str,
-                f: &mut dyn FnMut() -> Result<(), CliError>|
-     -> Result<(String, [f64; 3]), CliError> {
-        f()?;
-        f()?;
-        let mut rec = LatencyRecorder::with_capacity(runs);
-        for _ in 0..runs {
-            let t = Instant::now();
-            f()?;
-            rec.record(t.elapsed().as_nanos() as u64);
-        }
-        let s = rec.summary(1e-6);
-        Ok((name.to_owned(), [s.p50, s.p99, s.max]))
-    };
-    let mut results = Vec::new();
-    for (j, e) in cfg.experts.iter().enumerate() {
-        let plan = module_plan(&cfg, &ws, &format!("expert{j}"))?;
-        if e.int8 {
-            // The int8 expert as the policy runs it: input ranges calibrated on one frame.
-            let mut image = vec![0f32; 3 * e.height * e.width];
-            let frame = &frames[e.camera];
-            let shape = ResizeShape {
-                src_h: frame.height,
-                src_w: frame.width,
-                dst_h: e.height,
-                dst_w: e.width,
-            };
-            resize_normalize(
-                &shape,
-                frame.data,
-                cfg.cameras.mean,
-                cfg.cameras.std,
-                &mut image,
-            );
-            let cal =
-                quant::calibrate(&plan, &[vec![("image".to_owned(), image)]]).map_err(build_err)?;
-            let q = Arc::new(quant::quantize(&plan, &cal, |_| true).map_err(build_err)?);
-            let mut ex = CpuExecutor::new(q);
-            results.push(time(&format!("expert{j}_int8"), &mut || {
-                ex.run();
-                Ok(())
-            })?);
-        }
-        let mut ex = CpuExecutor::new(plan);
-        results.push(time(&format!("expert{j}_f32"), &mut || {
-            ex.run();
-            Ok(())
-        })?);
-    }
-    for module in ["observation", "denoise_step"] {
-        let mut ex = CpuExecutor::new(module_plan(&cfg, &ws, module)?);
-        results.push(time(module, &mut || {
-            ex.run();
-            Ok(())
-        })?);
-    }
-    let mut policy = Policy::new(&cfg, &ws, std::slice::from_ref(&frames), 0).map_err(build_err)?;
-    let mut actions = vec![0f32; cfg.action.chunk * cfg.action.dim];
-    results.push(time("policy_inference", &mut || {
-        policy
-            .infer(&frames, &qpos, &mut actions)
-            .map_err(build_err)
-    })?);
-
-    let threads = if std::env::var_os("MIDMOE_THREADS").is_some_and(|v| v == "1") {
-        1
-    } else {
-        2
-    };
-    println!(
-        "model {}, backend {backend}, {threads} threads, {runs} runs after warm-up",
-        cfg.name
-    );
-    println!(
-        "{:<18} {:>10} {:>10} {:>10}",
-        "module", "p50 ms", "p99 ms", "max ms"
-    );
-    for (name, [p50, p99, max]) in &results {
-        println!("{name:<18} {p50:>10.3} {p99:>10.3} {max:>10.3}");
-    }
-    if let Some(path) = &args.json {
-        let modules: serde_json::Map<String, serde_json::Value> = results
-            .iter()
-            .map(|(n, [p50, p99, max])| {
-                (
-                    n.clone(),
-                    serde_json::json!({"p50_ms": p50, "p99_ms": p99, "max_ms": max}),
-                )
-            })
-            .collect();
-        let doc = serde_json::json!({"modules": modules, "backend": backend, "threads": threads, "model": cfg.name});
-        std::fs::write(path, serde_json::to_string_pretty(&doc).unwrap_or_default())
-            .map_err(|e| CliError::Argument(format!("{}: {e}", path.display())))?;
     }
     Ok(())
 }
