@@ -459,3 +459,147 @@ fn run_replays_an_aloha_episode() {
         "action",
     );
 }
+
+/// Whether a wgpu adapter exists for the binary; `false` prints a loud SKIPPED, and with
+/// `MIDMOE_REQUIRE_GPU=1` a missing adapter fails the test instead.
+fn wgpu_adapter_or_skip(what: &str) -> bool {
+    if kernels::gpu::GpuContext::new().is_ok() {
+        return true;
+    }
+    let required = std::env::var("MIDMOE_REQUIRE_GPU").is_ok_and(|v| v == "1");
+    assert!(
+        !required,
+        "MIDMOE_REQUIRE_GPU=1 but there is no GPU adapter"
+    );
+    eprintln!("SKIPPED {what}: no GPU adapter; set MIDMOE_REQUIRE_GPU=1 to make this fail");
+    false
+}
+
+/// `bench --backend wgpu` times every module on the GPU executor (lavapipe here), the
+/// DDIM loop included, and names the adapter.
+#[test]
+fn bench_on_wgpu_times_every_module_on_the_gpu() {
+    if !wgpu_adapter_or_skip("bench_on_wgpu_times_every_module_on_the_gpu") {
+        return;
+    }
+    let json = std::env::temp_dir().join(format!("midmoe-bench-wgpu-{}.json", std::process::id()));
+    let out = midmoe(&[
+        "bench",
+        "--model",
+        "tiny",
+        "--backend",
+        "wgpu",
+        "--runs",
+        "2",
+        "--per-kernel",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.starts_with("backend: wgpu on "), "{text}");
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(doc["backend"], "wgpu");
+    assert!(
+        doc["adapter"].as_str().is_some_and(|a| !a.is_empty()),
+        "{doc}"
+    );
+    let modules = doc["modules"].as_object().unwrap();
+    for m in [
+        "expert0_f32",
+        "expert1_f32",
+        "observation",
+        "denoise_step",
+        "ddim_loop",
+    ] {
+        assert!(modules.contains_key(m), "{m} missing: {doc}");
+    }
+    for (name, m) in modules {
+        assert_eq!(m["backend"], "wgpu", "{name}: {doc}");
+        assert!(
+            m["p50_ms"].as_f64().is_some_and(|v| v > 0.0),
+            "{name}: {doc}"
+        );
+    }
+    // Per kernel: either timings of real op kinds (the loop's own kernels in ddim_loop) or
+    // the adapter's reason why not, for every module.
+    let kernels = doc["per_kernel"].as_object().unwrap();
+    assert_eq!(kernels.len(), modules.len(), "{doc}");
+    match kernels["ddim_loop"].get("error") {
+        Some(e) => assert!(e.as_str().unwrap().contains("timestamp"), "{doc}"),
+        None => {
+            assert!(
+                kernels["ddim_loop"]["Linear"]
+                    .as_f64()
+                    .is_some_and(|v| v > 0.0)
+            );
+            assert!(kernels["ddim_loop"]["DdimLoop"].as_f64().is_some());
+        }
+    }
+}
+
+/// `forward --backend wgpu` of a single plan equals the CPU's outputs within 1e-3 of their
+/// scale, on the forward test's checkpoint and input; `policy` refuses wgpu clearly.
+#[test]
+fn forward_on_wgpu_equals_the_cpu() {
+    if !wgpu_adapter_or_skip("forward_on_wgpu_equals_the_cpu") {
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("midmoe-forward-wgpu-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let weights = golden("weights.safetensors");
+    let input = golden("cam0_preprocessed.npy");
+    let names = ["feature", "pooled", "head", "embed"];
+    let run = |backend: &str| -> Vec<Vec<f32>> {
+        let outs: Vec<_> = names
+            .iter()
+            .map(|n| dir.join(format!("{backend}_{n}.npy")))
+            .collect();
+        let mut args = vec![
+            "forward",
+            "--model",
+            "tiny",
+            "--weights",
+            weights.to_str().unwrap(),
+            "--module",
+            "expert0",
+            "--backend",
+            backend,
+            "--input",
+            input.to_str().unwrap(),
+        ];
+        for o in &outs {
+            args.extend(["--output", o.to_str().unwrap()]);
+        }
+        let out = midmoe(&args);
+        assert!(out.status.success(), "{backend}: {}", stderr(&out));
+        outs.iter().map(|p| read_f32(p)).collect()
+    };
+    let (cpu, gpu) = (run("cpu"), run("wgpu"));
+    assert_eq!(cpu.len(), gpu.len());
+    for ((name, want), got) in names.iter().zip(&cpu).zip(&gpu) {
+        assert_eq!(got.len(), want.len(), "{name}");
+        assert!(!want.is_empty(), "{name}");
+        let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+        let err = got
+            .iter()
+            .zip(want)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(
+            err <= 1e-3 * scale,
+            "{name}: max error {err} at scale {scale}"
+        );
+    }
+    assert_clean_failure(
+        &midmoe(&[
+            "forward",
+            "--model",
+            "tiny",
+            "--module",
+            "policy",
+            "--backend",
+            "wgpu",
+        ]),
+        "CPU only",
+    );
+}
