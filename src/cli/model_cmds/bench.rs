@@ -479,3 +479,35 @@ fn print_per_kernel(rows: &[Row]) {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use models::policy::policy_spec;
+
+    /// Every op of the tiny model's plans is named by its own variant (the name the
+    /// per-kernel table shows), and the index past the plan is the device loop's kernels.
+    #[test]
+    fn op_kinds_name_each_ops_variant() {
+        let cfg = ModelConfig::load("tiny").unwrap();
+        let ws = WeightSet::deterministic(&policy_spec(&cfg).unwrap());
+        for module in ["expert0", "observation", "denoise_step"] {
+            let plan = module_plan(&cfg, &ws, module).unwrap();
+            for (i, op) in plan.ops.iter().enumerate() {
+                let debug = format!("{op:?}");
+                let kind = op_kind(&plan, i);
+                assert!(
+                    debug.starts_with(&format!("{kind} ")) || debug == kind,
+                    "{module} op {i}: {kind} for {debug}"
+                );
+            }
+            assert_eq!(op_kind(&plan, plan.ops.len()), "DdimLoop");
+        }
+    }
+
+    #[test]
+    fn median_is_the_middle_value_and_zero_when_empty() {
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(vec![]), 0.0);
+    }
+}
