@@ -296,6 +296,25 @@ pub fn run_system(
         lock_memory: false,
     };
     let arm_names: Vec<String> = arms.iter().map(|a| a.name.clone()).collect();
+    // Every arm's safety layer before any thread starts (a bad limit is an error, not a
+    // half-started run).
+    let safeties = arms
+        .iter()
+        .zip(&arm_names)
+        .map(|(arm, name)| {
+            let err = |source| SystemError::Safety {
+                arm: name.clone(),
+                source,
+            };
+            let limits = aloha_limits(
+                arm.bus.arm(),
+                cfg.max_step_deg.to_radians(),
+                cfg.gripper_max_step,
+            )
+            .map_err(err)?;
+            ArmSafety::new(&limits, cfg.safety).map_err(err)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
 
     // Progress the main thread watches to end the warm-up; the bus threads' own stop flag
     // is set only after the control loop has ended, so the arms are read to the last tick.
@@ -313,26 +332,18 @@ pub fn run_system(
         let stop: &AtomicBool = &stop;
         let spawn = |name: &str| thread::Builder::new().name(name.to_owned());
 
-        // Bus threads first: the control loop needs their handles to wake them.
+        // A thread that cannot start ends the run: every started thread sees the stop flags
+        // (the scope joins them), so a failed start never hangs.
+        let spawn_failed = |e: std::io::Error| {
+            stop.store(true, Ordering::Release);
+            bus_stop.store(true, Ordering::Release);
+            SystemError::Spawn(e)
+        };
         let mut ports = Vec::new();
         let mut bus_handles = Vec::new();
         let mut offset = 0;
-        for (a, arm) in arms.into_iter().enumerate() {
+        for ((a, arm), safety) in arms.into_iter().enumerate().zip(safeties) {
             let n = arm.bus.arm().joints().len();
-            let limits = aloha_limits(
-                arm.bus.arm(),
-                cfg.max_step_deg.to_radians(),
-                cfg.gripper_max_step,
-            )
-            .map_err(|source| SystemError::Safety {
-                arm: arm_names[a].clone(),
-                source,
-            })?;
-            let safety =
-                ArmSafety::new(&limits, cfg.safety).map_err(|source| SystemError::Safety {
-                    arm: arm_names[a].clone(),
-                    source,
-                })?;
             let (cmd_tx, cmd_rx) = triple_buffer(&ArmCommandMsg::new(n));
             let (state_tx, state_rx) = triple_buffer(&arm.initial);
             let (bus_rt, bus_stop) = (&bus_rt, &bus_stop);
@@ -356,7 +367,7 @@ pub fn run_system(
                         capacity,
                     )
                 })
-                .map_err(SystemError::Spawn)?;
+                .map_err(spawn_failed)?;
             ports.push(ArmPort::new(
                 arm_names[a].clone(),
                 offset,
@@ -375,7 +386,7 @@ pub fn run_system(
                 alloc_count::count_this_thread();
                 camera_worker.run(clock, stop, capacity)
             })
-            .map_err(SystemError::Spawn)?;
+            .map_err(spawn_failed)?;
         let mut experts = Vec::new();
         for (e, runs) in expert_workers.into_iter().zip(&expert_runs) {
             experts.push(
@@ -395,7 +406,7 @@ pub fn run_system(
                 alloc_count::count_this_thread();
                 policy.run(clock, start_ns, stop, published, capacity)
             })
-            .map_err(SystemError::Spawn)?;
+            .map_err(spawn_failed)?;
 
         // The peer: a bare absolute-deadline sleep loop with the same real-time settings,
         // half a period out of phase so the two never wake together.
@@ -408,7 +419,7 @@ pub fn run_system(
                 bare_sleep_loop(clock, cfg.rate_hz, ticks, &mut r);
                 r
             })
-            .map_err(SystemError::Spawn)?;
+            .map_err(spawn_failed)?;
 
         let dim_for_loop = dim;
         let control = spawn("control")
@@ -431,7 +442,7 @@ pub fn run_system(
                     run_control(&mut ctl, clock, epoch_ns, period_ns, ticks, stop, capacity);
                 (ctl, timing, outcome)
             })
-            .map_err(SystemError::Spawn)?;
+            .map_err(spawn_failed)?;
 
         // Warm-up ends with the first chunk; allocations are counted from there.
         let mut allocs_at_start = None;
@@ -444,11 +455,13 @@ pub fn run_system(
             clock.sleep_until(clock.now_ns() + 10_000_000);
         }
         let allocs_at_end = alloc_count::allocations();
+        // The control loop has ended (or died): everything else stops now, whatever the
+        // join says, so an early return below never leaves the scope waiting on a thread.
+        stop.store(true, Ordering::Release);
+        bus_stop.store(true, Ordering::Release);
         let (ctl, timing, outcome) = control
             .join()
             .map_err(|_| SystemError::ThreadPanicked("control"))?;
-        stop.store(true, Ordering::Release);
-        bus_stop.store(true, Ordering::Release);
         let policy_stats = pol
             .join()
             .map_err(|_| SystemError::ThreadPanicked("policy"))?;
