@@ -114,7 +114,9 @@ pub enum SystemError {
     },
     #[error(transparent)]
     Chunk(#[from] crate::chunk::ChunkError),
-    #[error("the arms have {joints} joints in all; the model's actions have {dim} values")]
+    #[error(
+        "the arms have {joints} joints in all; the model's actions have {dim} values (at most 32 are driven)"
+    )]
     ActionWidth { joints: usize, dim: usize },
     #[error("{what}: {got} given, the model takes {want}")]
     Count {
@@ -216,7 +218,7 @@ pub fn run_system(
     }
     let dim = model.action.dim;
     let joints: usize = arms.iter().map(|a| a.bus.arm().joints().len()).sum();
-    if joints != dim {
+    if joints != dim || dim > 2 * messages::MAX_JOINTS {
         return Err(SystemError::ActionWidth { joints, dim });
     }
     let period_ns = (1e9 / cfg.rate_hz) as u64;
