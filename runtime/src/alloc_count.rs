@@ -62,6 +62,18 @@ fn count() {
     }
 }
 
+/// Allocations this thread made inside `f` (counting it only for the duration), as the
+/// no-allocation tests measure a call; needs [`CountingAllocator`] installed. Other counted
+/// threads running meanwhile would add to it.
+pub fn allocations_in(f: impl FnOnce()) -> u64 {
+    let was = COUNTED.with(Cell::get);
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    COUNTED.with(|c| c.set(true));
+    f();
+    COUNTED.with(|c| c.set(was));
+    ALLOCATIONS.load(Ordering::Relaxed) - before
+}
+
 /// Allocations so far by the counted threads, or `None` when [`CountingAllocator`] is not the
 /// global allocator (nothing to count with).
 pub fn allocations() -> Option<u64> {
