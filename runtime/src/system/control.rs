@@ -11,6 +11,7 @@ use std::thread::Thread;
 use super::messages::{
     ArmCommandKind, ArmCommandMsg, ArmStateMsg, ChunkMsg, JointStateMsg, MAX_JOINTS, ReadStatus,
 };
+use super::record::TickRecorder;
 use crate::chunk::{ChunkPlayer, Playback};
 use crate::clock::Clock;
 use crate::latency::LatencyRecorder;
@@ -91,6 +92,8 @@ pub struct ControlLoop {
     /// A state older than this is treated as a failed read (its bus thread is stuck).
     stale_state_ns: u64,
     pub stats: ControlStats,
+    /// Optional per-tick record of the measured joints (`midmoe eval`); None: off.
+    recorder: Option<TickRecorder>,
 }
 
 impl ControlLoop {
@@ -120,7 +123,20 @@ impl ControlLoop {
                 starved: 0,
                 chunk_age_ns: LatencyRecorder::with_capacity(capacity),
             },
+            recorder: None,
         }
+    }
+
+    /// Records every tick's measured joint positions into `recorder` (preallocated: a
+    /// tick still allocates nothing).
+    pub fn with_recorder(mut self, recorder: TickRecorder) -> Self {
+        self.recorder = Some(recorder);
+        self
+    }
+
+    /// The tick record, if one was attached.
+    pub fn take_recorder(&mut self) -> Option<TickRecorder> {
+        self.recorder.take()
     }
 
     /// One control tick at `now_ns`.
@@ -143,6 +159,9 @@ impl ControlLoop {
         self.joint_seq += 1;
         js.seq = self.joint_seq;
         js.time_ns = now_ns;
+        if let Some(r) = &mut self.recorder {
+            r.record(now_ns, js.complete, &js.qpos[..js.len]);
+        }
         self.joint_state.publish();
 
         // 2. A new chunk joins the player.

@@ -14,6 +14,7 @@ pub mod bus;
 pub mod control;
 pub mod messages;
 pub mod policy_thread;
+pub mod record;
 pub mod workers;
 
 use std::collections::BTreeMap;
@@ -41,6 +42,7 @@ use messages::{
     ArmCommandMsg, ArmStateMsg, CameraFrame, ChunkMsg, ExpertOutput, FrameSet, JointStateMsg,
 };
 use policy_thread::{NanAfter, PolicyWorker, StalenessConfig};
+use record::{ExpertRecorder, Recording, TickRecorder};
 use workers::{CameraWorker, ExpertWorker, StallAfter};
 
 /// Every run-time option (the `[run]` table of `midmoe run --config FILE`).
@@ -199,6 +201,23 @@ pub fn run_system(
     stop: Arc<AtomicBool>,
     labels: RunLabels,
 ) -> Result<RunReport, SystemError> {
+    run_system_recorded(cfg, parts, cameras, arms, clock, stop, labels, false)
+        .map(|(report, _)| report)
+}
+
+/// As [`run_system`]; with `record`, also every tick's measured joints and every expert
+/// output (see [`record`]), preallocated for the whole run.
+#[allow(clippy::too_many_arguments)]
+pub fn run_system_recorded(
+    cfg: &SystemConfig,
+    parts: PolicyParts,
+    cameras: Vec<Box<dyn Camera>>,
+    arms: Vec<ReadyArm>,
+    clock: Arc<dyn Clock>,
+    stop: Arc<AtomicBool>,
+    labels: RunLabels,
+    record: bool,
+) -> Result<(RunReport, Option<Recording>), SystemError> {
     check(cfg)?;
     let model = &parts.cfg;
     if cameras.len() != model.cameras.count {
@@ -224,6 +243,8 @@ pub fn run_system(
     let period_ns = (1e9 / cfg.rate_hz) as u64;
     let ticks = (cfg.duration_s * cfg.rate_hz).round().max(1.0) as u64;
     let capacity = (ticks as usize + 16).min(1 << 20);
+    // An expert publishes at most once per camera frame.
+    let expert_capacity = ((cfg.duration_s * cfg.camera_hz).ceil() as usize + 16).min(1 << 20);
 
     // The buffers between the threads, all allocated here.
     let (to_policy, frames_for_policy) = triple_buffer(&FrameSet::new(cameras.len(), h, w));
@@ -255,6 +276,8 @@ pub fn run_system(
             stall: stall.filter(|(e, _)| *e == j).map(|(_, s)| StallAfter {
                 after_ns: (s * 1e9) as u64,
             }),
+            record: record
+                .then(|| ExpertRecorder::new(model.experts[j].kind.out_dim(), expert_capacity)),
         });
     }
     let camera_worker = CameraWorker {
@@ -329,7 +352,7 @@ pub fn run_system(
     // The control loop's first tick, late enough for every thread to have started; the
     // bus threads run their own tickers from it (see `bus::BusSchedule`).
     let epoch_ns = start_ns + 50_000_000;
-    thread::scope(|s| -> Result<RunReport, SystemError> {
+    thread::scope(|s| -> Result<(RunReport, Option<Recording>), SystemError> {
         let clock: &dyn Clock = &*clock;
         let stop: &AtomicBool = &stop;
         let spawn = |name: &str| thread::Builder::new().name(name.to_owned());
@@ -440,6 +463,9 @@ pub fn run_system(
                     3 * period_ns + 50_000_000,
                     capacity,
                 );
+                if record {
+                    ctl = ctl.with_recorder(TickRecorder::new(dim_for_loop, capacity));
+                }
                 let timing =
                     run_control(&mut ctl, clock, epoch_ns, period_ns, ticks, stop, capacity);
                 (ctl, timing, outcome)
@@ -461,13 +487,13 @@ pub fn run_system(
         // join says, so an early return below never leaves the scope waiting on a thread.
         stop.store(true, Ordering::Release);
         bus_stop.store(true, Ordering::Release);
-        let (ctl, timing, outcome) = control
+        let (mut ctl, timing, outcome) = control
             .join()
             .map_err(|_| SystemError::ThreadPanicked("control"))?;
         let policy_stats = pol
             .join()
             .map_err(|_| SystemError::ThreadPanicked("policy"))?;
-        let expert_stats: Vec<_> = experts
+        let mut expert_stats: Vec<_> = experts
             .into_iter()
             .map(|h| h.join().map_err(|_| SystemError::ThreadPanicked("expert")))
             .collect::<Result<_, _>>()?;
@@ -545,6 +571,14 @@ pub fn run_system(
                 bus_cycle_ms: ms(&b.cycle_ns).into(),
             });
         }
-        Ok(report)
+        let recording = ctl.take_recorder().map(|ticks| Recording {
+            period_ns,
+            ticks,
+            experts: expert_stats
+                .iter_mut()
+                .filter_map(|e| e.record.take())
+                .collect(),
+        });
+        Ok((report, recording))
     })
 }

@@ -8,6 +8,7 @@ use models::ddim::{GaussianNoise, NoiseSource};
 use models::policy::{ExpertRunner, Frame};
 
 use super::messages::{CameraFrame, ExpertOutput, FrameSet};
+use super::record::ExpertRecorder;
 use crate::clock::Clock;
 use crate::latency::LatencyRecorder;
 use crate::observe::Camera;
@@ -95,6 +96,8 @@ pub struct ExpertWorker {
     pub perturb_sigma: f32,
     pub seed: u64,
     pub stall: Option<StallAfter>,
+    /// Optional record of every published output (`midmoe eval`); None: off.
+    pub record: Option<ExpertRecorder>,
 }
 
 #[derive(Debug)]
@@ -103,6 +106,8 @@ pub struct ExpertStats {
     pub runs: u64,
     pub errors: u64,
     pub run_ns: LatencyRecorder,
+    /// The record of published outputs, if one was attached.
+    pub record: Option<ExpertRecorder>,
 }
 
 impl ExpertWorker {
@@ -119,6 +124,7 @@ impl ExpertWorker {
             runs: 0,
             errors: 0,
             run_ns: LatencyRecorder::with_capacity(capacity),
+            record: self.record.take(),
         };
         let mut noise = GaussianNoise::new(self.seed);
         let mut eps = vec![
@@ -173,6 +179,9 @@ impl ExpertWorker {
             seq += 1;
             out.seq = seq;
             out.obs_time_ns = obs_time;
+            if let Some(r) = &mut stats.record {
+                r.record(obs_time, clock.now_ns(), &out.head);
+            }
             self.out.publish();
             let done = clock.now_ns();
             stats.run_ns.record(done.saturating_sub(began));
