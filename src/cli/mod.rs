@@ -2,6 +2,9 @@
 
 mod bus_cycle;
 mod model_cmds;
+// The shared drawing API: weights, eval and bench each use a part of it.
+#[allow(dead_code)]
+pub(crate) mod plot;
 mod run;
 mod scan;
 mod schedule;

@@ -1,0 +1,468 @@
+//! PNG plots for the reports: a small RGB raster with lines, rectangles, discs and a built-in
+//! bitmap font, plus a histogram.
+//!
+//! Coordinates are pixels, `x` right and `y` down, and pixel `(i, j)` is centred on the integer
+//! point `(i, j)`: a horizontal line at `y = 2` lights row 2 only. Every drawing call clips to the
+//! canvas and never panics; a call with a NaN or infinite coordinate draws nothing (there is no
+//! sensible place to put it). Files are written to a temporary name and renamed, so a failure
+//! leaves no half-written PNG behind.
+
+mod font;
+#[cfg(test)]
+mod tests;
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+/// Everything plotting can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("PNG encoding: {0}")]
+    Encode(String),
+    #[error("nothing to plot: {0}")]
+    Empty(&'static str),
+    #[error(
+        "image of {width}×{height} RGB at scale {scale} needs {want} bytes, got {got} (scale must be ≥ 1)"
+    )]
+    BadImage {
+        width: u32,
+        height: u32,
+        scale: u32,
+        want: usize,
+        got: usize,
+    },
+    #[error("value {index} is not finite ({value})")]
+    NonFinite { index: usize, value: f64 },
+}
+
+/// An RGB8 raster, row-major, 3 bytes per pixel.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Canvas {
+    width: u32,
+    height: u32,
+    rgb: Vec<u8>,
+}
+
+impl Canvas {
+    pub fn new(width: u32, height: u32, background: [u8; 3]) -> Self {
+        let pixels = width as usize * height as usize;
+        let mut rgb = Vec::with_capacity(pixels * 3);
+        for _ in 0..pixels {
+            rgb.extend_from_slice(&background);
+        }
+        Self { width, height, rgb }
+    }
+
+    /// A camera frame (uint8 HWC RGB) as the background, scaled by an integer factor (≥1) so
+    /// small frames are readable with annotations drawn over them.
+    pub fn from_rgb(width: u32, height: u32, rgb: &[u8], scale: u32) -> Result<Self, PlotError> {
+        let want = (width as usize)
+            .checked_mul(height as usize)
+            .and_then(|p| p.checked_mul(3));
+        let out_side = |side: u32| side.checked_mul(scale);
+        let (Some(want), Some(out_w), Some(out_h)) = (want, out_side(width), out_side(height))
+        else {
+            return Err(PlotError::BadImage {
+                width,
+                height,
+                scale,
+                want: usize::MAX,
+                got: rgb.len(),
+            });
+        };
+        if scale == 0 || rgb.len() != want {
+            return Err(PlotError::BadImage {
+                width,
+                height,
+                scale,
+                want,
+                got: rgb.len(),
+            });
+        }
+        let s = scale as usize;
+        let mut out = Vec::with_capacity(want * s * s);
+        for row in rgb.chunks_exact(width as usize * 3) {
+            let mut scaled_row = Vec::with_capacity(row.len() * s);
+            for px in row.chunks_exact(3) {
+                for _ in 0..s {
+                    scaled_row.extend_from_slice(px);
+                }
+            }
+            for _ in 0..s {
+                out.extend_from_slice(&scaled_row);
+            }
+        }
+        Ok(Self {
+            width: out_w,
+            height: out_h,
+            rgb: out,
+        })
+    }
+
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// The raw RGB bytes, row-major.
+    pub fn rgb(&self) -> &[u8] {
+        &self.rgb
+    }
+
+    /// The colour at `(x, y)`, or `None` outside the canvas.
+    pub fn pixel(&self, x: u32, y: u32) -> Option<[u8; 3]> {
+        if x >= self.width || y >= self.height {
+            return None;
+        }
+        let i = (y as usize * self.width as usize + x as usize) * 3;
+        Some([self.rgb[i], self.rgb[i + 1], self.rgb[i + 2]])
+    }
+
+    fn set(&mut self, x: i64, y: i64, colour: [u8; 3]) {
+        if x < 0 || y < 0 || x >= i64::from(self.width) || y >= i64::from(self.height) {
+            return;
+        }
+        let i = (y as usize * self.width as usize + x as usize) * 3;
+        self.rgb[i..i + 3].copy_from_slice(&colour);
+    }
+
+    /// The pixel index range `[lo, hi]` covering `[a, b]` on an axis of `len` pixels, clipped;
+    /// `None` when it misses the canvas.
+    fn span(a: f64, b: f64, len: u32) -> Option<(i64, i64)> {
+        let lo = a.min(b).ceil().max(0.0);
+        let hi = a.max(b).floor().min(f64::from(len) - 1.0);
+        (lo <= hi).then_some((lo as i64, hi as i64))
+    }
+
+    /// A straight segment with round caps: every pixel whose centre lies within
+    /// `max(thickness, 1) / 2` of the segment.
+    pub fn line(&mut self, x0: f32, y0: f32, x1: f32, y1: f32, colour: [u8; 3], thickness: f32) {
+        let [x0, y0, x1, y1] = [x0, y0, x1, y1].map(f64::from);
+        if ![x0, y0, x1, y1].iter().all(|v| v.is_finite()) {
+            return;
+        }
+        let half = if thickness.is_finite() {
+            f64::from(thickness).max(1.0) / 2.0
+        } else {
+            0.5
+        };
+        let Some((xa, xb)) = Self::span(x0.min(x1) - half, x0.max(x1) + half, self.width) else {
+            return;
+        };
+        let Some((ya, yb)) = Self::span(y0.min(y1) - half, y0.max(y1) + half, self.height) else {
+            return;
+        };
+        let (dx, dy) = (x1 - x0, y1 - y0);
+        let len2 = dx * dx + dy * dy;
+        // A tiny tolerance so a pixel exactly `half` away (a thin line between two rows) is
+        // drawn on both sides rather than on whichever side rounding favours.
+        let limit = half * half + 1e-9;
+        for y in ya..=yb {
+            for x in xa..=xb {
+                let (px, py) = (x as f64 - x0, y as f64 - y0);
+                let t = if len2 > 0.0 {
+                    ((px * dx + py * dy) / len2).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
+                let (ex, ey) = (px - t * dx, py - t * dy);
+                if ex * ex + ey * ey <= limit {
+                    self.set(x, y, colour);
+                }
+            }
+        }
+    }
+
+    /// Segments between consecutive points; a non-finite point breaks the line there.
+    pub fn polyline(&mut self, points: &[(f32, f32)], colour: [u8; 3], thickness: f32) {
+        for pair in points.windows(2) {
+            let ((x0, y0), (x1, y1)) = (pair[0], pair[1]);
+            self.line(x0, y0, x1, y1, colour, thickness);
+        }
+        if let [(x, y)] = points {
+            self.line(*x, *y, *x, *y, colour, thickness);
+        }
+    }
+
+    /// An axis-aligned rectangle with corners `(x0, y0)` and `(x1, y1)` (in either order):
+    /// filled, every pixel whose centre is inside; outlined, its four edges one pixel wide.
+    pub fn rect(&mut self, x0: f32, y0: f32, x1: f32, y1: f32, colour: [u8; 3], filled: bool) {
+        if ![x0, y0, x1, y1].iter().all(|v| v.is_finite()) {
+            return;
+        }
+        if !filled {
+            self.line(x0, y0, x1, y0, colour, 1.0);
+            self.line(x1, y0, x1, y1, colour, 1.0);
+            self.line(x1, y1, x0, y1, colour, 1.0);
+            self.line(x0, y1, x0, y0, colour, 1.0);
+            return;
+        }
+        let [x0, y0, x1, y1] = [x0, y0, x1, y1].map(f64::from);
+        let (Some((xa, xb)), Some((ya, yb))) = (
+            Self::span(x0, x1, self.width),
+            Self::span(y0, y1, self.height),
+        ) else {
+            return;
+        };
+        for y in ya..=yb {
+            for x in xa..=xb {
+                self.set(x, y, colour);
+            }
+        }
+    }
+
+    /// A filled disc: every pixel whose centre is within `max(radius, 0.5)` of `(cx, cy)`, so a
+    /// tiny disc still marks its pixel.
+    pub fn disc(&mut self, cx: f32, cy: f32, radius: f32, colour: [u8; 3]) {
+        if !(cx.is_finite() && cy.is_finite() && radius.is_finite()) {
+            return;
+        }
+        let (cx, cy) = (f64::from(cx), f64::from(cy));
+        let r = f64::from(radius).max(0.5);
+        let (Some((xa, xb)), Some((ya, yb))) = (
+            Self::span(cx - r, cx + r, self.width),
+            Self::span(cy - r, cy + r, self.height),
+        ) else {
+            return;
+        };
+        for y in ya..=yb {
+            for x in xa..=xb {
+                let (ex, ey) = (x as f64 - cx, y as f64 - cy);
+                if ex * ex + ey * ey <= r * r + 1e-9 {
+                    self.set(x, y, colour);
+                }
+            }
+        }
+    }
+
+    /// `s` in the built-in 5×7 font with its top-left corner at `(x, y)`, each font pixel a
+    /// `scale`×`scale` block (0 is taken as 1). Newlines start a new line below.
+    pub fn text(&mut self, x: f32, y: f32, s: &str, colour: [u8; 3], scale: u32) {
+        if !(x.is_finite() && y.is_finite()) {
+            return;
+        }
+        let scale = i64::from(scale.max(1));
+        let (left, mut top) = (x.round() as i64, y.round() as i64);
+        let mut pen = left;
+        for c in s.chars() {
+            if c == '\n' {
+                pen = left;
+                top += i64::from(font::GLYPH_HEIGHT + 2) * scale;
+                continue;
+            }
+            for (row, bits) in font::glyph(c).iter().enumerate() {
+                for col in 0..font::GLYPH_WIDTH {
+                    if bits & (1 << (font::GLYPH_WIDTH - 1 - col)) == 0 {
+                        continue;
+                    }
+                    let gx = pen + i64::from(col) * scale;
+                    let gy = top + row as i64 * scale;
+                    for dy in 0..scale {
+                        for dx in 0..scale {
+                            self.set(gx + dx, gy + dy, colour);
+                        }
+                    }
+                }
+            }
+            pen += i64::from(font::ADVANCE) * scale;
+        }
+    }
+
+    /// Width in pixels of `s` drawn by [`Canvas::text`] at `scale` (its longest line).
+    pub fn text_width(s: &str, scale: u32) -> u32 {
+        let longest = s.lines().map(|l| l.chars().count()).max().unwrap_or(0) as u32;
+        (longest * font::ADVANCE).saturating_sub(1) * scale.max(1)
+    }
+
+    /// Written to a temporary file then renamed, so a failure leaves nothing half-written.
+    pub fn save_png(&self, path: &Path) -> Result<(), PlotError> {
+        if self.width == 0 || self.height == 0 {
+            return Err(PlotError::Empty("a canvas of zero width or height"));
+        }
+        let io_err = |p: &Path| {
+            let p = p.to_path_buf();
+            move |source| PlotError::Io { path: p, source }
+        };
+        let tmp = temp_path(path);
+        let result = (|| {
+            let file = File::create(&tmp).map_err(io_err(&tmp))?;
+            let mut out = BufWriter::new(file);
+            let mut encoder = png::Encoder::new(&mut out, self.width, self.height);
+            encoder.set_color(png::ColorType::Rgb);
+            encoder.set_depth(png::BitDepth::Eight);
+            let mut writer = encoder
+                .write_header()
+                .map_err(|e| PlotError::Encode(e.to_string()))?;
+            writer
+                .write_image_data(&self.rgb)
+                .map_err(|e| PlotError::Encode(e.to_string()))?;
+            writer
+                .finish()
+                .map_err(|e| PlotError::Encode(e.to_string()))?;
+            let file = out.into_inner().map_err(|e| PlotError::Io {
+                path: tmp.clone(),
+                source: e.into_error(),
+            })?;
+            file.sync_all().map_err(io_err(&tmp))?;
+            std::fs::rename(&tmp, path).map_err(io_err(path))
+        })();
+        if result.is_err() {
+            // Best effort: the temporary may not exist if creating it was what failed.
+            let _ = std::fs::remove_file(&tmp);
+        }
+        result
+    }
+}
+
+/// A sibling of `path` that no one else writes: `.NAME.tmp-PID`.
+fn temp_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "plot.png".to_owned());
+    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+/// Counts of `values` in `bins` equal-width bins over `[lo, hi]`; the last bin is closed so
+/// `hi` itself is counted.
+pub fn bin_counts(values: &[f64], bins: usize, lo: f64, hi: f64) -> Vec<u64> {
+    let mut counts = vec![0u64; bins];
+    let width = (hi - lo) / bins as f64;
+    for &v in values {
+        let i = if width > 0.0 {
+            (((v - lo) / width).floor().max(0.0) as usize).min(bins - 1)
+        } else {
+            0
+        };
+        counts[i] += 1;
+    }
+    counts
+}
+
+/// A short label for an axis tick: fixed point for ordinary magnitudes, scientific otherwise.
+pub fn tick_label(v: f64) -> String {
+    let a = v.abs();
+    if a == 0.0 {
+        "0".to_owned()
+    } else if (1e-3..1e5).contains(&a) {
+        let s = format!("{v:.4}");
+        let s = s.trim_end_matches('0').trim_end_matches('.');
+        s.to_owned()
+    } else {
+        format!("{v:.2e}")
+    }
+}
+
+/// A titled histogram with labelled axes (counts vs value), `bins` equal-width bins over
+/// [min, max] of `values`. A single repeated value gets a bin of width 1 centred on it.
+pub fn histogram_png(
+    path: &Path,
+    values: &[f64],
+    bins: usize,
+    title: &str,
+    x_label: &str,
+) -> Result<(), PlotError> {
+    if values.is_empty() {
+        return Err(PlotError::Empty("no values for the histogram"));
+    }
+    if bins == 0 {
+        return Err(PlotError::Empty("a histogram needs at least one bin"));
+    }
+    if let Some((index, &value)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        return Err(PlotError::NonFinite { index, value });
+    }
+    let (mut lo, mut hi) = values
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
+    if hi <= lo {
+        lo -= 0.5;
+        hi += 0.5;
+    }
+    let counts = bin_counts(values, bins, lo, hi);
+    let top_count = counts.iter().copied().max().unwrap_or(0).max(1);
+
+    const W: u32 = 640;
+    const H: u32 = 400;
+    let (left, right, top, bottom) = (70.0f32, 620.0f32, 40.0f32, 340.0f32);
+    let black = [0, 0, 0];
+    let mut c = Canvas::new(W, H, [255, 255, 255]);
+    let title_x = (W as f32 - Canvas::text_width(title, 2) as f32) / 2.0;
+    c.text(title_x.max(2.0), 10.0, title, black, 2);
+
+    let bin_w = (right - left) / bins as f32;
+    for (i, &n) in counts.iter().enumerate() {
+        if n == 0 {
+            continue;
+        }
+        let x0 = left + i as f32 * bin_w;
+        let y0 = bottom - (n as f32 / top_count as f32) * (bottom - top);
+        c.rect(x0 + 1.0, y0, x0 + bin_w - 1.0, bottom, [70, 110, 200], true);
+        c.rect(x0 + 1.0, y0, x0 + bin_w - 1.0, bottom, [30, 50, 120], false);
+    }
+    c.line(left, bottom, right, bottom, black, 1.0);
+    c.line(left, top, left, bottom, black, 1.0);
+    for (frac, v) in [(0.0f32, lo), (0.5, (lo + hi) / 2.0), (1.0, hi)] {
+        let x = left + frac * (right - left);
+        c.line(x, bottom, x, bottom + 5.0, black, 1.0);
+        let label = tick_label(v);
+        let lw = Canvas::text_width(&label, 1) as f32;
+        c.text(x - lw / 2.0, bottom + 9.0, &label, black, 1);
+    }
+    for (frac, n) in [(0.0f32, 0), (0.5, top_count / 2), (1.0, top_count)] {
+        let y = bottom - frac * (bottom - top);
+        c.line(left - 5.0, y, left, y, black, 1.0);
+        let label = n.to_string();
+        let lw = Canvas::text_width(&label, 1) as f32;
+        c.text(left - 9.0 - lw, y - 3.0, &label, black, 1);
+    }
+    c.text(4.0, top - 14.0, "count", black, 1);
+    let xl_w = Canvas::text_width(x_label, 1) as f32;
+    c.text(
+        (left + right - xl_w) / 2.0,
+        bottom + 26.0,
+        x_label,
+        black,
+        1,
+    );
+    let footer = format!("n = {}   bins = {bins}", values.len());
+    c.text(left, H as f32 - 16.0, &footer, [90, 90, 90], 1);
+    c.save_png(path)
+}
+
+/// Writes `bytes` to `path` through a temporary sibling and a rename (shared by the report
+/// writers that sit next to the plots).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PlotError> {
+    let tmp = temp_path(path);
+    let result = (|| {
+        let mut f = File::create(&tmp).map_err(|source| PlotError::Io {
+            path: tmp.clone(),
+            source,
+        })?;
+        f.write_all(bytes)
+            .and_then(|()| f.sync_all())
+            .map_err(|source| PlotError::Io {
+                path: tmp.clone(),
+                source,
+            })?;
+        std::fs::rename(&tmp, path).map_err(|source| PlotError::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
