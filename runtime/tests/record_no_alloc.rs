@@ -1,0 +1,128 @@
+//! The run recorder (`runtime::system::record`) keeps the control loop allocation-free: a
+//! recorded tick allocates nothing, and the record holds exactly the measured joints the
+//! ticks saw. The expert recorder likewise.
+
+use runtime::chunk::{Blend, ChunkPlayer, PlayerConfig};
+use runtime::safety::{ArmSafety, SafetyConfig, aloha_limits};
+use runtime::sync::triple_buffer::triple_buffer;
+use runtime::system::control::{ArmPort, ControlLoop};
+use runtime::system::messages::{
+    ArmCommandKind, ArmCommandMsg, ArmStateMsg, ChunkMsg, JointStateMsg, ReadStatus,
+};
+use runtime::system::record::{ExpertRecorder, TickRecorder};
+
+#[global_allocator]
+static GLOBAL: runtime::alloc_count::CountingAllocator = runtime::alloc_count::CountingAllocator;
+
+const PERIOD_NS: u64 = 20_000_000;
+const TICKS: usize = 2_000;
+
+#[test]
+fn a_recorded_control_loop_allocates_nothing_and_records_what_it_read() {
+    let arm = firmware_bridge::arm::ArmDescription::aloha_follower();
+    let limits = aloha_limits(&arm, 5f32.to_radians(), 0.1).unwrap();
+    let n = limits.len();
+    let dim = 2 * n;
+    let chunk_len = 10;
+    let mut fake_bus = Vec::new();
+    let mut ports = Vec::new();
+    for a in 0..2 {
+        let mut initial = ArmStateMsg::new(n);
+        initial.status = ReadStatus::Ok;
+        for (p, l) in initial.positions.iter_mut().zip(&limits) {
+            *p = 0.5 * (l.min + l.max);
+        }
+        let (cmd_tx, cmd_rx) = triple_buffer(&ArmCommandMsg::new(n));
+        let (state_tx, state_rx) = triple_buffer(&initial);
+        let safety = ArmSafety::new(&limits, SafetyConfig::default()).unwrap();
+        ports.push(ArmPort::new(
+            format!("arm{a}"),
+            a * n,
+            n,
+            state_rx,
+            cmd_tx,
+            None,
+            safety,
+        ));
+        fake_bus.push((cmd_rx, state_tx, initial));
+    }
+    let (mut chunk_tx, chunk_rx) = triple_buffer(&ChunkMsg::new(chunk_len * dim));
+    let (joint_tx, mut joint_rx) = triple_buffer(&JointStateMsg::new());
+    let player = ChunkPlayer::new(PlayerConfig {
+        dim,
+        chunk_len,
+        step_ns: PERIOD_NS,
+        blend: Blend::Ensemble { m: 0.01 },
+        max_chunks: chunk_len,
+    })
+    .unwrap();
+    let mut ctl = ControlLoop::new(ports, chunk_rx, joint_tx, player, dim, 3 * PERIOD_NS, TICKS)
+        .with_recorder(TickRecorder::new(dim, TICKS));
+    // What each tick should have recorded: the state the fake bus published before it.
+    let mut expected = vec![0.0f32; TICKS * dim];
+    let mut chunk_seq = 0;
+    let allocations = runtime::alloc_count::allocations_in(|| {
+        for tick in 0..TICKS {
+            let now = 1_000_000_000 + tick as u64 * PERIOD_NS;
+            if tick % 5 == 0 {
+                let c = chunk_tx.input();
+                chunk_seq += 1;
+                c.seq = chunk_seq;
+                c.obs_time_ns = now;
+                for (i, v) in c.actions.iter_mut().enumerate() {
+                    let l = &limits[(i % dim) % n];
+                    let phase = (tick as f32 * 0.01 + (i % dim) as f32).sin();
+                    *v = 0.5 * (l.min + l.max) + 0.3 * (l.max - l.min) * phase;
+                }
+                chunk_tx.publish();
+            }
+            for (a, (_, _, st)) in fake_bus.iter().enumerate() {
+                expected[tick * dim + a * n..tick * dim + (a + 1) * n]
+                    .copy_from_slice(&st.positions[..n]);
+            }
+            ctl.tick(now);
+            for (cmd_rx, state_tx, st) in fake_bus.iter_mut() {
+                if cmd_rx.update() {
+                    let cmd = *cmd_rx.output();
+                    st.cmd_seq = cmd.seq;
+                    if cmd.kind == ArmCommandKind::Write {
+                        st.positions[..n].copy_from_slice(&cmd.goals[..n]);
+                    }
+                }
+                st.seq += 1;
+                st.time_ns = now;
+                *state_tx.input() = *st;
+                state_tx.publish();
+            }
+            joint_rx.update();
+        }
+    });
+    assert_eq!(allocations, 0, "a recorded tick allocated");
+    let rec = ctl.take_recorder().expect("the recorder comes back");
+    assert_eq!(rec.len(), TICKS);
+    assert_eq!(rec.dropped(), 0);
+    // Tick 0 sees the bring-up state, stamped long before: stale, so not complete.
+    assert!(!rec.complete(0));
+    for k in 0..TICKS {
+        assert_eq!(rec.complete(k), k > 0, "tick {k}");
+        assert_eq!(rec.qpos(k), &expected[k * dim..(k + 1) * dim], "tick {k}");
+        assert_eq!(rec.time_ns(k), Some(1_000_000_000 + k as u64 * PERIOD_NS));
+    }
+    // The arms moved: the record is not a constant.
+    assert_ne!(rec.qpos(0), rec.qpos(TICKS - 1));
+}
+
+#[test]
+fn recording_expert_outputs_allocates_nothing() {
+    let mut rec = ExpertRecorder::new(20, 100);
+    let head: Vec<f32> = (0..20).map(|i| i as f32).collect();
+    let allocations = runtime::alloc_count::allocations_in(|| {
+        for i in 0..150u64 {
+            rec.record(i * 10, i * 10 + 3, &head);
+        }
+    });
+    assert_eq!(allocations, 0);
+    assert_eq!((rec.len(), rec.dropped()), (100, 50));
+    assert_eq!(rec.head(99), &head[..]);
+    assert_eq!(rec.latest_at(995), Some(99));
+}
