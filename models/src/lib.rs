@@ -9,6 +9,8 @@ pub mod exec_cpu;
 #[cfg(feature = "gpu")]
 pub mod exec_gpu;
 pub mod expert;
+pub mod geometry;
+pub mod metrics;
 pub mod npy;
 pub mod plan;
 pub mod policy;

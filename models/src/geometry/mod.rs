@@ -1,0 +1,53 @@
+//! Robot and camera geometry for the seed's metrics: ViperX-300s forward kinematics,
+//! the ALOHA bimanual rig, pinhole projection and the achieved trajectory τ.
+//!
+//! # Units and frames
+//! - Lengths in **metres**, angles in **radians**, all in `f64` (nalgebra).
+//! - **World frame**: origin at the centre of the table top, `z` up, `x` from the left arm's
+//!   base towards the right arm's base, `y = z × x` (away from the front of the table, where
+//!   `cam_low` stands).
+//! - **Arm base frame**: the vx300s's own frame (policy.md's PoE description: `x` forward
+//!   along the arm at zero joints, `z` up, origin on the table under the waist axis).
+//! - **End-effector frame**: the PoE's `M` frame (interbotix `ee_gripper_link`: `x` along
+//!   the gripper, `z` up at zero joints).
+//! - **Camera frame**: OpenCV — looks along `+z`, `x` right, `y` down in the image.
+//! - **Image coordinates** returned by projection are **normalised** to `[0, 1]`
+//!   (`u = x_px / width`, `v = y_px / height`), as the seed's representations are, so the
+//!   metrics' λ keep the seed's scale at any resolution. Points outside the image are valid
+//!   (their `u`/`v` leave `[0, 1]`); points at or behind the camera are errors.
+//!
+//! # qpos layout
+//! ALOHA's 14 values: `[left waist, shoulder, elbow, forearm_roll, wrist_angle,
+//! wrist_rotate, left gripper, right × 6, right gripper]` (radians; grippers unused here).
+
+mod camera;
+mod fk;
+mod rig;
+mod trace;
+
+pub use camera::{ImagePoint, PinholeCamera};
+pub use fk::{ArmSide, Bimanual, PoeArm, QPOS_LEN, ScrewAxis, exp_twist};
+pub use rig::{ALOHA_RIG_TOML, BasePose, CameraConfig, CameraMount, RigConfig};
+pub use trace::{Horizon, TracePoint, achieved_trace};
+
+/// Why a geometric quantity could not be computed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum GeometryError {
+    #[error("qpos has {got} values, expected {want} (ALOHA layout)")]
+    QposLength { got: usize, want: usize },
+    #[error("non-finite value in {what}")]
+    NonFinite { what: &'static str },
+    #[error("point is at or behind camera {camera} (depth {depth} m along its optical axis)")]
+    BehindCamera { camera: String, depth: f64 },
+    /// An episode with no frames, or a horizon with no points.
+    #[error("empty trajectory (an episode without frames or a horizon without points)")]
+    EmptyTrajectory,
+    #[error("trace stride must be at least 1 timestep")]
+    ZeroStride,
+    #[error("frame {t} is past the episode's end ({len} frames)")]
+    FrameOutOfRange { t: usize, len: usize },
+    #[error("unknown camera {0:?}")]
+    UnknownCamera(String),
+    #[error("bad rig config: {0}")]
+    BadConfig(String),
+}
