@@ -10,6 +10,14 @@ use models::geometry::{
 };
 use nalgebra::{Isometry3, Matrix4, Point3, Translation3, UnitQuaternion, Vector3};
 
+#[path = "geometry/camera.rs"]
+mod camera;
+#[path = "geometry/rig.rs"]
+mod rig;
+#[path = "geometry/trace.rs"]
+mod trace;
+
+/// The ALOHA cameras' focal length (fovy 78° at 480 px).
 const F: f64 = 296.3753;
 
 fn assert_close(a: f64, b: f64, tol: f64, what: &str) {
@@ -191,345 +199,25 @@ fn bad_qpos_is_an_error() {
     );
 }
 
-fn test_camera(world_from_camera: Isometry3<f64>) -> PinholeCamera {
-    PinholeCamera {
-        name: "test".into(),
-        width: 640,
-        height: 480,
-        fx: 300.0,
-        fy: 290.0,
-        cx: 330.0,
-        cy: 250.0,
-        world_from_camera,
+proptest::proptest! {
+    /// The waist turns the whole arm about the base's z axis: T(w, θ2..6) = Rz(w) T(0, θ2..6).
+    /// And every pose is rigid (orthonormal rotation with determinant 1).
+    #[test]
+    fn waist_rotates_the_whole_arm(
+        w in -PI..PI,
+        rest in proptest::array::uniform5(-PI..PI),
+    ) {
+        let arm = PoeArm::vx300s();
+        let turned = [w, rest[0], rest[1], rest[2], rest[3], rest[4]];
+        let straight = [0.0, rest[0], rest[1], rest[2], rest[3], rest[4]];
+        let rz = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), w);
+        let want = Isometry3::from_parts(Translation3::identity(), rz) * arm.forward(&straight);
+        let got = arm.forward(&turned);
+        proptest::prop_assert!((got.translation.vector - want.translation.vector).norm() < 1e-12);
+        proptest::prop_assert!(got.rotation.angle_to(&want.rotation) < 1e-9);
+        let t = arm.forward_matrix(&turned);
+        let r = t.fixed_view::<3, 3>(0, 0).into_owned();
+        proptest::prop_assert!((r.transpose() * r - nalgebra::Matrix3::identity()).norm() < 1e-12);
+        proptest::prop_assert!((r.determinant() - 1.0).abs() < 1e-12);
     }
-}
-
-#[test]
-fn projection_of_hand_computed_points() {
-    let cam = test_camera(Isometry3::identity());
-    // On the optical axis: the principal point.
-    let p = cam.project_camera(&Point3::new(0.0, 0.0, 2.5)).unwrap();
-    assert_eq!(p.uv, Vec2::new(330.0 / 640.0, 250.0 / 480.0));
-    assert_eq!(p.depth, 2.5);
-    // x = z: one focal length right of the principal point.
-    let p = cam.project_camera(&Point3::new(0.7, 0.0, 0.7)).unwrap();
-    assert_eq!(p.uv, Vec2::new((330.0 + 300.0) / 640.0, 250.0 / 480.0));
-    // y = −z/2: half a focal length above.
-    let p = cam.project_camera(&Point3::new(0.0, -1.0, 2.0)).unwrap();
-    assert_eq!(p.uv, Vec2::new(330.0 / 640.0, (250.0 - 145.0) / 480.0));
-    // A posed camera: 1 m above the origin looking down (rotated π about x).
-    let down = Isometry3::from_parts(
-        Translation3::new(0.0, 0.0, 1.0),
-        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), PI),
-    );
-    let cam = test_camera(down);
-    let p = cam.project_world(&Point3::new(0.1, 0.2, 0.5)).unwrap();
-    // Camera frame: x = 0.1, y = −0.2, z = 0.5.
-    assert!((p.uv - Vec2::new((330.0 + 60.0) / 640.0, (250.0 - 116.0) / 480.0)).length() < 1e-6);
-    assert!((p.depth - 0.5).abs() < 1e-6);
-}
-
-#[test]
-fn projection_errors() {
-    let cam = test_camera(Isometry3::identity());
-    for z in [0.0, -1.0] {
-        assert!(matches!(
-            cam.project_camera(&Point3::new(0.1, 0.1, z)),
-            Err(GeometryError::BehindCamera { ref camera, depth }) if camera == "test" && depth == z
-        ));
-    }
-    assert_eq!(
-        cam.project_camera(&Point3::new(f64::NAN, 0.0, 1.0)),
-        Err(GeometryError::NonFinite {
-            what: "camera-frame point"
-        })
-    );
-    assert_eq!(
-        cam.project_world(&Point3::new(0.0, f64::INFINITY, 1.0)),
-        Err(GeometryError::NonFinite {
-            what: "world point"
-        })
-    );
-    // So close to the camera plane that X/Z overflows.
-    assert_eq!(
-        cam.project_camera(&Point3::new(1e300, 0.0, 1e-300)),
-        Err(GeometryError::NonFinite {
-            what: "projected point"
-        })
-    );
-}
-
-#[test]
-fn rig_file_and_built_in_agree() {
-    let parsed = RigConfig::from_toml_str(ALOHA_RIG_TOML).unwrap();
-    assert_eq!(parsed, RigConfig::aloha());
-    let on_disk = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/configs/aloha_rig.toml"
-    ))
-    .unwrap();
-    assert_eq!(on_disk, ALOHA_RIG_TOML);
-    // Omitted fields keep the defaults.
-    assert_eq!(RigConfig::from_toml_str("").unwrap(), RigConfig::aloha());
-    let moved =
-        RigConfig::from_toml_str("[left_base]\nposition = [-0.4, 0.0, 0.0]\nyaw_deg = 0.0\n")
-            .unwrap();
-    assert_eq!(moved.left_base.position, [-0.4, 0.0, 0.0]);
-    assert_eq!(moved.right_base, RigConfig::aloha().right_base);
-    assert_eq!(moved.cameras, RigConfig::aloha().cameras);
-}
-
-#[test]
-fn aloha_cameras_in_policy_order_with_gym_aloha_intrinsics() {
-    let rig = RigConfig::aloha();
-    // runtime::observe::ALOHA_CAMERA_NAMES (models cannot depend on runtime).
-    let names: Vec<&str> = rig.cameras.iter().map(|c| c.name.as_str()).collect();
-    assert_eq!(
-        names,
-        ["cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"]
-    );
-    let want_f = 240.0 / 39f64.to_radians().tan(); // fovy 78° at 480 px
-    for c in &rig.cameras {
-        assert_eq!((c.width, c.height, c.cx, c.cy), (640, 480, 320.0, 240.0));
-        assert_close(c.fy, want_f, 1e-4, "fy");
-        assert_eq!(c.fx, c.fy);
-    }
-    assert_close(F, want_f, 1e-4, "F");
-}
-
-#[test]
-fn bad_rigs_are_errors() {
-    let bad = |s: &str| {
-        assert!(
-            matches!(
-                RigConfig::from_toml_str(s),
-                Err(GeometryError::BadConfig(_))
-            ),
-            "{s}"
-        )
-    };
-    bad("wat = 1");
-    bad("[left_base]\nposition = [0.0, 0.0]\nyaw_deg = 0.0");
-    let camera = |fx: f64, look_at: &str, up: &str, name: &str| {
-        format!(
-            "[[cameras]]\nname = \"{name}\"\nwidth = 640\nheight = 480\nfx = {fx}\nfy = 300.0\n\
-             cx = 320.0\ncy = 240.0\nmount = \"world\"\nposition = [0.0, 0.0, 1.0]\n\
-             look_at = {look_at}\nup = {up}\n"
-        )
-    };
-    let ok = camera(300.0, "[0.0, 0.0, 0.0]", "[0.0, 1.0, 0.0]", "a");
-    assert_eq!(RigConfig::from_toml_str(&ok).unwrap().cameras.len(), 1);
-    bad(&camera(0.0, "[0.0, 0.0, 0.0]", "[0.0, 1.0, 0.0]", "a"));
-    bad(&camera(300.0, "[0.0, 0.0, 1.0]", "[0.0, 1.0, 0.0]", "a"));
-    bad(&camera(300.0, "[0.0, 0.0, 0.0]", "[0.0, 0.0, 1.0]", "a"));
-    bad(&format!("{ok}{ok}"));
-    let rig = RigConfig::from_toml_str(&ok).unwrap();
-    assert_eq!(
-        rig.camera("cam_high", &[0.0; 14]),
-        Err(GeometryError::UnknownCamera("cam_high".into()))
-    );
-}
-
-#[test]
-fn end_effectors_at_rest_poses_are_inside_cam_high() {
-    let rig = RigConfig::aloha();
-    let arms = rig.bimanual();
-    let cam = rig.camera("cam_high", &[0.0; 14]).unwrap();
-    let poses: [(&str, [f32; 6]); 3] = [
-        ("zero (home)", [0.0; 6]),
-        ("ALOHA start", [0.0, -0.96, 1.16, 0.0, -0.3, 0.0]),
-        ("interbotix sleep", [0.0, -1.80, 1.55, 0.0, 0.8, 0.0]),
-    ];
-    for (name, joints) in poses {
-        let q = qpos_with(joints, joints);
-        for side in ArmSide::BOTH {
-            let ee = arms.end_effector(&q, side).unwrap();
-            let p = cam
-                .project_world(&Point3::from(ee.translation.vector))
-                .unwrap();
-            let inside = (0.0..=1.0).contains(&p.uv.x) && (0.0..=1.0).contains(&p.uv.y);
-            assert!(inside, "{name} {side:?}: uv {:?}", p.uv);
-            assert!(
-                p.depth > 0.3 && p.depth < 1.0,
-                "{name} {side:?}: depth {}",
-                p.depth
-            );
-        }
-    }
-    // The left arm appears left of the right arm in cam_high (image x = world x).
-    let q = qpos_with(
-        [0.0, -0.96, 1.16, 0.0, -0.3, 0.0],
-        [0.0, -0.96, 1.16, 0.0, -0.3, 0.0],
-    );
-    let u = |side| {
-        let ee = arms.end_effector(&q, side).unwrap();
-        cam.project_world(&Point3::from(ee.translation.vector))
-            .unwrap()
-            .uv
-            .x
-    };
-    assert!(u(ArmSide::Left) < 0.5 && u(ArmSide::Right) > 0.5);
-}
-
-#[test]
-fn wrist_camera_follows_its_gripper() {
-    let rig = RigConfig::aloha();
-    let arms = rig.bimanual();
-    for (name, side) in [
-        ("cam_left_wrist", ArmSide::Left),
-        ("cam_right_wrist", ArmSide::Right),
-    ] {
-        for joints in [[0.0f32; 6], [0.3, -0.5, 0.7, 0.2, -0.4, 1.0]] {
-            let q = qpos_with(joints, joints);
-            let cam = rig.camera(name, &q).unwrap();
-            // The wrist camera looks at the end-effector origin: the image centre, at a
-            // depth of ‖(−0.10, 0, 0.07)‖.
-            let ee = arms.end_effector(&q, side).unwrap();
-            let p = cam
-                .project_world(&Point3::from(ee.translation.vector))
-                .unwrap();
-            assert!(
-                (p.uv - Vec2::new(0.5, 0.5)).length() < 1e-6,
-                "{name} {:?}",
-                p.uv
-            );
-            assert!((f64::from(p.depth) - 0.1f64.hypot(0.07)).abs() < 1e-6);
-        }
-    }
-    // A world camera does not depend on qpos; a wrist camera needs a valid one.
-    let high = rig.camera("cam_high", &[]).unwrap();
-    assert_eq!(high, rig.camera("cam_high", &[1.0; 14]).unwrap());
-    assert!(matches!(
-        rig.camera("cam_left_wrist", &[0.0; 3]),
-        Err(GeometryError::QposLength { got: 3, .. })
-    ));
-}
-
-/// An episode whose left waist turns by 0.1 rad per frame.
-fn episode(frames: usize) -> Vec<Vec<f32>> {
-    (0..frames)
-        .map(|k| qpos_with([0.1 * k as f32, -0.96, 1.16, 0.0, -0.3, 0.0], [0.0; 6]))
-        .collect()
-}
-
-#[test]
-fn achieved_trace_projects_future_poses_and_clamps_past_the_end() {
-    let rig = RigConfig::aloha();
-    let arms = rig.bimanual();
-    let frames = episode(5);
-    let cam = rig.camera("cam_high", &frames[1]).unwrap();
-    let mut tau = vec![TracePoint {
-        uv: Vec2::ZERO,
-        depth: 0.0,
-        rotation: Quat::IDENTITY,
-    }];
-    let horizon = Horizon {
-        points: 3,
-        stride: 2,
-    };
-    achieved_trace(
-        &rig,
-        "cam_high",
-        ArmSide::Left,
-        |k| &frames[k],
-        5,
-        1,
-        horizon,
-        &mut tau,
-    )
-    .unwrap();
-    // Frames 1 + 2, 1 + 4 → last (4), 1 + 6 → last (4).
-    assert_eq!(tau.len(), 3);
-    for (point, k) in tau.iter().zip([3, 4, 4]) {
-        let ee = arms.end_effector(&frames[k], ArmSide::Left).unwrap();
-        let want = cam
-            .project_world(&Point3::from(ee.translation.vector))
-            .unwrap();
-        assert_eq!(point.uv, want.uv);
-        assert_eq!(point.depth, want.depth);
-    }
-    assert_eq!(tau[1], tau[2]);
-    assert_ne!(tau[0], tau[1]);
-}
-
-#[test]
-fn achieved_trace_rotation_is_in_the_camera_frame() {
-    let rig = RigConfig::aloha();
-    let frames = [qpos_with([0.0; 6], [0.0; 6])];
-    let mut tau = Vec::new();
-    let one = Horizon {
-        points: 1,
-        stride: 1,
-    };
-    achieved_trace(
-        &rig,
-        "cam_high",
-        ArmSide::Left,
-        |k| &frames[k],
-        1,
-        0,
-        one,
-        &mut tau,
-    )
-    .unwrap();
-    // Left end effector at zero joints: world-aligned; cam_high is turned by π about x.
-    let want = Quat::from_rotation_x(std::f32::consts::PI);
-    assert!(
-        tau[0].rotation.dot(want).abs() > 1.0 - 1e-6,
-        "{:?}",
-        tau[0].rotation
-    );
-    // Its position: world (0.186494, 0, 0.42705) at depth 1 − 0.42705 in cam_high.
-    let z = 1.0 - 0.42705;
-    assert!((f64::from(tau[0].depth) - z).abs() < 1e-6);
-    assert!((f64::from(tau[0].uv.x) - (320.0 + F * 0.186494 / z) / 640.0).abs() < 1e-6);
-    assert!((f64::from(tau[0].uv.y) - 0.5).abs() < 1e-6);
-}
-
-#[test]
-fn achieved_trace_errors_leave_out_empty() {
-    let rig = RigConfig::aloha();
-    let frames = episode(4);
-    let q = |k: usize| frames[k].as_slice();
-    let mut tau = Vec::new();
-    let run = |len, t, horizon, camera: &str, tau: &mut Vec<TracePoint>| {
-        tau.push(TracePoint {
-            uv: Vec2::ONE,
-            depth: 1.0,
-            rotation: Quat::IDENTITY,
-        });
-        let r = achieved_trace(&rig, camera, ArmSide::Left, q, len, t, horizon, tau);
-        assert!(tau.is_empty(), "{r:?}");
-        r
-    };
-    let seed = Horizon::SEED;
-    assert_eq!(
-        run(0, 0, seed, "cam_high", &mut tau),
-        Err(GeometryError::EmptyTrajectory)
-    );
-    let none = Horizon {
-        points: 0,
-        stride: 10,
-    };
-    assert_eq!(
-        run(4, 0, none, "cam_high", &mut tau),
-        Err(GeometryError::EmptyTrajectory)
-    );
-    let still = Horizon {
-        points: 3,
-        stride: 0,
-    };
-    assert_eq!(
-        run(4, 0, still, "cam_high", &mut tau),
-        Err(GeometryError::ZeroStride)
-    );
-    assert_eq!(
-        run(4, 4, seed, "cam_high", &mut tau),
-        Err(GeometryError::FrameOutOfRange { t: 4, len: 4 })
-    );
-    assert_eq!(
-        run(4, 0, seed, "cam_top", &mut tau),
-        Err(GeometryError::UnknownCamera("cam_top".into()))
-    );
-    assert_eq!((Horizon::SEED.points, Horizon::SEED.stride), (10, 10));
 }

@@ -17,6 +17,11 @@ use models::representation::{
 use nalgebra::{Isometry3, Point3};
 use proptest::prelude::*;
 
+#[path = "metrics/sensitivity.rs"]
+mod sensitivity;
+#[path = "metrics/weights.rs"]
+mod weights;
+
 fn close(a: f32, b: f32, tol: f32) -> bool {
     (a - b).abs() <= tol
 }
@@ -293,251 +298,29 @@ fn dispatch_by_representation() {
     ));
 }
 
-#[test]
-fn lambdas() {
-    let p = Lambdas::paper();
-    let table = [
-        (Kind::Bbox2d, 4.0),
-        (Kind::Grasp, 1.0),
-        (Kind::Trace2d, 2.0),
-        (Kind::TraceDepth, 2.0),
-        (Kind::TracePose, 1.0),
-        (Kind::Bbox3d, 1.0),
-        (Kind::Keypoints, 1.0),
-        (Kind::Language, 1.0),
-    ];
-    for (kind, l) in table {
-        assert_eq!(p.get(kind), l, "{kind:?}");
-        assert_eq!(Lambdas::uniform().get(kind), 1.0);
-    }
-    let s = Lambdas::scale(&[
-        (Kind::Bbox2d, 0.5),
-        (Kind::Trace2d, 0.25),
-        (Kind::Bbox2d, 0.2),
-    ])
-    .unwrap();
-    assert_eq!(
-        (
-            s.get(Kind::Bbox2d),
-            s.get(Kind::Trace2d),
-            s.get(Kind::Grasp)
-        ),
-        (2.0, 4.0, 1.0)
-    );
-    for bad in [0.0, -1.0, f32::NAN, f32::INFINITY, 1e-40] {
-        assert!(
-            matches!(
-                Lambdas::scale(&[(Kind::Grasp, bad)]),
-                Err(MetricError::NonPositiveMax { .. })
-            ),
-            "{bad}"
-        );
-    }
-    assert_eq!(
-        Lambdas::from_choice(LambdaChoice::Paper, &[]).unwrap(),
-        Lambdas::paper()
-    );
-    assert_eq!(
-        Lambdas::from_choice(LambdaChoice::Scale, &[(Kind::Grasp, 0.5)])
-            .unwrap()
-            .get(Kind::Grasp),
-        2.0
-    );
-    assert_eq!("uniform".parse::<LambdaChoice>(), Ok(LambdaChoice::Uniform));
-    assert!("Paper".parse::<LambdaChoice>().is_err());
-    assert_eq!(
-        serde_json::to_string(&LambdaChoice::Scale).unwrap(),
-        "\"scale\""
-    );
-}
-
-#[test]
-fn weights_by_hand() {
-    let a = [(Kind::Bbox2d, 0.1), (Kind::Trace2d, 0.2)];
-    // paper: (4·0.1 + 2·0.2) / 2 = 0.4.
-    let w = self_consistency_weight(&a, &Lambdas::paper()).unwrap();
-    assert!(close(w, (-0.4f32).exp(), 1e-7), "{w}");
-    // uniform: 0.3 / 2.
-    let w = self_consistency_weight(&a, &Lambdas::uniform()).unwrap();
-    assert!(close(w, (-0.15f32).exp(), 1e-7));
-    // scale with maxima 0.5 and 0.25: λ = 2, 4 → (0.2 + 0.8) / 2.
-    let l = Lambdas::scale(&[(Kind::Bbox2d, 0.5), (Kind::Trace2d, 0.25)]).unwrap();
-    assert!(close(
-        self_consistency_weight(&a, &l).unwrap(),
-        (-0.5f32).exp(),
-        1e-7
-    ));
-    // Perfect adherence: exactly 1; any imperfection: below 1; huge: still positive.
-    let p = Lambdas::paper();
-    assert_eq!(
-        self_consistency_weight(&[(Kind::Grasp, 0.0)], &p).unwrap(),
-        1.0
-    );
-    assert!(self_consistency_weight(&[(Kind::Grasp, 1e-12)], &p).unwrap() < 1.0);
-    assert!(self_consistency_weight(&[(Kind::Bbox2d, 1e30)], &p).unwrap() > 0.0);
-
-    assert_eq!(
-        self_consistency_weight(&[], &p),
-        Err(MetricError::NoSamples)
-    );
-    assert!(matches!(
-        self_consistency_weight(&[(Kind::Grasp, -0.1)], &p),
-        Err(MetricError::Negative { .. })
-    ));
-    assert!(matches!(
-        self_consistency_weight(&[(Kind::Grasp, f32::NAN)], &p),
-        Err(MetricError::NonFinite { .. })
-    ));
-}
-
-fn kinds() -> impl Strategy<Value = Kind> {
-    prop::sample::select(vec![
-        Kind::Bbox2d,
-        Kind::Grasp,
-        Kind::Trace2d,
-        Kind::TraceDepth,
-    ])
-}
-
-fn adherences() -> impl Strategy<Value = Vec<(Kind, f32)>> {
-    prop::collection::vec(
-        (kinds(), prop_oneof![Just(0.0f32), 0.0f32..2.0, 0.0f32..1e4]),
-        1..6,
+fn unit_quat() -> impl Strategy<Value = Quat> {
+    (prop::array::uniform3(-1.0f32..1.0), -3.2f32..3.2).prop_filter_map(
+        "axis too short",
+        |(axis, angle)| {
+            let axis = Vec3::from_array(axis);
+            (axis.length() > 1e-3).then(|| Quat::from_axis_angle(axis.normalize(), angle))
+        },
     )
 }
 
 proptest! {
     #[test]
-    fn weight_is_in_unit_interval_and_one_iff_perfect(a in adherences()) {
-        for lambdas in [Lambdas::paper(), Lambdas::uniform()] {
-            let w = self_consistency_weight(&a, &lambdas).unwrap();
-            prop_assert!(w > 0.0 && w <= 1.0, "{w}");
-            prop_assert_eq!(w == 1.0, a.iter().all(|(_, x)| *x == 0.0));
+    fn quat_distance_is_a_symmetric_sign_blind_angle(a in unit_quat(), b in unit_quat()) {
+        let d = quat_distance(a, b);
+        prop_assert!((0.0..=std::f32::consts::FRAC_PI_2 + 1e-6).contains(&d), "{d}");
+        prop_assert_eq!(d, quat_distance(b, a));
+        prop_assert!(close(d, quat_distance(-a, b), 1e-6));
+        prop_assert!(close(d, quat_distance(a, -b), 1e-6));
+        prop_assert_eq!(quat_distance(a, a), 0.0);
+        // arccos(|⟨a,b⟩|) where arccos is well conditioned.
+        let dot = a.dot(b).abs();
+        if dot < 0.99 {
+            prop_assert!(close(d, dot.acos(), 1e-4), "{d} vs {}", dot.acos());
         }
     }
-
-    #[test]
-    fn weight_decreases_as_adherence_grows(
-        a in adherences(),
-        index in any::<prop::sample::Index>(),
-        grow in 0.0f32..5.0,
-    ) {
-        let lambdas = Lambdas::paper();
-        let before = self_consistency_weight(&a, &lambdas).unwrap();
-        let mut b = a.clone();
-        let i = index.index(b.len());
-        b[i].1 += grow;
-        let after = self_consistency_weight(&b, &lambdas).unwrap();
-        prop_assert!(after <= before, "{before} → {after}");
-        // Strictly, whenever the change is visible in f32.
-        let step = f64::from(lambdas.get(b[i].0)) * f64::from(b[i].1 - a[i].1) / a.len() as f64;
-        if step > 1e-5 && before > 1e-30 {
-            prop_assert!(after < before, "{before} → {after} (step {step})");
-        }
-    }
-
-    #[test]
-    fn sensitivity_score_is_the_arithmetic_mean(xs in prop::collection::vec(0.0f32..10.0, 1..200)) {
-        let mut ss = SensitivityScore::new(Kind::Trace2d);
-        for &x in &xs {
-            ss.add(x).unwrap();
-        }
-        let mean = xs.iter().map(|&x| f64::from(x)).sum::<f64>() / xs.len() as f64;
-        prop_assert_eq!(ss.count(), xs.len() as u64);
-        prop_assert!((ss.score().unwrap() - mean).abs() <= 1e-12 * mean.max(1.0));
-    }
-
-    #[test]
-    fn robustness_of_identical_performance_is_one(p in 1e-6f64..1e6, m in 1usize..20) {
-        prop_assert_eq!(robustness_index(p, &vec![p; m]).unwrap(), 1.0);
-    }
-}
-
-#[test]
-fn sensitivity_score() {
-    let mut ss = SensitivityScore::new(Kind::Bbox2d);
-    assert_eq!(ss.score(), Err(MetricError::NoSamples));
-    for a in [0.1, 0.2, 0.6] {
-        ss.add(a).unwrap();
-    }
-    assert!((ss.score().unwrap() - 0.3).abs() < 1e-7);
-    assert_eq!((ss.count(), ss.kind()), (3, Kind::Bbox2d));
-    assert!(ss.add(-0.1).is_err() && ss.add(f32::INFINITY).is_err());
-    assert_eq!(ss.count(), 3, "rejected values are not counted");
-    // A long constant stream stays exact (no growing sum).
-    let mut ss = SensitivityScore::new(Kind::Grasp);
-    for _ in 0..1_000_000 {
-        ss.add(0.1).unwrap();
-    }
-    assert_eq!(ss.score().unwrap(), f64::from(0.1f32));
-}
-
-#[test]
-fn robustness_index_by_hand() {
-    // Ratios 0.5, 1, 1.5.
-    assert!((robustness_index(0.8, &[0.4, 0.8, 1.2]).unwrap() - 1.0).abs() < 1e-12);
-    // Ratios 0.5, 0.75.
-    assert!((robustness_index(0.8, &[0.4, 0.6]).unwrap() - 0.625).abs() < 1e-12);
-    assert_eq!(
-        robustness_index(0.0, &[0.5]),
-        Err(MetricError::NonPositiveBaseline(0.0))
-    );
-    assert!(robustness_index(f64::NAN, &[0.5]).is_err());
-    assert_eq!(robustness_index(0.5, &[]), Err(MetricError::NoSamples));
-    assert!(matches!(
-        robustness_index(0.5, &[-0.1]),
-        Err(MetricError::Negative { .. })
-    ));
-}
-
-#[test]
-fn action_error_performance() {
-    let mut p = ActionErrorPerformance::new();
-    assert_eq!(p.value(), Err(MetricError::NoSamples));
-    p.add(&[1.0, 2.0], &[1.0, 4.0]).unwrap(); // squared errors 0, 4
-    p.add(&[0.0, 0.0], &[1.0, 1.0]).unwrap(); // 1, 1
-    // MSE = 6 / 4 = 1.5 → P = 1 / 2.5.
-    assert!((p.mean_squared_error().unwrap() - 1.5).abs() < 1e-12);
-    assert!((Performance::value(&p).unwrap() - 0.4).abs() < 1e-12);
-    assert_eq!(p.name(), "action_error");
-    assert_eq!(
-        p.add(&[1.0], &[1.0, 2.0]),
-        Err(MetricError::ActionLength {
-            predicted: 1,
-            recorded: 2
-        })
-    );
-    assert!(p.add(&[], &[]).is_err());
-    assert!(p.add(&[f32::NAN], &[0.0]).is_err());
-    let mut perfect = ActionErrorPerformance::new();
-    perfect.add(&[0.3; 14], &[0.3; 14]).unwrap();
-    assert_eq!(perfect.value().unwrap(), 1.0);
-}
-
-#[test]
-fn task_success_performance() {
-    let mut p = TaskSuccessPerformance::new();
-    assert_eq!(p.value(), Err(MetricError::NoSamples));
-    let target = Point3::new(0.0, 0.1, 0.05);
-    assert!(
-        p.add_reached(&Point3::new(0.0, 0.12, 0.05), &target, 0.03)
-            .unwrap()
-    );
-    assert!(
-        !p.add_reached(&Point3::new(0.0, 0.2, 0.05), &target, 0.03)
-            .unwrap()
-    );
-    p.add_episode(false);
-    p.add_episode(false);
-    assert_eq!((p.successes(), p.episodes()), (1, 4));
-    assert_eq!(Performance::value(&p).unwrap(), 0.25);
-    assert!(p.add_reached(&target, &target, -1.0).is_err());
-    let mut never = TaskSuccessPerformance::new();
-    never.add_episode(false);
-    assert_eq!(never.value().unwrap(), SUCCESS_FLOOR);
-    // RI stays defined when the baseline never succeeds.
-    assert_eq!(
-        robustness_index(never.value().unwrap(), &[SUCCESS_FLOOR]).unwrap(),
-        1.0
-    );
 }

@@ -9,9 +9,10 @@ Writes models/tests/golden/vx300s_fk.json (committed; CI never runs this script)
     /tmp/mrvenv/bin/pip install modern_robotics numpy
     /tmp/mrvenv/bin/python scripts/golden/make_fk_goldens.py     # from the repo root
 
-Joint vectors: zero (T = M), single joints at ±π/2, ALOHA's start pose, the interbotix sleep
-pose, and random ones drawn uniformly within the vx300s joint limits (interbotix vx300s.yaml,
-rounded to 0.01 rad) from a seeded numpy generator. Floats are written with repr, which
+Joint vectors: zero (T = M), single joints at ±π/2, ALOHA's start pose (ACT's constants.py
+START_ARM_POSE), the vx300s sleep pose (sleep_positions of ALOHA's vx300s motor config), and
+8 random ones drawn uniformly within the vx300s joint limits (the MuJoCo vx300s model's joint
+ranges, rounded inwards to 0.01 rad) from a seeded numpy generator. Floats are written with repr, which
 round-trips f64 exactly.
 """
 
@@ -35,7 +36,7 @@ SLIST = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
                   [1.0, 0.0, 0.0, 0.0, 0.42705, 0.0]]).T
 
 # (lower, upper) radians: waist, shoulder, elbow, forearm_roll, wrist_angle, wrist_rotate.
-LIMITS = [(-3.14, 3.14), (-1.85, 1.26), (-1.76, 1.61), (-3.14, 3.14), (-1.87, 2.23), (-3.14, 3.14)]
+LIMITS = [(-3.14, 3.14), (-1.85, 1.25), (-1.76, 1.60), (-3.14, 3.14), (-1.86, 2.23), (-3.14, 3.14)]
 
 h = math.pi / 2
 NAMED = [
@@ -47,7 +48,7 @@ NAMED = [
     ("wrist_angle +pi/2", [0, 0, 0, 0, h, 0]),
     ("wrist_rotate -pi/2", [0, 0, 0, 0, 0, -h]),
     ("aloha start pose", [0.0, -0.96, 1.16, 0.0, -0.3, 0.0]),
-    ("interbotix sleep pose", [0.0, -1.80, 1.55, 0.0, 0.8, 0.0]),
+    ("vx300s sleep pose", [0.0, -1.85, 1.55, 0.0, 0.8, 0.0]),
 ]
 
 
