@@ -66,6 +66,10 @@ fn quaternion_distance() {
         1e-6
     ));
     // Half a turn: orthogonal quaternions, the largest distance π/2.
+    // Not quite unit (as an f32 round trip leaves them): still exactly 0 to itself.
+    let nearly = Quat::from_xyzw(0.3, -0.5, 0.1, 0.806);
+    assert_eq!(quat_distance(nearly, nearly), 0.0);
+    assert_eq!(quat_distance(nearly, nearly * 2.0), 0.0);
     let half = Quat::from_rotation_x(std::f32::consts::PI);
     assert!(close(
         quat_distance(Quat::IDENTITY, half),

@@ -244,6 +244,15 @@ impl RigConfig {
         }
     }
 
+    /// The name of the camera at `index` (an expert config's `camera`; the defaults follow
+    /// `runtime::observe::ALOHA_CAMERA_NAMES`).
+    pub fn camera_name(&self, index: usize) -> Result<&str, GeometryError> {
+        self.cameras
+            .get(index)
+            .map(|c| c.name.as_str())
+            .ok_or_else(|| GeometryError::UnknownCamera(format!("#{index}")))
+    }
+
     /// The camera's configuration by name.
     pub fn camera_config(&self, name: &str) -> Result<&CameraConfig, GeometryError> {
         self.cameras

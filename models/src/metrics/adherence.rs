@@ -25,12 +25,15 @@ pub const GRASP_ORIENTATION_WEIGHT: f32 = 0.1;
 /// Geodesic distance between rotations, `arccos(|⟨a, b⟩|)` in radians, in `[0, π/2]`;
 /// `q` and `−q` (the same rotation) are at distance 0.
 ///
-/// Computed as `2·atan2(‖a − b‖, ‖a + b‖)` after flipping `b` into `a`'s hemisphere, which
-/// equals `arccos(|⟨a, b⟩|)` for unit quaternions but keeps full precision near 0 (where
-/// `arccos` of a rounded dot product is off by ~3e-4 rad in f32), and gives the angle
-/// between the directions for quaternions that are not exactly unit.
+/// Computed in f64 as `2·atan2(‖a − b‖, ‖a + b‖)` after normalising both and flipping `b`
+/// into `a`'s hemisphere: equal to `arccos(|⟨a, b⟩|)` for unit quaternions, but with full
+/// precision near 0, where `arccos` of a rounded dot product is off by ~3e-4 rad in f32
+/// (so `quat_distance(q, q)` is exactly 0). A zero quaternion is at π/2 from everything.
 pub fn quat_distance(a: Quat, b: Quat) -> f32 {
-    let (a, b) = (Vec4Like::from(a), Vec4Like::from(b));
+    let (a, b) = (
+        Vec4Like::from(a).normalized(),
+        Vec4Like::from(b).normalized(),
+    );
     let b = if a.dot(b) < 0.0 { b.neg() } else { b };
     let (diff, sum) = (a.sub(b).norm(), a.add(b).norm());
     (2.0 * diff.atan2(sum)) as f32
@@ -61,6 +64,14 @@ impl Vec4Like {
     }
     fn norm(self) -> f64 {
         self.dot(self).sqrt()
+    }
+    fn normalized(self) -> Self {
+        let n = self.norm();
+        if n > 0.0 {
+            Self(self.0.map(|v| v / n))
+        } else {
+            self
+        }
     }
 }
 
@@ -137,10 +148,10 @@ pub fn grasp_adherence(
             .chain(g.rotation.to_array()),
     )?;
     let point = |v: Vec3| Point3::new(f64::from(v.x), f64::from(v.y), f64::from(v.z));
-    let centroid = camera.project_camera(&point(g.centroid))?;
-    let grasp = camera.project_camera(&point(g.centroid + g.offset))?;
-    // (xc, yc) + (u, v), with (u, v) the offset's image displacement.
-    let target = centroid.uv + (grasp.uv - centroid.uv);
+    // (xc, yc): checked to be in front of the camera, though only the sum is compared.
+    camera.project_camera(&point(g.centroid))?;
+    // (xc + u, yc + v): (u, v) is the offset's image displacement.
+    let target = camera.project_camera(&point(g.centroid + g.offset))?.uv;
     Ok(tau
         .iter()
         .map(|p| {

@@ -20,6 +20,27 @@
 //!   see [`grasp_adherence`].
 //! - Weights are positive: see [`self_consistency_weight`].
 //!
+//! # Example: one frame's weight
+//! ```
+//! use models::config::RepresentationKind;
+//! use models::geometry::{achieved_trace, ArmSide, Horizon, RigConfig};
+//! use models::metrics::{adherence, self_consistency_weight, Lambdas, SEED_LAMBDA_DEPTH};
+//! use models::representation::Representation;
+//!
+//! let rig = RigConfig::aloha();
+//! let episode = vec![vec![0.0f32; 14]; 120]; // qpos per frame
+//! let mut tau = Vec::new();
+//! achieved_trace(&rig, "cam_high", ArmSide::Left, |k| &episode[k], episode.len(), 0,
+//!                Horizon::SEED, &mut tau)?;
+//! // An expert's raw head, decoded in normalised coordinates (width = height = 1).
+//! let trace = Representation::decode(RepresentationKind::Trace2d, &[0.0; 20], 1.0, 1.0)?;
+//! let camera = rig.camera("cam_high", &episode[0])?;
+//! let a = adherence(&trace, &camera, &tau, SEED_LAMBDA_DEPTH)?.expect("trace2d has one");
+//! let w = self_consistency_weight(&[(RepresentationKind::Trace2d, a)], &Lambdas::paper())?;
+//! assert!(w > 0.0 && w <= 1.0);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
 //! All arithmetic is in `f32` (glam) except the accumulators of the Sensitivity Score, the
 //! Robustness Index and the performance measures, which are `f64`.
 

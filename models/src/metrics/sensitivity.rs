@@ -99,7 +99,14 @@ pub fn robustness_index(p0: f64, perturbed: &[f64]) -> Result<f64, MetricError> 
         }
         mean.add(p / p0);
     }
-    mean.value()
+    let ri = mean.value()?;
+    if !ri.is_finite() {
+        // A P_j so much larger than a tiny P_0 that the ratio overflows.
+        return Err(MetricError::NonFinite {
+            what: "robustness index",
+        });
+    }
+    Ok(ri)
 }
 
 /// A performance measure P for the Robustness Index: higher is better, and positive once

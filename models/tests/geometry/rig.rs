@@ -168,3 +168,14 @@ fn rig_round_trips_through_toml() {
     let text = toml::to_string(&rig).unwrap();
     assert_eq!(RigConfig::from_toml_str(&text).unwrap(), rig);
 }
+
+#[test]
+fn cameras_by_index() {
+    let rig = RigConfig::aloha();
+    assert_eq!(rig.camera_name(0), Ok("cam_high"));
+    assert_eq!(rig.camera_name(3), Ok("cam_right_wrist"));
+    assert_eq!(
+        rig.camera_name(4),
+        Err(GeometryError::UnknownCamera("#4".into()))
+    );
+}

@@ -55,6 +55,10 @@ fn robustness_index_by_hand() {
         robustness_index(0.5, &[-0.1]),
         Err(MetricError::Negative { .. })
     ));
+    assert!(matches!(
+        robustness_index(1e-300, &[1e300]),
+        Err(MetricError::NonFinite { .. })
+    ));
 }
 
 #[test]
