@@ -1,6 +1,7 @@
 //! Subcommands and their arguments.
 
 mod bus_cycle;
+mod dataset;
 mod model_cmds;
 // The shared drawing API: weights, eval and bench each use a part of it.
 #[allow(dead_code)]
@@ -49,6 +50,12 @@ enum Command {
     Bench(model_cmds::BenchArgs),
     /// Calibrate the int8 experts on sample frames and measure them against f32.
     Quantize(model_cmds::QuantizeArgs),
+    /// Stage-1 labels from recorded episodes: trajectory traces (2D, pose-aware,
+    /// depth-aware) of both arms in every camera, as .npy (needs --features hdf5).
+    Relabel(dataset::RelabelArgs),
+    /// Self-consistency weights and per-expert adherence for every frame of a dataset of
+    /// HDF5 episodes, as .npy + summary.json + a histogram (needs --features hdf5).
+    Weights(dataset::WeightsArgs),
 }
 
 /// Which arm layout, shared by the subcommands.
@@ -155,6 +162,8 @@ pub enum CliError {
     Model(#[source] models::config::ConfigError),
     #[error("bus cycle: {0}")]
     BusCycle(#[source] runtime::bus_cycle::BusCycleError),
+    #[error(transparent)]
+    Dataset(dataset::DatasetError),
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {
@@ -168,5 +177,7 @@ pub fn dispatch(cli: Cli) -> Result<(), CliError> {
         Command::Forward(args) => model_cmds::forward(args),
         Command::Bench(args) => model_cmds::bench(args),
         Command::Quantize(args) => model_cmds::quantize(args),
+        Command::Relabel(args) => dataset::relabel::run(args),
+        Command::Weights(args) => dataset::weights::run(args),
     }
 }

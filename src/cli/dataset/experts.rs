@@ -1,0 +1,130 @@
+//! The model's experts as `weights` runs them: one plan per expert on the CPU kernels,
+//! frames preprocessed exactly as the policy does (resize + normalise), heads decoded in
+//! normalised image coordinates.
+//!
+//! Only the experts' tensors are built (not the camera trunks or the transformer), so a
+//! deterministic model costs the experts' memory alone. Experts marked `int8` run in f32
+//! here: int8 ranges are calibrated per deployment, and the weights are meant to measure
+//! the experts as trained.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use kernels::cpu::image::{ResizeShape, resize_normalize};
+use models::config::{ModelConfig, RepresentationKind};
+use models::exec_cpu::CpuExecutor;
+use models::expert::{expert_plan, expert_spec};
+use models::plan::TensorId;
+use models::representation::{Representation, RepresentationError};
+use models::weights::WeightSet;
+
+use super::DatasetError;
+
+struct Runner {
+    kind: RepresentationKind,
+    height: usize,
+    width: usize,
+    exec: CpuExecutor,
+    /// The preprocessed input `[3, height, width]`.
+    image: Vec<f32>,
+    head: TensorId,
+}
+
+/// Every expert of a model, ready to run frame by frame.
+pub struct Experts {
+    runners: Vec<Runner>,
+    mean: [f32; 3],
+    std: [f32; 3],
+}
+
+impl Experts {
+    /// Builds the experts of `cfg` from `weights` (a safetensors file with `experts.{j}.*`)
+    /// or, without one, the deterministic seeded weights `midmoe forward` and `bench` use.
+    pub fn load(cfg: &ModelConfig, weights: Option<&Path>) -> Result<Self, DatasetError> {
+        let d = cfg.transformer.d_model;
+        let ws = match weights {
+            Some(path) => {
+                WeightSet::load(path).map_err(|e| DatasetError::Weights(e.to_string()))?
+            }
+            None => {
+                let spec: Vec<_> = cfg
+                    .experts
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(j, e)| expert_spec(e, d, &format!("experts.{j}.")))
+                    .collect();
+                WeightSet::deterministic(&spec)
+            }
+        };
+        let mut runners = Vec::with_capacity(cfg.experts.len());
+        for (j, e) in cfg.experts.iter().enumerate() {
+            let plan = expert_plan(e, d, &ws, &format!("experts.{j}."))
+                .map_err(|err| DatasetError::Weights(format!("expert{j}: {err}")))?;
+            let head = plan.output("head").ok_or_else(|| {
+                DatasetError::Weights(format!("expert{j}: the plan has no `head` output"))
+            })?;
+            runners.push(Runner {
+                kind: e.kind,
+                height: e.height,
+                width: e.width,
+                exec: CpuExecutor::new(Arc::clone(&plan)),
+                image: vec![0.0; 3 * e.height * e.width],
+                head,
+            });
+        }
+        Ok(Self {
+            runners,
+            mean: cfg.cameras.mean,
+            std: cfg.cameras.std,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.runners.len()
+    }
+
+    pub fn kind(&self, j: usize) -> RepresentationKind {
+        self.runners[j].kind
+    }
+
+    /// Runs expert `j` on one `height × width` HWC RGB frame and decodes its head with
+    /// image points normalised to [0, 1]. The outer error stops the run; the inner one (a
+    /// head that does not decode, e.g. non-finite) concerns this frame only.
+    pub fn run(
+        &mut self,
+        j: usize,
+        frame: &[u8],
+        height: usize,
+        width: usize,
+    ) -> Result<Result<Representation, RepresentationError>, DatasetError> {
+        let (mean, std) = (self.mean, self.std);
+        let r = &mut self.runners[j];
+        if frame.len() != height * width * 3 {
+            return Err(DatasetError::Argument(format!(
+                "a {height}×{width} frame needs {} bytes, got {}",
+                height * width * 3,
+                frame.len()
+            )));
+        }
+        let shape = ResizeShape {
+            src_h: height,
+            src_w: width,
+            dst_h: r.height,
+            dst_w: r.width,
+        };
+        resize_normalize(&shape, frame, mean, std, &mut r.image);
+        r.exec
+            .set_input("image", &r.image)
+            .map_err(|e| DatasetError::Weights(format!("expert{j}: {e}")))?;
+        r.exec.run();
+        Ok(decode(r.kind, r.exec.tensor(r.head)))
+    }
+}
+
+/// A raw head in normalised coordinates (`width = height = 1`, as the metrics want).
+pub fn decode(
+    kind: RepresentationKind,
+    raw: &[f32],
+) -> Result<Representation, RepresentationError> {
+    Representation::decode(kind, raw, 1.0, 1.0)
+}
