@@ -2,6 +2,7 @@
 
 mod bus_cycle;
 mod dataset;
+mod eval;
 mod model_cmds;
 // The shared drawing API: weights, eval and bench each use a part of it.
 #[allow(dead_code)]
@@ -56,6 +57,9 @@ enum Command {
     /// Self-consistency weights and per-expert adherence for every frame of a dataset of
     /// HDF5 episodes, as .npy + summary.json + a histogram (needs --features hdf5).
     Weights(dataset::WeightsArgs),
+    /// The seed's sensitivity table for a model: SS per expert and RI(σ), closed loop on
+    /// the simulated bus or offline over recorded episodes (--dataset).
+    Eval(Box<eval::EvalArgs>),
 }
 
 /// Which arm layout, shared by the subcommands.
@@ -164,6 +168,8 @@ pub enum CliError {
     BusCycle(#[source] runtime::bus_cycle::BusCycleError),
     #[error(transparent)]
     Dataset(dataset::DatasetError),
+    #[error("eval: {0}")]
+    Eval(#[source] eval::EvalError),
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {
@@ -179,5 +185,6 @@ pub fn dispatch(cli: Cli) -> Result<(), CliError> {
         Command::Quantize(args) => model_cmds::quantize(args),
         Command::Relabel(args) => dataset::relabel::run(args),
         Command::Weights(args) => dataset::weights::run(args),
+        Command::Eval(args) => eval::run(*args),
     }
 }
