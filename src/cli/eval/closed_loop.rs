@@ -10,23 +10,13 @@
 //! output expert E published is compared with τ from the *measured* joints of the ticks
 //! after its frame was captured (first tick at or after the capture time, then 10 points
 //! every `horizon_stride` ticks), projected into E's camera. Outputs whose horizon runs past
-//! the run's end are not scored (no clamping: the arm is not at rest there), nor those
-//! whose horizon includes an incomplete read.
+//! the run's end are not scored (no clamping: the arm is not at rest there). A tick whose
+//! read was incomplete (a bus cycle late under load) takes the last complete read up to
+//! `MAX_READ_GAP` ticks back; an output with a point of τ past such a gap is skipped.
 //!
-//! **P** is `TaskSuccessPerformance` over one episode per run. The task-success predicate on
-//! the simulated bus (no objects to move there, so the task is "behave"): a run succeeds
-//! when
-//! 1. the safety layer never had to protect the arms — no non-finite target, no watchdog
-//!    hold or torque-off, no failed-read stop, no hardware alert, every arm still `Active`
-//!    at the end (clamping and rate-limiting shape commands and are allowed);
-//! 2. every measured joint of every complete tick stayed within its joint limits (tolerance
-//!    [`LIMIT_TOLERANCE`] for the servo model's overshoot);
-//! 3. each arm's end effector ends within `--success-radius` metres of where it started
-//!    (the start pose is the target: a policy that flails ends elsewhere).
+//! **P** is `TaskSuccessPerformance` over one episode per run, with the task-success
+//! predicate of [`success`](super::success).
 //!
-//! A failed run scores the performance's ε floor (so RI is defined even when P_0 fails:
-//! RI is then the ratio of floors or 1/ε-sized — read it with the per-run outcomes, which
-//! the JSON carries).
 
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -36,34 +26,20 @@ use firmware_bridge::driver::{Driver, DriverConfig, SyncReadMode};
 use firmware_bridge::sim::{PtySim, SimConfig, serve_pty};
 use firmware_bridge::transport::Transport;
 use firmware_bridge::transport::serial::SerialTransport;
-use models::geometry::ArmSide;
 use models::metrics::{TaskSuccessPerformance, robustness_index};
 use models::policy::{Frame, Policy};
 use runtime::clock::{Clock, MonotonicClock};
 use runtime::observe::{Camera, aloha_synthetic_cameras};
-use runtime::safety::aloha_limits;
 use runtime::system::bus::ArmBus;
-use runtime::system::record::Recording;
+use runtime::system::record::{Recording, TickRecorder};
 use runtime::system::{ReadyArm, RunLabels, SystemConfig, run_system_recorded};
 use runtime::telemetry::RunReport;
 
 use super::plots::{PlotRequest, plot_expert};
-use super::report::{EvalReport, Robustness, RunOutcome};
+use super::report::{EvalReport, Robustness};
 use super::score::{ExpertTally, Scorer, decode};
+use super::success::judge;
 use super::{EvalError, EvalSetup, stream_seed};
-
-/// Default task-success radius: 10 cm of end-effector drift from the start pose.
-pub const DEFAULT_SUCCESS_RADIUS_M: f64 = 0.10;
-/// Measured joints may pass a limit by this much (radians, or normalised gripper units).
-pub const LIMIT_TOLERANCE: f32 = 0.02;
-/// Interventions that mean the safety layer had to protect the arms.
-const PROTECTIVE: [&str; 5] = [
-    "non_finite",
-    "watchdog_hold",
-    "watchdog_torque_off",
-    "reads_failed",
-    "hardware_alert",
-];
 
 pub(crate) struct ClosedLoopOptions {
     pub duration_s: f64,
@@ -209,30 +185,9 @@ fn one_run(
     let mut sims: Vec<PtySim> = Vec::new();
     let mut arms = Vec::new();
     for (i, name) in ["left", "right"].into_iter().enumerate() {
-        let mut config = SimConfig::from_arm(arm);
-        config.return_delay = Some(0);
-        config.seed = seed.wrapping_add(i as u64);
-        let sim = serve_pty(config, None).map_err(|e| format!("simulator: {e}"))?;
-        let transport: Box<dyn Transport> = Box::new(
-            SerialTransport::open(sim.client_path(), arm.baud_rate())
-                .map_err(|e| format!("bus: {e}"))?,
-        );
+        let (sim, ready) = simulated_arm(arm, name, seed.wrapping_add(i as u64))?;
         sims.push(sim);
-        let driver = Driver::new(
-            transport,
-            DriverConfig {
-                return_delay_us: 0,
-                ..DriverConfig::default()
-            },
-        )
-        .map_err(|e| format!("driver: {e}"))?;
-        let (bus, initial) = ArmBus::bring_up(driver, arm.clone(), SyncReadMode::Fast, true)
-            .map_err(|e| format!("arm {name}: {e}"))?;
-        arms.push(ReadyArm {
-            name: name.to_owned(),
-            bus,
-            initial,
-        });
+        arms.push(ready);
     }
     let labels = RunLabels {
         model: cfg.name.clone(),
@@ -257,79 +212,72 @@ fn one_run(
     Ok((report, recording))
 }
 
-/// The task-success predicate (module docs) for one run.
-#[allow(clippy::too_many_arguments)]
-fn judge(
-    run: usize,
-    seed: u64,
-    sigma: f32,
-    report: &RunReport,
-    rec: &Recording,
+/// Bring-up attempts of a simulated arm: on a loaded machine the simulator's first replies
+/// can miss a ping's deadline; a fresh simulator is tried before giving up.
+const BRING_UP_ATTEMPTS: usize = 3;
+/// The driver's slack for the simulated bus: it runs on the host's CPUs beside the policy,
+/// so it gets more room than a real adapter's 3 ms before a reply counts as missing.
+const SIM_HOST_LATENCY: std::time::Duration = std::time::Duration::from_millis(10);
+
+/// One simulated ALOHA follower on a pseudo-terminal, opened as a U2D2 would be.
+fn simulated_arm(
     arm: &ArmDescription,
-    setup: &EvalSetup,
-    opts: &ClosedLoopOptions,
-) -> Result<RunOutcome, EvalError> {
-    let mut failures = Vec::new();
-    for kind in PROTECTIVE {
-        if let Some(&n) = report.safety_by_kind.get(kind)
-            && n > 0
-        {
-            failures.push(format!("safety {kind} ×{n}"));
-        }
-    }
-    for a in &report.arms {
-        if a.final_mode != "Active" {
-            failures.push(format!("arm {} ended {}", a.name, a.final_mode));
-        }
-    }
-    let limits = aloha_limits(arm, 5f32.to_radians(), 0.1)
-        .map_err(|e| EvalError::Model(format!("arm limits: {e}")))?;
-    let n = limits.len();
-    let ticks = &rec.ticks;
-    let complete: Vec<usize> = (0..ticks.len()).filter(|&k| ticks.complete(k)).collect();
-    let mut outside = 0u64;
-    for &k in &complete {
-        for (j, &q) in ticks.qpos(k).iter().enumerate() {
-            let l = &limits[j % n];
-            if !(q >= l.min - LIMIT_TOLERANCE && q <= l.max + LIMIT_TOLERANCE) {
-                outside += 1;
+    name: &str,
+    seed: u64,
+) -> Result<(PtySim, ReadyArm), String> {
+    let mut last = String::new();
+    for _ in 0..BRING_UP_ATTEMPTS {
+        let mut config = SimConfig::from_arm(arm);
+        config.return_delay = Some(0);
+        config.seed = seed;
+        let sim = serve_pty(config, None).map_err(|e| format!("simulator: {e}"))?;
+        let transport: Box<dyn Transport> = Box::new(
+            SerialTransport::open(sim.client_path(), arm.baud_rate())
+                .map_err(|e| format!("bus: {e}"))?,
+        );
+        let driver = Driver::new(
+            transport,
+            DriverConfig {
+                return_delay_us: 0,
+                host_latency: SIM_HOST_LATENCY,
+                ..DriverConfig::default()
+            },
+        )
+        .map_err(|e| format!("driver: {e}"))?;
+        match ArmBus::bring_up(driver, arm.clone(), SyncReadMode::Fast, true) {
+            Ok((bus, initial)) => {
+                let ready = ReadyArm {
+                    name: name.to_owned(),
+                    bus,
+                    initial,
+                };
+                return Ok((sim, ready));
+            }
+            Err(e) => {
+                last = format!("arm {name}: {e}");
+                let _ = sim.stop();
             }
         }
     }
-    if outside > 0 {
-        failures.push(format!(
-            "{outside} measured joint values outside their limits"
-        ));
-    }
-    let mut drift = Vec::new();
-    match (complete.first(), complete.last()) {
-        (Some(&first), Some(&last)) => {
-            let bimanual = setup.rig.bimanual();
-            for side in [ArmSide::Left, ArmSide::Right] {
-                let a = bimanual.end_effector(ticks.qpos(first), side)?;
-                let b = bimanual.end_effector(ticks.qpos(last), side)?;
-                let d = (b.translation.vector - a.translation.vector).norm();
-                drift.push(d);
-                if d > opts.success_radius_m {
-                    failures.push(format!(
-                        "{side:?} end effector ended {d:.3} m from its start (radius {} m)",
-                        opts.success_radius_m
-                    ));
-                }
+    Err(last)
+}
+
+/// How many ticks a point of τ may fall after the last complete joint read (the arms'
+/// measured position is held over a short gap: a bus cycle late under load).
+const MAX_READ_GAP: usize = 5;
+
+/// For each tick, the latest tick at or before it whose read was complete, if it is at
+/// most [`MAX_READ_GAP`] ticks back.
+fn measured_ticks(ticks: &TickRecorder) -> Vec<Option<usize>> {
+    let mut last = None;
+    (0..ticks.len())
+        .map(|k| {
+            if ticks.complete(k) {
+                last = Some(k);
             }
-        }
-        _ => failures.push("no complete joint read".into()),
-    }
-    Ok(RunOutcome {
-        run,
-        seed,
-        sigma,
-        success: failures.is_empty(),
-        failures,
-        ticks: ticks.len(),
-        end_effector_drift_m: drift,
-        safety_interventions: report.safety_interventions,
-    })
+            last.filter(|&m| k - m <= MAX_READ_GAP)
+        })
+        .collect()
 }
 
 /// SS from a run's record (module docs); returns how many outputs were not scored because
@@ -344,8 +292,16 @@ fn score_recording(
 ) -> Result<u64, EvalError> {
     let ticks = &rec.ticks;
     let len = ticks.len();
-    let span = scorer.horizon().points * scorer.horizon().stride;
-    let qpos = |k: usize| ticks.qpos(k);
+    let horizon = scorer.horizon();
+    let span = horizon.points * horizon.stride;
+    let measured = measured_ticks(ticks);
+    let qpos = |k: usize| {
+        measured
+            .get(k)
+            .copied()
+            .flatten()
+            .map_or(&[][..], |m| ticks.qpos(m))
+    };
     let (h, w) = opts.camera_size;
     let mut unscored = 0;
     for (tally, outputs) in tallies.iter_mut().zip(&rec.experts) {
@@ -362,9 +318,11 @@ fn score_recording(
                 unscored += 1;
                 continue;
             }
-            if !(k..=k + span).all(|q| ticks.complete(q)) {
+            let needed =
+                std::iter::once(k).chain((1..=horizon.points).map(|p| k + p * horizon.stride));
+            if !needed.into_iter().all(|q| measured[q].is_some()) {
                 tally.skip(format!(
-                    "output {i}: an incomplete joint read within its horizon"
+                    "output {i}: no complete joint read within {MAX_READ_GAP} ticks of a point of its horizon"
                 ));
                 continue;
             }
@@ -417,7 +375,35 @@ fn score_recording(
 
 #[cfg(test)]
 mod tests {
-    use super::parse_size;
+    use super::*;
+
+    #[test]
+    fn short_read_gaps_hold_the_last_measurement() {
+        let mut t = TickRecorder::new(1, 16);
+        let complete = [
+            false, true, false, true, false, false, false, false, false, false, false,
+        ];
+        for (k, c) in complete.iter().enumerate() {
+            t.record(k as u64, *c, &[k as f32]);
+        }
+        let m = measured_ticks(&t);
+        assert_eq!(
+            m,
+            [
+                None,
+                Some(1),
+                Some(1),
+                Some(3),
+                Some(3),
+                Some(3),
+                Some(3),
+                Some(3),
+                Some(3),
+                None,
+                None
+            ]
+        );
+    }
 
     #[test]
     fn camera_sizes_parse_or_are_refused() {

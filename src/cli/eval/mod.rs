@@ -13,10 +13,13 @@
 
 mod closed_loop;
 #[cfg(feature = "hdf5")]
+mod episodes;
+#[cfg(feature = "hdf5")]
 mod offline;
 mod plots;
 mod report;
 mod score;
+mod success;
 
 use std::path::PathBuf;
 
@@ -73,7 +76,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 5.0)]
     expert_hz: f64,
     /// Closed loop: the task-success radius, metres (see `closed_loop`).
-    #[arg(long, default_value_t = closed_loop::DEFAULT_SUCCESS_RADIUS_M)]
+    #[arg(long, default_value_t = success::DEFAULT_SUCCESS_RADIUS_M)]
     success_radius: f64,
     /// Write the results as JSON here.
     #[arg(long, value_name = "FILE")]
