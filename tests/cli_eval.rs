@@ -35,8 +35,13 @@ fn assert_clean_failure(out: &Output, needle: &str) {
     );
 }
 
+/// The first (only) row of the table `--json` wrote.
 fn read_json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+    let table: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let rows = table["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 1);
+    rows[0].clone()
 }
 
 #[test]
@@ -55,6 +60,8 @@ fn bad_arguments_are_clear_errors() {
     assert_clean_failure(&out, "no-such-model");
     let out = midmoe(&["eval", "--model", "tiny", "--json", "/no/such/dir/out.json"]);
     assert_clean_failure(&out, "/no/such/dir");
+    let out = midmoe(&["eval", "--model", "tiny", "--label", "a", "--label", "b"]);
+    assert_clean_failure(&out, "--label");
 }
 
 /// Every plot is a PNG that decodes, of the scaled-up camera frame's size.
@@ -322,6 +329,60 @@ mod offline {
         assert_ne!(a["robustness"]["perturbed"], c["robustness"]["perturbed"]);
         // SS does not depend on the probe.
         assert_eq!(a["experts"], c["experts"]);
+    }
+
+    #[test]
+    fn several_models_make_one_row_each() {
+        let dir = temp_dir("offline-rows");
+        let tiny = std::fs::read_to_string(
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/configs/tiny.toml"),
+        )
+        .unwrap();
+        let concat = dir.join("tiny_concat.toml");
+        std::fs::write(
+            &concat,
+            tiny.replace("fusion = \"moe\"", "fusion = \"concat\""),
+        )
+        .unwrap();
+        let json = dir.join("eval.json");
+        let ds = dataset();
+        let out = midmoe(&[
+            "eval",
+            "--dataset",
+            ds.to_str().unwrap(),
+            "--model",
+            "tiny",
+            "--model",
+            concat.to_str().unwrap(),
+            "--label",
+            "MoE",
+            "--label",
+            "Concatenation",
+            "--stride",
+            "20",
+            "--realisations",
+            "1",
+            "--json",
+            json.to_str().unwrap(),
+        ]);
+        assert!(out.status.success(), "{}", stderr(&out));
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let lines: Vec<&str> = stdout.lines().collect();
+        assert!(
+            lines[0].starts_with("Method") && lines[0].contains("SS: Trace 2D"),
+            "{stdout}"
+        );
+        assert!(lines[2].starts_with("MoE "), "{stdout}");
+        assert!(lines[3].starts_with("Concatenation "), "{stdout}");
+        let table: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        let rows = table["rows"].as_array().unwrap();
+        assert_eq!(rows.len(), 2);
+        assert_eq!(rows[0]["label"], "MoE");
+        assert_eq!(rows[1]["label"], "Concatenation");
+        // The experts (and so SS) are the same networks: the fusion is downstream of them.
+        assert_eq!(rows[0]["experts"], rows[1]["experts"]);
+        assert_ne!(rows[0]["robustness"]["p0"], rows[1]["robustness"]["p0"]);
     }
 
     #[test]

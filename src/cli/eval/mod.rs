@@ -31,16 +31,18 @@ use models::policy::policy_spec;
 use models::weights::WeightSet;
 
 use super::CliError;
-pub use report::EvalReport;
+pub use report::{EvalReport, EvalTable};
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// Built-in model (tiny, compact, paper) or a config TOML.
+    /// Built-in model (tiny, compact, paper) or a config TOML; repeat for one table row per
+    /// model (e.g. the three fusion variants).
     #[arg(long, default_value = "compact")]
-    model: String,
-    /// A safetensors checkpoint of the whole policy (default: deterministic seeded weights).
+    model: Vec<String>,
+    /// A safetensors checkpoint of the whole policy, one per --model in order (default:
+    /// deterministic seeded weights).
     #[arg(long, value_name = "FILE")]
-    weights: Option<PathBuf>,
+    weights: Vec<PathBuf>,
     /// Offline over recorded episodes: a directory of ALOHA-layout HDF5 files (or one
     /// file). Without it: closed loop on the simulated bus.
     #[arg(long, value_name = "DIR")]
@@ -87,9 +89,9 @@ pub struct EvalArgs {
     /// How many frames to plot (each expert gets one plot per frame).
     #[arg(long, default_value_t = 3)]
     plot_frames: usize,
-    /// The table's row label [default: the model's name].
+    /// The table's row labels, one per --model [default: the model's name].
     #[arg(long)]
-    label: Option<String>,
+    label: Vec<String>,
 }
 
 /// Why an evaluation could not run.
@@ -121,6 +123,12 @@ pub enum EvalError {
     },
     #[error("{0}")]
     Model(String),
+    #[error("--{what}: {got} given for {models} --model(s); give none or one per model")]
+    PerModel {
+        what: &'static str,
+        got: usize,
+        models: usize,
+    },
     #[error("geometry: {0}")]
     Geometry(#[from] GeometryError),
     #[error("metric: {0}")]
@@ -159,22 +167,25 @@ pub(crate) struct EvalSetup {
 }
 
 pub fn run(args: EvalArgs) -> Result<(), CliError> {
-    let report = evaluate(&args).map_err(CliError::Eval)?;
-    print!("{}", report.table());
-    for note in &report.notes {
+    let table = evaluate(&args).map_err(CliError::Eval)?;
+    print!("{}", table.table());
+    let mut notes: Vec<&String> = table.rows.iter().flat_map(|r| &r.notes).collect();
+    notes.dedup();
+    for note in notes {
         println!("note: {note}");
     }
     if let Some(path) = &args.json {
-        report::write_json(path, &report).map_err(CliError::Eval)?;
+        report::write_json(path, &table).map_err(CliError::Eval)?;
         println!("json: {}", path.display());
     }
     if let Some(dir) = &args.plots {
-        println!("plots: {} in {}", report.plots.len(), dir.display());
+        let n: usize = table.rows.iter().map(|r| r.plots.len()).sum();
+        println!("plots: {n} in {}", dir.display());
     }
     Ok(())
 }
 
-fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
+fn evaluate(args: &EvalArgs) -> Result<EvalTable, EvalError> {
     if !(args.sigma.is_finite() && args.sigma >= 0.0) {
         return Err(EvalError::Sigma(args.sigma));
     }
@@ -209,7 +220,18 @@ fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
             why: format!("directory {} does not exist", dir.display()),
         });
     }
-    let cfg = ModelConfig::load(&args.model).map_err(|e| EvalError::Model(e.to_string()))?;
+    let models = args.model.len();
+    for (what, got) in [("weights", args.weights.len()), ("label", args.label.len())] {
+        if got != 0 && got != models {
+            return Err(EvalError::PerModel { what, got, models });
+        }
+    }
+    // Every config before any run, so a typo in the last --model fails at once.
+    let cfgs = args
+        .model
+        .iter()
+        .map(|m| ModelConfig::load(m).map_err(|e| EvalError::Model(e.to_string())))
+        .collect::<Result<Vec<_>, _>>()?;
     let rig = match &args.rig {
         Some(path) => {
             let text = std::fs::read_to_string(path).map_err(|e| EvalError::Rig {
@@ -223,6 +245,49 @@ fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
         }
         None => RigConfig::aloha(),
     };
+    if args.dataset.is_none() {
+        if !(args.duration.is_finite() && args.duration > 0.0) {
+            return Err(EvalError::Duration(args.duration));
+        }
+        if !(args.success_radius.is_finite() && args.success_radius > 0.0) {
+            return Err(EvalError::Radius(args.success_radius));
+        }
+    }
+    let camera_size = closed_loop::parse_size(&args.camera_size)?;
+    let mut rows = Vec::with_capacity(models);
+    for (i, cfg) in cfgs.into_iter().enumerate() {
+        let label = args
+            .label
+            .get(i)
+            .cloned()
+            .unwrap_or_else(|| cfg.name.clone());
+        let setup = model_setup(args, cfg, i, label, &rig, lambda_depth)?;
+        rows.push(match &args.dataset {
+            Some(path) => offline_mode(&setup, path, args.stride)?,
+            None => {
+                let options = closed_loop::ClosedLoopOptions {
+                    duration_s: args.duration,
+                    camera_size,
+                    expert_hz: args.expert_hz,
+                    success_radius_m: args.success_radius,
+                };
+                closed_loop::evaluate(&setup, &options)?
+            }
+        });
+    }
+    Ok(EvalTable { rows })
+}
+
+/// The setup of model `i`: its weights, its plot directory (`--plots DIR`, or `DIR/LABEL`
+/// when several models share the table).
+fn model_setup(
+    args: &EvalArgs,
+    cfg: ModelConfig,
+    i: usize,
+    label: String,
+    rig: &RigConfig,
+    lambda_depth: f32,
+) -> Result<EvalSetup, EvalError> {
     let cameras = runtime::observe::ALOHA_CAMERA_NAMES.len();
     if let Some((j, e)) = cfg
         .experts
@@ -236,50 +301,58 @@ fn evaluate(args: &EvalArgs) -> Result<EvalReport, EvalError> {
             cameras,
         });
     }
-    let weights = match &args.weights {
+    let weights = match args.weights.get(i) {
         Some(path) => WeightSet::load(path).map_err(|e| EvalError::Model(e.to_string()))?,
         None => {
             let spec = policy_spec(&cfg).map_err(|e| EvalError::Model(e.to_string()))?;
             WeightSet::deterministic(&spec)
         }
     };
-    if let Some(dir) = &args.plots {
+    let plots = args.plots.as_ref().map(|dir| {
+        if args.model.len() > 1 {
+            dir.join(sanitise(&label))
+        } else {
+            dir.clone()
+        }
+    });
+    if let Some(dir) = &plots {
         std::fs::create_dir_all(dir).map_err(|e| EvalError::Output {
             what: "--plots",
             path: dir.clone(),
             why: e.to_string(),
         })?;
     }
-    let setup = EvalSetup {
-        label: args.label.clone().unwrap_or_else(|| cfg.name.clone()),
+    Ok(EvalSetup {
+        label,
         cfg,
         weights,
-        rig,
+        rig: rig.clone(),
         sigma: args.sigma as f32,
         realisations: args.realisations,
         seed: args.seed,
         horizon_stride: args.horizon_stride,
         lambda_depth,
-        plots: args.plots.clone(),
+        plots,
         plot_frames: args.plot_frames,
-    };
-    match &args.dataset {
-        Some(path) => offline_mode(&setup, path, args.stride),
-        None => {
-            if !(args.duration.is_finite() && args.duration > 0.0) {
-                return Err(EvalError::Duration(args.duration));
+    })
+}
+
+/// A label as a directory name: letters, digits, `-`, `_` and `.`; anything else `_`.
+fn sanitise(label: &str) -> String {
+    let s: String = label
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                c
+            } else {
+                '_'
             }
-            if !(args.success_radius.is_finite() && args.success_radius > 0.0) {
-                return Err(EvalError::Radius(args.success_radius));
-            }
-            let options = closed_loop::ClosedLoopOptions {
-                duration_s: args.duration,
-                camera_size: closed_loop::parse_size(&args.camera_size)?,
-                expert_hz: args.expert_hz,
-                success_radius_m: args.success_radius,
-            };
-            closed_loop::evaluate(&setup, &options)
-        }
+        })
+        .collect();
+    if s.is_empty() || s.chars().all(|c| c == '.') {
+        "model".to_owned()
+    } else {
+        s
     }
 }
 

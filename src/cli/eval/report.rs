@@ -82,6 +82,24 @@ pub struct RunOutcome {
     pub safety_interventions: u64,
 }
 
+/// Where a column key (`kind#nth`) sits: the seed's table order (bounding box, grasp
+/// plan, trace 2D, trace depth-aware), the other kinds after, then by occurrence.
+fn column_rank(key: &str) -> (usize, usize) {
+    const ORDER: [&str; 8] = [
+        "bbox2d",
+        "grasp",
+        "trace2d",
+        "trace_depth",
+        "trace_pose",
+        "bbox3d",
+        "keypoints",
+        "language",
+    ];
+    let (kind, nth) = key.split_once('#').unwrap_or((key, "0"));
+    let rank = ORDER.iter().position(|k| *k == kind).unwrap_or(ORDER.len());
+    (rank, nth.parse().unwrap_or(0))
+}
+
 /// The seed's column names.
 pub fn column_name(kind: &str) -> String {
     match kind {
@@ -97,64 +115,50 @@ pub fn column_name(kind: &str) -> String {
     }
 }
 
+/// What `--json` holds: one row per evaluated model, in the order given.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalTable {
+    pub rows: Vec<EvalReport>,
+}
+
 impl EvalReport {
-    /// The seed's table: one row, one column per expert's SS, then RI(σ).
-    pub fn table(&self) -> String {
-        let mut cols: Vec<(String, String)> = vec![("Method".into(), self.label.clone())];
-        for e in &self.experts {
-            let mut name = format!("SS: {}", column_name(e.kind));
-            if self.experts.iter().filter(|o| o.kind == e.kind).count() > 1 {
-                let _ = write!(name, " ({})", e.index);
-            }
-            let value = match (e.ss, e.defined) {
-                (Some(v), _) => format!("{v:.4}"),
-                (None, false) => "n/a".into(),
-                (None, true) => "none".into(),
-            };
-            cols.push((name, value));
-        }
-        cols.push((
-            format!("RI(σ={})", self.robustness.sigma),
-            format!("{:.4}", self.robustness.ri),
-        ));
-        let widths: Vec<usize> = cols
+    /// This row's SS columns: (column key, header, cell).
+    fn ss_cells(&self) -> Vec<(String, String, String)> {
+        self.experts
             .iter()
-            .map(|(h, v)| h.chars().count().max(v.chars().count()))
-            .collect();
-        let mut out = String::new();
-        let _ = writeln!(
-            out,
-            "midmoe eval ({}): model {}, σ = {}, m = {}, seed {}, τ {} points every {} steps",
-            self.mode.replace('_', " "),
-            self.model,
-            self.robustness.sigma,
-            self.robustness.realisations,
-            self.seed,
-            self.horizon_points,
-            self.horizon_stride
-        );
-        let row = |pick: &dyn Fn(&(String, String)) -> String| {
-            cols.iter()
-                .zip(&widths)
-                .map(|(c, w)| format!("{:<w$}", pick(c), w = *w))
-                .collect::<Vec<_>>()
-                .join(" | ")
-        };
-        let _ = writeln!(out, "{}", row(&|c| c.0.clone()));
-        let _ = writeln!(
-            out,
-            "{}",
-            widths
-                .iter()
-                .map(|w| "-".repeat(*w))
-                .collect::<Vec<_>>()
-                .join("-|-")
-        );
-        let _ = writeln!(out, "{}", row(&|c| c.1.clone()));
+            .map(|e| {
+                // A second expert of the same kind gets its own column.
+                let nth = self.experts[..e.index.min(self.experts.len())]
+                    .iter()
+                    .filter(|o| o.kind == e.kind)
+                    .count();
+                let mut header = format!("SS: {}", column_name(e.kind));
+                if nth > 0 {
+                    let _ = write!(header, " #{}", nth + 1);
+                }
+                let cell = match (e.ss, e.defined) {
+                    (Some(v), _) => format!("{v:.4}"),
+                    (None, false) => "n/a".into(),
+                    (None, true) => "none".into(),
+                };
+                (format!("{}#{nth}", e.kind), header, cell)
+            })
+            .collect()
+    }
+
+    /// The details under the table: P, per-expert counts and skips.
+    fn details(&self, out: &mut String) {
         let r = &self.robustness;
         let _ = writeln!(
             out,
-            "P = {}: P_0 = {:.6}, P_j = [{}]",
+            "{} ({}, σ = {}, m = {}, seed {}, τ {} points every {} steps): P = {}: P_0 = {:.6}, P_j = [{}]",
+            self.label,
+            self.mode.replace('_', " "),
+            r.sigma,
+            r.realisations,
+            self.seed,
+            self.horizon_points,
+            self.horizon_stride,
             r.performance,
             r.p0,
             r.perturbed
@@ -166,7 +170,7 @@ impl EvalReport {
         for e in &self.experts {
             let _ = write!(
                 out,
-                "expert {} {} on {}: {} samples",
+                "  expert {} {} on {}: {} samples",
                 e.index, e.kind, e.camera, e.samples
             );
             if e.skipped > 0 {
@@ -183,14 +187,85 @@ impl EvalReport {
             out.push('\n');
         }
         for s in &self.skipped_episodes {
-            let _ = writeln!(out, "skipped: {s}");
+            let _ = writeln!(out, "  skipped: {s}");
+        }
+    }
+}
+
+impl EvalTable {
+    /// The seed's table: one row per model, one column per representation's SS (the union
+    /// over the rows, in the seed's column order; `-` where a model has no such expert),
+    /// then RI(σ); the details of each row below it.
+    pub fn table(&self) -> String {
+        let mut keys: Vec<(String, String)> = Vec::new();
+        for row in &self.rows {
+            for (key, header, _) in row.ss_cells() {
+                if !keys.iter().any(|(k, _)| *k == key) {
+                    keys.push((key, header));
+                }
+            }
+        }
+        keys.sort_by_key(|(k, _)| column_rank(k));
+        let sigmas: Vec<f32> = self.rows.iter().map(|r| r.robustness.sigma).collect();
+        let ri_header = match sigmas.first() {
+            Some(s) if sigmas.iter().all(|o| o == s) => format!("RI(σ={s})"),
+            _ => "RI".to_owned(),
+        };
+        let mut header = vec!["Method".to_owned()];
+        header.extend(keys.iter().map(|(_, h)| h.clone()));
+        header.push(ri_header);
+        let cells: Vec<Vec<String>> = self
+            .rows
+            .iter()
+            .map(|row| {
+                let ss = row.ss_cells();
+                let mut line = vec![row.label.clone()];
+                for (key, _) in &keys {
+                    line.push(
+                        ss.iter()
+                            .find(|(k, _, _)| k == key)
+                            .map_or("-".to_owned(), |(_, _, c)| c.clone()),
+                    );
+                }
+                line.push(format!("{:.4}", row.robustness.ri));
+                line
+            })
+            .collect();
+        let widths: Vec<usize> = (0..header.len())
+            .map(|i| {
+                cells
+                    .iter()
+                    .map(|l| l[i].chars().count())
+                    .chain([header[i].chars().count()])
+                    .max()
+                    .unwrap_or(0)
+            })
+            .collect();
+        let fmt = |line: &[String]| {
+            line.iter()
+                .zip(&widths)
+                .map(|(c, w)| format!("{c:<w$}", w = *w))
+                .collect::<Vec<_>>()
+                .join(" | ")
+                .trim_end()
+                .to_owned()
+        };
+        let mut out = String::new();
+        let _ = writeln!(out, "{}", fmt(&header));
+        let rule: Vec<String> = widths.iter().map(|w| "-".repeat(*w)).collect();
+        let _ = writeln!(out, "{}", rule.join("-|-"));
+        for line in &cells {
+            let _ = writeln!(out, "{}", fmt(line));
+        }
+        for row in &self.rows {
+            row.details(&mut out);
         }
         out
     }
 }
 
 /// Writes the JSON whole or not at all: a temporary file renamed over the target.
-pub fn write_json(path: &Path, report: &EvalReport) -> Result<(), EvalError> {
+pub fn write_json(path: &Path, report: &EvalTable) -> Result<(), EvalError> {
     let err = |why: String| EvalError::Output {
         what: "--json",
         path: path.to_path_buf(),

@@ -90,7 +90,10 @@ impl<'r> Scorer<'r> {
         }
         match best {
             Some(a) => Ok(Some(a)),
-            None => Err(errors.join("; ")),
+            None => {
+                errors.dedup();
+                Err(errors.join("; "))
+            }
         }
     }
 }
