@@ -1,0 +1,742 @@
+//! `midmoe relabel` and `midmoe weights` on the committed fixture dataset
+//! (tests/fixtures/aloha_small, made by scripts/fixtures/make_aloha_fixture.py).
+//!
+//! Run with `cargo test --features hdf5 --test cli_dataset`. The oracle is the fixture's
+//! `expected/` directory, computed by the script's own numpy FK and projection; the weights
+//! are recomputed here from the experts' raw heads with the seed's formulas written out by
+//! hand, not through the command's code.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn midmoe(args: &[&str], envs: &[(&str, &str)]) -> Output {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_midmoe"));
+    cmd.args(args);
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    cmd.output().expect("the binary runs")
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn assert_ok(out: &Output) {
+    assert!(out.status.success(), "failed: {}", stderr(out));
+}
+
+fn assert_clean_failure(out: &Output, needle: &str) {
+    let err = stderr(out);
+    assert!(!out.status.success(), "should fail: {err}");
+    assert!(!err.contains("panicked"), "panicked: {err}");
+    assert!(
+        err.contains(needle),
+        "error should mention {needle:?}: {err}"
+    );
+}
+
+/// A fresh directory for one test.
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("midmoe-dataset-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[cfg(not(feature = "hdf5"))]
+#[test]
+fn without_hdf5_the_commands_say_what_they_need() {
+    let dir = scratch("nohdf5");
+    for cmd in ["relabel", "weights"] {
+        let out = midmoe(
+            &[cmd, "--dataset", s(&dir), "--out", s(&dir.join("o"))],
+            &[],
+        );
+        assert_clean_failure(&out, "--features hdf5");
+    }
+}
+
+#[cfg(feature = "hdf5")]
+mod with_hdf5 {
+    use super::*;
+    use kernels::cpu::image::{ResizeShape, resize_normalize};
+    use models::config::ModelConfig;
+    use models::exec_cpu::CpuExecutor;
+    use models::npy::NpyArray;
+    use models::weights::WeightSet;
+    use runtime::observe::Episode;
+
+    const EPISODES: [&str; 3] = ["episode_0", "episode_1", "episode_2"];
+    const CORRUPT: &str = "episode_3_truncated.hdf5";
+    const FIVE_EXPERTS: &str = "tests/fixtures/models/tiny_five_experts.toml";
+    const CAMERAS: [&str; 4] = ["cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"];
+    const ARMS: [&str; 2] = ["left", "right"];
+    // cam_high of models/configs/aloha_rig.toml (the oracle's rig).
+    const FX: f32 = 296.3753;
+    const CX: f32 = 320.0;
+    const CY: f32 = 240.0;
+    const WIDTH: f32 = 640.0;
+    const HEIGHT: f32 = 480.0;
+
+    fn fixture() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/aloha_small")
+    }
+
+    fn npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
+        let a = NpyArray::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let v = a.to_f32().unwrap();
+        (a.shape, v)
+    }
+
+    fn json(path: &Path) -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+    }
+
+    fn assert_corrupt_reported(summary: &serde_json::Value, err: &str) {
+        let skipped = summary["skipped"].as_array().unwrap();
+        assert_eq!(skipped.len(), 1, "{skipped:?}");
+        assert_eq!(skipped[0]["file"], CORRUPT);
+        let reason = skipped[0]["reason"].as_str().unwrap();
+        assert!(reason.contains("truncated"), "{reason}");
+        assert!(
+            err.contains(CORRUPT) && err.contains("skipped"),
+            "stderr: {err}"
+        );
+    }
+
+    #[test]
+    fn relabel_matches_the_python_oracle() {
+        let out_dir = scratch("relabel");
+        let out = midmoe(
+            &["relabel", "--dataset", s(&fixture()), "--out", s(&out_dir)],
+            &[],
+        );
+        assert_ok(&out);
+        let summary = json(&out_dir.join("summary.json"));
+        assert_corrupt_reported(&summary, &stderr(&out));
+        assert_eq!(summary["episodes"].as_array().unwrap().len(), 3);
+        let (mut compared, mut undefined) = (0usize, 0usize);
+        for ep in EPISODES {
+            let expected = fixture().join("expected").join(ep);
+            for cam in CAMERAS {
+                for arm in ARMS {
+                    let base = format!("{cam}_{arm}");
+                    let (shape, oracle) = npy(&expected.join(format!("{base}_trace_depth.npy")));
+                    let (dshape, depth) =
+                        npy(&out_dir.join(ep).join(format!("{base}_trace_depth.npy")));
+                    let (tshape, trace) =
+                        npy(&out_dir.join(ep).join(format!("{base}_trace2d.npy")));
+                    let (pshape, pose) =
+                        npy(&out_dir.join(ep).join(format!("{base}_trace_pose.npy")));
+                    let t_len = shape[0];
+                    assert_eq!(shape, [t_len, 10, 3]);
+                    assert_eq!(dshape, shape);
+                    assert_eq!(tshape, [t_len, 10, 2]);
+                    assert_eq!(pshape, [t_len, 10, 6]);
+                    for t in 0..t_len {
+                        let o = &oracle[t * 30..t * 30 + 30];
+                        if o.iter().any(|v| v.is_nan()) {
+                            // A point behind the camera: no trace in this camera at t.
+                            undefined += 1;
+                            assert!(depth[t * 30..t * 30 + 30].iter().all(|v| v.is_nan()));
+                            assert!(trace[t * 20..t * 20 + 20].iter().all(|v| v.is_nan()));
+                            continue;
+                        }
+                        for i in 0..10 {
+                            let (o, d) = (&o[i * 3..i * 3 + 3], &depth[t * 30 + i * 3..][..3]);
+                            for k in 0..3 {
+                                assert!(
+                                    (o[k] - d[k]).abs() < 1e-4,
+                                    "{ep} {base} t={t} i={i}: {o:?} vs {d:?}"
+                                );
+                            }
+                            assert_eq!(&trace[t * 20 + i * 2..][..2], &d[..2]);
+                            assert_eq!(&pose[t * 60 + i * 6..][..2], &d[..2]);
+                        }
+                        compared += 1;
+                    }
+                    if cam == "cam_high" {
+                        let (_, opose) = npy(&expected.join(format!("{base}_trace_pose.npy")));
+                        for (o, p) in opose.chunks_exact(6).zip(pose.chunks_exact(6)) {
+                            // One rotation, two quaternions: compare up to sign.
+                            let same: f32 = (2..6).map(|k| (o[k] - p[k]).abs()).fold(0.0, f32::max);
+                            let flip: f32 = (2..6).map(|k| (o[k] + p[k]).abs()).fold(0.0, f32::max);
+                            assert!(same.min(flip) < 1e-4, "{ep} {base}: {o:?} vs {p:?}");
+                        }
+                    }
+                }
+            }
+        }
+        // Both cases occur in the fixture (the wrist cameras see the arms from behind).
+        assert!(
+            compared > 1000 && undefined > 0,
+            "{compared} compared, {undefined} undefined"
+        );
+    }
+
+    /// One expert's decoded head in normalised units, by the raw layouts of
+    /// models/src/representation.rs written out again.
+    enum Head {
+        Bbox {
+            corners: [[f32; 2]; 4],
+        },
+        Grasp {
+            point: Option<[f32; 2]>,
+            q: [f32; 4],
+        },
+        Trace {
+            points: Vec<[f32; 2]>,
+        },
+        Depth {
+            points: Vec<[f32; 2]>,
+            depth: Vec<f32>,
+        },
+        None,
+    }
+
+    fn sig(x: f32) -> f32 {
+        1.0 / (1.0 + (-x).exp())
+    }
+
+    fn hand_decode(kind: &str, r: &[f32]) -> Head {
+        match kind {
+            "bbox2d" => {
+                let (x0, y0, x1, y1) = (sig(r[0]), sig(r[1]), sig(r[2]), sig(r[3]));
+                Head::Bbox {
+                    corners: [[x0, y0], [x0, y1], [x1, y0], [x1, y1]],
+                }
+            }
+            "grasp" => {
+                // centroid + offset, camera-frame metres, projected with cam_high's pinhole.
+                let p = [r[0] + r[3], r[1] + r[4], r[2] + r[5]];
+                // Both the centroid and the grasp point must be in front of the camera.
+                let point = (r[2] > 0.0 && p[2] > 0.0).then(|| {
+                    [
+                        (FX * p[0] / p[2] + CX) / WIDTH,
+                        (FX * p[1] / p[2] + CY) / HEIGHT,
+                    ]
+                });
+                let n = (r[6] * r[6] + r[7] * r[7] + r[8] * r[8] + r[9] * r[9]).sqrt();
+                Head::Grasp {
+                    point,
+                    q: [r[6] / n, r[7] / n, r[8] / n, r[9] / n],
+                }
+            }
+            "trace2d" => Head::Trace {
+                points: (0..10)
+                    .map(|i| [sig(r[2 * i]), sig(r[2 * i + 1])])
+                    .collect(),
+            },
+            "trace_depth" => Head::Depth {
+                points: (0..10)
+                    .map(|i| [sig(r[3 * i]), sig(r[3 * i + 1])])
+                    .collect(),
+                depth: (0..10).map(|i| r[3 * i + 2]).collect(),
+            },
+            _ => Head::None,
+        }
+    }
+
+    fn dist(a: [f32; 2], b: &[f32]) -> f32 {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+    }
+
+    /// The seed's adherence against one arm's τ (`tau`: [10, 3] u, v, d; `rot`: [10, 6]
+    /// u, v, qw, qx, qy, qz). λ_d = 1 (models::metrics::SEED_LAMBDA_DEPTH, checked below).
+    fn hand_adherence(head: &Head, tau: &[f32], rot: &[f32]) -> Option<f32> {
+        let pts = || tau.chunks_exact(3);
+        match head {
+            Head::Bbox { corners } => Some(
+                pts()
+                    .flat_map(|p| corners.iter().map(move |c| dist(*c, p)))
+                    .fold(f32::INFINITY, f32::min),
+            ),
+            Head::Grasp { point, q } => {
+                let point = (*point)?;
+                Some(
+                    pts()
+                        .zip(rot.chunks_exact(6))
+                        .map(|(p, r)| {
+                            let dot = (q[0] * r[2] + q[1] * r[3] + q[2] * r[4] + q[3] * r[5]).abs();
+                            let angle = f64::from(dot).min(1.0).acos() as f32;
+                            dist(point, p) + 0.1 * angle
+                        })
+                        .fold(f32::INFINITY, f32::min),
+                )
+            }
+            Head::Trace { points } => Some(
+                points
+                    .iter()
+                    .zip(pts())
+                    .map(|(e, p)| dist(*e, p))
+                    .sum::<f32>()
+                    / 10.0,
+            ),
+            Head::Depth { points, depth } => Some(
+                points
+                    .iter()
+                    .zip(depth)
+                    .zip(pts())
+                    .map(|((e, d), p)| dist(*e, p) + 1.0 * (d - p[2]).abs())
+                    .sum::<f32>()
+                    / 10.0,
+            ),
+            Head::None => None,
+        }
+    }
+
+    /// Per episode: [T][expert] adherence (NaN where undefined), computed here.
+    fn independent_adherence() -> (Vec<String>, Vec<Vec<Vec<f32>>>) {
+        assert_eq!(models::metrics::SEED_LAMBDA_DEPTH, 1.0);
+        let cfg = ModelConfig::from_path(&Path::new(env!("CARGO_MANIFEST_DIR")).join(FIVE_EXPERTS))
+            .unwrap();
+        let d = cfg.transformer.d_model;
+        let spec: Vec<_> = cfg
+            .experts
+            .iter()
+            .enumerate()
+            .flat_map(|(j, e)| models::expert::expert_spec(e, d, &format!("experts.{j}.")))
+            .collect();
+        let ws = WeightSet::deterministic(&spec);
+        let mut execs: Vec<CpuExecutor> = cfg
+            .experts
+            .iter()
+            .enumerate()
+            .map(|(j, e)| {
+                CpuExecutor::new(
+                    models::expert::expert_plan(e, d, &ws, &format!("experts.{j}.")).unwrap(),
+                )
+            })
+            .collect();
+        let kinds: Vec<String> = cfg
+            .experts
+            .iter()
+            .map(|e| e.kind.name().to_owned())
+            .collect();
+        let mut all = Vec::new();
+        for ep in EPISODES {
+            let episode = Episode::open(&fixture().join(format!("{ep}.hdf5"))).unwrap();
+            let (h, w) = episode.image_shape();
+            let expected = fixture().join("expected").join(ep);
+            let taus: Vec<(Vec<f32>, Vec<f32>)> = ARMS
+                .iter()
+                .map(|arm| {
+                    (
+                        npy(&expected.join(format!("cam_high_{arm}_trace_depth.npy"))).1,
+                        npy(&expected.join(format!("cam_high_{arm}_trace_pose.npy"))).1,
+                    )
+                })
+                .collect();
+            let mut frame = vec![0u8; h * w * 3];
+            let mut rows = Vec::new();
+            for t in 0..episode.len() {
+                episode.read_frame(0, t, &mut frame).unwrap();
+                let mut row = Vec::new();
+                for (j, e) in cfg.experts.iter().enumerate() {
+                    let mut x = vec![0f32; 3 * e.height * e.width];
+                    let shape = ResizeShape {
+                        src_h: h,
+                        src_w: w,
+                        dst_h: e.height,
+                        dst_w: e.width,
+                    };
+                    resize_normalize(&shape, &frame, cfg.cameras.mean, cfg.cameras.std, &mut x);
+                    execs[j].set_input("image", &x).unwrap();
+                    execs[j].run();
+                    let head = hand_decode(&kinds[j], execs[j].output("head").unwrap());
+                    let a = taus
+                        .iter()
+                        .filter_map(|(tau, rot)| {
+                            hand_adherence(
+                                &head,
+                                &tau[t * 30..t * 30 + 30],
+                                &rot[t * 60..t * 60 + 60],
+                            )
+                        })
+                        .fold(f32::NAN, f32::min);
+                    row.push(a);
+                }
+                rows.push(row);
+            }
+            all.push(rows);
+        }
+        (kinds, all)
+    }
+
+    fn lambda_paper(kind: &str) -> f32 {
+        match kind {
+            "bbox2d" => 4.0,
+            "grasp" => 1.0,
+            "trace2d" | "trace_depth" => 2.0,
+            _ => 1.0,
+        }
+    }
+
+    fn hand_weight(kinds: &[String], row: &[f32], lambda: &dyn Fn(&str) -> f32) -> f32 {
+        let terms: Vec<f64> = kinds
+            .iter()
+            .zip(row)
+            .filter(|(_, a)| a.is_finite())
+            .map(|(k, a)| f64::from(lambda(k)) * f64::from(*a))
+            .collect();
+        (-terms.iter().sum::<f64>() / terms.len() as f64).exp() as f32
+    }
+
+    fn run_weights(out_dir: &Path, lambda: &str, envs: &[(&str, &str)]) -> Output {
+        let model = Path::new(env!("CARGO_MANIFEST_DIR")).join(FIVE_EXPERTS);
+        midmoe(
+            &[
+                "weights",
+                "--dataset",
+                s(&fixture()),
+                "--model",
+                s(&model),
+                "--lambda",
+                lambda,
+                "--out",
+                s(out_dir),
+            ],
+            envs,
+        )
+    }
+
+    #[test]
+    fn weights_match_an_independent_computation() {
+        let (kinds, expected) = independent_adherence();
+        assert_eq!(
+            kinds,
+            ["bbox2d", "grasp", "trace2d", "trace_depth", "keypoints"]
+        );
+        let out_dir = scratch("weights");
+        let max_per_expert: Vec<f32> = (0..kinds.len())
+            .map(|j| {
+                expected
+                    .iter()
+                    .flatten()
+                    .map(|row| row[j])
+                    .filter(|a| a.is_finite())
+                    .fold(f32::NAN, f32::max)
+            })
+            .collect();
+        let lambdas: [(&str, Box<dyn Fn(&str) -> f32>); 3] = [
+            ("paper", Box::new(lambda_paper)),
+            ("uniform", Box::new(|_: &str| 1.0)),
+            ("scale", {
+                let kinds = kinds.clone();
+                let max = max_per_expert.clone();
+                Box::new(move |k: &str| 1.0 / max[kinds.iter().position(|x| x == k).unwrap()])
+            }),
+        ];
+        for (i, (name, lambda)) in lambdas.iter().enumerate() {
+            let out = run_weights(&out_dir, name, &[]);
+            assert_ok(&out);
+            let err = stderr(&out);
+            if i > 0 {
+                // The expert pass does not depend on λ: reused.
+                assert!(err.contains("episode_0: done earlier, reused"), "{err}");
+            }
+            let summary = json(&out_dir.join("summary.json"));
+            assert_corrupt_reported(&summary, &err);
+            assert_eq!(summary["episodes"], 3);
+            assert_eq!(summary["frames"], 180);
+            assert_eq!(summary["lambda"], *name);
+            let columns = json(&out_dir.join("experts.json"));
+            for (j, kind) in kinds.iter().enumerate() {
+                assert_eq!(columns[j]["kind"], kind.as_str());
+                assert_eq!(columns[j]["measured"], kind != "keypoints");
+            }
+            let mut all = Vec::new();
+            for (ep, rows) in EPISODES.iter().zip(&expected) {
+                let (ashape, adh) = npy(&out_dir.join(ep).join("adherence.npy"));
+                let (wshape, weights) = npy(&out_dir.join(ep).join("weights.npy"));
+                assert_eq!(ashape, [rows.len(), kinds.len()]);
+                assert_eq!(wshape, [rows.len()]);
+                for (t, row) in rows.iter().enumerate() {
+                    for (j, want) in row.iter().enumerate() {
+                        let got = adh[t * kinds.len() + j];
+                        if want.is_nan() {
+                            assert!(got.is_nan(), "{ep} t={t} {}: {got}, want NaN", kinds[j]);
+                        } else {
+                            assert!(
+                                (got - want).abs() < 1e-4,
+                                "{ep} t={t} {}: {got} vs {want}",
+                                kinds[j]
+                            );
+                        }
+                    }
+                    let want = hand_weight(&kinds, row, lambda.as_ref());
+                    let got = weights[t];
+                    assert!(got > 0.0 && got <= 1.0, "{got}");
+                    assert!(
+                        (got - want).abs() < 1e-4 * want,
+                        "{ep} t={t} λ={name}: {got} vs {want}"
+                    );
+                    all.push(got);
+                }
+            }
+            // SS per expert = mean adherence over the dataset.
+            for (j, kind) in kinds.iter().enumerate() {
+                let vals: Vec<f64> = expected
+                    .iter()
+                    .flatten()
+                    .map(|r| f64::from(r[j]))
+                    .filter(|a| a.is_finite())
+                    .collect();
+                let ss = &summary["experts"][j]["sensitivity_score"];
+                if vals.is_empty() {
+                    assert!(ss.is_null(), "{kind}: {ss}");
+                } else {
+                    let want = vals.iter().sum::<f64>() / vals.len() as f64;
+                    assert!(
+                        (ss.as_f64().unwrap() - want).abs() < 1e-4,
+                        "{kind}: {ss} vs {want}"
+                    );
+                }
+            }
+            let stats = &summary["weights_stats"];
+            assert_eq!(stats["count"], 180);
+            let max = all.iter().copied().fold(0.0f32, f32::max);
+            assert!((stats["max"].as_f64().unwrap() - f64::from(max)).abs() < 1e-7);
+            assert!(out_dir.join("weights_hist.png").is_file());
+        }
+    }
+
+    /// Every file under `dir`, relative, with its bytes; summary.json without its `run`
+    /// section (timings and how many episodes this run computed).
+    fn snapshot(dir: &Path) -> Vec<(String, Vec<u8>)> {
+        let mut files = Vec::new();
+        let mut stack = vec![dir.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            for entry in std::fs::read_dir(&d).unwrap() {
+                let p = entry.unwrap().path();
+                if p.is_dir() {
+                    stack.push(p);
+                    continue;
+                }
+                let rel = p.strip_prefix(dir).unwrap().to_string_lossy().into_owned();
+                let mut bytes = std::fs::read(&p).unwrap();
+                if rel == "summary.json" {
+                    let mut v: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+                    v.as_object_mut().unwrap().remove("run");
+                    bytes = serde_json::to_vec(&v).unwrap();
+                }
+                files.push((rel, bytes));
+            }
+        }
+        files.sort();
+        files
+    }
+
+    #[test]
+    fn an_interrupted_run_resumes_to_identical_files() {
+        let straight = scratch("straight");
+        assert_ok(&run_weights(&straight, "scale", &[]));
+
+        let resumed = scratch("resumed");
+        let out = run_weights(
+            &resumed,
+            "scale",
+            &[("MIDMOE_TEST_STOP_AFTER_EPISODES", "1")],
+        );
+        assert_eq!(out.status.code(), Some(75), "{}", stderr(&out));
+        assert!(resumed.join("episode_0/episode.json").is_file());
+        assert!(
+            !resumed.join("episode_1").exists(),
+            "half an episode must not appear"
+        );
+        assert!(!resumed.join("summary.json").exists());
+        // What a kill in the middle of writing an episode leaves behind.
+        std::fs::create_dir_all(resumed.join(".episode_1.partial")).unwrap();
+        std::fs::write(resumed.join(".episode_1.partial/adherence.npy"), b"half").unwrap();
+
+        let out = run_weights(&resumed, "scale", &[]);
+        assert_ok(&out);
+        let err = stderr(&out);
+        assert!(err.contains("episode_0: done earlier, reused"), "{err}");
+        assert!(!err.contains("episode_1: done earlier"), "{err}");
+        assert_eq!(
+            json(&resumed.join("summary.json"))["run"]["episodes_computed"],
+            2
+        );
+        assert!(!resumed.join(".episode_1.partial").exists());
+        assert_eq!(snapshot(&straight), snapshot(&resumed));
+
+        // A changed episode file (new mtime) is recomputed, not reused.
+        let data = scratch("touched-data");
+        for entry in std::fs::read_dir(fixture()).unwrap() {
+            let p = entry.unwrap().path();
+            if p.is_file() {
+                std::fs::copy(&p, data.join(p.file_name().unwrap())).unwrap();
+            }
+        }
+        let out_dir = scratch("touched-out");
+        let model = Path::new(env!("CARGO_MANIFEST_DIR")).join(FIVE_EXPERTS);
+        let args = [
+            "weights",
+            "--dataset",
+            s(&data),
+            "--model",
+            s(&model),
+            "--out",
+            s(&out_dir),
+        ];
+        assert_ok(&midmoe(&args, &[]));
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let bytes = std::fs::read(data.join("episode_1.hdf5")).unwrap();
+        std::fs::write(data.join("episode_1.hdf5"), bytes).unwrap();
+        let out = midmoe(&args, &[]);
+        assert_ok(&out);
+        let err = stderr(&out);
+        assert!(err.contains("episode_0: done earlier, reused"), "{err}");
+        assert!(err.contains("episode_1: 60 frames"), "{err}");
+    }
+
+    #[test]
+    fn a_dataset_of_only_corrupt_episodes_fails_and_says_why() {
+        let data = scratch("corrupt-only");
+        std::fs::copy(fixture().join(CORRUPT), data.join(CORRUPT)).unwrap();
+        std::fs::write(data.join("episode_9.hdf5"), b"not hdf5 at all").unwrap();
+        let out_dir = scratch("corrupt-only-out");
+        for cmd in ["weights", "relabel"] {
+            let mut args = vec![cmd, "--dataset", s(&data), "--out", s(&out_dir)];
+            if cmd == "weights" {
+                args.extend(["--model", "tiny"]);
+            }
+            let out = midmoe(&args, &[]);
+            assert_clean_failure(&out, "no episode could be processed (2 skipped");
+            let err = stderr(&out);
+            assert!(
+                err.contains(CORRUPT) && err.contains("episode_9.hdf5"),
+                "{err}"
+            );
+            let summary = json(&out_dir.join("summary.json"));
+            assert_eq!(summary["skipped"].as_array().unwrap().len(), 2);
+        }
+    }
+
+    #[test]
+    fn bad_arguments_give_clear_errors() {
+        let out_dir = scratch("bad-args");
+        let fx = fixture();
+        let data = s(&fx);
+        let out = s(&out_dir);
+        let missing = out_dir.join("no-such-dir");
+        let empty = scratch("bad-args-empty");
+        let bad_rig = out_dir.join("rig.toml");
+        std::fs::write(&bad_rig, "[left_base]\nposition = [0.0, 0.0]\n").unwrap();
+        let cases: Vec<(Vec<&str>, &str)> = vec![
+            (
+                vec!["weights", "--dataset", s(&missing), "--out", out],
+                "not a directory",
+            ),
+            (
+                vec![
+                    "weights",
+                    "--dataset",
+                    s(&empty),
+                    "--out",
+                    out,
+                    "--model",
+                    "tiny",
+                ],
+                "no episode files",
+            ),
+            (
+                vec![
+                    "weights",
+                    "--dataset",
+                    data,
+                    "--out",
+                    out,
+                    "--horizon",
+                    "15",
+                ],
+                "multiple of 10",
+            ),
+            (
+                vec![
+                    "weights",
+                    "--dataset",
+                    data,
+                    "--out",
+                    out,
+                    "--model",
+                    "huge",
+                ],
+                "unknown built-in model",
+            ),
+            (
+                vec![
+                    "weights",
+                    "--dataset",
+                    data,
+                    "--out",
+                    out,
+                    "--lambda",
+                    "median",
+                ],
+                "invalid value 'median'",
+            ),
+            (
+                vec![
+                    "weights",
+                    "--dataset",
+                    data,
+                    "--out",
+                    out,
+                    "--model",
+                    "tiny",
+                    "--weights",
+                    s(&missing),
+                ],
+                "no-such-dir",
+            ),
+            (
+                vec![
+                    "weights",
+                    "--dataset",
+                    data,
+                    "--out",
+                    out,
+                    "--rig",
+                    s(&bad_rig),
+                ],
+                "rig.toml",
+            ),
+            (
+                vec![
+                    "relabel",
+                    "--dataset",
+                    data,
+                    "--out",
+                    out,
+                    "--horizon-points",
+                    "0",
+                ],
+                "at least 1",
+            ),
+            (
+                vec![
+                    "relabel",
+                    "--dataset",
+                    data,
+                    "--out",
+                    out,
+                    "--rig",
+                    s(&bad_rig),
+                ],
+                "rig.toml",
+            ),
+            (vec!["relabel", "--out", out], "--dataset"),
+        ];
+        for (args, needle) in cases {
+            let result = midmoe(&args, &[]);
+            assert_clean_failure(&result, needle);
+        }
+    }
+}
