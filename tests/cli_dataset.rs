@@ -368,6 +368,9 @@ mod with_hdf5 {
         (kinds, all)
     }
 
+    /// λ_E by kind name.
+    type LambdaFn = Box<dyn Fn(&str) -> f32>;
+
     fn lambda_paper(kind: &str) -> f32 {
         match kind {
             "bbox2d" => 4.0,
@@ -423,7 +426,7 @@ mod with_hdf5 {
                     .fold(f32::NAN, f32::max)
             })
             .collect();
-        let lambdas: [(&str, Box<dyn Fn(&str) -> f32>); 3] = [
+        let lambdas: [(&str, LambdaFn); 3] = [
             ("paper", Box::new(lambda_paper)),
             ("uniform", Box::new(|_: &str| 1.0)),
             ("scale", {

@@ -92,7 +92,7 @@ pub fn list(dir: &Path) -> Result<Vec<EpisodeFile>, DatasetError> {
             path: dir.to_path_buf(),
         });
     }
-    out.sort_by(|a, b| natural_key(&a.stem).cmp(&natural_key(&b.stem)));
+    out.sort_by_cached_key(|e| natural_key(&e.stem));
     if let Some(w) = out.windows(2).find(|w| w[0].stem == w[1].stem) {
         return Err(DatasetError::Argument(format!(
             "{} and {} would write the same output directory {:?}",
