@@ -317,16 +317,62 @@ fn quantize_calibrates_int8_experts_and_reports_accuracy() {
         json.to_str().unwrap(),
     ]);
     assert!(out.status.success(), "{}", stderr(&out));
-    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
-    let e = &doc["experts"]["expert0"];
-    assert_eq!(e["kind"], "bbox2d");
-    assert!(e["convs"].as_u64().unwrap() > 0);
-    assert!(e["ranges"].as_array().unwrap().len() as u64 == e["convs"].as_u64().unwrap());
-    assert!(e["cosine_min"].as_f64().unwrap() > 0.99, "{e}");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let row = text
+        .lines()
+        .find(|l| l.starts_with("expert0"))
+        .expect(&text);
+    let cosine: f64 = row.split_whitespace().nth(4).unwrap().parse().unwrap();
+    assert!(cosine > 0.99, "{row}");
     assert!(
-        doc["experts"].get("expert1").is_none(),
-        "expert1 is f32 in this config"
+        !text.lines().any(|l| l.starts_with("expert1")),
+        "expert1 is f32: {text}"
     );
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(doc["format"], "midmoe-calibration/1");
+    assert_eq!(doc["model"], "tiny");
+    let plans = doc["plans"].as_array().unwrap();
+    assert_eq!(plans.len(), 1, "only expert0 is int8: {doc}");
+    assert_eq!(plans[0]["name"], "expert0");
+    assert!(!plans[0]["ranges"].as_array().unwrap().is_empty());
+
+    // The run builds its int8 plans from the file instead of its own frames…
+    let report = std::env::temp_dir().join(format!("midmoe-quant-run-{}.json", std::process::id()));
+    let out = midmoe(&[
+        "run",
+        "--model",
+        cfg.to_str().unwrap(),
+        "--calibration",
+        json.to_str().unwrap(),
+        "--camera-size",
+        "48x64",
+        "--duration",
+        "1",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(report_of(&report)["ticks"], 50);
+    // …and refuses one made for another model, naming both.
+    let out = midmoe(&[
+        "run",
+        "--model",
+        "tiny",
+        "--calibration",
+        json.to_str().unwrap(),
+    ]);
+    assert_clean_failure(&out, "calibration");
+    let err = stderr(&out);
+    assert!(err.contains("expert0"), "{err}");
+    let broken = temp_file("broken_calib.json", "{\"format\": ");
+    let out = midmoe(&[
+        "run",
+        "--model",
+        cfg.to_str().unwrap(),
+        "--calibration",
+        broken.to_str().unwrap(),
+    ]);
+    assert_clean_failure(&out, "broken_calib.json");
 }
 
 fn report_of(path: &std::path::Path) -> serde_json::Value {

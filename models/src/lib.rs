@@ -3,6 +3,7 @@
 //! equal to diffusers' `DDIMScheduler`) and [`npy`] I/O. The ResNet experts and the Mid-Level
 //! MoE policy build on these; the architecture contract is `models/ARCHITECTURE.md`.
 
+pub mod calibration;
 pub mod config;
 pub mod ddim;
 pub mod exec_cpu;

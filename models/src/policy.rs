@@ -17,7 +17,7 @@ use std::sync::Arc;
 use crate::config::ModelConfig;
 use crate::ddim::{DdimError, DdimLoop, DdimScheduler, LoopError, StepOptions};
 use crate::exec_cpu::{CpuExecutor, ExecError};
-use crate::plan::TensorId;
+use crate::plan::{Plan, TensorId};
 use crate::transformer::{BuildError, WeightSource, ZeroWeights, timestep_sinusoid};
 use crate::weights::WeightSet;
 use plans::{Dims, io};
@@ -47,6 +47,8 @@ pub enum PolicyError {
     },
     #[error("int8 experts: {0}")]
     Quant(crate::quant::QuantError),
+    #[error(transparent)]
+    CalibrationFile(#[from] crate::calibration::CalibrationFileError),
 }
 
 /// Which part of the observation plan is running (see
@@ -199,10 +201,13 @@ impl PolicyHead {
         self.run_observation()
     }
 
-    /// Quantises the camera trunks' convolutions to int8, their input ranges calibrated by
-    /// running the observation plan on `images[s][i]` (sample `s`, camera `i`, preprocessed
-    /// `[3, H, W]`; the other inputs zero, which the trunks do not read).
-    pub fn quantize_trunks(&mut self, images: &[Vec<Vec<f32>>]) -> Result<(), PolicyError> {
+    /// Measures the camera trunks' convolution input ranges by running the observation plan
+    /// on `images[s][i]` (sample `s`, camera `i`, preprocessed `[3, H, W]`; the other inputs
+    /// zero, which the trunks do not read).
+    pub fn calibrate_trunks(
+        &self,
+        images: &[Vec<Vec<f32>>],
+    ) -> Result<crate::quant::Calibration, PolicyError> {
         let plan = Arc::new(self.obs.plan().clone());
         let zeros = |name: &str| {
             let id = plan
@@ -231,12 +236,36 @@ impl PolicyHead {
             sample.push((io::QPOS.to_owned(), zeros(io::QPOS)?));
             samples.push(sample);
         }
-        let cal = crate::quant::calibrate(&plan, &samples)?;
-        let q = crate::quant::quantize(&plan, &cal, |d| d.name.starts_with("cameras."))
+        Ok(crate::quant::calibrate(&plan, &samples)?)
+    }
+
+    /// Which of the observation plan's convolutions are the camera trunks'.
+    pub fn is_trunk_weight(desc: &crate::plan::TensorDesc) -> bool {
+        desc.name.starts_with("cameras.")
+    }
+
+    /// Replaces the camera trunks' convolutions by int8 ones quantised with `cal`.
+    pub fn apply_trunk_calibration(
+        &mut self,
+        cal: &crate::quant::Calibration,
+    ) -> Result<(), PolicyError> {
+        let q = crate::quant::quantize(self.obs.plan(), cal, Self::is_trunk_weight)
             .map_err(PolicyError::Quant)?;
         // Same tensors and outputs, int8 ops in place of the trunks' f32 convolutions.
         self.obs = CpuExecutor::new(Arc::new(q));
         Ok(())
+    }
+
+    /// Quantises the camera trunks to int8, calibrated on `images` (see
+    /// [`calibrate_trunks`](Self::calibrate_trunks)).
+    pub fn quantize_trunks(&mut self, images: &[Vec<Vec<f32>>]) -> Result<(), PolicyError> {
+        let cal = self.calibrate_trunks(images)?;
+        self.apply_trunk_calibration(&cal)
+    }
+
+    /// The observation plan as it runs (int8 trunks once quantised).
+    pub fn observation_plan(&self) -> &Plan {
+        self.obs.plan()
     }
 
     /// Sets an observation input by name.

@@ -152,6 +152,8 @@ pub enum CliError {
     Model(#[source] models::config::ConfigError),
     #[error("bus cycle: {0}")]
     BusCycle(#[source] runtime::bus_cycle::BusCycleError),
+    #[error("{0}")]
+    Calibration(#[source] models::calibration::CalibrationFileError),
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {

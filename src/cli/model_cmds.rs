@@ -8,6 +8,7 @@ use std::sync::Arc;
 use clap::{Args, ValueEnum};
 use kernels::cpu::image::{ResizeShape, resize_normalize};
 use kernels::gpu::{BackendPref, Choice};
+use models::calibration::CalibrationFile;
 use models::config::ModelConfig;
 use models::exec_cpu::CpuExecutor;
 use models::exec_gpu::GpuExecutor;
@@ -203,6 +204,10 @@ pub struct ForwardArgs {
     /// Seed of the policy's initial DDIM noise (module `policy` without a noise input).
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Module `policy`: int8 input ranges from `midmoe quantize --out FILE` (default:
+    /// calibrated on the input frames themselves).
+    #[arg(long, value_name = "FILE")]
+    calibration: Option<PathBuf>,
 }
 
 fn read_npy(path: &std::path::Path) -> Result<NpyArray, CliError> {
@@ -332,7 +337,17 @@ fn forward_policy(cfg: &ModelConfig, ws: &WeightSet, args: &ForwardArgs) -> Resu
     let qpos = read_npy(&args.inputs[n])?
         .to_f32()
         .map_err(|e| CliError::Argument(e.to_string()))?;
-    let mut policy = Policy::new(cfg, ws, &[frames.clone()], args.seed).map_err(build_err)?;
+    let mut policy = match &args.calibration {
+        Some(path) => {
+            let file = CalibrationFile::load(path, &cfg.name).map_err(CliError::Calibration)?;
+            Policy::with_calibration_file(cfg, ws, &file, args.seed)
+        }
+        None => Policy::new(cfg, ws, &[frames.clone()], args.seed),
+    }
+    .map_err(|e| match e {
+        models::policy::PolicyError::CalibrationFile(e) => CliError::Calibration(e),
+        e => build_err(e),
+    })?;
     let mut actions = vec![0f32; cfg.action.chunk * cfg.action.dim];
     match args.inputs.get(n + 1) {
         Some(path) => {
@@ -372,34 +387,40 @@ fn forward_policy(cfg: &ModelConfig, ws: &WeightSet, args: &ForwardArgs) -> Resu
 pub struct QuantizeArgs {
     #[command(flatten)]
     model: ModelArgs,
-    /// Calibration frames: uint8 HWC .npy files of the experts' camera (default: 4 built-in
-    /// synthetic frames — use real ones from your robot).
+    /// Calibration observations: uint8 .npy files, `[H, W, 3]` (used for every camera) or
+    /// `[cameras, H, W, 3]` (one frame per camera) (default: 4 built-in synthetic ones — use
+    /// real frames from your robot's cameras).
     #[arg(long = "calibration", value_name = "NPY")]
     calibration: Vec<PathBuf>,
     /// Held-out frames to measure int8 against f32 on (default: 2 built-in synthetic frames).
     #[arg(long = "held-out", value_name = "NPY")]
     held_out: Vec<PathBuf>,
-    /// Write the calibrated input range of every quantised convolution as JSON.
+    /// Write the calibration (the input range of every int8 convolution of the experts and,
+    /// when the config says `int8_trunks`, the camera trunks) for `midmoe run --calibration`.
     #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
 }
 
-/// A uint8 HWC frame from .npy, or a built-in synthetic one.
+/// One observation: a uint8 HWC frame per camera.
+type FrameSet = Vec<(Vec<u8>, usize, usize)>;
+
+/// Observations from .npy files — `[H, W, 3]` (the same frame for every camera) or
+/// `[cameras, H, W, 3]` (one per camera) — or built-in synthetic ones.
 fn frames_or_synthetic(
     paths: &[PathBuf],
     synthetic: std::ops::Range<usize>,
-) -> Result<Vec<(Vec<u8>, usize, usize)>, CliError> {
+    cameras: usize,
+) -> Result<Vec<FrameSet>, CliError> {
     if paths.is_empty() {
         return Ok(synthetic
             .map(|i| {
-                (
-                    models::weights::deterministic_u8(
-                        &format!("quantize.frame.{i}"),
-                        480 * 640 * 3,
-                    ),
-                    480,
-                    640,
-                )
+                (0..cameras)
+                    .map(|c| {
+                        let name = format!("quantize.frame.{i}.{c}");
+                        let data = models::weights::deterministic_u8(&name, 480 * 640 * 3);
+                        (data, 480, 640)
+                    })
+                    .collect()
             })
             .collect());
     }
@@ -407,16 +428,17 @@ fn frames_or_synthetic(
         .iter()
         .map(|p| {
             let a = read_npy(p)?;
+            let bytes = a
+                .to_u8()
+                .map_err(|e| CliError::Argument(format!("{}: {e}", p.display())))?;
             match a.shape.as_slice() {
-                [h, w, 3] => Ok((
-                    a.to_u8()
-                        .map_err(|e| CliError::Argument(format!("{}: {e}", p.display())))?
-                        .to_vec(),
-                    *h,
-                    *w,
-                )),
+                [h, w, 3] => Ok(vec![(bytes.to_vec(), *h, *w); cameras]),
+                [c, h, w, 3] if *c == cameras => Ok(bytes
+                    .chunks_exact(h * w * 3)
+                    .map(|f| (f.to_vec(), *h, *w))
+                    .collect()),
                 other => Err(CliError::Argument(format!(
-                    "{}: shape {other:?}, a frame is [height, width, 3]",
+                    "{}: shape {other:?}; a frame is [height, width, 3] or [{cameras}, height, width, 3] (one per camera)",
                     p.display()
                 ))),
             }
@@ -424,13 +446,23 @@ fn frames_or_synthetic(
         .collect()
 }
 
+fn frame_views(set: &FrameSet) -> Vec<Frame<'_>> {
+    set.iter()
+        .map(|(data, h, w)| Frame {
+            data,
+            height: *h,
+            width: *w,
+        })
+        .collect()
+}
+
 /// Calibrates the int8 experts and reports their accuracy against f32.
 pub fn quantize(args: QuantizeArgs) -> Result<(), CliError> {
     let (cfg, ws) = args.model.load()?;
-    let calib = frames_or_synthetic(&args.calibration, 0..4)?;
-    let held = frames_or_synthetic(&args.held_out, 100..102)?;
+    let cameras = cfg.cameras.count;
+    let calib = frames_or_synthetic(&args.calibration, 0..4, cameras)?;
+    let held = frames_or_synthetic(&args.held_out, 100..102, cameras)?;
     let d = cfg.transformer.d_model;
-    let mut report = serde_json::Map::new();
     println!(
         "{:<10} {:>6} {:>14} {:>14} {:>10} {:>10}",
         "expert", "convs", "f32 bytes", "int8 bytes", "cosine", "max err"
@@ -440,7 +472,8 @@ pub fn quantize(args: QuantizeArgs) -> Result<(), CliError> {
             continue;
         }
         let plan = expert_plan(e, d, &ws, &format!("experts.{j}.")).map_err(build_err)?;
-        let prep = |(data, h, w): &(Vec<u8>, usize, usize)| {
+        let prep = |set: &FrameSet| {
+            let (data, h, w) = &set[e.camera];
             let mut x = vec![0f32; 3 * e.height * e.width];
             let shape = ResizeShape {
                 src_h: *h,
@@ -476,8 +509,8 @@ pub fn quantize(args: QuantizeArgs) -> Result<(), CliError> {
                 models::representation::Representation::decode(
                     e.kind,
                     ex.output("head").unwrap_or(&[]),
-                    frame.2 as f32,
-                    frame.1 as f32,
+                    frame[e.camera].2 as f32,
+                    frame[e.camera].1 as f32,
                 )
             };
             if let (Ok(rf), Ok(rq)) = (decode(&fe), decode(&qe)) {
@@ -502,23 +535,22 @@ pub fn quantize(args: QuantizeArgs) -> Result<(), CliError> {
             plan.weight_bytes(),
             q.weight_bytes()
         );
-        let ranges: Vec<serde_json::Value> = cal
-            .ranges
-            .iter()
-            .enumerate()
-            .filter_map(|(i, r)| {
-                r.map(|(lo, hi)| serde_json::json!({"op": i, "min": lo, "max": hi}))
-            })
-            .collect();
-        report.insert(
-            format!("expert{j}"),
-            serde_json::json!({"kind": e.kind.name(), "convs": convs, "cosine_min": worst_cos, "max_abs_error": worst_px, "ranges": ranges}),
-        );
     }
     if let Some(path) = &args.out {
-        let doc = serde_json::json!({"model": cfg.name, "calibration_frames": calib.len(), "experts": report});
-        std::fs::write(path, serde_json::to_string_pretty(&doc).unwrap_or_default())
-            .map_err(|e| CliError::Argument(format!("{}: {e}", path.display())))?;
+        // The whole policy's calibration (experts and, where the config says so, the camera
+        // trunks), as `midmoe run --calibration` reads it.
+        let views: Vec<Vec<Frame<'_>>> = calib.iter().map(frame_views).collect();
+        let policy = Policy::new(&cfg, &ws, &views, 0).map_err(build_err)?;
+        policy
+            .calibration()
+            .save(path)
+            .map_err(CliError::Calibration)?;
+        println!(
+            "calibration of {} plans on {} frame sets written to {}",
+            policy.calibration().plans.len(),
+            calib.len(),
+            path.display()
+        );
     }
     Ok(())
 }

@@ -14,8 +14,9 @@ use firmware_bridge::driver::{Driver, DriverConfig, SyncReadMode};
 use firmware_bridge::sim::{PtySim, SimConfig, serve_pty};
 use firmware_bridge::transport::Transport;
 use firmware_bridge::transport::serial::SerialTransport;
+use models::calibration::CalibrationFile;
 use models::config::ModelConfig;
-use models::policy::{Frame, Policy, policy_spec};
+use models::policy::{Frame, Policy, PolicyError, policy_spec};
 use models::weights::WeightSet;
 use runtime::chunk::Blend;
 use runtime::clock::{Clock, MonotonicClock};
@@ -37,6 +38,10 @@ pub struct RunArgs {
     /// A safetensors checkpoint of the whole policy (default: deterministic seeded weights).
     #[arg(long, value_name = "FILE")]
     weights: Option<PathBuf>,
+    /// int8 input ranges from `midmoe quantize --out FILE`, made for this model and weights
+    /// (default: calibrated at start-up on four observations from the run's own cameras).
+    #[arg(long, value_name = "FILE")]
+    calibration: Option<PathBuf>,
     /// One per arm, left then right: `sim`, `serial:PATH` or `can:IFACE[:BUS]` [default: sim sim].
     #[arg(long, value_name = "SPEC")]
     bus: Vec<String>,
@@ -105,6 +110,7 @@ pub struct RunArgs {
 struct RunFile {
     model: Option<String>,
     weights: Option<PathBuf>,
+    calibration: Option<PathBuf>,
     bus: Option<Vec<String>>,
     arm: Option<PathBuf>,
     backend: Option<String>,
@@ -247,6 +253,7 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
         .or(file.model)
         .unwrap_or_else(|| "compact".into());
     let weights = args.weights.clone().or(file.weights);
+    let calibration_file = args.calibration.clone().or(file.calibration);
     let backend = match (args.backend, &file.backend) {
         (Some(b), _) => b,
         (None, Some(s)) => backend_of(s)?,
@@ -290,22 +297,33 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
     let start = clock.now_ns();
     let mut cameras = open_cameras(replay.as_deref(), camera_size, sys.seed, start)?;
-    // int8 experts: input ranges calibrated on frames from the same cameras at start-up.
-    let calibration = calibration_frames(&mut cameras, start)?;
-    let cal_views: Vec<Vec<Frame<'_>>> = calibration
-        .iter()
-        .map(|set| {
-            set.iter()
-                .map(|(data, h, w)| Frame {
-                    data,
-                    height: *h,
-                    width: *w,
+    let policy = match &calibration_file {
+        Some(path) => {
+            let file = CalibrationFile::load(path, &cfg.name).map_err(CliError::Calibration)?;
+            Policy::with_calibration_file(&cfg, &ws, &file, sys.seed)
+        }
+        None => {
+            // int8 plans: input ranges calibrated on frames from the same cameras at start-up.
+            let calibration = calibration_frames(&mut cameras, start)?;
+            let cal_views: Vec<Vec<Frame<'_>>> = calibration
+                .iter()
+                .map(|set| {
+                    set.iter()
+                        .map(|(data, h, w)| Frame {
+                            data,
+                            height: *h,
+                            width: *w,
+                        })
+                        .collect()
                 })
-                .collect()
-        })
-        .collect();
-    let policy = Policy::new(&cfg, &ws, &cal_views, sys.seed)
-        .map_err(|e| CliError::Weights(e.to_string()))?;
+                .collect();
+            Policy::new(&cfg, &ws, &cal_views, sys.seed)
+        }
+    }
+    .map_err(|e| match e {
+        PolicyError::CalibrationFile(e) => CliError::Calibration(e),
+        e => CliError::Weights(e.to_string()),
+    })?;
     println!(
         "model {} ({} experts, {} cameras {}x{}), backend {backend_name} ({why}), {} arms, {} s at {} Hz, blend {:?}",
         cfg.name,

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use kernels::cpu::image::{ResizeShape, resize_normalize};
 
 use super::{PolicyError, PolicyHead};
+use crate::calibration::{self, CalibrationFile, CalibrationFileError, PlanCalibration};
 use crate::config::ModelConfig;
 use crate::ddim::{GaussianNoise, NoiseSource};
 use crate::exec_cpu::CpuExecutor;
@@ -101,6 +102,16 @@ pub struct Policy {
     /// Preprocessed camera images `[3, H, W]`.
     images: Vec<Vec<f32>>,
     noise: GaussianNoise,
+    calibration: CalibrationFile,
+}
+
+/// Where the int8 plans' input ranges come from.
+#[derive(Clone, Copy)]
+enum Int8Ranges<'a, 'f> {
+    /// Measured on these observations (one frame per camera each); none: every plan f32.
+    Frames(&'a [Vec<Frame<'f>>]),
+    /// Read from a calibration file.
+    File(&'a CalibrationFile),
 }
 
 impl Policy {
@@ -116,25 +127,66 @@ impl Policy {
         calibration: &[Vec<Frame<'_>>],
         seed: u64,
     ) -> Result<Self, PolicyError> {
+        Self::build(cfg, ws, Int8Ranges::Frames(calibration), seed)
+    }
+
+    /// Like [`new`](Self::new), the int8 plans' input ranges read from a calibration file
+    /// (`midmoe quantize --out`) made for this model and these weights.
+    pub fn with_calibration_file(
+        cfg: &ModelConfig,
+        ws: &WeightSet,
+        file: &CalibrationFile,
+        seed: u64,
+    ) -> Result<Self, PolicyError> {
+        Self::build(cfg, ws, Int8Ranges::File(file), seed)
+    }
+
+    fn build(
+        cfg: &ModelConfig,
+        ws: &WeightSet,
+        ranges: Int8Ranges<'_, '_>,
+        seed: u64,
+    ) -> Result<Self, PolicyError> {
         let d = cfg.transformer.d_model;
+        let frames = match ranges {
+            Int8Ranges::Frames(f) => f,
+            Int8Ranges::File(_) => &[],
+        };
+        let samples = match ranges {
+            Int8Ranges::Frames(f) => f.len(),
+            Int8Ranges::File(file) => file.calibration_frames,
+        };
+        let quantising = match ranges {
+            Int8Ranges::Frames(f) => !f.is_empty(),
+            Int8Ranges::File(_) => true,
+        };
+        let mut used = CalibrationFile::new(&cfg.name, samples);
         let mut experts = Vec::with_capacity(cfg.experts.len());
         for (j, e) in cfg.experts.iter().enumerate() {
             let prefix = format!("experts.{j}.");
             let mut plan = expert::expert_plan(e, d, ws, &prefix).map_err(BuildError::from)?;
             let mut image = vec![0.0; 3 * e.height * e.width];
-            if e.int8 && !calibration.is_empty() {
-                let mut samples = Vec::with_capacity(calibration.len());
-                for frames in calibration {
-                    let f = frames.get(e.camera).ok_or(PolicyError::Count {
-                        what: "calibration frames",
-                        got: frames.len(),
-                        want: cfg.cameras.count,
-                    })?;
-                    preprocess(f, e.height, e.width, cfg, &mut image)?;
-                    samples.push(vec![("image".to_owned(), image.clone())]);
-                }
-                let cal = quant::calibrate(&plan, &samples)?;
-                let q = quant::quantize(&plan, &cal, |_| true).map_err(PolicyError::Quant)?;
+            if e.int8 && quantising {
+                let all = |_: &crate::plan::TensorDesc| true;
+                let entry = calibration::expert_entry(j);
+                let cal = match ranges {
+                    Int8Ranges::File(file) => file.plan(&entry)?.for_plan(&plan, samples, &all)?,
+                    Int8Ranges::Frames(_) => {
+                        let mut inputs = Vec::with_capacity(frames.len());
+                        for set in frames {
+                            let f = set.get(e.camera).ok_or(PolicyError::Count {
+                                what: "calibration frames",
+                                got: set.len(),
+                                want: cfg.cameras.count,
+                            })?;
+                            preprocess(f, e.height, e.width, cfg, &mut image)?;
+                            inputs.push(vec![("image".to_owned(), image.clone())]);
+                        }
+                        quant::calibrate(&plan, &inputs)?
+                    }
+                };
+                used.insert(PlanCalibration::measured(&entry, &plan, &cal, &all));
+                let q = quant::quantize(&plan, &cal, all).map_err(PolicyError::Quant)?;
                 plan = Arc::new(q);
             }
             let exec = CpuExecutor::new(plan);
@@ -157,19 +209,41 @@ impl Policy {
             });
         }
         let mut head = PolicyHead::with_trunks(cfg, ws)?;
-        if cfg.cameras.int8_trunks && !calibration.is_empty() {
-            let (h, w) = (cfg.cameras.height, cfg.cameras.width);
-            let mut images = Vec::with_capacity(calibration.len());
-            for frames in calibration {
-                let mut set = Vec::with_capacity(frames.len());
-                for f in frames {
-                    let mut img = vec![0.0; 3 * h * w];
-                    preprocess(f, h, w, cfg, &mut img)?;
-                    set.push(img);
+        if cfg.cameras.int8_trunks && quantising {
+            let trunks = |d: &crate::plan::TensorDesc| PolicyHead::is_trunk_weight(d);
+            let cal = match ranges {
+                Int8Ranges::File(file) => file.plan(calibration::TRUNKS)?.for_plan(
+                    head.observation_plan(),
+                    samples,
+                    &trunks,
+                )?,
+                Int8Ranges::Frames(_) => {
+                    let (h, w) = (cfg.cameras.height, cfg.cameras.width);
+                    let mut images = Vec::with_capacity(frames.len());
+                    for set in frames {
+                        let mut imgs = Vec::with_capacity(set.len());
+                        for f in set {
+                            let mut img = vec![0.0; 3 * h * w];
+                            preprocess(f, h, w, cfg, &mut img)?;
+                            imgs.push(img);
+                        }
+                        images.push(imgs);
+                    }
+                    head.calibrate_trunks(&images)?
                 }
-                images.push(set);
-            }
-            head.quantize_trunks(&images)?;
+            };
+            used.insert(PlanCalibration::measured(
+                calibration::TRUNKS,
+                head.observation_plan(),
+                &cal,
+                &trunks,
+            ));
+            head.apply_trunk_calibration(&cal)?;
+        }
+        if let Int8Ranges::File(file) = ranges
+            && let Some(p) = file.plans.iter().find(|p| used.plan(&p.name).is_err())
+        {
+            return Err(CalibrationFileError::Unused(p.name.clone()).into());
         }
         if cfg.fusion != crate::config::Fusion::Moe {
             // A moe checkpoint run as an ablation: its fusion weights are not needed.
@@ -183,7 +257,15 @@ impl Policy {
             experts,
             images: vec![vec![0.0; hw]; cfg.cameras.count],
             noise: GaussianNoise::new(seed),
+            calibration: used,
         })
+    }
+
+    /// The int8 input ranges this policy was built with (empty `plans` when it runs f32):
+    /// what `midmoe quantize --out` saves, and [`with_calibration_file`](Self::with_calibration_file)
+    /// reads back to the same plans.
+    pub fn calibration(&self) -> &CalibrationFile {
+        &self.calibration
     }
 
     pub fn config(&self) -> &ModelConfig {

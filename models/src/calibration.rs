@@ -1,0 +1,291 @@
+//! int8 calibration as a file. `midmoe quantize --out FILE` measures the input range of every
+//! quantised convolution on the frames a user gives it (real frames from the robot's own
+//! cameras, ideally); `midmoe run --calibration FILE` (and `forward`) build the int8 plans from
+//! those ranges instead of calibrating on whatever the cameras show at start-up.
+//!
+//! A range is only meaningful for the weights it was measured with, so every plan's entry
+//! carries a fingerprint of its quantised convolutions' f32 weights (FNV-1a over the bits) and
+//! the op count; a file from another model or checkpoint is refused, naming the plan.
+//!
+//! ```json
+//! {"format": "midmoe-calibration/1", "model": "compact", "calibration_frames": 4,
+//!  "plans": [{"name": "expert0", "ops": 61, "weights_fingerprint": "9f…",
+//!             "ranges": [{"op": 0, "min": -2.1, "max": 2.6}, …]}, …, {"name": "trunks", …}]}
+//! ```
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::plan::{Op, Plan, Storage, TensorDesc};
+use crate::quant::Calibration;
+
+/// The format tag this build reads and writes.
+pub const FORMAT: &str = "midmoe-calibration/1";
+/// The entry of the observation plan's camera trunks.
+pub const TRUNKS: &str = "trunks";
+
+/// The name of expert `j`'s entry.
+pub fn expert_entry(j: usize) -> String {
+    format!("expert{j}")
+}
+
+/// Why a calibration file cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrationFileError {
+    #[error("calibration file {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("calibration file {path}: not valid JSON of the calibration format: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("calibration file: format {got:?}, this build reads {FORMAT:?}")]
+    Format { got: String },
+    #[error("calibration file is for model {file:?}, the model is {want:?}")]
+    Model { file: String, want: String },
+    #[error("calibration file has no entry {0:?} (it was made for another configuration)")]
+    MissingPlan(String),
+    #[error("calibration file has ranges for {0}, which this model runs in f32 (another config?)")]
+    Unused(String),
+    #[error("calibration {plan}: {got} ops, the plan has {want} (another model or config)")]
+    OpCount {
+        plan: String,
+        got: usize,
+        want: usize,
+    },
+    #[error(
+        "calibration {plan}: made with other weights (fingerprint {got}, these weights {want})"
+    )]
+    Weights {
+        plan: String,
+        got: String,
+        want: String,
+    },
+    #[error("calibration {plan}: op {op} is not a quantised convolution of the plan")]
+    NotAConv { plan: String, op: usize },
+    #[error("calibration {plan}: no range for convolution op {op}")]
+    MissingRange { plan: String, op: usize },
+    #[error("calibration {plan}: op {op} has range [{min}, {max}] (must be finite, min <= max)")]
+    BadRange {
+        plan: String,
+        op: usize,
+        min: f32,
+        max: f32,
+    },
+    #[error("calibration {plan}: op {op} listed twice")]
+    Duplicate { plan: String, op: usize },
+}
+
+/// One convolution's measured input range.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OpRange {
+    pub op: usize,
+    pub min: f32,
+    pub max: f32,
+}
+
+/// The ranges of one plan's quantised convolutions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanCalibration {
+    pub name: String,
+    pub ops: usize,
+    pub weights_fingerprint: String,
+    pub ranges: Vec<OpRange>,
+}
+
+/// A whole policy's calibration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationFile {
+    pub format: String,
+    pub model: String,
+    pub calibration_frames: usize,
+    pub plans: Vec<PlanCalibration>,
+}
+
+/// The convolutions `select` quantises, in op order: (op index, weight tensor).
+fn selected_convs<'p>(
+    plan: &'p Plan,
+    select: &dyn Fn(&TensorDesc) -> bool,
+) -> impl Iterator<Item = (usize, &'p TensorDesc)> {
+    plan.ops.iter().enumerate().filter_map(move |(i, op)| {
+        let Op::Conv2d { w, .. } = op else {
+            return None;
+        };
+        let desc = plan.tensor(*w);
+        (select(desc) && matches!(desc.storage, Storage::Weight { .. })).then_some((i, desc))
+    })
+}
+
+/// FNV-1a over the f32 bits of the selected convolutions' weights, hex.
+fn fingerprint(plan: &Plan, select: &dyn Fn(&TensorDesc) -> bool) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for (_, desc) in selected_convs(plan, select) {
+        let Storage::Weight { offset } = desc.storage else {
+            continue;
+        };
+        for v in &plan.weights[offset..offset + desc.len()] {
+            for b in v.to_bits().to_le_bytes() {
+                h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+            }
+        }
+    }
+    format!("{h:016x}")
+}
+
+impl PlanCalibration {
+    /// The entry for `plan`'s convolutions that `select` quantises, from a measured
+    /// calibration (ops without a range — never reached — are left out).
+    pub fn measured(
+        name: &str,
+        plan: &Plan,
+        cal: &Calibration,
+        select: &dyn Fn(&TensorDesc) -> bool,
+    ) -> Self {
+        let ranges = selected_convs(plan, select)
+            .filter_map(|(op, _)| {
+                cal.ranges
+                    .get(op)
+                    .copied()
+                    .flatten()
+                    .map(|(min, max)| OpRange { op, min, max })
+            })
+            .collect();
+        Self {
+            name: name.to_owned(),
+            ops: plan.ops.len(),
+            weights_fingerprint: fingerprint(plan, select),
+            ranges,
+        }
+    }
+
+    /// The calibration to quantise `plan` with, after checking that this entry was made for
+    /// this plan and these weights and covers every selected convolution.
+    pub fn for_plan(
+        &self,
+        plan: &Plan,
+        samples: usize,
+        select: &dyn Fn(&TensorDesc) -> bool,
+    ) -> Result<Calibration, CalibrationFileError> {
+        let plan_name = || self.name.clone();
+        if self.ops != plan.ops.len() {
+            return Err(CalibrationFileError::OpCount {
+                plan: plan_name(),
+                got: self.ops,
+                want: plan.ops.len(),
+            });
+        }
+        let want = fingerprint(plan, select);
+        if self.weights_fingerprint != want {
+            return Err(CalibrationFileError::Weights {
+                plan: plan_name(),
+                got: self.weights_fingerprint.clone(),
+                want,
+            });
+        }
+        let convs: Vec<usize> = selected_convs(plan, select).map(|(i, _)| i).collect();
+        let mut ranges = vec![None; plan.ops.len()];
+        for r in &self.ranges {
+            if !convs.contains(&r.op) {
+                return Err(CalibrationFileError::NotAConv {
+                    plan: plan_name(),
+                    op: r.op,
+                });
+            }
+            if !(r.min.is_finite() && r.max.is_finite() && r.min <= r.max) {
+                return Err(CalibrationFileError::BadRange {
+                    plan: plan_name(),
+                    op: r.op,
+                    min: r.min,
+                    max: r.max,
+                });
+            }
+            if ranges[r.op].replace((r.min, r.max)).is_some() {
+                return Err(CalibrationFileError::Duplicate {
+                    plan: plan_name(),
+                    op: r.op,
+                });
+            }
+        }
+        if let Some(&op) = convs.iter().find(|&&op| ranges[op].is_none()) {
+            return Err(CalibrationFileError::MissingRange {
+                plan: plan_name(),
+                op,
+            });
+        }
+        Ok(Calibration {
+            ranges,
+            samples: samples.max(1),
+        })
+    }
+}
+
+impl CalibrationFile {
+    pub fn new(model: &str, calibration_frames: usize) -> Self {
+        Self {
+            format: FORMAT.to_owned(),
+            model: model.to_owned(),
+            calibration_frames,
+            plans: Vec::new(),
+        }
+    }
+
+    /// Parses and checks the format tag and the model name.
+    pub fn parse(text: &str, path: &Path, model: &str) -> Result<Self, CalibrationFileError> {
+        let file: Self = serde_json::from_str(text).map_err(|e| CalibrationFileError::Parse {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })?;
+        if file.format != FORMAT {
+            return Err(CalibrationFileError::Format { got: file.format });
+        }
+        if file.model != model {
+            return Err(CalibrationFileError::Model {
+                file: file.model,
+                want: model.to_owned(),
+            });
+        }
+        Ok(file)
+    }
+
+    pub fn load(path: &Path, model: &str) -> Result<Self, CalibrationFileError> {
+        let text = std::fs::read_to_string(path).map_err(|source| CalibrationFileError::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::parse(&text, path, model)
+    }
+
+    /// Writes the file through a temporary sibling renamed into place, so an interrupted
+    /// write never leaves a half-written calibration.
+    pub fn save(&self, path: &Path) -> Result<(), CalibrationFileError> {
+        let io = |source| CalibrationFileError::Io {
+            path: path.to_owned(),
+            source,
+        };
+        let text = serde_json::to_string_pretty(self).map_err(|e| io(std::io::Error::other(e)))?;
+        let mut tmp = path.as_os_str().to_owned();
+        tmp.push(".tmp");
+        let tmp = PathBuf::from(tmp);
+        let mut f = std::fs::File::create(&tmp).map_err(io)?;
+        f.write_all(text.as_bytes()).map_err(io)?;
+        f.sync_all().map_err(io)?;
+        std::fs::rename(&tmp, path).map_err(io)
+    }
+
+    pub fn plan(&self, name: &str) -> Result<&PlanCalibration, CalibrationFileError> {
+        self.plans
+            .iter()
+            .find(|p| p.name == name)
+            .ok_or_else(|| CalibrationFileError::MissingPlan(name.to_owned()))
+    }
+
+    /// Adds or replaces an entry.
+    pub fn insert(&mut self, entry: PlanCalibration) {
+        match self.plans.iter_mut().find(|p| p.name == entry.name) {
+            Some(p) => *p = entry,
+            None => self.plans.push(entry),
+        }
+    }
+}
