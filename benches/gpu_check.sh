@@ -52,6 +52,20 @@ for model in paper compact; do
     --runs "$RUNS" --json "$OUT/wgpu_$model.json" || status=1
 done
 
+if [ -f "$OUT/wgpu_paper.json" ]; then
+  say "paper model, whole inference (4 trunks + 4 experts + encoder + 10 DDIM steps)"
+  python3 - "$OUT/wgpu_paper.json" <<'EOF'
+import json, sys
+m = json.load(open(sys.argv[1]))["modules"].get("policy_inference", {})
+if "p50_ms" in m:
+    p50 = m["p50_ms"]
+    print(f"policy_inference on {m.get('backend')}: p50 {p50:.2f} ms, p99 {m['p99_ms']:.2f} ms"
+          f" -> goal <= 20 ms {'MET' if p50 <= 20 else 'NOT met'}")
+else:
+    print("policy_inference: no figure (see the bench output above for why)")
+EOF
+fi
+
 torch_json=
 if python3 -c 'import sys, torch; sys.exit(0 if torch.cuda.is_available() else 1)' 2>/dev/null; then
   say "PyTorch eager reference, paper model, same GPU"

@@ -557,6 +557,7 @@ fn bench_on_wgpu_times_every_module_on_the_gpu() {
         "observation",
         "denoise_step",
         "ddim_loop",
+        "policy_inference",
     ] {
         assert!(modules.contains_key(m), "{m} missing: {doc}");
     }
@@ -569,8 +570,10 @@ fn bench_on_wgpu_times_every_module_on_the_gpu() {
     }
     // Per kernel: either timings of real op kinds (the loop's own kernels in ddim_loop) or
     // the adapter's reason why not, for every module.
+    // (policy_inference is many submits — experts, observation, the loop — timed whole.)
     let kernels = doc["per_kernel"].as_object().unwrap();
-    assert_eq!(kernels.len(), modules.len(), "{doc}");
+    assert_eq!(kernels.len(), modules.len() - 1, "{doc}");
+    assert!(kernels.get("policy_inference").is_none(), "{doc}");
     match kernels["ddim_loop"].get("error") {
         Some(e) => assert!(e.as_str().unwrap().contains("timestamp"), "{doc}"),
         None => {
@@ -585,7 +588,7 @@ fn bench_on_wgpu_times_every_module_on_the_gpu() {
 }
 
 /// `forward --backend wgpu` of a single plan equals the CPU's outputs within 1e-3 of their
-/// scale, on the forward test's checkpoint and input; `policy` refuses wgpu clearly.
+/// scale, on the forward test's checkpoint and input, and the whole policy the reference's.
 #[test]
 fn forward_on_wgpu_equals_the_cpu() {
     if !wgpu_adapter_or_skip("forward_on_wgpu_equals_the_cpu") {
@@ -636,16 +639,89 @@ fn forward_on_wgpu_equals_the_cpu() {
             "{name}: max error {err} at scale {scale}"
         );
     }
-    assert_clean_failure(
-        &midmoe(&[
-            "forward",
-            "--model",
-            "tiny",
-            "--module",
-            "policy",
-            "--backend",
-            "wgpu",
-        ]),
-        "CPU only",
+    // The whole policy on wgpu (experts, observation, the DDIM loop in one submit) gives the
+    // PyTorch reference's final actions.
+    let actions = dir.join("wgpu_actions.npy");
+    let frames: Vec<_> = (0..4)
+        .map(|i| golden(&format!("input_camera{i}.npy")))
+        .collect();
+    let (qpos, noise) = (golden("input_qpos.npy"), golden("input_noisy_actions.npy"));
+    let mut args = vec![
+        "forward",
+        "--model",
+        "tiny",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--module",
+        "policy",
+        "--backend",
+        "wgpu",
+    ];
+    for p in frames.iter().chain([&qpos, &noise]) {
+        args.extend(["--input", p.to_str().unwrap()]);
+    }
+    args.extend(["--output", actions.to_str().unwrap()]);
+    let out = midmoe(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let (got, want) = (
+        read_f32(&actions),
+        read_f32(&golden("ddim_final_actions.npy")),
     );
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+    let err = got
+        .iter()
+        .zip(&want)
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(
+        err <= 1e-3 * scale,
+        "policy on wgpu: max error {err} at scale {scale}"
+    );
+}
+
+/// `midmoe run --backend wgpu` runs the experts and the policy's plans on the adapter
+/// (lavapipe in CI) and drives the simulated arms; `auto` on a CPU adapter says why it runs
+/// on the CPU.
+#[test]
+fn run_on_wgpu_drives_the_arms() {
+    if !wgpu_adapter_or_skip("run_on_wgpu_drives_the_arms") {
+        return;
+    }
+    let report = std::env::temp_dir().join(format!("midmoe-run-wgpu-{}.json", std::process::id()));
+    let out = midmoe(&[
+        "run",
+        "--model",
+        "tiny",
+        "--backend",
+        "wgpu",
+        "--camera-size",
+        "48x64",
+        "--duration",
+        "3",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", stderr(&out));
+    assert!(text.contains("backend wgpu (on "), "{text}");
+    let r = report_of(&report);
+    assert_eq!(r["backend"], "wgpu");
+    assert!(r["chunks"].as_u64().unwrap() > 3, "{r}");
+    assert!(r["policy_ms"]["p50"].as_f64().unwrap() > 0.0, "{r}");
+    for e in r["experts"].as_object().unwrap().values() {
+        assert!(e["runs"].as_u64().unwrap() > 0, "{e}");
+    }
+
+    let out = midmoe(&[
+        "run",
+        "--model",
+        "tiny",
+        "--camera-size",
+        "48x64",
+        "--duration",
+        "1",
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", stderr(&out));
+    assert!(text.contains("backend cpu (auto: "), "{text}");
 }

@@ -74,6 +74,11 @@ impl CpuExecutor {
         &self.plan
     }
 
+    /// The plan, shared (moving it to another backend copies no weights).
+    pub fn shared_plan(&self) -> Arc<Plan> {
+        Arc::clone(&self.plan)
+    }
+
     /// Copies `data` into the input `name`.
     pub fn set_input(&mut self, name: &str, data: &[f32]) -> Result<(), ExecError> {
         let id = self

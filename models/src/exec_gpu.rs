@@ -393,6 +393,10 @@ impl GpuExecutor {
         &self.plan
     }
 
+    pub fn shared_plan(&self) -> Arc<Plan> {
+        Arc::clone(&self.plan)
+    }
+
     pub fn context(&self) -> &Arc<GpuContext> {
         &self.ctx
     }

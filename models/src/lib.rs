@@ -6,6 +6,7 @@
 pub mod calibration;
 pub mod config;
 pub mod ddim;
+pub mod exec;
 pub mod exec_cpu;
 #[cfg(feature = "gpu")]
 pub mod exec_gpu;

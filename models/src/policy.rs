@@ -16,6 +16,7 @@ use std::sync::Arc;
 
 use crate::config::ModelConfig;
 use crate::ddim::{DdimError, DdimLoop, DdimScheduler, LoopError, StepOptions};
+use crate::exec::{BackendKind, Executor, RunError};
 use crate::exec_cpu::{CpuExecutor, ExecError};
 use crate::plan::{Plan, TensorId};
 use crate::transformer::{BuildError, WeightSource, ZeroWeights, timestep_sinusoid};
@@ -49,6 +50,13 @@ pub enum PolicyError {
     Quant(crate::quant::QuantError),
     #[error(transparent)]
     CalibrationFile(#[from] crate::calibration::CalibrationFileError),
+    #[error(transparent)]
+    Run(#[from] RunError),
+    #[cfg(feature = "gpu")]
+    #[error("the DDIM loop on wgpu: {0}")]
+    DeviceLoop(#[from] crate::exec_gpu::DenoiseLoopError),
+    #[error("{0} needs the policy on the CPU (do it before moving the policy to the device)")]
+    OnDevice(&'static str),
 }
 
 /// Which part of the observation plan is running (see
@@ -67,8 +75,9 @@ pub struct PolicyHead {
     /// Per observation-plan op: does it belong to a camera trunk?
     trunk_ops: Vec<bool>,
     dims: Dims,
-    obs: CpuExecutor,
-    step: CpuExecutor,
+    obs: Executor,
+    /// On wgpu: the denoise step with the whole DDIM loop in one submit.
+    step: Executor,
     /// Output ids in the observation plan and input names of the step plan, per layer.
     kv: Vec<[(TensorId, String); 2]>,
     camera_inputs: Vec<String>,
@@ -101,6 +110,7 @@ impl PolicyHead {
         let dims = Dims::of(cfg);
         let obs = CpuExecutor::new(Arc::new(plans::observation(&dims, weights, cameras)?));
         let step = CpuExecutor::new(Arc::new(plans::denoise(&dims, weights, true)?));
+        let (obs, step) = (Executor::Cpu(obs), Executor::Cpu(step));
         let camera_name = match cameras {
             plans::Cameras::Features => io::camera_feature,
             plans::Cameras::Trunks { .. } => io::camera_image,
@@ -153,13 +163,44 @@ impl PolicyHead {
     }
 
     /// The observation executor (its outputs hold `memory`, `M`, … after [`observe`](Self::observe)).
-    pub fn observation(&self) -> &CpuExecutor {
+    pub fn observation(&self) -> &Executor {
         &self.obs
     }
 
     /// The denoise-step executor (`model_output`, `temb` after a step).
-    pub fn denoiser(&self) -> &CpuExecutor {
+    pub fn denoiser(&self) -> &Executor {
         &self.step
+    }
+
+    /// Where the plans run.
+    pub fn backend(&self) -> BackendKind {
+        self.obs.backend()
+    }
+
+    /// Moves both plans onto the device: the observation plan as one submit, the denoise
+    /// step with every DDIM step of the scheduler in one submit (nothing read back between
+    /// steps). Calibrate int8 first: calibration runs on the CPU.
+    #[cfg(feature = "gpu")]
+    pub fn to_gpu(self, ctx: &Arc<kernels::gpu::GpuContext>) -> Result<Self, PolicyError> {
+        use crate::exec_gpu::{DenoiseLoop, GpuExecutor};
+        let obs =
+            GpuExecutor::new(Arc::clone(ctx), self.obs.shared_plan()).map_err(RunError::from)?;
+        let step = GpuExecutor::with_denoise_loop(
+            Arc::clone(ctx),
+            self.step.shared_plan(),
+            &DenoiseLoop {
+                scheduler: &self.scheduler,
+                options: self.options,
+                noisy: io::NOISY,
+                sinusoid: io::SINUSOID,
+                model_output: io::MODEL_OUTPUT,
+            },
+        )?;
+        Ok(Self {
+            obs: Executor::Gpu(Box::new(obs)),
+            step: Executor::Gpu(Box::new(step)),
+            ..self
+        })
     }
 
     pub fn scheduler(&self) -> &DdimScheduler {
@@ -249,10 +290,13 @@ impl PolicyHead {
         &mut self,
         cal: &crate::quant::Calibration,
     ) -> Result<(), PolicyError> {
+        if self.obs.backend() != BackendKind::Cpu {
+            return Err(PolicyError::OnDevice("quantising the camera trunks"));
+        }
         let q = crate::quant::quantize(self.obs.plan(), cal, Self::is_trunk_weight)
             .map_err(PolicyError::Quant)?;
         // Same tensors and outputs, int8 ops in place of the trunks' f32 convolutions.
-        self.obs = CpuExecutor::new(Arc::new(q));
+        self.obs = Executor::Cpu(CpuExecutor::new(Arc::new(q)));
         Ok(())
     }
 
@@ -275,10 +319,16 @@ impl PolicyHead {
 
     /// Runs the observation plan on the inputs already set and hands the K/V over.
     pub fn run_observation(&mut self) -> Result<(), PolicyError> {
-        self.obs.run();
+        self.obs.run()?;
+        self.hand_over_kv()
+    }
+
+    /// The cached K/V of M into the denoiser's inputs.
+    fn hand_over_kv(&mut self) -> Result<(), PolicyError> {
         for pair in &self.kv {
             for (id, name) in pair {
-                self.step.set_input(name, self.obs.tensor(*id))?;
+                let kv = self.obs.output_id(*id).unwrap_or(&[]);
+                self.step.set_input(name, kv)?;
             }
         }
         Ok(())
@@ -292,6 +342,10 @@ impl PolicyHead {
         t: i64,
         out: &mut [f32],
     ) -> Result<(), PolicyError> {
+        if self.step.backend() != BackendKind::Cpu {
+            // The device executor runs the whole loop per submit (see `sample`).
+            return Err(PolicyError::OnDevice("a single denoise step"));
+        }
         run_step(&mut self.step, &mut self.sinusoid, self.out, noisy, t, out)
     }
 
@@ -299,10 +353,20 @@ impl PolicyHead {
     /// the plan moves between a camera trunk and the rest (encoder, fusion, K/V), and once
     /// with [`ObservationStage::Done`] at the end: a caller timestamps the calls to time
     /// each part without this crate knowing any clock.
-    pub fn run_observation_staged(&mut self, mut on_stage: impl FnMut(ObservationStage)) {
+    /// On wgpu the plan is one submit: the stages are one `Encoder` call, then `Done`.
+    pub fn run_observation_staged(
+        &mut self,
+        mut on_stage: impl FnMut(ObservationStage),
+    ) -> Result<(), PolicyError> {
+        let Some(cpu) = self.obs.as_cpu_mut() else {
+            on_stage(ObservationStage::Encoder);
+            self.obs.run()?;
+            on_stage(ObservationStage::Done);
+            return self.hand_over_kv();
+        };
         let mut current = None;
         let trunk_ops = &self.trunk_ops;
-        self.obs.run_observed(|i, _, _| {
+        cpu.run_observed(|i, _, _| {
             let stage = if trunk_ops.get(i).copied().unwrap_or(false) {
                 ObservationStage::Trunks
             } else {
@@ -314,12 +378,7 @@ impl PolicyHead {
             }
         });
         on_stage(ObservationStage::Done);
-        for pair in &self.kv {
-            for (id, name) in pair {
-                // The names come from the step plan itself, so this cannot fail.
-                let _ = self.step.set_input(name, self.obs.tensor(*id));
-            }
-        }
+        self.hand_over_kv()
     }
 
     /// The DDIM loop from `sample` (the initial noise, `[chunk, action]`), in place: after
@@ -334,6 +393,23 @@ impl PolicyHead {
         sample: &mut [f32],
         mut after_step: impl FnMut(usize),
     ) -> Result<(), PolicyError> {
+        #[cfg(feature = "gpu")]
+        if let Executor::Gpu(g) = &mut self.step {
+            // The whole loop is one submit: `after_step` once, for the last step.
+            g.set_sample(sample)?;
+            g.run().map_err(RunError::from)?;
+            let done = g.sample().unwrap_or(&[]);
+            if done.len() != sample.len() {
+                return Err(PolicyError::Count {
+                    what: "action values",
+                    got: sample.len(),
+                    want: done.len(),
+                });
+            }
+            sample.copy_from_slice(done);
+            after_step(self.scheduler.timesteps().len().saturating_sub(1));
+            return Ok(());
+        }
         let (step, sinusoid, out) = (&mut self.step, &mut self.sinusoid, self.out);
         let mut k = 0;
         self.ddim
@@ -351,7 +427,7 @@ impl PolicyHead {
 }
 
 fn run_step(
-    step: &mut CpuExecutor,
+    step: &mut Executor,
     sinusoid: &mut [f32],
     out_id: TensorId,
     noisy: &[f32],
@@ -361,8 +437,8 @@ fn run_step(
     step.set_input(io::NOISY, noisy)?;
     timestep_sinusoid(t as f32, sinusoid);
     step.set_input(io::SINUSOID, sinusoid)?;
-    step.run();
-    let y = step.tensor(out_id);
+    step.run()?;
+    let y = step.output_id(out_id).unwrap_or(&[]);
     if out.len() != y.len() {
         return Err(PolicyError::Count {
             what: "model output values",

@@ -398,7 +398,7 @@ fn policy_parts_match_pytorch() {
     head.set_observation_input(io::QPOS, &golden("input_qpos"))
         .unwrap();
     let mut stages = Vec::new();
-    head.run_observation_staged(|s| stages.push(s));
+    head.run_observation_staged(|s| stages.push(s)).unwrap();
     assert_eq!(stages.last(), Some(&ObservationStage::Done));
     // Each camera's trunk, then its token projection: trunk/encoder alternate per camera.
     let trunks = stages

@@ -87,7 +87,7 @@ def main(argv=None):
         res["observation"] = timer(args.runs, lambda: policy.encode_all(cams, exps, qpos))
         res["denoise_step"] = timer(args.runs, lambda: policy.denoise(m, noise, steps[0]))
 
-        def ddim_loop():
+        def ddim_loop(m=m):
             x = noise
             for t in steps:
                 eps = policy.denoise(m, x, t)
@@ -98,6 +98,10 @@ def main(argv=None):
                 x = a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps
             return x
         res["ddim_loop"] = timer(args.runs, ddim_loop)
+        # The whole inference, as midmoe's policy_inference: trunks, experts, encoder,
+        # fusion, then the DDIM loop on that observation.
+        res["policy_inference"] = timer(
+            args.runs, lambda: ddim_loop(policy.encode_all(cams, exps, qpos)["M"]))
     name = torch.cuda.get_device_name(0)
     print(f"torch {torch.__version__} eager on {name}, f32 (TF32 {'on' if args.tf32 else 'off'}),"
           f" {args.runs} runs after warm-up")

@@ -154,6 +154,8 @@ pub enum CliError {
     BusCycle(#[source] runtime::bus_cycle::BusCycleError),
     #[error("{0}")]
     Calibration(#[source] models::calibration::CalibrationFileError),
+    #[error("wgpu backend: {0}")]
+    Gpu(#[source] models::policy::PolicyError),
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {

@@ -218,13 +218,6 @@ fn read_npy(path: &std::path::Path) -> Result<NpyArray, CliError> {
 pub fn forward(args: ForwardArgs) -> Result<(), CliError> {
     let (cfg, ws) = args.model.load()?;
     if args.module == "policy" {
-        if args.backend == Backend::Wgpu {
-            return Err(CliError::Argument(
-                "module policy runs on the CPU only for now; use --backend cpu (its single \
-                 plans — expert{j}, observation, denoise_step — run on wgpu)"
-                    .into(),
-            ));
-        }
         return forward_policy(&cfg, &ws, &args);
     }
     let plan = module_plan(&cfg, &ws, &args.module)?;
@@ -337,17 +330,35 @@ fn forward_policy(cfg: &ModelConfig, ws: &WeightSet, args: &ForwardArgs) -> Resu
     let qpos = read_npy(&args.inputs[n])?
         .to_f32()
         .map_err(|e| CliError::Argument(e.to_string()))?;
-    let mut policy = match &args.calibration {
-        Some(path) => {
-            let file = CalibrationFile::load(path, &cfg.name).map_err(CliError::Calibration)?;
-            Policy::with_calibration_file(cfg, ws, &file, args.seed)
+    let file = match &args.calibration {
+        Some(path) => Some(CalibrationFile::load(path, &cfg.name).map_err(CliError::Calibration)?),
+        None => None,
+    };
+    let build = || {
+        match &file {
+            Some(file) => Policy::with_calibration_file(cfg, ws, file, args.seed),
+            None => Policy::new(cfg, ws, &[frames.clone()], args.seed),
         }
-        None => Policy::new(cfg, ws, &[frames.clone()], args.seed),
-    }
-    .map_err(|e| match e {
-        models::policy::PolicyError::CalibrationFile(e) => CliError::Calibration(e),
-        e => build_err(e),
-    })?;
+        .map_err(|e| match e {
+            models::policy::PolicyError::CalibrationFile(e) => CliError::Calibration(e),
+            e => build_err(e),
+        })
+    };
+    // Built (and calibrated) on the CPU, then moved to the device when the backend says so.
+    let mut policy = match args.backend.choose()? {
+        Choice::Cpu(_) => build()?,
+        Choice::Wgpu(ctx) => match build()?.to_gpu(&ctx) {
+            Ok(p) => p,
+            Err(e) if args.backend == Backend::Auto => {
+                eprintln!(
+                    "auto: {} refused the policy ({e}); running it on the CPU",
+                    ctx.info.name
+                );
+                build()?
+            }
+            Err(e) => return Err(CliError::Gpu(e)),
+        },
+    };
     let mut actions = vec![0f32; cfg.action.chunk * cfg.action.dim];
     match args.inputs.get(n + 1) {
         Some(path) => {

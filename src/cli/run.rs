@@ -285,7 +285,6 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
         )));
     }
 
-    let (backend_name, why) = run_backend(backend)?;
     let cfg = ModelConfig::load(&model).map_err(CliError::Model)?;
     let ws = match &weights {
         Some(path) => WeightSet::load(path).map_err(|e| CliError::Weights(e.to_string()))?,
@@ -297,33 +296,41 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
     let start = clock.now_ns();
     let mut cameras = open_cameras(replay.as_deref(), camera_size, sys.seed, start)?;
-    let policy = match &calibration_file {
-        Some(path) => {
-            let file = CalibrationFile::load(path, &cfg.name).map_err(CliError::Calibration)?;
-            Policy::with_calibration_file(&cfg, &ws, &file, sys.seed)
-        }
-        None => {
-            // int8 plans: input ranges calibrated on frames from the same cameras at start-up.
-            let calibration = calibration_frames(&mut cameras, start)?;
-            let cal_views: Vec<Vec<Frame<'_>>> = calibration
-                .iter()
-                .map(|set| {
-                    set.iter()
-                        .map(|(data, h, w)| Frame {
-                            data,
-                            height: *h,
-                            width: *w,
-                        })
-                        .collect()
-                })
-                .collect();
-            Policy::new(&cfg, &ws, &cal_views, sys.seed)
-        }
-    }
-    .map_err(|e| match e {
-        PolicyError::CalibrationFile(e) => CliError::Calibration(e),
-        e => CliError::Weights(e.to_string()),
-    })?;
+    let file = match &calibration_file {
+        Some(path) => Some(CalibrationFile::load(path, &cfg.name).map_err(CliError::Calibration)?),
+        None => None,
+    };
+    // int8 plans without a file: input ranges calibrated on frames from the same cameras
+    // at start-up.
+    let calibration = match file {
+        Some(_) => Vec::new(),
+        None => calibration_frames(&mut cameras, start)?,
+    };
+    let build = || {
+        let policy = match &file {
+            Some(file) => Policy::with_calibration_file(&cfg, &ws, file, sys.seed),
+            None => {
+                let views: Vec<Vec<Frame<'_>>> = calibration
+                    .iter()
+                    .map(|set| {
+                        set.iter()
+                            .map(|(data, h, w)| Frame {
+                                data,
+                                height: *h,
+                                width: *w,
+                            })
+                            .collect()
+                    })
+                    .collect();
+                Policy::new(&cfg, &ws, &views, sys.seed)
+            }
+        };
+        policy.map_err(|e| match e {
+            PolicyError::CalibrationFile(e) => CliError::Calibration(e),
+            e => CliError::Weights(e.to_string()),
+        })
+    };
+    let (policy, backend_name, why) = place_policy(backend, build)?;
     println!(
         "model {} ({} experts, {} cameras {}x{}), backend {backend_name} ({why}), {} arms, {} s at {} Hz, blend {:?}",
         cfg.name,
@@ -449,27 +456,38 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-/// The run time's policy runs on the CPU executors in this build (the WGSL kernels and
-/// `GpuExecutor` run every plan, see `midmoe bench --backend wgpu`, but the policy's threads
-/// are not wired to them yet): `auto` says what it found and why it runs on the CPU.
-fn run_backend(backend: Backend) -> Result<(&'static str, String), CliError> {
+/// Builds the policy (always on the CPU: int8 calibration runs there) and moves it to the
+/// device when the backend says so. `auto` takes wgpu on a real GPU only and falls back to
+/// the CPU — rebuilding the policy — when the device refuses the plans (too large, a shader
+/// that does not compile, device lost); `wgpu` makes those errors. Returns the policy, the
+/// backend's name and why.
+fn place_policy(
+    backend: Backend,
+    build: impl Fn() -> Result<Policy, CliError>,
+) -> Result<(Policy, &'static str, String), CliError> {
     use kernels::gpu::{BackendPref, Choice, choose};
-    match backend {
-        Backend::Cpu => Ok(("cpu", "as asked".to_owned())),
-        Backend::Wgpu => Err(CliError::Argument(
-            "--backend wgpu: the run time's policy runs on the CPU backend in this build; the WGSL kernels run in `midmoe bench --backend wgpu`".into(),
-        )),
-        Backend::Auto => Ok((
+    let pref = match backend {
+        Backend::Cpu => return Ok((build()?, "cpu", "as asked".to_owned())),
+        Backend::Wgpu => BackendPref::Wgpu,
+        Backend::Auto => BackendPref::Auto,
+    };
+    let ctx = match choose(pref) {
+        Ok(Choice::Wgpu(ctx)) => ctx,
+        Ok(Choice::Cpu(reason)) => return Ok((build()?, "cpu", format!("auto: {reason}"))),
+        Err(e) if backend == Backend::Auto => {
+            return Ok((build()?, "cpu", format!("auto: no GPU ({e})")));
+        }
+        Err(e) => return Err(CliError::Argument(format!("--backend wgpu: {e}"))),
+    };
+    let adapter = format!("{} ({:?})", ctx.info.name, ctx.info.device_type);
+    match build()?.to_gpu(&ctx) {
+        Ok(p) => Ok((p, "wgpu", format!("on {adapter}"))),
+        Err(e) if backend == Backend::Auto => Ok((
+            build()?,
             "cpu",
-            match choose(BackendPref::Auto) {
-                Ok(Choice::Cpu(reason)) => format!("auto: {reason}"),
-                Ok(Choice::Wgpu(ctx)) => format!(
-                    "auto: found {} but the run time's policy runs on the CPU backend in this build",
-                    ctx.info.name
-                ),
-                Err(e) => format!("auto: no GPU ({e})"),
-            },
+            format!("auto: {adapter} refused the plans ({e}); fell back to the CPU"),
         )),
+        Err(e) => Err(CliError::Gpu(e)),
     }
 }
 

@@ -10,6 +10,7 @@ use super::{PolicyError, PolicyHead};
 use crate::calibration::{self, CalibrationFile, CalibrationFileError, PlanCalibration};
 use crate::config::ModelConfig;
 use crate::ddim::{GaussianNoise, NoiseSource};
+use crate::exec::{BackendKind, Executor, RunError};
 use crate::exec_cpu::CpuExecutor;
 use crate::expert;
 use crate::plan::TensorId;
@@ -27,7 +28,7 @@ pub struct Frame<'a> {
 
 /// One expert as an expert thread runs it: preprocessing + its plan, buffers owned.
 pub struct ExpertRunner {
-    exec: CpuExecutor,
+    exec: Executor,
     camera: usize,
     /// Preprocessed input `[3, height, width]`.
     image: Vec<f32>,
@@ -57,22 +58,34 @@ impl ExpertRunner {
             &mut self.image,
         )?;
         self.exec.set_input("image", &self.image)?;
-        self.exec.run();
+        self.exec.run()?;
         Ok(())
     }
 
     /// The embedding `[d_model]` the policy consumes.
     pub fn embed(&self) -> &[f32] {
-        self.exec.tensor(self.embed)
+        self.exec.output_id(self.embed).unwrap_or(&[])
     }
 
     /// The representation head's raw output (see [`crate::representation`]).
     pub fn head_output(&self) -> &[f32] {
-        self.exec.tensor(self.head)
+        self.exec.output_id(self.head).unwrap_or(&[])
     }
 
-    pub fn executor(&self) -> &CpuExecutor {
+    pub fn executor(&self) -> &Executor {
         &self.exec
+    }
+
+    /// Moves the expert's plan onto the device.
+    #[cfg(feature = "gpu")]
+    pub fn to_gpu(self, ctx: &Arc<kernels::gpu::GpuContext>) -> Result<Self, PolicyError> {
+        let plan = self.exec.shared_plan();
+        let gpu =
+            crate::exec_gpu::GpuExecutor::new(Arc::clone(ctx), plan).map_err(RunError::from)?;
+        Ok(Self {
+            exec: Executor::Gpu(Box::new(gpu)),
+            ..self
+        })
     }
 }
 
@@ -189,7 +202,7 @@ impl Policy {
                 let q = quant::quantize(&plan, &cal, all).map_err(PolicyError::Quant)?;
                 plan = Arc::new(q);
             }
-            let exec = CpuExecutor::new(plan);
+            let exec = Executor::Cpu(CpuExecutor::new(plan));
             let output = |name: &str| {
                 exec.plan()
                     .output(name)
@@ -278,7 +291,7 @@ impl Policy {
     }
 
     /// Expert `j`'s executor (its outputs `feature`, `pooled`, `head`, `embed`).
-    pub fn expert(&self, j: usize) -> Option<&CpuExecutor> {
+    pub fn expert(&self, j: usize) -> Option<&Executor> {
         self.experts.get(j).map(|e| &e.exec)
     }
 
@@ -318,7 +331,7 @@ impl Policy {
             *slot = image;
         }
         for (slot, e) in embeds.iter_mut().zip(&self.experts) {
-            *slot = e.exec.tensor(e.embed);
+            *slot = e.embed();
         }
         self.head
             .observe(&images[..n], &embeds[..self.experts.len()], qpos)
@@ -328,6 +341,28 @@ impl Policy {
     /// the action chunk `[chunk, action]` in `actions`.
     pub fn sample(&mut self, actions: &mut [f32]) -> Result<(), PolicyError> {
         self.head.sample(actions)
+    }
+
+    /// Moves every plan onto the device (built and calibrated on the CPU first): the
+    /// experts and the observation plan as single-submit executors, the denoise step with
+    /// its whole DDIM loop in one submit.
+    #[cfg(feature = "gpu")]
+    pub fn to_gpu(self, ctx: &Arc<kernels::gpu::GpuContext>) -> Result<Self, PolicyError> {
+        let experts = self
+            .experts
+            .into_iter()
+            .map(|e| e.to_gpu(ctx))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            head: self.head.to_gpu(ctx)?,
+            experts,
+            ..self
+        })
+    }
+
+    /// Where the plans run.
+    pub fn backend(&self) -> BackendKind {
+        self.head.backend()
     }
 
     /// Takes the policy apart for threads of its own (see [`PolicyParts`]).

@@ -184,7 +184,7 @@ impl PolicyWorker {
             let (mut mark, mut stage) = (clock.now_ns(), ObservationStage::Encoder);
             let (trunks, encoder) = (&mut stats.trunks_ns, &mut stats.encoder_ns);
             let (mut t_trunks, mut t_encoder) = (0u64, 0u64);
-            self.head.run_observation_staged(|next| {
+            let observed = self.head.run_observation_staged(|next| {
                 let t = clock.now_ns();
                 match stage {
                     ObservationStage::Trunks => t_trunks += t - mark,
@@ -192,6 +192,12 @@ impl PolicyWorker {
                 }
                 (mark, stage) = (t, next);
             });
+            if observed.is_err() {
+                // A device error: no chunk from this observation (the chunk ages, the
+                // control loop holds and its watchdog takes over if it lasts).
+                stats.errors += 1;
+                continue;
+            }
             trunks.record(t_trunks);
             encoder.record(t_encoder);
             noise.fill(&mut actions);

@@ -52,6 +52,8 @@ enum ModuleError {
     Input(#[from] ExecError),
     #[error(transparent)]
     Ddim(#[from] LoopError<ExecError>),
+    #[error(transparent)]
+    Policy(#[from] models::policy::PolicyError),
 }
 
 /// One timed thing: a plan with its inputs, or (`ddim`) the whole DDIM loop of a
@@ -359,20 +361,36 @@ pub fn bench(args: BenchArgs) -> Result<(), CliError> {
         };
         rows.push(row);
     }
-    if ctx.is_none() {
-        let qpos = vec![0.0f32; cfg.action.dim];
-        let mut policy =
-            Policy::new(&cfg, &ws, std::slice::from_ref(&frames), 0).map_err(build_err)?;
-        let mut actions = vec![0f32; cfg.action.chunk * cfg.action.dim];
-        rows.push(Row {
+    // The whole inference as the run time does it: 4 trunks + experts + encoder + the DDIM
+    // loop (one submit on wgpu), built on the CPU and moved to the device.
+    let qpos = vec![0.0f32; cfg.action.dim];
+    let mut actions = vec![0f32; cfg.action.chunk * cfg.action.dim];
+    let cpu_policy = || Policy::new(&cfg, &ws, std::slice::from_ref(&frames), 0).map_err(build_err);
+    let placed = match &ctx {
+        None => Ok((cpu_policy()?, "cpu")),
+        Some(ctx) => match cpu_policy()?.to_gpu(ctx) {
+            Ok(p) => Ok((p, "wgpu")),
+            Err(e) if args.backend == Backend::Auto => {
+                eprintln!("policy_inference: on wgpu: {e}; timing it on the CPU instead");
+                Ok((cpu_policy()?, "cpu"))
+            }
+            Err(e) => Err(ModuleError::from(e)),
+        },
+    };
+    rows.push(match placed {
+        Ok((mut policy, backend)) => Row {
             name: "policy_inference".to_owned(),
-            backend: "cpu",
+            backend,
             stats: Ok(time(runs, || policy.infer(&frames, &qpos, &mut actions)).map_err(build_err)?),
             per_kernel: None,
-        });
-    } else {
-        println!("(policy_inference runs on the CPU only: `--backend cpu` times it)");
-    }
+        },
+        Err(e) => Row {
+            name: "policy_inference".to_owned(),
+            backend: "wgpu",
+            stats: Err(e),
+            per_kernel: None,
+        },
+    });
     report(&args, &cfg, &choice, runs, &rows)?;
     let failed: Vec<String> = rows
         .iter()

@@ -1,0 +1,144 @@
+//! [`Executor`]: one plan on the CPU kernels or on wgpu, behind one interface, so the
+//! policy's parts ([`ExpertRunner`](crate::policy::ExpertRunner),
+//! [`PolicyHead`](crate::policy::PolicyHead)) and everything above them (the runtime's
+//! threads, the CLI) run on either backend. A policy is always built — and int8 calibrated
+//! — on the CPU, then moved to the device with [`Policy::to_gpu`](crate::policy::Policy::to_gpu).
+
+use crate::exec_cpu::{CpuExecutor, ExecError};
+use crate::plan::{Plan, TensorId};
+
+#[cfg(feature = "gpu")]
+use crate::exec_gpu::GpuExecutor;
+
+/// Why a run failed: only a device run can.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RunError {
+    #[cfg(feature = "gpu")]
+    #[error("wgpu: {0}")]
+    Gpu(#[from] kernels::gpu::GpuError),
+}
+
+/// Which backend an executor runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BackendKind {
+    Cpu,
+    Wgpu,
+}
+
+impl BackendKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Cpu => "cpu",
+            Self::Wgpu => "wgpu",
+        }
+    }
+}
+
+/// A plan bound to its arena on one backend.
+#[derive(Debug)]
+pub enum Executor {
+    Cpu(CpuExecutor),
+    #[cfg(feature = "gpu")]
+    Gpu(Box<GpuExecutor>),
+}
+
+impl From<CpuExecutor> for Executor {
+    fn from(e: CpuExecutor) -> Self {
+        Self::Cpu(e)
+    }
+}
+
+impl Executor {
+    pub fn backend(&self) -> BackendKind {
+        match self {
+            Self::Cpu(_) => BackendKind::Cpu,
+            #[cfg(feature = "gpu")]
+            Self::Gpu(_) => BackendKind::Wgpu,
+        }
+    }
+
+    pub fn plan(&self) -> &Plan {
+        match self {
+            Self::Cpu(e) => e.plan(),
+            #[cfg(feature = "gpu")]
+            Self::Gpu(e) => e.plan(),
+        }
+    }
+
+    /// The plan, shared.
+    pub fn shared_plan(&self) -> std::sync::Arc<Plan> {
+        match self {
+            Self::Cpu(e) => e.shared_plan(),
+            #[cfg(feature = "gpu")]
+            Self::Gpu(e) => e.shared_plan(),
+        }
+    }
+
+    /// The CPU executor, when this is one (calibration and per-op observation need it).
+    pub fn as_cpu(&self) -> Option<&CpuExecutor> {
+        match self {
+            Self::Cpu(e) => Some(e),
+            #[cfg(feature = "gpu")]
+            Self::Gpu(_) => None,
+        }
+    }
+
+    pub fn as_cpu_mut(&mut self) -> Option<&mut CpuExecutor> {
+        match self {
+            Self::Cpu(e) => Some(e),
+            #[cfg(feature = "gpu")]
+            Self::Gpu(_) => None,
+        }
+    }
+
+    pub fn set_input(&mut self, name: &str, data: &[f32]) -> Result<(), ExecError> {
+        match self {
+            Self::Cpu(e) => e.set_input(name, data),
+            #[cfg(feature = "gpu")]
+            Self::Gpu(e) => e.set_input(name, data),
+        }
+    }
+
+    pub fn set_input_id(&mut self, id: TensorId, data: &[f32]) -> Result<(), ExecError> {
+        match self {
+            Self::Cpu(e) => e.set_input_id(id, data),
+            #[cfg(feature = "gpu")]
+            Self::Gpu(e) => e.set_input_id(id, data),
+        }
+    }
+
+    /// Runs the plan: on wgpu one submit and one readback of the outputs.
+    pub fn run(&mut self) -> Result<(), RunError> {
+        match self {
+            Self::Cpu(e) => {
+                e.run();
+                Ok(())
+            }
+            #[cfg(feature = "gpu")]
+            Self::Gpu(e) => Ok(e.run()?),
+        }
+    }
+
+    /// An output of the last run.
+    pub fn output(&self, name: &str) -> Option<&[f32]> {
+        match self {
+            Self::Cpu(e) => e.output(name),
+            #[cfg(feature = "gpu")]
+            Self::Gpu(e) => e.output(name),
+        }
+    }
+
+    /// An output of the last run, by tensor (`None` for a tensor that is not an output).
+    pub fn output_id(&self, id: TensorId) -> Option<&[f32]> {
+        match self {
+            Self::Cpu(e) => self
+                .plan()
+                .outputs
+                .iter()
+                .any(|(_, o)| *o == id)
+                .then(|| e.tensor(id)),
+            #[cfg(feature = "gpu")]
+            Self::Gpu(e) => e.output_id(id),
+        }
+    }
+}
