@@ -170,6 +170,10 @@ pub enum CliError {
     Dataset(dataset::DatasetError),
     #[error("eval: {0}")]
     Eval(#[source] eval::EvalError),
+    #[error("{0}")]
+    Calibration(#[source] models::calibration::CalibrationFileError),
+    #[error("wgpu backend: {0}")]
+    Gpu(#[source] models::policy::PolicyError),
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {
