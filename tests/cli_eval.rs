@@ -62,6 +62,10 @@ fn bad_arguments_are_clear_errors() {
     assert_clean_failure(&out, "/no/such/dir");
     let out = midmoe(&["eval", "--model", "tiny", "--label", "a", "--label", "b"]);
     assert_clean_failure(&out, "--label");
+    let out = midmoe(&["eval", "--model", "tiny", "--lambda-depth", "NaN"]);
+    assert_clean_failure(&out, "--lambda-depth");
+    let out = midmoe(&["eval", "--model", "tiny", "--horizon-stride", "0"]);
+    assert_clean_failure(&out, "--horizon-stride");
 }
 
 /// Every plot is a PNG that decodes, of the scaled-up camera frame's size.

@@ -62,9 +62,10 @@ pub struct EvalArgs {
     /// Timesteps between the points of τ (10 points; the seed: one every 10).
     #[arg(long, default_value_t = 10)]
     horizon_stride: usize,
-    /// λ of the depth-aware trace's adherence [default: models::metrics::SEED_LAMBDA_DEPTH].
-    #[arg(long)]
-    lambda_depth: Option<f32>,
+    /// λ of the depth-aware trace's adherence (metres of depth error to normalised image
+    /// distance; models::metrics::SEED_LAMBDA_DEPTH).
+    #[arg(long, default_value_t = SEED_LAMBDA_DEPTH)]
+    lambda_depth: f32,
     /// The rig (arm bases, cameras) as TOML (default: ALOHA at 640×480).
     #[arg(long, value_name = "FILE")]
     rig: Option<PathBuf>,
@@ -77,7 +78,8 @@ pub struct EvalArgs {
     /// Closed loop: expert rate, Hz (0: every camera frame).
     #[arg(long, default_value_t = 5.0)]
     expert_hz: f64,
-    /// Closed loop: the task-success radius, metres (see `closed_loop`).
+    /// Closed loop: a run succeeds only if both end effectors end within this many metres of
+    /// their start pose (and no protective safety action, joints within limits).
     #[arg(long, default_value_t = success::DEFAULT_SUCCESS_RADIUS_M)]
     success_radius: f64,
     /// Write the results as JSON here.
@@ -198,7 +200,7 @@ fn evaluate(args: &EvalArgs) -> Result<EvalTable, EvalError> {
     if args.horizon_stride == 0 {
         return Err(EvalError::ZeroCount("horizon-stride"));
     }
-    let lambda_depth = args.lambda_depth.unwrap_or(SEED_LAMBDA_DEPTH);
+    let lambda_depth = args.lambda_depth;
     if !(lambda_depth.is_finite() && lambda_depth >= 0.0) {
         return Err(EvalError::LambdaDepth(lambda_depth));
     }
