@@ -282,3 +282,90 @@ pub fn write_json(path: &Path, report: &EvalTable) -> Result<(), EvalError> {
             err(e.to_string())
         })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(label: &str, experts: &[(&'static str, Option<f64>, bool)], ri: f64) -> EvalReport {
+        EvalReport {
+            mode: "offline",
+            model: label.into(),
+            label: label.into(),
+            seed: 0,
+            horizon_points: 10,
+            horizon_stride: 10,
+            lambda_depth: 1.0,
+            experts: experts
+                .iter()
+                .enumerate()
+                .map(|(index, &(kind, ss, defined))| ExpertScore {
+                    index,
+                    kind,
+                    camera: "cam_high".into(),
+                    ss,
+                    defined,
+                    samples: 1,
+                    skipped: 0,
+                    first_skip: None,
+                })
+                .collect(),
+            robustness: Robustness {
+                sigma: 0.1,
+                realisations: 3,
+                performance: "action_error",
+                p0: 0.5,
+                perturbed: vec![0.5],
+                ri,
+            },
+            frames: 1,
+            episodes: 1,
+            skipped_episodes: Vec::new(),
+            runs: Vec::new(),
+            plots: Vec::new(),
+            notes: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn the_table_has_the_seeds_columns_in_its_order_and_one_row_per_model() {
+        let table = EvalTable {
+            rows: vec![
+                row(
+                    "a",
+                    &[("trace2d", Some(0.12), true), ("bbox2d", Some(0.06), true)],
+                    0.8,
+                ),
+                row(
+                    "b",
+                    &[
+                        ("grasp", None, true),
+                        ("language", None, false),
+                        ("trace2d", Some(0.5), true),
+                        ("trace2d", Some(0.25), true),
+                    ],
+                    0.86,
+                ),
+            ],
+        };
+        let text = table.table();
+        let lines: Vec<&str> = text.lines().collect();
+        let header: Vec<&str> = lines[0].split(" | ").map(str::trim).collect();
+        assert_eq!(
+            header,
+            [
+                "Method",
+                "SS: Bounding Box",
+                "SS: Grasp Plan",
+                "SS: Trace 2D",
+                "SS: Trace 2D #2",
+                "SS: Language",
+                "RI(σ=0.1)"
+            ]
+        );
+        let a: Vec<&str> = lines[2].split(" | ").map(str::trim).collect();
+        assert_eq!(a, ["a", "0.0600", "-", "0.1200", "-", "-", "0.8000"]);
+        let b: Vec<&str> = lines[3].split(" | ").map(str::trim).collect();
+        assert_eq!(b, ["b", "-", "none", "0.5000", "0.2500", "n/a", "0.8600"]);
+    }
+}
