@@ -389,6 +389,54 @@ mod offline {
         assert_ne!(rows[0]["robustness"]["p0"], rows[1]["robustness"]["p0"]);
     }
 
+    /// Whether a wgpu adapter exists; `false` prints a loud SKIPPED, and with
+    /// `MIDMOE_REQUIRE_GPU=1` a missing adapter fails the test instead.
+    fn wgpu_adapter_or_skip(what: &str) -> bool {
+        if kernels::gpu::GpuContext::new().is_ok() {
+            return true;
+        }
+        let required = std::env::var("MIDMOE_REQUIRE_GPU").is_ok_and(|v| v == "1");
+        assert!(
+            !required,
+            "MIDMOE_REQUIRE_GPU=1 but there is no GPU adapter"
+        );
+        eprintln!("SKIPPED {what}: no GPU adapter; set MIDMOE_REQUIRE_GPU=1 to make this fail");
+        false
+    }
+
+    /// The same evaluation on the WGSL backend (lavapipe here) agrees with the CPU's.
+    #[test]
+    fn wgpu_backend_agrees_with_the_cpu() {
+        if !wgpu_adapter_or_skip("wgpu_backend_agrees_with_the_cpu") {
+            return;
+        }
+        let dir = temp_dir("offline-wgpu");
+        let args = ["--stride", "20", "--realisations", "1"];
+        let cpu = eval(&args, &dir.join("cpu.json"));
+        let mut gpu_args = args.to_vec();
+        gpu_args.extend(["--backend", "wgpu"]);
+        let gpu = eval(&gpu_args, &dir.join("gpu.json"));
+        assert!(
+            gpu["backend"].as_str().unwrap().starts_with("wgpu on "),
+            "{}",
+            gpu["backend"]
+        );
+        let close = |a: &serde_json::Value, b: &serde_json::Value| {
+            let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
+            (a - b).abs() <= 1e-4 * a.abs().max(1e-3)
+        };
+        for (c, g) in cpu["experts"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(gpu["experts"].as_array().unwrap())
+        {
+            assert!(close(&c["ss"], &g["ss"]), "{c} vs {g}");
+        }
+        assert!(close(&cpu["robustness"]["p0"], &gpu["robustness"]["p0"]));
+        assert!(close(&cpu["robustness"]["ri"], &gpu["robustness"]["ri"]));
+    }
+
     #[test]
     fn plots_are_valid_pngs() {
         let dir = temp_dir("offline-plots");

@@ -39,7 +39,7 @@ use super::plots::{PlotRequest, plot_expert};
 use super::report::{EvalReport, Robustness};
 use super::score::{ExpertTally, Scorer, decode};
 use super::success::judge;
-use super::{EvalError, EvalSetup, stream_seed};
+use super::{EvalError, EvalSetup, place_policy, stream_seed};
 
 pub(crate) struct ClosedLoopOptions {
     pub duration_s: f64,
@@ -76,6 +76,7 @@ pub(crate) fn evaluate(
     let mut performance = Vec::new();
     let mut plots = Vec::new();
     let mut frames = 0;
+    let mut backend = String::new();
     let mut notes = Vec::new();
     for r in 0..=setup.realisations {
         let (seed, sigma) = if r == 0 {
@@ -90,6 +91,7 @@ pub(crate) fn evaluate(
         p.add_episode(outcome.success);
         performance.push(p.value()?);
         if r == 0 {
+            backend = report.backend.clone();
             frames = recording.ticks.len() as u64;
             let unscored =
                 score_recording(setup, &scorer, &recording, opts, &mut tallies, &mut plots)?;
@@ -110,6 +112,7 @@ pub(crate) fn evaluate(
     Ok(EvalReport {
         mode: "closed_loop",
         model: setup.cfg.name.clone(),
+        backend,
         label: setup.label.clone(),
         seed: setup.seed,
         horizon_points: scorer.horizon().points,
@@ -181,7 +184,10 @@ fn one_run(
                 .collect()
         })
         .collect();
-    let policy = Policy::new(cfg, &setup.weights, &views, seed).map_err(|e| e.to_string())?;
+    let (policy, backend) = place_policy(setup.backend, || {
+        Policy::new(cfg, &setup.weights, &views, seed).map_err(|e| EvalError::Model(e.to_string()))
+    })
+    .map_err(|e| e.to_string())?;
     let mut sims: Vec<PtySim> = Vec::new();
     let mut arms = Vec::new();
     for (i, name) in ["left", "right"].into_iter().enumerate() {
@@ -191,7 +197,7 @@ fn one_run(
     }
     let labels = RunLabels {
         model: cfg.name.clone(),
-        backend: "cpu".to_owned(),
+        backend: backend.clone(),
     };
     let stop = Arc::new(AtomicBool::new(false));
     let result = run_system_recorded(

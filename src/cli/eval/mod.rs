@@ -31,6 +31,8 @@ use models::policy::policy_spec;
 use models::weights::WeightSet;
 
 use super::CliError;
+use super::model_cmds::Backend;
+use models::policy::Policy;
 pub use report::{EvalReport, EvalTable};
 
 #[derive(Debug, Args)]
@@ -43,6 +45,10 @@ pub struct EvalArgs {
     /// deterministic seeded weights).
     #[arg(long, value_name = "FILE")]
     weights: Vec<PathBuf>,
+    /// Which backend runs the experts and the policy: cpu, wgpu (any adapter, lavapipe
+    /// included) or auto (wgpu on a real GPU, else the CPU).
+    #[arg(long, value_enum, default_value_t = Backend::Cpu)]
+    backend: Backend,
     /// Offline over recorded episodes: a directory of ALOHA-layout HDF5 files (or one
     /// file). Without it: closed loop on the simulated bus.
     #[arg(long, value_name = "DIR")]
@@ -125,6 +131,8 @@ pub enum EvalError {
     },
     #[error("{0}")]
     Model(String),
+    #[error("--backend {0}")]
+    Backend(String),
     #[error("--{what}: {got} given for {models} --model(s); give none or one per model")]
     PerModel {
         what: &'static str,
@@ -166,6 +174,7 @@ pub(crate) struct EvalSetup {
     pub label: String,
     pub plots: Option<PathBuf>,
     pub plot_frames: usize,
+    pub backend: Backend,
 }
 
 pub fn run(args: EvalArgs) -> Result<(), CliError> {
@@ -336,6 +345,7 @@ fn model_setup(
         lambda_depth,
         plots,
         plot_frames: args.plot_frames,
+        backend: args.backend,
     })
 }
 
@@ -385,4 +395,37 @@ pub(crate) fn stream_seed(seed: u64, r: usize, stream: usize) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
+}
+
+/// Builds the policy (on the CPU: int8 calibration runs there) and moves it to the device
+/// when the backend says so, as `midmoe run` does: `auto` falls back to the CPU —
+/// rebuilding the policy — when there is no real GPU or it refuses the plans; `wgpu` makes
+/// those errors. Returns the policy and which backend runs it, with why.
+pub(crate) fn place_policy(
+    backend: Backend,
+    build: impl Fn() -> Result<Policy, EvalError>,
+) -> Result<(Policy, String), EvalError> {
+    use kernels::gpu::{BackendPref, Choice, choose};
+    let pref = match backend {
+        Backend::Cpu => return Ok((build()?, "cpu".to_owned())),
+        Backend::Wgpu => BackendPref::Wgpu,
+        Backend::Auto => BackendPref::Auto,
+    };
+    let ctx = match choose(pref) {
+        Ok(Choice::Wgpu(ctx)) => ctx,
+        Ok(Choice::Cpu(reason)) => return Ok((build()?, format!("cpu (auto: {reason})"))),
+        Err(e) if backend == Backend::Auto => {
+            return Ok((build()?, format!("cpu (auto: no GPU: {e})")));
+        }
+        Err(e) => return Err(EvalError::Backend(format!("wgpu: {e}"))),
+    };
+    let adapter = ctx.info.name.clone();
+    match build()?.to_gpu(&ctx) {
+        Ok(p) => Ok((p, format!("wgpu on {adapter}"))),
+        Err(e) if backend == Backend::Auto => Ok((
+            build()?,
+            format!("cpu (auto: {adapter} refused the plans: {e})"),
+        )),
+        Err(e) => Err(EvalError::Backend(format!("wgpu on {adapter}: {e}"))),
+    }
 }

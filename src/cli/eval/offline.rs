@@ -29,7 +29,7 @@ use super::episodes::{list_episodes, plot_indices};
 use super::plots::{PlotRequest, plot_expert};
 use super::report::{EvalReport, Robustness};
 use super::score::{ExpertTally, Scorer, decode};
-use super::{EvalError, EvalSetup, stream_seed};
+use super::{EvalError, EvalSetup, place_policy, stream_seed};
 
 /// Everything one policy evaluation pass holds.
 struct Evaluator<'s> {
@@ -52,6 +52,8 @@ struct Evaluator<'s> {
     init: Vec<f32>,
     actions: Vec<f32>,
     recorded: Vec<f32>,
+    /// Which backend ran the policy, and why.
+    backend: String,
     frames_scored: u64,
     policy_frames: u64,
     plots: Vec<PathBuf>,
@@ -149,8 +151,10 @@ impl<'s> Evaluator<'s> {
                     .collect()
             })
             .collect();
-        let policy = Policy::new(cfg, &setup.weights, &views, setup.seed)
-            .map_err(|e| EvalError::Model(e.to_string()))?;
+        let (policy, backend) = place_policy(setup.backend, || {
+            Policy::new(cfg, &setup.weights, &views, setup.seed)
+                .map_err(|e| EvalError::Model(e.to_string()))
+        })?;
         let parts = policy.into_parts();
         let m = setup.realisations;
         let k = parts.experts.len();
@@ -192,6 +196,7 @@ impl<'s> Evaluator<'s> {
             actions: vec![0.0; chunk],
             recorded: Vec::with_capacity(chunk),
             parts,
+            backend,
             frames_scored: 0,
             policy_frames: 0,
             plots: Vec::new(),
@@ -353,6 +358,7 @@ impl<'s> Evaluator<'s> {
         Ok(EvalReport {
             mode: "offline",
             model: setup.cfg.name.clone(),
+            backend: self.backend,
             label: setup.label.clone(),
             seed: setup.seed,
             horizon_points: self.scorer.horizon().points,

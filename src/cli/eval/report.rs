@@ -46,6 +46,8 @@ pub struct EvalReport {
     /// `offline` or `closed_loop`.
     pub mode: &'static str,
     pub model: String,
+    /// Which backend ran the experts and the policy (and why, for `auto`).
+    pub backend: String,
     /// The table's row label.
     pub label: String,
     pub seed: u64,
@@ -151,9 +153,10 @@ impl EvalReport {
         let r = &self.robustness;
         let _ = writeln!(
             out,
-            "{} ({}, σ = {}, m = {}, seed {}, τ {} points every {} steps): P = {}: P_0 = {:.6}, P_j = [{}]",
+            "{} ({}, {}, σ = {}, m = {}, seed {}, τ {} points every {} steps): P = {}: P_0 = {:.6}, P_j = [{}]",
             self.label,
             self.mode.replace('_', " "),
+            self.backend,
             r.sigma,
             r.realisations,
             self.seed,
@@ -291,6 +294,7 @@ mod tests {
         EvalReport {
             mode: "offline",
             model: label.into(),
+            backend: "cpu".into(),
             label: label.into(),
             seed: 0,
             horizon_points: 10,
