@@ -11,6 +11,7 @@
 //! then RI), written as JSON with `--json FILE` and as PNG plots of each expert's
 //! representation against τ on the camera image with `--plots DIR`.
 
+mod backend;
 mod closed_loop;
 #[cfg(feature = "hdf5")]
 mod episodes;
@@ -32,7 +33,7 @@ use models::weights::WeightSet;
 
 use super::CliError;
 use super::model_cmds::Backend;
-use models::policy::Policy;
+pub(crate) use backend::place_policy;
 pub use report::{EvalReport, EvalTable};
 
 #[derive(Debug, Args)]
@@ -395,37 +396,4 @@ pub(crate) fn stream_seed(seed: u64, r: usize, stream: usize) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
-}
-
-/// Builds the policy (on the CPU: int8 calibration runs there) and moves it to the device
-/// when the backend says so, as `midmoe run` does: `auto` falls back to the CPU —
-/// rebuilding the policy — when there is no real GPU or it refuses the plans; `wgpu` makes
-/// those errors. Returns the policy and which backend runs it, with why.
-pub(crate) fn place_policy(
-    backend: Backend,
-    build: impl Fn() -> Result<Policy, EvalError>,
-) -> Result<(Policy, String), EvalError> {
-    use kernels::gpu::{BackendPref, Choice, choose};
-    let pref = match backend {
-        Backend::Cpu => return Ok((build()?, "cpu".to_owned())),
-        Backend::Wgpu => BackendPref::Wgpu,
-        Backend::Auto => BackendPref::Auto,
-    };
-    let ctx = match choose(pref) {
-        Ok(Choice::Wgpu(ctx)) => ctx,
-        Ok(Choice::Cpu(reason)) => return Ok((build()?, format!("cpu (auto: {reason})"))),
-        Err(e) if backend == Backend::Auto => {
-            return Ok((build()?, format!("cpu (auto: no GPU: {e})")));
-        }
-        Err(e) => return Err(EvalError::Backend(format!("wgpu: {e}"))),
-    };
-    let adapter = ctx.info.name.clone();
-    match build()?.to_gpu(&ctx) {
-        Ok(p) => Ok((p, format!("wgpu on {adapter}"))),
-        Err(e) if backend == Backend::Auto => Ok((
-            build()?,
-            format!("cpu (auto: {adapter} refused the plans: {e})"),
-        )),
-        Err(e) => Err(EvalError::Backend(format!("wgpu on {adapter}: {e}"))),
-    }
 }
