@@ -248,3 +248,37 @@ pub fn compute(
     staged.commit()?;
     Ok(record)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stats_add_and_merge_like_one_pass_over_everything() {
+        let (mut a, mut b, mut all) = (
+            ExpertStats::default(),
+            ExpertStats::default(),
+            ExpertStats::default(),
+        );
+        for v in [0.5, 0.25] {
+            a.add(v);
+            all.add(v);
+        }
+        b.undefined(7, "behind".into());
+        all.undefined(7, "behind".into());
+        b.add(0.75);
+        all.add(0.75);
+        let mut merged = ExpertStats::default();
+        merged.merge(&a);
+        merged.merge(&b);
+        assert_eq!(merged, all);
+        assert_eq!(merged.defined, 3);
+        assert_eq!(merged.max, Some(0.75));
+        assert_eq!(merged.sum, 1.5);
+        assert_eq!(merged.first_undefined.as_deref(), Some("frame 7: behind"));
+        // An expert with no frames keeps no maximum.
+        let mut none = ExpertStats::default();
+        none.merge(&ExpertStats::default());
+        assert_eq!(none.max, None);
+    }
+}
