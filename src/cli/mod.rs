@@ -162,6 +162,10 @@ pub enum CliError {
     Model(#[source] models::config::ConfigError),
     #[error("bus cycle: {0}")]
     BusCycle(#[source] runtime::bus_cycle::BusCycleError),
+    #[error("{0}")]
+    Calibration(#[source] models::calibration::CalibrationFileError),
+    #[error("wgpu backend: {0}")]
+    Gpu(#[source] models::policy::PolicyError),
     #[error(transparent)]
     Dataset(dataset::DatasetError),
 }
