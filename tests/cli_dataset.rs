@@ -375,6 +375,60 @@ mod with_hdf5 {
         }
     }
 
+    /// Whether a wgpu adapter exists; `false` prints a loud SKIPPED, and with
+    /// `MIDMOE_REQUIRE_GPU=1` a missing adapter fails the test instead.
+    fn wgpu_adapter_or_skip(what: &str) -> bool {
+        if kernels::gpu::GpuContext::new().is_ok() {
+            return true;
+        }
+        let required = std::env::var("MIDMOE_REQUIRE_GPU").is_ok_and(|v| v == "1");
+        assert!(
+            !required,
+            "MIDMOE_REQUIRE_GPU=1 but there is no GPU adapter"
+        );
+        eprintln!("SKIPPED {what}: no GPU adapter; set MIDMOE_REQUIRE_GPU=1 to make this fail");
+        false
+    }
+
+    #[test]
+    fn weights_on_wgpu_agree_with_the_cpu() {
+        if !wgpu_adapter_or_skip("weights_on_wgpu_agree_with_the_cpu") {
+            return;
+        }
+        let (cpu, gpu) = (scratch("backend-cpu"), scratch("backend-wgpu"));
+        let model = Path::new(env!("CARGO_MANIFEST_DIR")).join(FIVE_EXPERTS);
+        let data = fixture();
+        for (dir, backend) in [(&cpu, "cpu"), (&gpu, "wgpu")] {
+            let args = [
+                "weights",
+                "--dataset",
+                s(&data),
+                "--model",
+                s(&model),
+                "--backend",
+                backend,
+                "--out",
+                s(dir),
+            ];
+            let out = midmoe(&args, &[]);
+            assert_ok(&out);
+            assert_eq!(json(&dir.join("summary.json"))["backend"], backend);
+        }
+        for ep in EPISODES {
+            for file in ["adherence.npy", "weights.npy"] {
+                let (sa, a) = npy(&cpu.join(ep).join(file));
+                let (sb, b) = npy(&gpu.join(ep).join(file));
+                assert_eq!(sa, sb);
+                for (x, y) in a.iter().zip(&b) {
+                    assert!(
+                        x.is_nan() == y.is_nan() && (x.is_nan() || (x - y).abs() < 1e-5),
+                        "{ep} {file}: {x} vs {y}"
+                    );
+                }
+            }
+        }
+    }
+
     /// Every file under `dir`, relative, with its bytes; summary.json without its `run`
     /// section (timings and how many episodes this run computed).
     fn snapshot(dir: &Path) -> Vec<(String, Vec<u8>)> {

@@ -12,7 +12,7 @@ mod histogram;
 #[cfg(test)]
 mod tests;
 
-pub use histogram::{bin_counts, histogram_png, tick_label};
+pub use histogram::histogram_png;
 
 use std::fs::File;
 use std::io::{BufWriter, Write};

@@ -52,6 +52,21 @@ impl LambdaArg {
 pub enum WeightsBackend {
     /// The CPU kernels.
     Cpu,
+    /// wgpu on a real GPU (discrete or integrated), the CPU otherwise.
+    Auto,
+    /// wgpu on any adapter, CPU adapters (lavapipe) included.
+    Wgpu,
+}
+
+impl WeightsBackend {
+    #[cfg_attr(not(feature = "hdf5"), allow(dead_code))]
+    pub fn pref(self) -> kernels::gpu::BackendPref {
+        match self {
+            Self::Cpu => kernels::gpu::BackendPref::Cpu,
+            Self::Auto => kernels::gpu::BackendPref::Auto,
+            Self::Wgpu => kernels::gpu::BackendPref::Wgpu,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Args)]

@@ -5,14 +5,18 @@
 //! Only the experts' tensors are built (not the camera trunks or the transformer), so a
 //! deterministic model costs the experts' memory alone. Experts marked `int8` run in f32
 //! here: int8 ranges are calibrated per deployment, and the weights are meant to measure
-//! the experts as trained.
+//! the experts as trained. On wgpu each expert's plan runs as one submit and one readback
+//! per frame; preprocessing and decoding stay on the CPU.
 
 use std::path::Path;
 use std::sync::Arc;
 
 use kernels::cpu::image::{ResizeShape, resize_normalize};
+use kernels::gpu::Choice;
 use models::config::{ModelConfig, RepresentationKind};
+use models::exec::Executor;
 use models::exec_cpu::CpuExecutor;
+use models::exec_gpu::GpuExecutor;
 use models::expert::{expert_plan, expert_spec};
 use models::plan::TensorId;
 use models::representation::{Representation, RepresentationError};
@@ -24,7 +28,7 @@ struct Runner {
     kind: RepresentationKind,
     height: usize,
     width: usize,
-    exec: CpuExecutor,
+    exec: Executor,
     /// The preprocessed input `[3, height, width]`.
     image: Vec<f32>,
     head: TensorId,
@@ -39,8 +43,13 @@ pub struct Experts {
 
 impl Experts {
     /// Builds the experts of `cfg` from `weights` (a safetensors file with `experts.{j}.*`)
-    /// or, without one, the deterministic seeded weights `midmoe forward` and `bench` use.
-    pub fn load(cfg: &ModelConfig, weights: Option<&Path>) -> Result<Self, DatasetError> {
+    /// or, without one, the deterministic seeded weights `midmoe forward` and `bench` use,
+    /// on the backend `choice` names.
+    pub fn load(
+        cfg: &ModelConfig,
+        weights: Option<&Path>,
+        choice: &Choice,
+    ) -> Result<Self, DatasetError> {
         let d = cfg.transformer.d_model;
         let ws = match weights {
             Some(path) => {
@@ -63,11 +72,19 @@ impl Experts {
             let head = plan.output("head").ok_or_else(|| {
                 DatasetError::Weights(format!("expert{j}: the plan has no `head` output"))
             })?;
+            let exec = match choice {
+                Choice::Cpu(_) => Executor::Cpu(CpuExecutor::new(Arc::clone(&plan))),
+                Choice::Wgpu(ctx) => Executor::Gpu(Box::new(
+                    GpuExecutor::new(Arc::clone(ctx), Arc::clone(&plan)).map_err(|err| {
+                        DatasetError::Weights(format!("expert{j} on wgpu: {err}"))
+                    })?,
+                )),
+            };
             runners.push(Runner {
                 kind: e.kind,
                 height: e.height,
                 width: e.width,
-                exec: CpuExecutor::new(Arc::clone(&plan)),
+                exec,
                 image: vec![0.0; 3 * e.height * e.width],
                 head,
             });
@@ -116,8 +133,13 @@ impl Experts {
         r.exec
             .set_input("image", &r.image)
             .map_err(|e| DatasetError::Weights(format!("expert{j}: {e}")))?;
-        r.exec.run();
-        Ok(decode(r.kind, r.exec.tensor(r.head)))
+        r.exec
+            .run()
+            .map_err(|e| DatasetError::Weights(format!("expert{j}: {e}")))?;
+        let raw = r.exec.output_id(r.head).ok_or_else(|| {
+            DatasetError::Weights(format!("expert{j}: no `head` output after the run"))
+        })?;
+        Ok(decode(r.kind, raw))
     }
 }
 

@@ -1,3 +1,4 @@
+use super::histogram::{bin_counts, tick_label};
 use super::*;
 
 const BG: [u8; 3] = [0, 0, 0];

@@ -53,10 +53,19 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
         .collect::<Result<Vec<_>, _>>()?;
     let files = episodes::list(&args.dataset)?;
     episodes::ensure_dir(&args.out)?;
-    let mut experts = Experts::load(&cfg, args.weights.as_deref())?;
+    let choice = kernels::gpu::choose(args.backend.pref())
+        .map_err(|e| DatasetError::Argument(format!("--backend: wgpu: {e}")))?;
+    let backend = match &choice {
+        kernels::gpu::Choice::Cpu(_) => "cpu",
+        kernels::gpu::Choice::Wgpu(_) => "wgpu",
+    };
+    if args.backend != crate::cli::dataset::args::WeightsBackend::Cpu {
+        eprintln!("backend: {choice}");
+    }
+    let mut experts = Experts::load(&cfg, args.weights.as_deref(), &choice)?;
     let stop_after = stop_after_from_env()?;
 
-    let base_inputs = base_fingerprint(args, &cfg, &rig)?;
+    let base_inputs = base_fingerprint(args, &cfg, &rig, backend)?;
     let ctx = Context {
         rig: &rig,
         arms: rig.bimanual(),
@@ -186,6 +195,7 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
         computed,
         computed_frames,
         expert_seconds,
+        backend,
     });
     episodes::write_json(&args.out.join("summary.json"), &summary)?;
     if !all_weights.is_empty() {
@@ -229,6 +239,7 @@ fn base_fingerprint(
     args: &WeightsArgs,
     cfg: &ModelConfig,
     rig: &models::geometry::RigConfig,
+    backend: &str,
 ) -> Result<serde_json::Value, DatasetError> {
     let weights = match &args.weights {
         None => json!("deterministic"),
@@ -254,7 +265,8 @@ fn base_fingerprint(
         "weights": weights,
         "rig": to_json("rig", serde_json::to_value(rig))?,
         "horizon": args.horizon,
-        "backend": "cpu",
+        // The backends agree to rounding, not bit for bit: a change recomputes.
+        "backend": backend,
         "precision": "f32",
     }))
 }
@@ -302,6 +314,7 @@ struct SummaryParts<'a> {
     computed: usize,
     computed_frames: usize,
     expert_seconds: f64,
+    backend: &'a str,
 }
 
 fn summary_json(p: SummaryParts<'_>) -> serde_json::Value {
@@ -334,6 +347,7 @@ fn summary_json(p: SummaryParts<'_>) -> serde_json::Value {
         "command": "weights",
         "dataset": p.args.dataset.display().to_string(),
         "model": p.cfg.name,
+        "backend": p.backend,
         "weights_file": p.args.weights.as_ref().map(|w| w.display().to_string()),
         "lambda": p.args.lambda.name(),
         "horizon": {"timesteps": p.args.horizon, "points": p.horizon.points, "stride": p.horizon.stride},
