@@ -22,6 +22,7 @@ fn stderr(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+#[cfg_attr(not(feature = "hdf5"), allow(dead_code))]
 fn assert_ok(out: &Output) {
     assert!(out.status.success(), "failed: {}", stderr(out));
 }

@@ -12,6 +12,8 @@ mod histogram;
 #[cfg(test)]
 mod tests;
 
+// Unused in a build without the reports that plot (weights needs `hdf5`).
+#[allow(unused_imports)]
 pub use histogram::histogram_png;
 
 use std::fs::File;
