@@ -166,14 +166,14 @@ pub enum CliError {
     Model(#[source] models::config::ConfigError),
     #[error("bus cycle: {0}")]
     BusCycle(#[source] runtime::bus_cycle::BusCycleError),
-    #[error(transparent)]
-    Dataset(dataset::DatasetError),
     #[error("eval: {0}")]
     Eval(#[source] eval::EvalError),
     #[error("{0}")]
     Calibration(#[source] models::calibration::CalibrationFileError),
     #[error("wgpu backend: {0}")]
     Gpu(#[source] models::policy::PolicyError),
+    #[error(transparent)]
+    Dataset(dataset::DatasetError),
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {
