@@ -1,28 +1,10 @@
 //! The `midmoe` binary on bad input: a clear error naming what is wrong, a failure exit
 //! code, never a panic.
 
-use std::process::{Command, Output};
+use std::process::Command;
 
-fn midmoe(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_midmoe"))
-        .args(args)
-        .output()
-        .expect("the binary runs")
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn assert_clean_failure(out: &Output, needle: &str) {
-    let err = stderr(out);
-    assert!(!out.status.success(), "should fail: {err}");
-    assert!(!err.contains("panicked"), "panicked: {err}");
-    assert!(
-        err.contains(needle),
-        "error should mention {needle:?}: {err}"
-    );
-}
+mod support;
+use support::{assert_clean_failure, midmoe, stderr};
 
 fn temp_file(name: &str, contents: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("midmoe-cli-{}", std::process::id()));

@@ -84,7 +84,7 @@ impl From<Summary> for P50Max {
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct ExpertReport {
     /// Time per run (preprocessing + the ResNet + heads), ms.
-    pub ms: P2,
+    pub ms: P3,
     /// How old its output was when the policy used it (policy observation time − the
     /// expert's observation time), ms; a masked use counts with its age.
     pub staleness_ms: P50Max,

@@ -22,6 +22,8 @@ use models::weights::WeightSet;
 use super::CliError;
 
 mod bench;
+mod bench_system;
+mod latency_chart;
 pub use bench::{BenchArgs, bench};
 
 /// Which backend runs the models.

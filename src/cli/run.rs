@@ -184,6 +184,29 @@ fn backend_of(s: &str) -> Result<Backend, CliError> {
 }
 
 pub fn run(args: RunArgs) -> Result<(), CliError> {
+    let done = run_report(args)?;
+    print!("{}", done.report.table());
+    for line in &done.sim_summaries {
+        println!("{line}");
+    }
+    if let Some(path) = done.report_path {
+        write_report(&path, &done.report)?;
+        println!("report: {}", path.display());
+    }
+    Ok(())
+}
+
+/// What a finished run hands back: the report, one summary line per simulated bus, and
+/// where `--report` asked the JSON to go.
+pub(super) struct FinishedRun {
+    pub report: runtime::telemetry::RunReport,
+    pub sim_summaries: Vec<String>,
+    pub report_path: Option<PathBuf>,
+}
+
+/// The whole run (`midmoe run` and `midmoe bench --system`): everything but printing the
+/// report and writing it.
+pub(super) fn run_report(args: RunArgs) -> Result<FinishedRun, CliError> {
     let file: RunFile = match &args.config {
         Some(p) => {
             let text = std::fs::read_to_string(p)
@@ -416,19 +439,19 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
     done.store(true, Ordering::Relaxed);
     let _ = watcher.join();
     let report = result.map_err(|e| CliError::Argument(format!("run: {e}")))?;
-    print!("{}", report.table());
+    let mut sim_summaries = Vec::with_capacity(sims.len());
     for sim in sims {
         let stats = sim.stop().map_err(|e| CliError::Sim(e.into()))?;
-        println!(
+        sim_summaries.push(format!(
             "simulated bus: {} requests, {} replies, {} dropped, {} corrupted, {} late",
             stats.requests, stats.replies, stats.dropped, stats.corrupted, stats.late
-        );
+        ));
     }
-    if let Some(path) = report_path {
-        write_report(&path, &report)?;
-        println!("report: {}", path.display());
-    }
-    Ok(())
+    Ok(FinishedRun {
+        report,
+        sim_summaries,
+        report_path,
+    })
 }
 
 /// The run time's policy runs on the CPU executors in this build (the WGSL kernels and

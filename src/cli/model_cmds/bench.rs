@@ -1,5 +1,6 @@
 //! `midmoe bench`: per-module latency on the CPU kernels or the WGSL backend (`GpuExecutor`),
-//! and with `--per-kernel` the GPU time of each op kind from timestamp queries.
+//! and with `--per-kernel` the GPU time of each op kind from timestamp queries; with
+//! `--system`, the whole run time per component (`bench_system`).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -21,6 +22,8 @@ use models::transformer::timestep_sinusoid;
 use models::weights::{WeightSet, deterministic_tensor, deterministic_u8};
 use runtime::latency::LatencyRecorder;
 
+use super::bench_system::{DEFAULT_DURATION_S, SystemBench, bench_system, check_output};
+use super::latency_chart::{Component, write_json_atomically, write_latency_chart};
 use super::{Backend, ModelArgs, build_err, module_plan};
 use crate::cli::CliError;
 
@@ -36,9 +39,25 @@ pub struct BenchArgs {
     /// Also write the figures as JSON.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
+    /// Also draw the figures as a PNG bar chart (p50 / p99 / max per module, log-scale ms).
+    #[arg(long, value_name = "FILE")]
+    png: Option<PathBuf>,
     /// On wgpu: the GPU time of each op kind per module (timestamp queries).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "system")]
     per_kernel: bool,
+    /// The whole run time instead of single modules: synthetic cameras, the experts, the
+    /// policy, the control loop and simulated buses, reported per component from the run's
+    /// telemetry.
+    #[arg(long)]
+    system: bool,
+    /// With --system: seconds to run [default: 10].
+    #[arg(
+        long,
+        requires = "system",
+        value_name = "S",
+        allow_negative_numbers = true
+    )]
+    duration: Option<f64>,
 }
 
 /// Why one module could not be timed on a backend.
@@ -293,8 +312,35 @@ fn modules(
     Ok(out)
 }
 
-/// Per-module latency (p50, p99, max) over repeated runs after warm-up.
+/// The kernels' threads: the caller and one helper unless `MIDMOE_THREADS=1`.
+fn threads() -> usize {
+    if std::env::var_os("MIDMOE_THREADS").is_some_and(|v| v == "1") {
+        1
+    } else {
+        2
+    }
+}
+
+/// Per-module latency (p50, p99, max) over repeated runs after warm-up; with `--system`,
+/// per component of a whole run.
 pub fn bench(args: BenchArgs) -> Result<(), CliError> {
+    if args.system {
+        return bench_system(&SystemBench {
+            model: &args.model.model,
+            weights: args.model.weights.as_deref(),
+            backend: args.backend,
+            duration_s: args.duration.unwrap_or(DEFAULT_DURATION_S),
+            json: args.json.as_deref(),
+            png: args.png.as_deref(),
+            threads: threads(),
+        });
+    }
+    if let Some(p) = &args.json {
+        check_output("--json", p)?;
+    }
+    if let Some(p) = &args.png {
+        check_output("--png", p)?;
+    }
     let choice = args.backend.choose()?;
     println!("backend: {choice}");
     let (cfg, ws) = args.model.load()?;
@@ -395,11 +441,7 @@ fn report(
     runs: usize,
     rows: &[Row],
 ) -> Result<(), CliError> {
-    let threads = if std::env::var_os("MIDMOE_THREADS").is_some_and(|v| v == "1") {
-        1
-    } else {
-        2
-    };
+    let threads = threads();
     let (backend, adapter) = match choice {
         Choice::Wgpu(ctx) => ("wgpu", Some(ctx.info.name.clone())),
         Choice::Cpu(_) => ("cpu", None),
@@ -449,8 +491,23 @@ fn report(
         if args.per_kernel {
             doc["per_kernel"] = serde_json::Value::Object(kernels);
         }
-        std::fs::write(path, serde_json::to_string_pretty(&doc).unwrap_or_default())
-            .map_err(|e| CliError::Argument(format!("{}: {e}", path.display())))?;
+        write_json_atomically("--json", path, &doc)?;
+    }
+    if let Some(path) = &args.png {
+        let timed: Vec<Component> = rows
+            .iter()
+            .filter_map(|r| {
+                let [p50_ms, p99_ms, max_ms] = *r.stats.as_ref().ok()?;
+                Some(Component {
+                    name: r.name.clone(),
+                    p50_ms,
+                    p99_ms,
+                    max_ms,
+                })
+            })
+            .collect();
+        let title = format!("midmoe bench {} {backend} {runs} runs", cfg.name);
+        write_latency_chart(path, &title, &timed)?;
     }
     Ok(())
 }

@@ -1,0 +1,194 @@
+//! What `midmoe bench` and `midmoe bench --system` both write: latency rows as JSON and as
+//! a PNG bar chart (p50 / p99 / max per component on a log-scale ms axis — the components
+//! span microseconds to hundreds of milliseconds).
+
+use std::path::Path;
+
+use crate::cli::CliError;
+use crate::cli::plot::{Canvas, write_atomic};
+
+/// One timed component, in ms.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Component {
+    pub name: String,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+}
+
+impl Component {
+    /// The JSON figures of `midmoe bench --json`.
+    pub fn json(&self) -> serde_json::Value {
+        serde_json::json!({"p50_ms": self.p50_ms, "p99_ms": self.p99_ms, "max_ms": self.max_ms})
+    }
+}
+
+/// Writes `doc` whole or not at all (a temporary sibling renamed over `path`).
+pub fn write_json_atomically(
+    flag: &str,
+    path: &Path,
+    doc: &serde_json::Value,
+) -> Result<(), CliError> {
+    let err =
+        |e: &dyn std::fmt::Display| CliError::Argument(format!("{flag} {}: {e}", path.display()));
+    let text = serde_json::to_string_pretty(doc).map_err(|e| err(&e))?;
+    write_atomic(path, text.as_bytes()).map_err(|e| err(&e))
+}
+
+const BACKGROUND: [u8; 3] = [255, 255, 255];
+const INK: [u8; 3] = [30, 30, 30];
+const GRID: [u8; 3] = [210, 210, 210];
+/// p50, p99, max.
+const BAR_COLOURS: [[u8; 3]; 3] = [[40, 90, 200], [240, 150, 30], [200, 40, 40]];
+const BAR_NAMES: [&str; 3] = ["p50", "p99", "max"];
+/// Font scale 2: 12 px a character, 14 px tall.
+const CHAR_W: f32 = 12.0;
+const ROW_H: f32 = 30.0;
+const BAR_H: f32 = 7.0;
+const PLOT_W: f32 = 640.0;
+const TOP: f32 = 70.0;
+
+/// The decades the axis spans: from the one at or below the smallest positive figure to the
+/// one at or above the largest (one decade when every figure is equal).
+fn decades(rows: &[Component]) -> Option<(i32, i32)> {
+    let values = rows
+        .iter()
+        .flat_map(|c| [c.p50_ms, c.p99_ms, c.max_ms])
+        .filter(|v| v.is_finite() && *v > 0.0);
+    let (lo, hi) = values.fold(None, |acc: Option<(f64, f64)>, v| match acc {
+        None => Some((v, v)),
+        Some((lo, hi)) => Some((lo.min(v), hi.max(v))),
+    })?;
+    let (a, b) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
+    Some((a, b.max(a + 1)))
+}
+
+/// Where `ms` falls on the axis, in pixels from its left end (`None`: not drawable).
+fn x_of(ms: f64, (a, b): (i32, i32)) -> Option<f32> {
+    (ms.is_finite() && ms > 0.0)
+        .then(|| ((ms.log10() - f64::from(a)) / f64::from(b - a) * f64::from(PLOT_W)) as f32)
+}
+
+/// The decade's label: 0.001 … 1000.
+fn decade_label(k: i32) -> String {
+    if k >= 0 {
+        format!("{}", 10f64.powi(k))
+    } else {
+        format!("{:.*}", (-k) as usize, 10f64.powi(k))
+    }
+}
+
+/// A horizontal bar chart: one row per component, a bar each for p50, p99 and max.
+pub fn write_latency_chart(path: &Path, title: &str, rows: &[Component]) -> Result<(), CliError> {
+    let err =
+        |e: &dyn std::fmt::Display| CliError::Argument(format!("--png {}: {e}", path.display()));
+    let axis = decades(rows).ok_or_else(|| err(&"no positive latency to draw"))?;
+    let longest = rows
+        .iter()
+        .map(|c| Canvas::text_width(&c.name, 2))
+        .max()
+        .unwrap_or(0) as f32;
+    let left = 16.0 + longest + 16.0;
+    let width = (left + PLOT_W + 40.0) as u32;
+    let height = (TOP + ROW_H * rows.len() as f32 + 60.0) as u32;
+    let mut c = Canvas::new(width, height, BACKGROUND);
+    c.text(16.0, 12.0, title, INK, 2);
+    for (i, (name, colour)) in BAR_NAMES.iter().zip(BAR_COLOURS).enumerate() {
+        let x = left + 110.0 * i as f32;
+        c.rect(x, 40.0, x + 14.0, 54.0, colour, true);
+        c.text(x + 20.0, 40.0, name, INK, 2);
+    }
+    let bottom = TOP + ROW_H * rows.len() as f32;
+    for k in axis.0..=axis.1 {
+        let x = left + x_of(10f64.powi(k), axis).unwrap_or(0.0);
+        c.line(x, TOP - 4.0, x, bottom, GRID, 1.0);
+        let label = decade_label(k);
+        c.text(
+            x - CHAR_W * label.len() as f32 / 2.0,
+            bottom + 6.0,
+            &label,
+            INK,
+            2,
+        );
+    }
+    c.text(
+        left + PLOT_W / 2.0 - 80.0,
+        bottom + 28.0,
+        "ms (log scale)",
+        INK,
+        2,
+    );
+    for (i, row) in rows.iter().enumerate() {
+        let y = TOP + ROW_H * i as f32;
+        c.text(16.0, y + 8.0, &row.name, INK, 2);
+        for (j, (v, colour)) in [row.p50_ms, row.p99_ms, row.max_ms]
+            .into_iter()
+            .zip(BAR_COLOURS)
+            .enumerate()
+        {
+            if let Some(x) = x_of(v, axis) {
+                let y0 = y + 4.0 + (BAR_H + 1.0) * j as f32;
+                c.rect(left, y0, left + x.max(1.0), y0 + BAR_H, colour, true);
+            }
+        }
+    }
+    c.line(left, TOP - 4.0, left, bottom, INK, 1.0);
+    c.line(left, bottom, left + PLOT_W, bottom, INK, 1.0);
+    c.save_png(path).map_err(|e| err(&e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(p50: f64, p99: f64, max: f64) -> Component {
+        Component {
+            name: "x".into(),
+            p50_ms: p50,
+            p99_ms: p99,
+            max_ms: max,
+        }
+    }
+
+    #[test]
+    fn the_axis_spans_whole_decades_around_the_positive_figures() {
+        assert_eq!(
+            decades(&[row(0.013, 0.5, 2.0), row(0.0, 120.0, f64::NAN)]),
+            Some((-2, 3))
+        );
+        assert_eq!(decades(&[row(1.0, 1.0, 1.0)]), Some((0, 1)));
+        assert_eq!(decades(&[row(0.0, -1.0, f64::NAN)]), None);
+    }
+
+    #[test]
+    fn figures_map_to_their_log_position() {
+        let axis = (-1, 1);
+        assert_eq!(x_of(0.1, axis), Some(0.0));
+        assert_eq!(x_of(1.0, axis), Some(PLOT_W / 2.0));
+        assert_eq!(x_of(10.0, axis), Some(PLOT_W));
+        assert_eq!(x_of(0.0, axis), None);
+    }
+
+    #[test]
+    fn decade_labels_are_plain_numbers() {
+        assert_eq!(decade_label(-2), "0.01");
+        assert_eq!(decade_label(0), "1");
+        assert_eq!(decade_label(2), "100");
+    }
+
+    #[test]
+    fn json_is_written_whole_or_not_at_all() {
+        let dir = std::env::temp_dir().join(format!("midmoe-chart-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("a.json");
+        write_json_atomically("--json", &path, &serde_json::json!({"a": 1})).unwrap();
+        let back: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(back["a"], 1);
+        let missing = dir.join("no").join("b.json");
+        let e = write_json_atomically("--json", &missing, &serde_json::json!({})).unwrap_err();
+        assert!(e.to_string().contains("b.json"), "{e}");
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1, "only a.json");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
