@@ -173,7 +173,11 @@ fn system_bench_refuses_bad_arguments_and_writes_nothing() {
         dir.to_str().unwrap(),
     ]);
     assert_clean_failure(&out, "is a directory");
-    // --duration belongs to --system.
+    // --runs and --per-kernel belong to the per-module bench, --duration to --system.
+    for flag in [&["--runs", "3"][..], &["--per-kernel"][..]] {
+        let out = system(flag);
+        assert_clean_failure(&out, flag[0]);
+    }
     let out = midmoe(&["bench", "--model", "tiny", "--duration", "1"]);
     assert_clean_failure(&out, "--system");
     assert!(entries(&dir).is_empty(), "{:?}", entries(&dir));

@@ -34,7 +34,7 @@ pub struct BenchArgs {
     #[arg(long, value_enum, default_value_t = Backend::Auto)]
     backend: Backend,
     /// Timed runs per module (after 2 warm-up runs).
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, conflicts_with = "system")]
     runs: usize,
     /// Also write the figures as JSON.
     #[arg(long, value_name = "FILE")]
