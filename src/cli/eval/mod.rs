@@ -7,9 +7,14 @@
 //! - offline (`--dataset DIR`, ALOHA HDF5 episodes; feature `hdf5`): see [`offline`];
 //! - closed loop (default): the runtime on the simulated bus; see [`closed_loop`].
 //!
-//! Printed like the seed's table (one row per model, one column per representation's SS,
-//! then RI), written as JSON with `--json FILE` and as PNG plots of each expert's
-//! representation against τ on the camera image with `--plots DIR`.
+//! Printed like the seed's table (one row per `--model`, one column per representation's
+//! SS, then RI), written as JSON with `--json FILE` (`{"rows": [EvalReport, …]}`) and as PNG
+//! plots of each expert's representation against τ on the camera image with `--plots DIR`.
+//! `--backend` places the experts and the policy as `midmoe run` does (default: the CPU).
+//!
+//! Units: SS is in the metrics' units — normalised image coordinates (plus 0.1 × radians
+//! for the grasp plan and λ × metres for the depth trace), so it does not depend on the
+//! image size; see `models::metrics`.
 
 mod backend;
 mod closed_loop;
