@@ -25,8 +25,9 @@ fn entries(dir: &Path) -> Vec<String> {
     v
 }
 
-/// The PNG decodes, and the chart drew each of its bar colours (p50, p99, max).
-fn assert_chart(path: &Path) {
+/// The PNG decodes, and the chart drew each of its bar colours (p50, p99, max) and, with
+/// `histogram`, the histograms' colour.
+fn assert_chart(path: &Path, histogram: bool) {
     let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
     let mut reader = decoder.read_info().expect("a PNG header");
     let mut buf = vec![0; reader.output_buffer_size().expect("a buffer size")];
@@ -44,6 +45,13 @@ fn assert_chart(path: &Path) {
             path.display()
         );
     }
+    let histogram_pixels = pixels.iter().filter(|p| **p == [150, 190, 150]).count();
+    assert_eq!(
+        histogram_pixels > 50,
+        histogram,
+        "histogram pixels: {histogram_pixels} in {}",
+        path.display()
+    );
 }
 
 fn quantiles(doc: &serde_json::Value, name: &str) -> [f64; 3] {
@@ -116,7 +124,7 @@ fn system_bench_reports_every_component_as_json_and_png() {
     }
     // A whole inference holds its DDIM steps: it cannot be faster than one of them.
     assert!(quantiles(&doc, "policy")[0] >= quantiles(&doc, "ddim_step")[0]);
-    assert_chart(&png);
+    assert_chart(&png, true);
     assert_eq!(
         entries(&dir),
         ["system.json", "system.png"],
@@ -141,7 +149,7 @@ fn module_bench_draws_its_png() {
         png.to_str().unwrap(),
     ]);
     assert!(out.status.success(), "{}", stderr(&out));
-    assert_chart(&png);
+    assert_chart(&png, false);
     assert_eq!(entries(&dir), ["modules.png"]);
     std::fs::remove_dir_all(&dir).unwrap();
 }

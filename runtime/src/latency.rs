@@ -42,6 +42,11 @@ impl LatencyRecorder {
         self.sum += u128::from(value);
     }
 
+    /// The kept samples, in recording order.
+    pub fn samples(&self) -> &[u64] {
+        &self.samples
+    }
+
     pub fn count(&self) -> u64 {
         self.count
     }

@@ -167,6 +167,16 @@ pub struct RunReport {
     pub rt: RtReport,
     /// Robustness probe: σ of the Gaussian noise added to the expert outputs (0 = off).
     pub perturb_sigma: f32,
+    /// Every kept sample per component, ms, for histograms (`midmoe bench --system --png`);
+    /// not in the JSON. Keys: `expert.<name>`, `trunks`, `encoder_fusion_kv`, `ddim_step`,
+    /// `policy`, `control_tick_wall`, `control_tick_cpu`, `bus_cycle.<arm>`, `chunk_age`.
+    #[serde(skip)]
+    pub samples_ms: BTreeMap<String, Vec<f64>>,
+}
+
+/// `recorder`'s kept samples, ns → ms.
+pub fn samples_ms(r: &LatencyRecorder) -> Vec<f64> {
+    r.samples().iter().map(|&ns| ns as f64 * 1e-6).collect()
 }
 
 /// `recorder`'s percentiles scaled from ns.

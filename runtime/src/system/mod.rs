@@ -541,7 +541,24 @@ pub fn run_system_recorded(
                 warning: outcome.warning(),
             },
             perturb_sigma: cfg.perturb_sigma,
+            samples_ms: BTreeMap::new(),
         };
+        // Raw samples for histograms, after every thread has stopped (nothing on a hot path).
+        let mut samples = |name: String, r: &crate::latency::LatencyRecorder| {
+            report
+                .samples_ms
+                .insert(name, crate::telemetry::samples_ms(r));
+        };
+        for e in &expert_stats {
+            samples(format!("expert.{}", e.name), &e.run_ns);
+        }
+        samples("trunks".into(), &policy_stats.trunks_ns);
+        samples("encoder_fusion_kv".into(), &policy_stats.encoder_ns);
+        samples("ddim_step".into(), &policy_stats.ddim_step_ns);
+        samples("policy".into(), &policy_stats.policy_ns);
+        samples("control_tick_wall".into(), &timing.tick_ns);
+        samples("control_tick_cpu".into(), &timing.tick_cpu_ns);
+        samples("chunk_age".into(), &ctl.stats.chunk_age_ns);
         for (j, e) in expert_stats.iter().enumerate() {
             report.experts.insert(
                 e.name.clone(),
@@ -570,6 +587,10 @@ pub fn run_system_recorded(
                 final_mode: format!("{:?}", port.safety.state()),
                 bus_cycle_ms: ms(&b.cycle_ns).into(),
             });
+            report.samples_ms.insert(
+                format!("bus_cycle.{}", port.name),
+                crate::telemetry::samples_ms(&b.cycle_ns),
+            );
         }
         let recording = ctl.take_recorder().map(|ticks| Recording {
             period_ns,

@@ -521,6 +521,7 @@ fn report(
                     p50_ms,
                     p99_ms,
                     max_ms,
+                    samples_ms: Vec::new(),
                 })
             })
             .collect();

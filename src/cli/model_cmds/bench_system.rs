@@ -81,7 +81,9 @@ fn backend_word(b: Backend) -> &'static str {
 
 /// The run's components, in the order the table prints them (all in ms).
 pub fn components(r: &RunReport) -> Vec<Component> {
+    let samples = |name: &str| r.samples_ms.get(name).cloned().unwrap_or_default();
     let from_ms = |name: String, p: &P3| Component {
+        samples_ms: samples(&name),
         name,
         p50_ms: p.p50,
         p99_ms: p.p99,
@@ -92,6 +94,7 @@ pub fn components(r: &RunReport) -> Vec<Component> {
         p50_ms: p.p50 * 1e-3,
         p99_ms: p.p99 * 1e-3,
         max_ms: p.max * 1e-3,
+        samples_ms: samples(name),
     };
     let mut out: Vec<Component> = r
         .experts
@@ -186,7 +189,7 @@ pub fn bench_system(b: &SystemBench<'_>) -> Result<(), CliError> {
         );
         write_latency_chart(path, &title, &rows)?;
         println!(
-            "png: {} (p50/p99/max bars: the report keeps quantiles, not samples)",
+            "png: {} (p50/p99/max bars over each component's latency histogram)",
             path.display()
         );
     }
@@ -254,7 +257,10 @@ mod tests {
                 ..ArmReport::default()
             });
         }
+        r.samples_ms.insert("policy".into(), vec![9.0, 10.0, 31.0]);
         let c = components(&r);
+        assert_eq!(c[4].samples_ms, [9.0, 10.0, 31.0], "the policy's samples");
+        assert!(c[0].samples_ms.is_empty());
         let names: Vec<&str> = c.iter().map(|c| c.name.as_str()).collect();
         assert_eq!(
             names,

@@ -1,6 +1,7 @@
 //! What `midmoe bench` and `midmoe bench --system` both write: latency rows as JSON and as
-//! a PNG bar chart (p50 / p99 / max per component on a log-scale ms axis — the components
-//! span microseconds to hundreds of milliseconds).
+//! a PNG chart on a log-scale ms axis (the components span microseconds to hundreds of
+//! milliseconds): per component a bar each for p50 / p99 / max and, where the samples were
+//! kept (`bench --system`), the component's latency histogram behind them.
 
 use std::path::Path;
 
@@ -8,12 +9,14 @@ use crate::cli::CliError;
 use crate::cli::plot::{Canvas, write_atomic};
 
 /// One timed component, in ms.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Component {
     pub name: String,
     pub p50_ms: f64,
     pub p99_ms: f64,
     pub max_ms: f64,
+    /// Every sample, when the source kept them: drawn as the row's histogram.
+    pub samples_ms: Vec<f64>,
 }
 
 impl Component {
@@ -38,12 +41,18 @@ pub fn write_json_atomically(
 const BACKGROUND: [u8; 3] = [255, 255, 255];
 const INK: [u8; 3] = [30, 30, 30];
 const GRID: [u8; 3] = [210, 210, 210];
+/// The histogram columns behind a row's bars.
+pub const HISTOGRAM: [u8; 3] = [150, 190, 150];
+/// Histogram bins over the plot's width (log-spaced, like the axis).
+const HISTOGRAM_BINS: usize = 80;
 /// p50, p99, max.
 const BAR_COLOURS: [[u8; 3]; 3] = [[40, 90, 200], [240, 150, 30], [200, 40, 40]];
 const BAR_NAMES: [&str; 3] = ["p50", "p99", "max"];
 /// Font scale 2: 12 px a character, 14 px tall.
 const CHAR_W: f32 = 12.0;
 const ROW_H: f32 = 30.0;
+/// The histogram band under a row's bars.
+const HIST_H: f32 = 24.0;
 const BAR_H: f32 = 7.0;
 const PLOT_W: f32 = 640.0;
 const TOP: f32 = 70.0;
@@ -78,7 +87,23 @@ fn decade_label(k: i32) -> String {
     }
 }
 
-/// A horizontal bar chart: one row per component, a bar each for p50, p99 and max.
+/// Counts of `samples` in [`HISTOGRAM_BINS`] log-spaced bins over the axis (values off the
+/// axis or not positive and finite are left out).
+fn log_histogram(samples: &[f64], axis: (i32, i32)) -> Vec<u64> {
+    let mut counts = vec![0u64; HISTOGRAM_BINS];
+    for &v in samples {
+        if let Some(x) = x_of(v, axis)
+            && (0.0..=PLOT_W).contains(&x)
+        {
+            let b = ((x / PLOT_W) * HISTOGRAM_BINS as f32) as usize;
+            counts[b.min(HISTOGRAM_BINS - 1)] += 1;
+        }
+    }
+    counts
+}
+
+/// A horizontal chart: one row per component, a bar each for p50, p99 and max, over the
+/// component's latency histogram when it has samples.
 pub fn write_latency_chart(path: &Path, title: &str, rows: &[Component]) -> Result<(), CliError> {
     let err =
         |e: &dyn std::fmt::Display| CliError::Argument(format!("--png {}: {e}", path.display()));
@@ -90,7 +115,10 @@ pub fn write_latency_chart(path: &Path, title: &str, rows: &[Component]) -> Resu
         .unwrap_or(0) as f32;
     let left = 16.0 + longest + 16.0;
     let width = (left + PLOT_W + 40.0) as u32;
-    let height = (TOP + ROW_H * rows.len() as f32 + 60.0) as u32;
+    // With histograms each row gets a band of its own under the bars.
+    let histograms = rows.iter().any(|r| !r.samples_ms.is_empty());
+    let row_h = if histograms { ROW_H + HIST_H } else { ROW_H };
+    let height = (TOP + row_h * rows.len() as f32 + 60.0) as u32;
     let mut c = Canvas::new(width, height, BACKGROUND);
     c.text(16.0, 12.0, title, INK, 2);
     for (i, (name, colour)) in BAR_NAMES.iter().zip(BAR_COLOURS).enumerate() {
@@ -98,7 +126,12 @@ pub fn write_latency_chart(path: &Path, title: &str, rows: &[Component]) -> Resu
         c.rect(x, 40.0, x + 14.0, 54.0, colour, true);
         c.text(x + 20.0, 40.0, name, INK, 2);
     }
-    let bottom = TOP + ROW_H * rows.len() as f32;
+    if histograms {
+        let x = left + 330.0;
+        c.rect(x, 40.0, x + 14.0, 54.0, HISTOGRAM, true);
+        c.text(x + 20.0, 40.0, "histogram", INK, 2);
+    }
+    let bottom = TOP + row_h * rows.len() as f32;
     for k in axis.0..=axis.1 {
         let x = left + x_of(10f64.powi(k), axis).unwrap_or(0.0);
         c.line(x, TOP - 4.0, x, bottom, GRID, 1.0);
@@ -119,8 +152,22 @@ pub fn write_latency_chart(path: &Path, title: &str, rows: &[Component]) -> Resu
         2,
     );
     for (i, row) in rows.iter().enumerate() {
-        let y = TOP + ROW_H * i as f32;
+        let y = TOP + row_h * i as f32;
         c.text(16.0, y + 8.0, &row.name, INK, 2);
+        let counts = log_histogram(&row.samples_ms, axis);
+        let most = counts.iter().copied().max().unwrap_or(0);
+        if most > 0 {
+            let bin_w = PLOT_W / HISTOGRAM_BINS as f32;
+            for (b, &n) in counts.iter().enumerate() {
+                if n > 0 {
+                    // Tallest bin fills the row; at least a pixel for any sample.
+                    let h = ((HIST_H - 4.0) * n as f32 / most as f32).max(1.0);
+                    let x0 = left + bin_w * b as f32;
+                    let y1 = y + row_h - 3.0;
+                    c.rect(x0, y1 - h, x0 + bin_w - 1.0, y1, HISTOGRAM, true);
+                }
+            }
+        }
         for (j, (v, colour)) in [row.p50_ms, row.p99_ms, row.max_ms]
             .into_iter()
             .zip(BAR_COLOURS)
@@ -147,7 +194,26 @@ mod tests {
             p50_ms: p50,
             p99_ms: p99,
             max_ms: max,
+            samples_ms: Vec::new(),
         }
+    }
+
+    #[test]
+    fn histogram_bins_are_log_spaced_over_the_axis() {
+        let axis = (-1, 1); // 0.1 … 10 ms over HISTOGRAM_BINS bins
+        let c = log_histogram(
+            &[0.1, 1.0, 1.0, 9.99, 10.0, 0.0, -1.0, f64::NAN, 100.0],
+            axis,
+        );
+        assert_eq!(c.len(), HISTOGRAM_BINS);
+        assert_eq!(c[0], 1, "0.1 ms: the first bin");
+        assert_eq!(c[HISTOGRAM_BINS / 2], 2, "1 ms: the middle bin");
+        assert_eq!(c[HISTOGRAM_BINS - 1], 2, "9.99 and 10 ms: the last bin");
+        assert_eq!(
+            c.iter().sum::<u64>(),
+            5,
+            "0, negatives, NaN and off-axis left out"
+        );
     }
 
     #[test]
