@@ -543,6 +543,75 @@ mod with_hdf5 {
         }
     }
 
+    /// `--calibration` (a `midmoe quantize --out` file) runs the experts the config marks
+    /// int8 in int8: that expert's adherence moves a little, the f32 experts' not at all, and
+    /// a file made for another model is refused.
+    #[test]
+    fn weights_with_a_calibration_file_run_the_int8_experts() {
+        let dir = scratch("int8");
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let text = std::fs::read_to_string(root.join(FIVE_EXPERTS)).unwrap();
+        let cfg = dir.join("int8.toml");
+        std::fs::write(
+            &cfg,
+            text.replacen("kind = \"bbox2d\"", "kind = \"bbox2d\"\nint8 = true", 1),
+        )
+        .unwrap();
+        let cal = dir.join("cal.json");
+        assert_ok(&midmoe(
+            &["quantize", "--model", s(&cfg), "--out", s(&cal)],
+            &[],
+        ));
+        let data = fixture();
+        let run = |out: &Path, extra: &[&str]| {
+            let mut args = vec![
+                "weights",
+                "--dataset",
+                s(&data),
+                "--model",
+                s(&cfg),
+                "--out",
+                s(out),
+            ];
+            args.extend_from_slice(extra);
+            midmoe(&args, &[])
+        };
+        let (f32_dir, int8_dir) = (dir.join("f32"), dir.join("int8"));
+        assert_ok(&run(&f32_dir, &[]));
+        assert_ok(&run(&int8_dir, &["--calibration", s(&cal)]));
+        let (mut moved, mut largest) = (0usize, 0f32);
+        for ep in EPISODES {
+            let (shape, a) = npy(&f32_dir.join(ep).join("adherence.npy"));
+            let (_, b) = npy(&int8_dir.join(ep).join("adherence.npy"));
+            let n = shape[1];
+            for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+                if i % n == 0 {
+                    // bbox2d: int8 now.
+                    if x != y {
+                        moved += 1;
+                        largest = largest.max((x - y).abs());
+                    }
+                } else {
+                    assert!(
+                        x == y || (x.is_nan() && y.is_nan()),
+                        "{ep} column {}: {x} vs {y}",
+                        i % n
+                    );
+                }
+            }
+        }
+        assert!(moved > 0, "the int8 expert's adherence never changed");
+        assert!(largest < 0.05, "int8 moved an adherence by {largest}");
+
+        let other = dir.join("other.json");
+        assert_ok(&midmoe(
+            &["quantize", "--model", "tiny", "--out", s(&other)],
+            &[],
+        ));
+        let out = run(&dir.join("refused"), &["--calibration", s(&other)]);
+        assert_clean_failure(&out, "calibration");
+    }
+
     #[test]
     fn bad_arguments_give_clear_errors() {
         let out_dir = scratch("bad-args");

@@ -81,6 +81,11 @@ pub struct WeightsArgs {
     /// deterministic seeded weights.
     #[arg(long, value_name = "FILE")]
     pub weights: Option<PathBuf>,
+    /// int8 input ranges from `midmoe quantize --out FILE`, made for this model and these
+    /// weights: the experts the config marks int8 then run in int8, as `midmoe run` runs
+    /// them (default: every expert in f32).
+    #[arg(long, value_name = "FILE")]
+    pub calibration: Option<PathBuf>,
     /// λ_E per expert.
     #[arg(long = "lambda", value_enum, default_value_t = LambdaArg::Paper)]
     pub lambda: LambdaArg,

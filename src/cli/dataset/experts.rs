@@ -4,8 +4,9 @@
 //!
 //! Only the experts' tensors are built (not the camera trunks or the transformer), so a
 //! deterministic model costs the experts' memory alone. Experts marked `int8` run in f32
-//! here: int8 ranges are calibrated per deployment, and the weights are meant to measure
-//! the experts as trained. On wgpu each expert's plan runs as one submit and one readback
+//! unless a calibration file (`midmoe quantize --out`) is given: int8 ranges are calibrated
+//! per deployment, so without one the weights measure the experts as trained; with one,
+//! as the robot runs them. On wgpu each expert's plan runs as one submit and one readback
 //! per frame; preprocessing and decoding stay on the CPU.
 
 use std::path::Path;
@@ -13,12 +14,14 @@ use std::sync::Arc;
 
 use kernels::cpu::image::{ResizeShape, resize_normalize};
 use kernels::gpu::Choice;
+use models::calibration::{CalibrationFile, expert_entry};
 use models::config::{ModelConfig, RepresentationKind};
 use models::exec::Executor;
 use models::exec_cpu::CpuExecutor;
 use models::exec_gpu::GpuExecutor;
 use models::expert::{expert_plan, expert_spec};
 use models::plan::TensorId;
+use models::quant;
 use models::representation::{Representation, RepresentationError};
 use models::weights::WeightSet;
 
@@ -49,6 +52,7 @@ impl Experts {
         cfg: &ModelConfig,
         weights: Option<&Path>,
         choice: &Choice,
+        calibration: Option<&CalibrationFile>,
     ) -> Result<Self, DatasetError> {
         let d = cfg.transformer.d_model;
         let ws = match weights {
@@ -67,8 +71,18 @@ impl Experts {
         };
         let mut runners = Vec::with_capacity(cfg.experts.len());
         for (j, e) in cfg.experts.iter().enumerate() {
-            let plan = expert_plan(e, d, &ws, &format!("experts.{j}."))
+            let mut plan = expert_plan(e, d, &ws, &format!("experts.{j}."))
                 .map_err(|err| DatasetError::Weights(format!("expert{j}: {err}")))?;
+            if let (true, Some(file)) = (e.int8, calibration) {
+                let all = |_: &models::plan::TensorDesc| true;
+                let cal = file
+                    .plan(&expert_entry(j))
+                    .and_then(|p| p.for_plan(&plan, file.calibration_frames, &all))
+                    .map_err(|err| DatasetError::Weights(format!("--calibration: {err}")))?;
+                let q = quant::quantize(&plan, &cal, all)
+                    .map_err(|err| DatasetError::Weights(format!("expert{j} int8: {err}")))?;
+                plan = Arc::new(q);
+            }
             let head = plan.output("head").ok_or_else(|| {
                 DatasetError::Weights(format!("expert{j}: the plan has no `head` output"))
             })?;

@@ -62,10 +62,17 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
     if args.backend != crate::cli::dataset::args::WeightsBackend::Cpu {
         eprintln!("backend: {choice}");
     }
-    let mut experts = Experts::load(&cfg, args.weights.as_deref(), &choice)?;
+    let calibration = match &args.calibration {
+        Some(path) => Some(
+            models::calibration::CalibrationFile::load(path, &cfg.name)
+                .map_err(|e| DatasetError::Weights(e.to_string()))?,
+        ),
+        None => None,
+    };
+    let mut experts = Experts::load(&cfg, args.weights.as_deref(), &choice, calibration.as_ref())?;
     let stop_after = stop_after_from_env()?;
 
-    let base_inputs = base_fingerprint(args, &cfg, &rig, backend)?;
+    let base_inputs = base_fingerprint(args, &cfg, &rig, backend, calibration.as_ref())?;
     let ctx = Context {
         rig: &rig,
         arms: rig.bimanual(),
@@ -240,6 +247,7 @@ fn base_fingerprint(
     cfg: &ModelConfig,
     rig: &models::geometry::RigConfig,
     backend: &str,
+    calibration: Option<&models::calibration::CalibrationFile>,
 ) -> Result<serde_json::Value, DatasetError> {
     let weights = match &args.weights {
         None => json!("deterministic"),
@@ -267,7 +275,9 @@ fn base_fingerprint(
         "horizon": args.horizon,
         // The backends agree to rounding, not bit for bit: a change recomputes.
         "backend": backend,
-        "precision": "f32",
+        // int8 ranges change the experts' outputs: a different file recomputes.
+        "precision": if calibration.is_some() { "int8" } else { "f32" },
+        "calibration": to_json("calibration", serde_json::to_value(calibration))?,
     }))
 }
 
