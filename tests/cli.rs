@@ -688,7 +688,10 @@ fn run_on_wgpu_drives_the_arms() {
     assert!(text.contains("backend wgpu (on "), "{text}");
     let r = report_of(&report);
     assert_eq!(r["backend"], "wgpu");
-    assert!(r["chunks"].as_u64().unwrap() > 3, "{r}");
+    // How many chunks depends on lavapipe's speed beside the other tests (a debug build,
+    // first-dispatch shader compilation): at least one made it from the device to the arms.
+    assert_eq!(r["ticks"], 150, "{r}");
+    assert!(r["chunks"].as_u64().unwrap() >= 1, "{r}");
     assert!(r["policy_ms"]["p50"].as_f64().unwrap() > 0.0, "{r}");
     for e in r["experts"].as_object().unwrap().values() {
         assert!(e["runs"].as_u64().unwrap() > 0, "{e}");
