@@ -2,13 +2,9 @@
 //! recorded tick allocates nothing, and the record holds exactly the measured joints the
 //! ticks saw. The expert recorder likewise.
 
-use runtime::chunk::{Blend, ChunkPlayer, PlayerConfig};
-use runtime::safety::{ArmSafety, SafetyConfig, aloha_limits};
-use runtime::sync::triple_buffer::triple_buffer;
-use runtime::system::control::{ArmPort, ControlLoop};
-use runtime::system::messages::{
-    ArmCommandKind, ArmCommandMsg, ArmStateMsg, ChunkMsg, JointStateMsg, ReadStatus,
-};
+use runtime::chunk::Blend;
+use runtime::system::loop_fixture::{TwoArmLoop, two_arm_loop};
+use runtime::system::messages::ArmCommandKind;
 use runtime::system::record::{ExpertRecorder, TickRecorder};
 
 #[global_allocator]
@@ -19,45 +15,17 @@ const TICKS: usize = 2_000;
 
 #[test]
 fn a_recorded_control_loop_allocates_nothing_and_records_what_it_read() {
-    let arm = firmware_bridge::arm::ArmDescription::aloha_follower();
-    let limits = aloha_limits(&arm, 5f32.to_radians(), 0.1).unwrap();
-    let n = limits.len();
-    let dim = 2 * n;
-    let chunk_len = 10;
-    let mut fake_bus = Vec::new();
-    let mut ports = Vec::new();
-    for a in 0..2 {
-        let mut initial = ArmStateMsg::new(n);
-        initial.status = ReadStatus::Ok;
-        for (p, l) in initial.positions.iter_mut().zip(&limits) {
-            *p = 0.5 * (l.min + l.max);
-        }
-        let (cmd_tx, cmd_rx) = triple_buffer(&ArmCommandMsg::new(n));
-        let (state_tx, state_rx) = triple_buffer(&initial);
-        let safety = ArmSafety::new(&limits, SafetyConfig::default()).unwrap();
-        ports.push(ArmPort::new(
-            format!("arm{a}"),
-            a * n,
-            n,
-            state_rx,
-            cmd_tx,
-            None,
-            safety,
-        ));
-        fake_bus.push((cmd_rx, state_tx, initial));
-    }
-    let (mut chunk_tx, chunk_rx) = triple_buffer(&ChunkMsg::new(chunk_len * dim));
-    let (joint_tx, mut joint_rx) = triple_buffer(&JointStateMsg::new());
-    let player = ChunkPlayer::new(PlayerConfig {
+    let TwoArmLoop {
+        ctl,
+        buses: mut fake_bus,
+        chunks: mut chunk_tx,
+        joints: mut joint_rx,
+        limits,
+        n,
         dim,
-        chunk_len,
-        step_ns: PERIOD_NS,
-        blend: Blend::Ensemble { m: 0.01 },
-        max_chunks: chunk_len,
-    })
-    .unwrap();
-    let mut ctl = ControlLoop::new(ports, chunk_rx, joint_tx, player, dim, 3 * PERIOD_NS, TICKS)
-        .with_recorder(TickRecorder::new(dim, TICKS));
+        ..
+    } = two_arm_loop(PERIOD_NS, Blend::Ensemble { m: 0.01 }, TICKS);
+    let mut ctl = ctl.with_recorder(TickRecorder::new(dim, TICKS));
     // What each tick should have recorded: the state the fake bus published before it.
     let mut expected = vec![0.0f32; TICKS * dim];
     let mut chunk_seq = 0;

@@ -12,6 +12,7 @@
 
 pub mod bus;
 pub mod control;
+pub mod loop_fixture;
 pub mod messages;
 pub mod policy_thread;
 pub mod record;
