@@ -53,6 +53,41 @@ impl Backend {
     }
 }
 
+/// Builds the policy (always on the CPU: int8 calibration runs there) and moves it to the
+/// device when the backend says so. `auto` takes wgpu on a real GPU only and falls back to
+/// the CPU — rebuilding the policy — when the device refuses the plans (too large, a shader
+/// that does not compile, device lost); `wgpu` makes those errors. Returns the policy, the
+/// backend's name and why.
+pub(super) fn place_policy(
+    backend: Backend,
+    build: impl Fn() -> Result<Policy, CliError>,
+) -> Result<(Policy, &'static str, String), CliError> {
+    use kernels::gpu::{BackendPref, Choice, choose};
+    let pref = match backend {
+        Backend::Cpu => return Ok((build()?, "cpu", "as asked".to_owned())),
+        Backend::Wgpu => BackendPref::Wgpu,
+        Backend::Auto => BackendPref::Auto,
+    };
+    let ctx = match choose(pref) {
+        Ok(Choice::Wgpu(ctx)) => ctx,
+        Ok(Choice::Cpu(reason)) => return Ok((build()?, "cpu", format!("auto: {reason}"))),
+        Err(e) if backend == Backend::Auto => {
+            return Ok((build()?, "cpu", format!("auto: no GPU ({e})")));
+        }
+        Err(e) => return Err(CliError::Argument(format!("--backend wgpu: {e}"))),
+    };
+    let adapter = format!("{} ({:?})", ctx.info.name, ctx.info.device_type);
+    match build()?.to_gpu(&ctx) {
+        Ok(p) => Ok((p, "wgpu", format!("on {adapter}"))),
+        Err(e) if backend == Backend::Auto => Ok((
+            build()?,
+            "cpu",
+            format!("auto: {adapter} refused the plans ({e}); fell back to the CPU"),
+        )),
+        Err(e) => Err(CliError::Gpu(e)),
+    }
+}
+
 /// The model and its weights, shared by the subcommands.
 #[derive(Debug, Clone, Args)]
 pub struct ModelArgs {
@@ -347,20 +382,10 @@ fn forward_policy(cfg: &ModelConfig, ws: &WeightSet, args: &ForwardArgs) -> Resu
         })
     };
     // Built (and calibrated) on the CPU, then moved to the device when the backend says so.
-    let mut policy = match args.backend.choose()? {
-        Choice::Cpu(_) => build()?,
-        Choice::Wgpu(ctx) => match build()?.to_gpu(&ctx) {
-            Ok(p) => p,
-            Err(e) if args.backend == Backend::Auto => {
-                eprintln!(
-                    "auto: {} refused the policy ({e}); running it on the CPU",
-                    ctx.info.name
-                );
-                build()?
-            }
-            Err(e) => return Err(CliError::Gpu(e)),
-        },
-    };
+    let (mut policy, backend, why) = place_policy(args.backend, build)?;
+    if args.backend != Backend::Cpu {
+        eprintln!("policy on {backend} ({why})");
+    }
     let mut actions = vec![0f32; cfg.action.chunk * cfg.action.dim];
     match args.inputs.get(n + 1) {
         Some(path) => {

@@ -27,7 +27,7 @@ use runtime::system::policy_thread::OnStale;
 use runtime::system::{ReadyArm, RunLabels, SystemConfig, run_system};
 use serde::Deserialize;
 
-use super::model_cmds::Backend;
+use super::model_cmds::{Backend, place_policy};
 use super::{CliError, FaultArgs, signal};
 
 #[derive(Debug, Args)]
@@ -477,41 +477,6 @@ pub(super) fn run_report(args: RunArgs) -> Result<FinishedRun, CliError> {
         sim_summaries,
         report_path,
     })
-}
-
-/// Builds the policy (always on the CPU: int8 calibration runs there) and moves it to the
-/// device when the backend says so. `auto` takes wgpu on a real GPU only and falls back to
-/// the CPU — rebuilding the policy — when the device refuses the plans (too large, a shader
-/// that does not compile, device lost); `wgpu` makes those errors. Returns the policy, the
-/// backend's name and why.
-fn place_policy(
-    backend: Backend,
-    build: impl Fn() -> Result<Policy, CliError>,
-) -> Result<(Policy, &'static str, String), CliError> {
-    use kernels::gpu::{BackendPref, Choice, choose};
-    let pref = match backend {
-        Backend::Cpu => return Ok((build()?, "cpu", "as asked".to_owned())),
-        Backend::Wgpu => BackendPref::Wgpu,
-        Backend::Auto => BackendPref::Auto,
-    };
-    let ctx = match choose(pref) {
-        Ok(Choice::Wgpu(ctx)) => ctx,
-        Ok(Choice::Cpu(reason)) => return Ok((build()?, "cpu", format!("auto: {reason}"))),
-        Err(e) if backend == Backend::Auto => {
-            return Ok((build()?, "cpu", format!("auto: no GPU ({e})")));
-        }
-        Err(e) => return Err(CliError::Argument(format!("--backend wgpu: {e}"))),
-    };
-    let adapter = format!("{} ({:?})", ctx.info.name, ctx.info.device_type);
-    match build()?.to_gpu(&ctx) {
-        Ok(p) => Ok((p, "wgpu", format!("on {adapter}"))),
-        Err(e) if backend == Backend::Auto => Ok((
-            build()?,
-            "cpu",
-            format!("auto: {adapter} refused the plans ({e}); fell back to the CPU"),
-        )),
-        Err(e) => Err(CliError::Gpu(e)),
-    }
 }
 
 /// Writes the report whole or not at all: a temporary file renamed over the target.
