@@ -161,17 +161,10 @@ impl Policy {
         seed: u64,
     ) -> Result<Self, PolicyError> {
         let d = cfg.transformer.d_model;
-        let frames = match ranges {
-            Int8Ranges::Frames(f) => f,
-            Int8Ranges::File(_) => &[],
-        };
-        let samples = match ranges {
-            Int8Ranges::Frames(f) => f.len(),
-            Int8Ranges::File(file) => file.calibration_frames,
-        };
-        let quantising = match ranges {
-            Int8Ranges::Frames(f) => !f.is_empty(),
-            Int8Ranges::File(_) => true,
+        // Frames to measure on, the sample count the ranges come from, whether to quantise.
+        let (frames, samples, quantising) = match ranges {
+            Int8Ranges::Frames(f) => (f, f.len(), !f.is_empty()),
+            Int8Ranges::File(file) => (&[][..], file.calibration_frames, true),
         };
         let mut used = CalibrationFile::new(&cfg.name, samples);
         let mut experts = Vec::with_capacity(cfg.experts.len());
