@@ -62,6 +62,38 @@ fn print_stages(label: &str, plan: &Plan, ex: &mut CpuExecutor) {
         let mut v: Vec<f64> = runs.iter().map(|r| r[s]).collect();
         println!("stage {label} {name} {:.3} {:.3}", median(&mut v), v[0]);
     }
+    if std::env::var("MIDMOE_OPS").is_ok() {
+        let mut per_op = vec![Vec::with_capacity(STAGE_RUNS); plan.ops.len()];
+        for _ in 0..STAGE_RUNS {
+            let mut last: Option<(usize, Instant)> = None;
+            ex.run_observed(|i, _, _| {
+                let now = Instant::now();
+                if let Some((j, t)) = last {
+                    per_op[j].push((now - t).as_secs_f64() * 1e3);
+                }
+                last = Some((i, now));
+            });
+            if let Some((j, t)) = last {
+                per_op[j].push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        for (op, v) in plan.ops.iter().zip(per_op.iter_mut()) {
+            let kind = format!("{op:?}");
+            let kind = kind.split([' ', '{']).next().unwrap_or("").to_owned();
+            let shape = match op {
+                Op::Conv2d { shape, .. } | Op::Conv2dInt8 { shape, .. } => format!(
+                    "{}x{}x{}->{} k{} s{}",
+                    shape.in_c, shape.in_h, shape.in_w, shape.out_c, shape.kh, shape.stride
+                ),
+                _ => String::new(),
+            };
+            println!(
+                "op {label} {:<28} {kind:<14} {shape:<26} {:.3}",
+                plan.tensor(op.output()).name,
+                median(v)
+            );
+        }
+    }
     let mut total: Vec<f64> = runs.iter().map(|r| r.iter().sum()).collect();
     println!(
         "stage {label} total {:.3} {:.3}",

@@ -1,8 +1,10 @@
 //! Every CPU kernel family at the shapes the `compact` model runs (d_model 256, 8 heads,
 //! FFN 1024; ResNet-18 base 64 on 3×120×160 camera images, 4 cameras, 4 experts, chunk 10):
 //!
-//! - conv2d f32 and int8 (packed, as the int8 experts and trunks run): layer1's 3×3 s1
-//!   64→64 on 30×40, layer2's first 3×3 s2 64→128 on 30×40 and its 1×1 s2 downsample;
+//! - conv2d f32 (generic, and prepared where this CPU has a faster form) and int8 (packed,
+//!   as the int8 experts and trunks run): layer1's 3×3 s1 64→64 on 30×40, layer2's first
+//!   3×3 s2 64→128 on 30×40, its 1×1 s2 downsample and its 3×3 s1 128→128 on 15×20,
+//!   layer3's 3×3 s1 256→256 on 8×10 and layer4's 512→512 on 4×5;
 //! - linear (the sgemm): the encoder FFN over the 81 encoder tokens (1 proprio + 4 cameras
 //!   × 20 positions), its down projection, the K/V projection of M (85 tokens = 81 + 4
 //!   experts), a decoder projection over the 10-step chunk;
@@ -24,6 +26,7 @@ use criterion::{
 use kernels::cpu::Activation;
 use kernels::cpu::attention::attention;
 use kernels::cpu::conv::{Conv2dShape, conv2d};
+use kernels::cpu::conv_prepared::PreparedConv;
 use kernels::cpu::elementwise::{add, add_row, gelu};
 use kernels::cpu::image::{ResizeShape, resize_normalize};
 use kernels::cpu::int8::{ActivationQuant, QuantizedWeights};
@@ -65,7 +68,7 @@ fn group<'a>(c: &'a mut Criterion, name: &str) -> BenchmarkGroup<'a, WallTime> {
 }
 
 /// The compact ResNet-18's convolutions benched here: (id, shape).
-fn convs() -> [(&'static str, Conv2dShape); 3] {
+fn convs() -> [(&'static str, Conv2dShape); 6] {
     let s = |in_c, hw: (usize, usize), out_c, k, stride, pad| Conv2dShape {
         in_c,
         in_h: hw.0,
@@ -80,14 +83,21 @@ fn convs() -> [(&'static str, Conv2dShape); 3] {
         ("layer1_3x3_s1_64to64_30x40", s(64, (30, 40), 64, 3, 1, 1)),
         ("layer2_3x3_s2_64to128_30x40", s(64, (30, 40), 128, 3, 2, 1)),
         (
+            "layer2_3x3_s1_128to128_15x20",
+            s(128, (15, 20), 128, 3, 1, 1),
+        ),
+        ("layer3_3x3_s1_256to256_8x10", s(256, (8, 10), 256, 3, 1, 1)),
+        ("layer4_3x3_s1_512to512_4x5", s(512, (4, 5), 512, 3, 1, 1)),
+        (
             "layer2_downsample_1x1_s2_64to128_30x40",
             s(64, (30, 40), 128, 1, 2, 0),
         ),
     ]
 }
 
-/// f32 and int8 (packed) on the same inputs: the input is post-ReLU (≥ 0), as every conv
-/// after the stem sees it.
+/// f32 (`conv2d`, and the prepared Winograd / output-channel-lane form where this CPU has
+/// one, as the executor runs it) and int8 (packed) on the same inputs: the input is
+/// post-ReLU (≥ 0), as every conv after the stem sees it.
 fn conv(c: &mut Criterion) {
     let mut g = group(c, "conv2d");
     for (id, s) in convs() {
@@ -111,6 +121,15 @@ fn conv(c: &mut Criterion) {
                 black_box(&y);
             })
         });
+        if let Some(prepared) = PreparedConv::new(&s, &w) {
+            let mut scratch = vec![0f32; prepared.scratch_len()];
+            g.bench_function(format!("f32_prepared_{id}"), |bch| {
+                bch.iter(|| {
+                    prepared.run(&x, Some(&b), None, Activation::Relu, &mut y, &mut scratch);
+                    black_box(&y);
+                })
+            });
+        }
         let q = QuantizedWeights::quantize(&w, s.out_c, s.depth());
         let packed = PackedInt8Conv::new(&s, &q).expect("the compact shapes pack");
         let aq = ActivationQuant::from_range(0.0, 1.0);

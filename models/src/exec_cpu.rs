@@ -6,6 +6,7 @@
 
 use std::sync::Arc;
 
+use kernels::cpu::conv_prepared::PreparedConv;
 use kernels::cpu::int8_packed::{self, PackedInt8Conv};
 use kernels::cpu::{attention, conv, elementwise, int8, layout, linear, norm, pool};
 
@@ -36,12 +37,35 @@ pub struct CpuExecutor {
     /// Per op: its int8 weights packed for [`int8_packed`] (`None`: other ops, or weights
     /// the packer refused, which then run on the reference int8 kernel).
     packed_int8: Vec<Option<PackedInt8Conv>>,
+    /// Per op: its f32 conv weights transformed for a faster algorithm where this CPU has
+    /// one (Winograd, or output-channel lanes; `None`: every other op, and convs that run
+    /// `conv2d`).
+    prepared: Vec<Option<PreparedConv>>,
 }
 
 impl CpuExecutor {
     pub fn new(plan: Arc<Plan>) -> Self {
         let arena = vec![0.0; plan.arena_len];
-        let scratch = vec![0.0; plan.scratch_len];
+        let prepared: Vec<Option<PreparedConv>> = plan
+            .ops
+            .iter()
+            .map(|op| match op {
+                Op::Conv2d { w, shape, .. } => match plan.tensor(*w).storage {
+                    Storage::Weight { offset } => plan
+                        .weights
+                        .get(offset..)
+                        .and_then(|w| PreparedConv::new(shape, w)),
+                    Storage::Activation => None,
+                },
+                _ => None,
+            })
+            .collect();
+        let scratch_len = prepared
+            .iter()
+            .flatten()
+            .map(PreparedConv::scratch_len)
+            .fold(plan.scratch_len, usize::max);
+        let scratch = vec![0.0; scratch_len];
         let packed_int8: Vec<Option<PackedInt8Conv>> = plan
             .ops
             .iter()
@@ -67,6 +91,7 @@ impl CpuExecutor {
             scratch,
             scratch_u8,
             packed_int8,
+            prepared,
         }
     }
 
@@ -181,16 +206,19 @@ impl CpuExecutor {
                 shape,
                 act,
                 ..
-            } => conv::conv2d(
-                &shape,
-                view(x),
-                view(w),
-                b.map(view),
-                residual.map(view),
-                act,
-                y,
-                scratch,
-            ),
+            } => match &self.prepared[index] {
+                Some(fast) => fast.run(view(x), b.map(view), residual.map(view), act, y, scratch),
+                None => conv::conv2d(
+                    &shape,
+                    view(x),
+                    view(w),
+                    b.map(view),
+                    residual.map(view),
+                    act,
+                    y,
+                    scratch,
+                ),
+            },
             Op::MaxPool2d {
                 x,
                 c,

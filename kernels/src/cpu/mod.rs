@@ -6,6 +6,9 @@ pub mod attention;
 pub mod conv;
 #[cfg(target_arch = "x86_64")]
 mod conv_direct;
+#[cfg(target_arch = "x86_64")]
+pub mod conv_narrow;
+pub mod conv_prepared;
 pub mod elementwise;
 pub mod image;
 pub mod int8;
@@ -17,6 +20,7 @@ pub mod parallel;
 pub mod pool;
 pub mod sgemm;
 pub mod vmath;
+pub mod winograd;
 
 /// An activation fused into the op that produces its input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -5,7 +5,8 @@ use super::parallel;
 /// Max pooling `k×k`, stride, zero-free padding (padded cells never win), like PyTorch.
 /// Channels are split in two halves ([`parallel::join`]); windows are clamped to the image
 /// (no per-tap bounds tests) and the max is separable (rows, then columns). Short slices, a
-/// window that does not fit or rows wider than 2048 take [`reference_max_pool2d`].
+/// window that does not fit, rows wider than 2048 or padding over 8 take
+/// [`reference_max_pool2d`].
 pub fn max_pool2d(
     c: usize,
     h: usize,
@@ -21,7 +22,7 @@ pub fn max_pool2d(
     }
     let oh = (h + 2 * pad - k) / stride + 1;
     let ow = (w + 2 * pad - k) / stride + 1;
-    if x.len() < c * h * w || y.len() < c * oh * ow || w > MAX_W {
+    if x.len() < c * h * w || y.len() < c * oh * ow || w > MAX_W || pad > MAX_PAD {
         return reference_max_pool2d(c, h, w, k, stride, pad, x, y);
     }
     // Window of output o along an axis of length `len`: [lo, hi), never empty (pad < k).
@@ -35,25 +36,48 @@ pub fn max_pool2d(
     let channels = |c0: usize, out: &mut [f32]| {
         // Separable: the max over the window's rows (elementwise, vectorised) into a stack
         // row, then over the window's columns of that row.
-        let mut rowmax = [0.0f32; MAX_W];
+        // The stack row is padded with −∞ (`pad` cells each side), so every window is
+        // `k` cells from `ox · stride`.
+        let mut rowmax = [f32::NEG_INFINITY; MAX_W + 2 * MAX_PAD];
+        let (mut even, mut odd) = (
+            [0.0f32; MAX_W / 2 + MAX_PAD + 1],
+            [0.0f32; MAX_W / 2 + MAX_PAD + 1],
+        );
         for (i, dst) in out.chunks_exact_mut(oh * ow).enumerate() {
             let ch = c0 + i;
             let plane = &x[ch * h * w..(ch + 1) * h * w];
             for oy in 0..oh {
                 let (y0, y1) = window(oy, h);
-                let acc = &mut rowmax[..w];
+                let acc = &mut rowmax[pad..pad + w];
                 acc.copy_from_slice(&plane[y0 * w..(y0 + 1) * w]);
                 for row in plane[(y0 + 1) * w..y1 * w].chunks_exact(w) {
                     for (a, &v) in acc.iter_mut().zip(row) {
                         *a = a.max(v);
                     }
                 }
-                for (ox, d) in dst[oy * ow..(oy + 1) * ow].iter_mut().enumerate() {
-                    let (x0, x1) = window(ox, w);
-                    *d = acc[x0..x1]
-                        .iter()
-                        .copied()
-                        .fold(f32::NEG_INFINITY, f32::max);
+                let padded = &rowmax[..w + 2 * pad];
+                let dst = &mut dst[oy * ow..(oy + 1) * ow];
+                if k == 3 && stride == 2 {
+                    // ResNet's stem pool: out[o] = max(p[2o], p[2o + 1], p[2o + 2]), on
+                    // de-interleaved even/odd cells so both loops vectorise.
+                    let n = padded.len() / 2;
+                    for ((e, o), pair) in even
+                        .iter_mut()
+                        .zip(odd.iter_mut())
+                        .zip(padded.chunks_exact(2))
+                    {
+                        *e = pair[0];
+                        *o = pair[1];
+                    }
+                    even[n] = padded.get(2 * n).copied().unwrap_or(f32::NEG_INFINITY);
+                    for (o, d) in dst.iter_mut().enumerate() {
+                        *d = even[o].max(odd[o]).max(even[o + 1]);
+                    }
+                } else {
+                    for (o, d) in dst.iter_mut().enumerate() {
+                        let win = &padded[o * stride..o * stride + k];
+                        *d = win.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    }
                 }
             }
         }
@@ -68,6 +92,8 @@ pub fn max_pool2d(
 
 /// Widest input row the fast path takes (a stack buffer); wider ones take the reference.
 const MAX_W: usize = 2048;
+/// Widest padding the fast path takes (the stack row's −∞ border).
+const MAX_PAD: usize = 8;
 
 /// The naive, bounds-checked max pool: the oracle of [`max_pool2d`].
 pub fn reference_max_pool2d(

@@ -1,0 +1,443 @@
+//! Convolutions with very few output positions (≤ 24: ResNet's layer4 at 120×160 has 4×5),
+//! AVX-512, with output channels as the vector dimension.
+//!
+//! Such a conv is weight-bandwidth bound: a 512→512 3×3 streams 9.4 MB of weights for 20
+//! positions. [`super::conv::conv2d`] puts positions in the lanes (20 of 32 used) and reads
+//! its weights as stored, eight rows at a time; here every lane is an output channel, and
+//! the weights are repacked once, at load, in the exact order the kernel reads them
+//! (`[chunk of 64 output channels][depth block][16 channels][depth][16]`), so each half's
+//! weight stream is one sequential read with a software prefetch ahead of it. Per depth
+//! index the micro-kernel loads one weight vector and broadcasts the im2col value of each
+//! position: `P` accumulators, `P` FMAs per load. The im2col matrix (`[depth][positions]`,
+//! built once per call) is blocked by depth so its slice stays in L1 across a chunk's four
+//! channel blocks.
+//!
+//! Measured on one thread (same run, this machine's noisy host): the 512→512 3×3 of layer4
+//! takes ≈ 0.6–1.0 ms against ≈ 1.3 ms on the generic path.
+
+use std::arch::x86_64::*;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use super::Activation;
+use super::conv::{Conv2dShape, single_threaded};
+use super::parallel;
+use super::sgemm::Isa;
+
+/// Most output positions (one accumulator each, plus the weight vector: 25 of 32 registers).
+const MAX_POSITIONS: usize = 24;
+/// Depth block: its im2col slice (`KC × positions`, ≤ 24 KiB) stays in L1 across a chunk.
+const KC: usize = 256;
+/// Channel blocks (of 16) per chunk: the unit the two halves claim.
+const CHUNK: usize = 4;
+/// Floats ahead of the weight being read that the kernel prefetches (4 KiB).
+const PREFETCH: usize = 1024;
+
+/// A conv with ≤ 24 output positions and its weights repacked for [`NarrowConv::run`].
+#[derive(Debug, Clone)]
+pub struct NarrowConv {
+    shape: Conv2dShape,
+    /// See the module docs; output channels zero-padded to a multiple of 16.
+    packed: Vec<f32>,
+}
+
+impl NarrowConv {
+    /// Whether the shape is one this runs well: ≤ 24 output positions, at least 64 output
+    /// channels and a depth of at least 64 (smaller convs are not bandwidth bound).
+    pub const fn applies(s: &Conv2dShape) -> bool {
+        let n = s.out_h() * s.out_w();
+        n > 0 && n <= MAX_POSITIONS && s.out_c >= 64 && s.depth() >= 64
+    }
+
+    /// Whether the executor should use it: it [`applies`](Self::applies) and the CPU has
+    /// AVX-512 (`MIDMOE_NARROW=0` turns it off, for comparisons).
+    pub fn preferred(s: &Conv2dShape) -> bool {
+        use std::sync::OnceLock;
+        static OFF: OnceLock<bool> = OnceLock::new();
+        let off = *OFF.get_or_init(|| std::env::var("MIDMOE_NARROW").is_ok_and(|v| v == "0"));
+        !off && Isa::detect() == Isa::Avx512 && Self::applies(s)
+    }
+
+    /// Repacks `w` (`[out_c, in_c, kh, kw]`); `None` if the shape does not
+    /// [`apply`](Self::applies), the CPU lacks AVX-512, or `w` is too short.
+    pub fn new(s: &Conv2dShape, w: &[f32]) -> Option<Self> {
+        if !Self::applies(s) || Isa::detect() != Isa::Avx512 || w.len() < s.weight_len() {
+            return None;
+        }
+        let (k, oc_n) = (s.depth(), s.out_c);
+        let blocks = oc_n.div_ceil(16);
+        let mut packed = vec![0.0; blocks * 16 * k];
+        let mut at = 0;
+        for ch in (0..blocks).step_by(CHUNK) {
+            let in_chunk = CHUNK.min(blocks - ch);
+            for k0 in (0..k).step_by(KC) {
+                let kc = KC.min(k - k0);
+                for ob in ch..ch + in_chunk {
+                    for d in k0..k0 + kc {
+                        for lane in 0..16 {
+                            let oc = ob * 16 + lane;
+                            if oc < oc_n {
+                                packed[at] = w[oc * k + d];
+                            }
+                            at += 1;
+                        }
+                    }
+                }
+            }
+        }
+        Some(Self { shape: *s, packed })
+    }
+
+    pub fn shape(&self) -> &Conv2dShape {
+        &self.shape
+    }
+
+    /// Bytes of the repacked weights.
+    pub fn weight_bytes(&self) -> usize {
+        self.packed.len() * 4
+    }
+
+    /// Scratch floats [`run`](Self::run) needs: the im2col matrix and the accumulators.
+    pub fn scratch_len(&self) -> usize {
+        let p = positions(&self.shape);
+        self.shape.depth() * p + self.shape.out_c.div_ceil(16) * 16 * p
+    }
+
+    /// y = act(conv(x, w) + b + residual). Slices shorter than the shape needs leave `y`
+    /// untouched (a checked plan never passes them).
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &self,
+        x: &[f32],
+        b: Option<&[f32]>,
+        residual: Option<&[f32]>,
+        act: Activation,
+        y: &mut [f32],
+        scratch: &mut [f32],
+    ) {
+        let s = &self.shape;
+        let ok = x.len() >= s.input_len()
+            && y.len() >= s.output_len()
+            && scratch.len() >= self.scratch_len()
+            && b.is_none_or(|b| b.len() >= s.out_c)
+            && residual.is_none_or(|r| r.len() >= s.output_len());
+        if !ok {
+            return;
+        }
+        let (k, p, n) = (s.depth(), positions(s), s.out_h() * s.out_w());
+        let (col, acc) = scratch.split_at_mut(k * p);
+        im2col_transposed(s, x, p, col);
+        let blocks = s.out_c.div_ceil(16);
+        let chunks = blocks.div_ceil(CHUNK);
+        let next = AtomicUsize::new(0);
+        let acc_ptr = Shared(acc.as_mut_ptr());
+        let y_ptr = Shared(y.as_mut_ptr());
+        let col = &*col;
+        let half = |_: usize| loop {
+            let ch = next.fetch_add(1, Ordering::Relaxed);
+            if ch >= chunks {
+                break;
+            }
+            let ob0 = ch * CHUNK;
+            let in_chunk = CHUNK.min(blocks - ob0);
+            let mut w = self.packed[ob0 * 16 * k..].as_ptr();
+            for k0 in (0..k).step_by(KC) {
+                let kc = KC.min(k - k0);
+                for ob in ob0..ob0 + in_chunk {
+                    // SAFETY: AVX-512F (checked in `new`); `w` walks this chunk's packed
+                    // weights in order (kc × 16 per block); col rows k0 .. k0 + kc hold p
+                    // floats each; accumulator block ob (p × 16) is this chunk's.
+                    unsafe {
+                        let c = acc_ptr.ptr().add(ob * 16 * p);
+                        kernel_dispatch(p, kc, col[k0 * p..].as_ptr(), w, c, k0 == 0);
+                        w = w.add(kc * 16);
+                    }
+                }
+            }
+            for ob in ob0..ob0 + in_chunk {
+                // SAFETY: this chunk's accumulators and its channels' outputs, no one else's.
+                unsafe {
+                    let c = std::slice::from_raw_parts(acc_ptr.ptr().add(ob * 16 * p), 16 * p);
+                    store(s, ob, n, c, b, residual, act, y_ptr.ptr());
+                }
+            }
+        };
+        if single_threaded() || chunks < 2 {
+            half(0);
+        } else {
+            parallel::join(|| half(0), || half(1));
+        }
+    }
+}
+
+/// Positions rounded up to the kernel's multiple of 4 (the extra im2col columns are zero).
+const fn positions(s: &Conv2dShape) -> usize {
+    (s.out_h() * s.out_w()).div_ceil(4) * 4
+}
+
+/// A raw pointer the two halves share; each writes disjoint chunks.
+#[derive(Clone, Copy)]
+struct Shared(*mut f32);
+// SAFETY: used only for disjoint writes (a chunk's accumulators and outputs) by one half.
+unsafe impl Send for Shared {}
+unsafe impl Sync for Shared {}
+
+impl Shared {
+    // A method, not `.0`: closures must capture the `Sync` wrapper, not the raw field.
+    fn ptr(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// `col[d][q]`: depth index `d = (ic, ky, kx)` of output position `q` (zero in padding and
+/// for `q ≥ out_h · out_w`).
+fn im2col_transposed(s: &Conv2dShape, x: &[f32], p: usize, col: &mut [f32]) {
+    let (oh, ow) = (s.out_h(), s.out_w());
+    let mut rows = col.chunks_exact_mut(p);
+    for ic in 0..s.in_c {
+        let plane = &x[ic * s.in_h * s.in_w..(ic + 1) * s.in_h * s.in_w];
+        for ky in 0..s.kh {
+            for kx in 0..s.kw {
+                let Some(row) = rows.next() else { return };
+                row.fill(0.0);
+                for oy in 0..oh {
+                    let iy = (oy * s.stride + ky).wrapping_sub(s.pad);
+                    if iy >= s.in_h {
+                        continue;
+                    }
+                    for ox in 0..ow {
+                        let ix = (ox * s.stride + kx).wrapping_sub(s.pad);
+                        if ix < s.in_w {
+                            row[oy * ow + ox] = plane[iy * s.in_w + ix];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Block `ob`'s accumulators (`c[q][lane]`) with the epilogue, into `y[oc][q]`.
+///
+/// # Safety
+/// `y` holds `out_c · n` floats; channels `16·ob ..` are this caller's.
+#[allow(clippy::too_many_arguments)]
+unsafe fn store(
+    s: &Conv2dShape,
+    ob: usize,
+    n: usize,
+    c: &[f32],
+    b: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Activation,
+    y: *mut f32,
+) {
+    for lane in 0..16.min(s.out_c - ob * 16) {
+        let oc = ob * 16 + lane;
+        let bias = b.map_or(0.0, |b| b[oc]);
+        for q in 0..n {
+            let mut v = c[q * 16 + lane] + bias;
+            if let Some(r) = residual {
+                v += r[oc * n + q];
+            }
+            // SAFETY: oc · n + q < out_c · n; this caller's channel (see contract).
+            unsafe { *y.add(oc * n + q) = act.apply(v) };
+        }
+    }
+}
+
+/// [`kernel`] for `p` positions (a multiple of 4, ≤ [`MAX_POSITIONS`]).
+///
+/// # Safety
+/// See [`kernel`].
+unsafe fn kernel_dispatch(
+    p: usize,
+    kc: usize,
+    col: *const f32,
+    w: *const f32,
+    c: *mut f32,
+    first: bool,
+) {
+    // SAFETY: forwarded contract.
+    unsafe {
+        match p {
+            4 => kernel::<4>(kc, col, w, c, first),
+            8 => kernel::<8>(kc, col, w, c, first),
+            12 => kernel::<12>(kc, col, w, c, first),
+            16 => kernel::<16>(kc, col, w, c, first),
+            20 => kernel::<20>(kc, col, w, c, first),
+            _ => kernel::<24>(kc, col, w, c, first),
+        }
+    }
+}
+
+/// `c[q][·] (+)= Σ_d col[d·P + q] · w[d·16 ..]` for `d < kc`: `P` accumulators of 16 output
+/// channels; `first` overwrites `c`.
+///
+/// # Safety
+/// AVX-512F; `col` holds `kc · P`, `w` holds `kc · 16` floats, `c` holds `P · 16`.
+#[target_feature(enable = "avx512f")]
+unsafe fn kernel<const P: usize>(
+    kc: usize,
+    col: *const f32,
+    w: *const f32,
+    c: *mut f32,
+    first: bool,
+) {
+    // SAFETY: within the ranges the caller guarantees (the prefetch may point past them; a
+    // prefetch never faults).
+    unsafe {
+        let mut acc = [_mm512_setzero_ps(); P];
+        if !first {
+            for (q, a) in acc.iter_mut().enumerate() {
+                *a = _mm512_loadu_ps(c.add(16 * q));
+            }
+        }
+        for d in 0..kc {
+            _mm_prefetch::<_MM_HINT_T0>(w.wrapping_add(16 * d + PREFETCH).cast());
+            let wv = _mm512_loadu_ps(w.add(16 * d));
+            let cp = col.add(P * d);
+            for (q, a) in acc.iter_mut().enumerate() {
+                *a = _mm512_fmadd_ps(_mm512_set1_ps(*cp.add(q)), wv, *a);
+            }
+        }
+        for (q, a) in acc.iter().enumerate() {
+            _mm512_storeu_ps(c.add(16 * q), *a);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cpu::conv::reference_conv2d;
+    use proptest::prelude::*;
+
+    fn data(n: usize, seed: u64) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {
+        let x = data(s.input_len(), seed);
+        let w = data(s.weight_len(), seed + 1);
+        let b = bias.then(|| data(s.out_c, seed + 2));
+        let r = res.then(|| data(s.output_len(), seed + 3));
+        let mut want = vec![0.0; s.output_len()];
+        reference_conv2d(
+            &s,
+            &x,
+            &w,
+            b.as_deref(),
+            r.as_deref(),
+            act,
+            &mut want,
+            &mut [],
+        );
+        let Some(nc) = NarrowConv::new(&s, &w) else {
+            // No AVX-512 here: the executor never builds one either.
+            assert!(!NarrowConv::preferred(&s));
+            return;
+        };
+        // NaN-filled scratch and output: every output must be written, no stale read.
+        let mut y = vec![f32::NAN; s.output_len()];
+        let mut scratch = vec![f32::NAN; nc.scratch_len()];
+        nc.run(&x, b.as_deref(), r.as_deref(), act, &mut y, &mut scratch);
+        let scale = want.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+        let err = y
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(
+                0.0f32,
+                |m, e| if e.is_nan() { f32::INFINITY } else { m.max(e) },
+            );
+        assert!(
+            err <= 1e-5 * scale,
+            "{s:?}: max error {err} (scale {scale})"
+        );
+    }
+
+    fn sh(
+        in_c: usize,
+        h: usize,
+        w: usize,
+        out_c: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> Conv2dShape {
+        Conv2dShape {
+            in_c,
+            in_h: h,
+            in_w: w,
+            out_c,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        }
+    }
+
+    #[test]
+    fn layer4_shapes_match_the_reference() {
+        // layer4 at 120×160 (channels scaled down): 3×3 s1, 3×3 s2, 1×1 s2 downsample.
+        check(sh(128, 4, 5, 128, 3, 1, 1), true, true, Activation::Relu, 1);
+        check(
+            sh(64, 8, 10, 128, 3, 2, 1),
+            true,
+            false,
+            Activation::Relu,
+            2,
+        );
+        check(
+            sh(64, 8, 10, 128, 1, 2, 0),
+            true,
+            false,
+            Activation::None,
+            3,
+        );
+    }
+
+    #[test]
+    fn ragged_shapes_match_the_reference() {
+        // Depth past one block and not a multiple of it, channels not a multiple of 16 or
+        // of a chunk, every position count class, GELU.
+        check(sh(40, 4, 5, 100, 3, 1, 1), true, true, Activation::Gelu, 4);
+        check(sh(30, 1, 1, 70, 3, 1, 1), false, false, Activation::None, 5);
+        check(sh(9, 6, 4, 65, 3, 1, 1), true, false, Activation::Relu, 6);
+        check(sh(17, 3, 7, 64, 3, 1, 1), false, true, Activation::Relu, 7);
+    }
+
+    #[test]
+    fn only_few_positions_apply() {
+        assert!(NarrowConv::applies(&sh(512, 4, 5, 512, 3, 1, 1)));
+        assert!(NarrowConv::applies(&sh(256, 8, 10, 512, 3, 2, 1)));
+        // layer3 at 120×160: 80 positions.
+        assert!(!NarrowConv::applies(&sh(256, 8, 10, 256, 3, 1, 1)));
+        assert!(!NarrowConv::applies(&sh(512, 4, 5, 32, 3, 1, 1)));
+        let s = sh(64, 4, 5, 64, 3, 1, 1);
+        assert!(NarrowConv::new(&s, &vec![0.0; s.weight_len() - 1]).is_none());
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+        #[test]
+        fn matches_the_reference(
+            in_c in 8usize..40, in_h in 1usize..9, in_w in 1usize..9, out_c in 64usize..100,
+            k in prop::sample::select(vec![1usize, 3]), stride in 1usize..3, pad in 0usize..2,
+            bias: bool, res: bool, relu: bool, seed in 0u64..1000,
+        ) {
+            let s = Conv2dShape { in_c, in_h, in_w, out_c, kh: k, kw: k, stride, pad };
+            prop_assume!(NarrowConv::applies(&s));
+            let act = if relu { Activation::Relu } else { Activation::None };
+            check(s, bias, res, act, seed);
+        }
+    }
+}

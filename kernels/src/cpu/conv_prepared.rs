@@ -1,0 +1,75 @@
+//! A convolution whose weights were transformed at load for a faster algorithm than
+//! [`super::conv::conv2d`] on this CPU: Winograd F(2×2, 3×3) for the wide 3×3 stride-1 convs,
+//! output-channel lanes for the ones with very few positions. The executor builds one per
+//! conv op where [`PreparedConv::new`] finds one, and runs `conv2d` for the rest.
+
+use super::Activation;
+use super::conv::Conv2dShape;
+#[cfg(target_arch = "x86_64")]
+use super::conv_narrow::NarrowConv;
+use super::winograd::WinogradConv;
+
+#[derive(Debug, Clone)]
+pub enum PreparedConv {
+    Winograd(WinogradConv),
+    #[cfg(target_arch = "x86_64")]
+    Narrow(NarrowConv),
+}
+
+impl PreparedConv {
+    /// The prepared form this CPU runs `s` fastest in, if any (`None`: `conv2d` is the best
+    /// there is, or `w` is shorter than the shape needs).
+    pub fn new(s: &Conv2dShape, w: &[f32]) -> Option<Self> {
+        #[cfg(target_arch = "x86_64")]
+        if NarrowConv::preferred(s) {
+            return NarrowConv::new(s, w).map(Self::Narrow);
+        }
+        if WinogradConv::preferred(s) {
+            return WinogradConv::new(s, w).map(Self::Winograd);
+        }
+        None
+    }
+
+    pub fn shape(&self) -> &Conv2dShape {
+        match self {
+            Self::Winograd(c) => c.shape(),
+            #[cfg(target_arch = "x86_64")]
+            Self::Narrow(c) => c.shape(),
+        }
+    }
+
+    /// Scratch floats [`run`](Self::run) needs.
+    pub fn scratch_len(&self) -> usize {
+        match self {
+            Self::Winograd(c) => c.scratch_len(),
+            #[cfg(target_arch = "x86_64")]
+            Self::Narrow(c) => c.scratch_len(),
+        }
+    }
+
+    /// Bytes of the transformed weights (held beside the plan's own).
+    pub fn weight_bytes(&self) -> usize {
+        match self {
+            Self::Winograd(c) => c.weight_bytes(),
+            #[cfg(target_arch = "x86_64")]
+            Self::Narrow(c) => c.weight_bytes(),
+        }
+    }
+
+    /// y = act(conv(x, w) + b + residual), as `conv2d` computes it (to f32 rounding).
+    pub fn run(
+        &self,
+        x: &[f32],
+        b: Option<&[f32]>,
+        residual: Option<&[f32]>,
+        act: Activation,
+        y: &mut [f32],
+        scratch: &mut [f32],
+    ) {
+        match self {
+            Self::Winograd(c) => c.run(x, b, residual, act, y, scratch),
+            #[cfg(target_arch = "x86_64")]
+            Self::Narrow(c) => c.run(x, b, residual, act, y, scratch),
+        }
+    }
+}

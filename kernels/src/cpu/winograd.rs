@@ -1,0 +1,1006 @@
+//! Winograd F(2×2, 3×3) for the 3×3 stride-1 pad-1 convolutions with many output positions
+//! (ResNet's layer1 and layer2 at 120×160): each 2×2 output tile of each channel pair takes
+//! 16 multiplies instead of 36, so the convolution becomes 16 GEMMs
+//! `M[ξ] (out_c × tiles) = U[ξ] (out_c × in_c) · V[ξ] (in_c × tiles)` with 2.25× fewer
+//! multiply-adds than the direct conv (Lavin & Gray, "Fast Algorithms for Convolutional
+//! Neural Networks", 2016). Deeper layers have too few tiles to fill a GEMM block and weights
+//! 16/9 larger, so they stay on [`super::conv::conv2d`].
+//!
+//! - `U[ξ][out_c][in_c] = G g Gᵀ` is made once, at load ([`WinogradConv::new`]).
+//! - Phase 1 (input transform): per input channel, the zero-padded input is split into
+//!   even/odd column planes, so the 4×4 patches of 16 consecutive tiles of a tile row are 16
+//!   contiguous loads; `V[ξ][in_c][tiles] = Bᵀ d B` is stored 16 tiles at a time
+//!   (`tiles` rounded up to the GEMM block, the extra columns computed and dropped).
+//! - Phase 2: per work item (a block of 48 tiles × 8 output channels), the 16 GEMM tiles go
+//!   to a stack buffer (24 KiB, L1) and `Y = Aᵀ M A`, the bias, residual and activation are
+//!   written straight to the NCHW output.
+//!
+//! Both phases split across [`super::parallel::join`]'s two halves by claiming channels /
+//! work items through an atomic counter (a late half just finds less work). Error against
+//! the direct conv is a few f32 ulps of the output's scale (the transforms only add,
+//! subtract and halve).
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use super::Activation;
+use super::conv::{Conv2dShape, single_threaded};
+use super::parallel;
+use super::sgemm::Isa;
+
+/// Transform points per tile (4 × 4).
+const XI: usize = 16;
+/// Output channels per GEMM tile.
+const MR: usize = 8;
+/// Tiles per GEMM block (three 16-lane vectors); the last block is 16, 32 or 48 wide.
+const NB: usize = 48;
+/// Fewer tiles than this: the direct conv is as fast (measured on layer3, 20 tiles, it is
+/// faster: its weights are 9/16 the size).
+const MIN_TILES: usize = 64;
+/// Input channels one claim of phase 1 transforms.
+const CHANNELS_PER_CLAIM: usize = 4;
+
+/// A 3×3 stride-1 pad-1 convolution with its weights transformed for Winograd F(2×2, 3×3).
+#[derive(Debug, Clone)]
+pub struct WinogradConv {
+    shape: Conv2dShape,
+    /// `U[ξ][out_c][in_c]`.
+    u: Vec<f32>,
+}
+
+/// Tile grid of a shape: rows, columns, count, padded count (a multiple of 16, full blocks
+/// of [`NB`] then the last one rounded up to 16).
+#[derive(Debug, Clone, Copy)]
+struct Grid {
+    th: usize,
+    tw: usize,
+    tiles: usize,
+    padded: usize,
+    blocks: usize,
+}
+
+impl Grid {
+    const fn of(s: &Conv2dShape) -> Self {
+        let (th, tw) = (s.out_h().div_ceil(2), s.out_w().div_ceil(2));
+        let tiles = th * tw;
+        let blocks = tiles.div_ceil(NB);
+        let padded = if blocks == 0 {
+            0
+        } else {
+            (blocks - 1) * NB + (tiles - (blocks - 1) * NB).div_ceil(16) * 16
+        };
+        Self {
+            th,
+            tw,
+            tiles,
+            padded,
+            blocks,
+        }
+    }
+    /// Width of GEMM block `b` (16, 32 or 48).
+    const fn block_width(&self, b: usize) -> usize {
+        if b + 1 == self.blocks {
+            self.padded - b * NB
+        } else {
+            NB
+        }
+    }
+    /// Row length of one even/odd column plane: the `tw + 1` columns a tile row reads, plus
+    /// slack for the 16-lane loads of a short last chunk.
+    const fn plane_w(&self) -> usize {
+        self.tw + 1 + 16
+    }
+    /// Floats of one channel's padded planes: `2·th + 2` rows × 2 phases × [`plane_w`].
+    const fn planes_len(&self) -> usize {
+        (2 * self.th + 2) * 2 * self.plane_w()
+    }
+}
+
+impl WinogradConv {
+    /// Whether the shape is one this runs (3×3, stride 1, pad 1, at least [`MIN_TILES`]
+    /// tiles), whatever the CPU.
+    pub const fn applies(s: &Conv2dShape) -> bool {
+        s.kh == 3
+            && s.kw == 3
+            && s.stride == 1
+            && s.pad == 1
+            && s.in_c > 0
+            && s.out_c > 0
+            && s.out_h() > 0
+            && Grid::of(s).tiles >= MIN_TILES
+    }
+
+    /// Whether the executor should run this shape here: it [`applies`](Self::applies) and
+    /// this CPU has the AVX-512 kernel it was measured with (`MIDMOE_WINOGRAD=0` turns it
+    /// off, for comparisons).
+    pub fn preferred(s: &Conv2dShape) -> bool {
+        use std::sync::OnceLock;
+        static OFF: OnceLock<bool> = OnceLock::new();
+        let off = *OFF.get_or_init(|| std::env::var("MIDMOE_WINOGRAD").is_ok_and(|v| v == "0"));
+        !off && Isa::detect() == Isa::Avx512 && Self::applies(s)
+    }
+
+    /// Transforms `w` (`[out_c, in_c, 3, 3]`); `None` if the shape does not
+    /// [`apply`](Self::applies) or `w` is shorter than it needs.
+    pub fn new(s: &Conv2dShape, w: &[f32]) -> Option<Self> {
+        if !Self::applies(s) || w.len() < s.weight_len() {
+            return None;
+        }
+        let (oc_n, ic_n) = (s.out_c, s.in_c);
+        let mut u = vec![0.0; XI * oc_n * ic_n];
+        for oc in 0..oc_n {
+            for ic in 0..ic_n {
+                let g = &w[(oc * ic_n + ic) * 9..][..9];
+                // t = G g (4×3), then U = t Gᵀ (4×4); G = [1 0 0; ½ ½ ½; ½ −½ ½; 0 0 1].
+                let mut t = [[0.0f32; 3]; 4];
+                for j in 0..3 {
+                    let (g0, g1, g2) = (g[j], g[3 + j], g[6 + j]);
+                    t[0][j] = g0;
+                    t[1][j] = 0.5 * (g0 + g1 + g2);
+                    t[2][j] = 0.5 * (g0 - g1 + g2);
+                    t[3][j] = g2;
+                }
+                for (i, r) in t.iter().enumerate() {
+                    let row = [
+                        r[0],
+                        0.5 * (r[0] + r[1] + r[2]),
+                        0.5 * (r[0] - r[1] + r[2]),
+                        r[2],
+                    ];
+                    for (j, &v) in row.iter().enumerate() {
+                        u[((i * 4 + j) * oc_n + oc) * ic_n + ic] = v;
+                    }
+                }
+            }
+        }
+        Some(Self { shape: *s, u })
+    }
+
+    pub fn shape(&self) -> &Conv2dShape {
+        &self.shape
+    }
+
+    /// Bytes of the transformed weights (16/9 of the f32 weights).
+    pub fn weight_bytes(&self) -> usize {
+        self.u.len() * 4
+    }
+
+    /// Scratch floats [`run`](Self::run) needs: `V` and one set of padded planes per half.
+    pub fn scratch_len(&self) -> usize {
+        let g = Grid::of(&self.shape);
+        XI * self.shape.in_c * g.padded + 2 * g.planes_len()
+    }
+
+    /// y = act(conv(x, w) + b + residual), on the kernels this CPU has. Slices shorter than
+    /// the shape needs leave `y` untouched (a checked plan never passes them).
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &self,
+        x: &[f32],
+        b: Option<&[f32]>,
+        residual: Option<&[f32]>,
+        act: Activation,
+        y: &mut [f32],
+        scratch: &mut [f32],
+    ) {
+        self.run_with(Isa::detect(), x, b, residual, act, y, scratch);
+    }
+
+    /// [`run`](Self::run) on the AVX-512 kernels if `isa` is [`Isa::Avx512`] (and the CPU has
+    /// them), else the portable ones.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_with(
+        &self,
+        isa: Isa,
+        x: &[f32],
+        b: Option<&[f32]>,
+        residual: Option<&[f32]>,
+        act: Activation,
+        y: &mut [f32],
+        scratch: &mut [f32],
+    ) {
+        let s = &self.shape;
+        let g = Grid::of(s);
+        let ok = x.len() >= s.input_len()
+            && y.len() >= s.output_len()
+            && scratch.len() >= self.scratch_len()
+            && b.is_none_or(|b| b.len() >= s.out_c)
+            && residual.is_none_or(|r| r.len() >= s.output_len());
+        if !ok {
+            return;
+        }
+        let avx512 = isa == Isa::Avx512 && Isa::detect() == Isa::Avx512;
+        let v_len = XI * s.in_c * g.padded;
+        let (v, planes) = scratch.split_at_mut(v_len);
+        let v_out = Shared(v.as_mut_ptr());
+        let planes_ptr = Shared(planes.as_mut_ptr());
+        let y_out = Shared(y.as_mut_ptr());
+        let next = AtomicUsize::new(0);
+        let split = !single_threaded();
+
+        // Phase 1: V for every channel.
+        let transform = |h: usize| {
+            // SAFETY: half h owns planes [h·len, (h+1)·len) (scratch_len holds two).
+            let pl = unsafe {
+                std::slice::from_raw_parts_mut(
+                    planes_ptr.ptr().add(h * g.planes_len()),
+                    g.planes_len(),
+                )
+            };
+            loop {
+                let c0 = next.fetch_add(1, Ordering::Relaxed) * CHANNELS_PER_CLAIM;
+                if c0 >= s.in_c {
+                    break;
+                }
+                for c in c0..(c0 + CHANNELS_PER_CLAIM).min(s.in_c) {
+                    let plane = &x[c * s.in_h * s.in_w..][..s.in_h * s.in_w];
+                    // SAFETY: channel c's rows of V (ξ·in_c + c) are written only by the
+                    // half that claimed c; all in bounds of v_len.
+                    unsafe { input_transform(avx512, s, &g, plane, pl, v_out.ptr(), c) };
+                }
+            }
+        };
+        if split {
+            parallel::join(|| transform(0), || transform(1));
+        } else {
+            transform(0);
+        }
+
+        // Phase 2: GEMMs and the output transform, per (tile block, 8 output channels).
+        let oc_blocks = s.out_c.div_ceil(MR);
+        let items = g.blocks * oc_blocks;
+        let next = AtomicUsize::new(0);
+        let v_in = Shared(v_out.ptr());
+        let epi = Epi { b, residual, act };
+        let gemm = |_: usize| {
+            let mut m = [0.0f32; XI * MR * NB];
+            loop {
+                let item = next.fetch_add(1, Ordering::Relaxed);
+                if item >= items {
+                    break;
+                }
+                let (blk, ob) = (item / oc_blocks, item % oc_blocks);
+                // SAFETY: V fully written by phase 1; this item's outputs (its 8 channels ×
+                // its block's tiles) are written by no other item.
+                unsafe {
+                    self.block_gemm(avx512, &g, v_in.ptr(), blk, ob * MR, &mut m);
+                    output_transform(avx512, s, &g, &m, blk, ob * MR, &epi, y_out.ptr());
+                }
+            }
+        };
+        if split {
+            parallel::join(|| gemm(0), || gemm(1));
+        } else {
+            gemm(0);
+        }
+    }
+
+    /// `m[ξ][r][l] = Σ_c U[ξ][oc0 + r][c] · V[ξ][c][blk·NB + l]` for the block's width.
+    ///
+    /// # Safety
+    /// `v` holds `XI · in_c · g.padded` floats; `blk < g.blocks`, `oc0 < out_c`.
+    unsafe fn block_gemm(
+        &self,
+        avx512: bool,
+        g: &Grid,
+        v: *const f32,
+        blk: usize,
+        oc0: usize,
+        m: &mut [f32; XI * MR * NB],
+    ) {
+        let (oc_n, ic_n) = (self.shape.out_c, self.shape.in_c);
+        let width = g.block_width(blk);
+        for xi in 0..XI {
+            // Rows past out_c repeat the last one (computed, never stored).
+            let a: [*const f32; MR] = std::array::from_fn(|r| {
+                let oc = (oc0 + r).min(oc_n - 1);
+                self.u[(xi * oc_n + oc) * ic_n..].as_ptr()
+            });
+            // SAFETY: the block's columns [blk·NB, blk·NB + width) ⊆ [0, padded).
+            let bp = unsafe { v.add(xi * ic_n * g.padded + blk * NB) };
+            let c = &mut m[xi * MR * NB..(xi + 1) * MR * NB];
+            #[cfg(target_arch = "x86_64")]
+            if avx512 {
+                // SAFETY: AVX-512F detected; A rows hold in_c, B rows `width` ≤ NB floats
+                // at stride padded for in_c rows.
+                unsafe {
+                    match width {
+                        16 => x86::kernel::<1>(ic_n, &a, bp, g.padded, c),
+                        32 => x86::kernel::<2>(ic_n, &a, bp, g.padded, c),
+                        _ => x86::kernel::<3>(ic_n, &a, bp, g.padded, c),
+                    }
+                }
+                continue;
+            }
+            let _ = avx512;
+            // SAFETY: as above.
+            unsafe { kernel_portable(ic_n, &a, bp, g.padded, width, c) };
+        }
+    }
+}
+
+/// A raw pointer the two halves share; each writes disjoint parts (see [`WinogradConv::run`]).
+#[derive(Clone, Copy)]
+struct Shared(*mut f32);
+// SAFETY: used only for disjoint writes (channels of V, tiles of y) by the halves of a join.
+unsafe impl Send for Shared {}
+unsafe impl Sync for Shared {}
+
+impl Shared {
+    // A method, not `.0`: closures must capture the `Sync` wrapper, not the raw field.
+    fn ptr(self) -> *mut f32 {
+        self.0
+    }
+}
+
+struct Epi<'a> {
+    b: Option<&'a [f32]>,
+    residual: Option<&'a [f32]>,
+    act: Activation,
+}
+
+/// Channel `c`'s `V[ξ][c][tiles]` from its input plane (`in_h × in_w`), via the padded
+/// even/odd column planes in `pl`.
+///
+/// # Safety
+/// `v` holds `XI · in_c · g.padded` floats; no other thread writes channel `c`'s rows.
+unsafe fn input_transform(
+    avx512: bool,
+    s: &Conv2dShape,
+    g: &Grid,
+    plane: &[f32],
+    pl: &mut [f32],
+    v: *mut f32,
+    c: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if avx512 {
+        // SAFETY: AVX-512F detected; the rest is the caller's contract.
+        return unsafe { x86::input_transform(s, g, plane, pl, v, c) };
+    }
+    let _ = avx512;
+    // SAFETY: the caller's contract.
+    unsafe { input_transform_portable(s, g, plane, pl, v, c) }
+}
+
+/// Channel plane `plane` (`in_h × in_w`) into `pl`, zero-padded and split by column parity:
+/// padded row r (input row r − 1), column q (input column q − 1) lives at
+/// `pl[(r·2 + q % 2)·pw + q / 2]`.
+#[inline(always)]
+fn fill_planes(s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
+    let pw = g.plane_w();
+    // Zero only what no input lands on: padded rows 0 and past the input, the left border
+    // (even column 0) and the columns past the input (borders and load slack).
+    let (w, row_len) = (s.in_w, 2 * pw);
+    pl[..row_len].fill(0.0);
+    pl[(s.in_h + 1) * row_len..].fill(0.0);
+    for iy in 0..s.in_h {
+        let src = &plane[iy * w..(iy + 1) * w];
+        let (even, odd) = pl[(iy + 1) * row_len..(iy + 2) * row_len].split_at_mut(pw);
+        // Input column ix is padded column ix + 1: odd plane ix / 2 for even ix, even plane
+        // ix / 2 + 1 for odd ix.
+        even[0] = 0.0;
+        for ((o, e), pair) in odd.iter_mut().zip(&mut even[1..]).zip(src.chunks_exact(2)) {
+            *o = pair[0];
+            *e = pair[1];
+        }
+        let half = w / 2;
+        if w % 2 == 1 {
+            odd[half] = src[w - 1];
+            odd[half + 1..].fill(0.0);
+        } else {
+            odd[half..].fill(0.0);
+        }
+        even[half + 1..].fill(0.0);
+    }
+}
+
+/// The portable tile transform of [`input_transform`].
+///
+/// # Safety
+/// See [`input_transform`].
+unsafe fn input_transform_portable(
+    s: &Conv2dShape,
+    g: &Grid,
+    plane: &[f32],
+    pl: &mut [f32],
+    v: *mut f32,
+    c: usize,
+) {
+    fill_planes(s, g, plane, pl);
+    let pw = g.plane_w();
+    let stride_xi = s.in_c * g.padded;
+    for ty in 0..g.th {
+        for tx0 in (0..g.tw).step_by(16) {
+            let n = (g.tw - tx0).min(16);
+            // d[r][j][l]: patch element (r, j) of tile tx0 + l.
+            let mut d = [[[0.0f32; 16]; 4]; 4];
+            for (r, dr) in d.iter_mut().enumerate() {
+                let base = (2 * ty + r) * 2 * pw;
+                let even = &pl[base + tx0..base + tx0 + 17];
+                let odd = &pl[base + pw + tx0..base + pw + tx0 + 17];
+                dr[0].copy_from_slice(&even[..16]);
+                dr[1].copy_from_slice(&odd[..16]);
+                dr[2].copy_from_slice(&even[1..17]);
+                dr[3].copy_from_slice(&odd[1..17]);
+            }
+            // e = d B (columns), then V = Bᵀ e (rows); Bᵀ = [1 0 −1 0; 0 1 1 0; 0 −1 1 0; 0 1 0 −1].
+            let mut e = [[[0.0f32; 16]; 4]; 4];
+            for r in 0..4 {
+                for l in 0..16 {
+                    let (d0, d1, d2, d3) = (d[r][0][l], d[r][1][l], d[r][2][l], d[r][3][l]);
+                    e[r][0][l] = d0 - d2;
+                    e[r][1][l] = d1 + d2;
+                    e[r][2][l] = d2 - d1;
+                    e[r][3][l] = d1 - d3;
+                }
+            }
+            let t0 = ty * g.tw + tx0;
+            #[allow(clippy::needless_range_loop)] // column j of every row of e
+            for j in 0..4 {
+                let mut out = [[0.0f32; 16]; 4];
+                for l in 0..16 {
+                    let (e0, e1, e2, e3) = (e[0][j][l], e[1][j][l], e[2][j][l], e[3][j][l]);
+                    out[0][l] = e0 - e2;
+                    out[1][l] = e1 + e2;
+                    out[2][l] = e2 - e1;
+                    out[3][l] = e1 - e3;
+                }
+                for (i, o) in out.iter().enumerate() {
+                    let xi = i * 4 + j;
+                    let row = xi * stride_xi + c * g.padded;
+                    // SAFETY: t0 + n ≤ tiles ≤ padded; row (ξ, c) is this call's.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(v.add(row + t0), n) };
+                    dst.copy_from_slice(&o[..n]);
+                }
+            }
+        }
+    }
+}
+
+/// `Y = Aᵀ M A` (Aᵀ = [1 1 1 0; 0 1 −1 −1]) of block `blk`'s tiles for channels
+/// `oc0 .. oc0 + 8`, with the epilogue, into the NCHW output.
+///
+/// # Safety
+/// `y` holds `out_c · out_h · out_w` floats; no other thread writes these channels' tiles of
+/// this block.
+unsafe fn output_transform(
+    avx512: bool,
+    s: &Conv2dShape,
+    g: &Grid,
+    m: &[f32; XI * MR * NB],
+    blk: usize,
+    oc0: usize,
+    epi: &Epi<'_>,
+    y: *mut f32,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if avx512 {
+        // SAFETY: AVX-512F detected; the rest is the caller's contract.
+        return unsafe { x86::output_transform(s, g, m, blk, oc0, epi, y) };
+    }
+    let _ = avx512;
+    // SAFETY: the caller's contract.
+    unsafe { output_transform_body(s, g, m, blk, oc0, epi, y) }
+}
+
+/// The body of [`output_transform`] (inlined into the AVX-512 wrapper, as above).
+///
+/// # Safety
+/// See [`output_transform`].
+#[inline(always)]
+unsafe fn output_transform_body(
+    s: &Conv2dShape,
+    g: &Grid,
+    m: &[f32; XI * MR * NB],
+    blk: usize,
+    oc0: usize,
+    epi: &Epi<'_>,
+    y: *mut f32,
+) {
+    let (oh, ow) = (s.out_h(), s.out_w());
+    let t_begin = blk * NB;
+    let valid = (g.tiles - t_begin).min(g.block_width(blk));
+    for r in 0..MR.min(s.out_c - oc0) {
+        let oc = oc0 + r;
+        let bias = epi.b.map_or(0.0, |b| b[oc]);
+        let base = oc * oh * ow;
+        for l0 in (0..valid).step_by(16) {
+            let cnt = (valid - l0).min(16);
+            // out[dy][dx][lane] of tiles l0 .. l0 + 16 (l0 + 16 ≤ the block's width).
+            let mut out = [[[0.0f32; 16]; 2]; 2];
+            let at = |xi: usize| &m[(xi * MR + r) * NB + l0..][..16];
+            let mut t = [[[0.0f32; 16]; 2]; 4];
+            for (i, ti) in t.iter_mut().enumerate() {
+                let (m0, m1, m2, m3) = (at(i * 4), at(i * 4 + 1), at(i * 4 + 2), at(i * 4 + 3));
+                for l in 0..16 {
+                    ti[0][l] = m0[l] + m1[l] + m2[l];
+                    ti[1][l] = m1[l] - m2[l] - m3[l];
+                }
+            }
+            for dx in 0..2 {
+                for l in 0..16 {
+                    out[0][dx][l] = t[0][dx][l] + t[1][dx][l] + t[2][dx][l];
+                    out[1][dx][l] = t[1][dx][l] - t[2][dx][l] - t[3][dx][l];
+                }
+            }
+            // Runs of tiles in one tile row: two output rows of 2·run contiguous columns.
+            let mut lane = 0;
+            while lane < cnt {
+                let tile = t_begin + l0 + lane;
+                let (ty, tx) = (tile / g.tw, tile % g.tw);
+                let run = (g.tw - tx).min(cnt - lane);
+                let ox = 2 * tx;
+                let len = (2 * run).min(ow - ox);
+                for (dy, o) in out.iter().enumerate() {
+                    let oy = 2 * ty + dy;
+                    if oy >= oh {
+                        break;
+                    }
+                    let mut row = [0.0f32; 32];
+                    for k in 0..run {
+                        row[2 * k] = o[0][lane + k];
+                        row[2 * k + 1] = o[1][lane + k];
+                    }
+                    let idx = base + oy * ow + ox;
+                    // SAFETY: idx + len ≤ out_c · oh · ow; these outputs are this item's.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(y.add(idx), len) };
+                    epilogue(
+                        dst,
+                        &row[..len],
+                        bias,
+                        epi.residual.map(|res| &res[idx..idx + len]),
+                        epi.act,
+                    );
+                }
+                lane += run;
+            }
+        }
+    }
+}
+
+/// `dst = act(src + bias + res)`, with the activation and residual matched outside the loop
+/// so it vectorises.
+#[inline(always)]
+fn epilogue(dst: &mut [f32], src: &[f32], bias: f32, res: Option<&[f32]>, act: Activation) {
+    match (res, act) {
+        (Some(res), Activation::Relu) => {
+            for ((d, &v), &r) in dst.iter_mut().zip(src).zip(res) {
+                *d = (v + bias + r).max(0.0);
+            }
+        }
+        (None, Activation::Relu) => {
+            for (d, &v) in dst.iter_mut().zip(src) {
+                *d = (v + bias).max(0.0);
+            }
+        }
+        (Some(res), _) => {
+            for ((d, &v), &r) in dst.iter_mut().zip(src).zip(res) {
+                *d = act.apply(v + bias + r);
+            }
+        }
+        (None, _) => {
+            for (d, &v) in dst.iter_mut().zip(src) {
+                *d = act.apply(v + bias);
+            }
+        }
+    }
+}
+
+/// Portable GEMM tile: `c[r][l] = Σ_p a[r][p] · b[p·ldb + l]` for `l < width`.
+///
+/// # Safety
+/// `a[r]` readable for `k`; `b + p·ldb .. + width` readable for `p < k`.
+unsafe fn kernel_portable(
+    k: usize,
+    a: &[*const f32; MR],
+    b: *const f32,
+    ldb: usize,
+    width: usize,
+    c: &mut [f32],
+) {
+    for v0 in (0..width).step_by(16) {
+        let mut acc = [[0.0f32; 16]; MR];
+        for p in 0..k {
+            // SAFETY: the caller's contract.
+            let row = unsafe { std::slice::from_raw_parts(b.add(p * ldb + v0), 16) };
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let av = unsafe { *a[r].add(p) };
+                for (o, &bv) in acc_r.iter_mut().zip(row) {
+                    *o += av * bv;
+                }
+            }
+        }
+        for (r, acc_r) in acc.iter().enumerate() {
+            c[r * NB + v0..r * NB + v0 + 16].copy_from_slice(acc_r);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    use super::{Activation, Conv2dShape, Epi, Grid, MR, NB, XI};
+
+    /// [`super::fill_planes`] on AVX-512: 32 input columns → 16 odd-plane and 16 even-plane
+    /// columns per two loads and two permutes.
+    ///
+    /// # Safety
+    /// AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn fill_planes(s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
+        let (pw, w) = (g.plane_w(), s.in_w);
+        pl.fill(0.0);
+        let even_idx = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+        let odd_idx = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+        let lanes = |n: usize| -> __mmask16 { if n >= 16 { u16::MAX } else { (1u16 << n) - 1 } };
+        for iy in 0..s.in_h {
+            let src = plane[iy * w..(iy + 1) * w].as_ptr();
+            let row = (iy + 1) * 2 * pw;
+            for k in (0..w).step_by(32) {
+                let rem = w - k;
+                // SAFETY: masked loads read only src[k .. w); stores land in this row's two
+                // planes: odd[k/2 .. k/2 + 16) and even[k/2 + 1 .. k/2 + 17) with
+                // k/2 + 17 ≤ tw + 17 = pw.
+                unsafe {
+                    let a = _mm512_maskz_loadu_ps(lanes(rem), src.add(k));
+                    let b = _mm512_maskz_loadu_ps(lanes(rem.saturating_sub(16)), src.add(k + 16));
+                    let dst = pl.as_mut_ptr().add(row);
+                    // Input column ix is padded column ix + 1: even ix → odd plane ix / 2,
+                    // odd ix → even plane ix / 2 + 1.
+                    _mm512_storeu_ps(dst.add(pw + k / 2), _mm512_permutex2var_ps(a, even_idx, b));
+                    _mm512_storeu_ps(dst.add(k / 2 + 1), _mm512_permutex2var_ps(a, odd_idx, b));
+                }
+            }
+        }
+    }
+
+    /// [`super::output_transform`] on AVX-512 (ReLU or no activation; GELU takes the
+    /// portable body): `Aᵀ M A` for 16 tiles in registers, interleaved into output rows by
+    /// two permutes, the epilogue on (masked) 16-lane vectors.
+    ///
+    /// # Safety
+    /// AVX-512F; see [`super::output_transform`].
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn output_transform(
+        s: &Conv2dShape,
+        g: &Grid,
+        m: &[f32; XI * MR * NB],
+        blk: usize,
+        oc0: usize,
+        epi: &Epi<'_>,
+        y: *mut f32,
+    ) {
+        if !matches!(epi.act, Activation::None | Activation::Relu) {
+            // SAFETY: forwarded contract.
+            return unsafe { super::output_transform_body(s, g, m, blk, oc0, epi, y) };
+        }
+        let relu = epi.act == Activation::Relu;
+        let (oh, ow) = (s.out_h(), s.out_w());
+        let t_begin = blk * NB;
+        let valid = (g.tiles - t_begin).min(g.block_width(blk));
+        let lo_idx = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+        let hi_idx =
+            _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+        let lanes = |n: usize| -> __mmask16 { if n >= 16 { u16::MAX } else { (1u16 << n) - 1 } };
+        for r in 0..MR.min(s.out_c - oc0) {
+            let oc = oc0 + r;
+            let bias = _mm512_set1_ps(epi.b.map_or(0.0, |b| b[oc]));
+            let base = oc * oh * ow;
+            for l0 in (0..valid).step_by(16) {
+                let cnt = (valid - l0).min(16);
+                let mut mv = [_mm512_setzero_ps(); XI];
+                for (xi, slot) in mv.iter_mut().enumerate() {
+                    // SAFETY: l0 + 16 ≤ the block's width ≤ NB.
+                    *slot = unsafe { _mm512_loadu_ps(m.as_ptr().add((xi * MR + r) * NB + l0)) };
+                }
+                let mut t = [[_mm512_setzero_ps(); 2]; 4];
+                for (i, ti) in t.iter_mut().enumerate() {
+                    let (m0, m1, m2, m3) = (mv[4 * i], mv[4 * i + 1], mv[4 * i + 2], mv[4 * i + 3]);
+                    ti[0] = _mm512_add_ps(_mm512_add_ps(m0, m1), m2);
+                    ti[1] = _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3);
+                }
+                let mut rows = [[0.0f32; 32]; 2];
+                for (dy, row) in rows.iter_mut().enumerate() {
+                    let (a, b) = if dy == 0 {
+                        (
+                            _mm512_add_ps(_mm512_add_ps(t[0][0], t[1][0]), t[2][0]),
+                            _mm512_add_ps(_mm512_add_ps(t[0][1], t[1][1]), t[2][1]),
+                        )
+                    } else {
+                        (
+                            _mm512_sub_ps(_mm512_sub_ps(t[1][0], t[2][0]), t[3][0]),
+                            _mm512_sub_ps(_mm512_sub_ps(t[1][1], t[2][1]), t[3][1]),
+                        )
+                    };
+                    // SAFETY: row holds 32 floats.
+                    unsafe {
+                        _mm512_storeu_ps(row.as_mut_ptr(), _mm512_permutex2var_ps(a, lo_idx, b));
+                        _mm512_storeu_ps(
+                            row.as_mut_ptr().add(16),
+                            _mm512_permutex2var_ps(a, hi_idx, b),
+                        );
+                    }
+                }
+                // Runs of tiles in one tile row: two output rows of 2·run contiguous columns.
+                let mut lane = 0;
+                while lane < cnt {
+                    let tile = t_begin + l0 + lane;
+                    let (ty, tx) = (tile / g.tw, tile % g.tw);
+                    let run = (g.tw - tx).min(cnt - lane);
+                    let ox = 2 * tx;
+                    let len = (2 * run).min(ow - ox);
+                    for (dy, row) in rows.iter().enumerate() {
+                        let oy = 2 * ty + dy;
+                        if oy >= oh {
+                            break;
+                        }
+                        let idx = base + oy * ow + ox;
+                        for c in (0..len).step_by(16) {
+                            let k = lanes(len - c);
+                            // SAFETY: 2·lane + c + 16 ≤ 32 lanes of row read under mask
+                            // k (2·lane + len ≤ 32); idx + len ≤ out_c·oh·ow, outputs that
+                            // are this item's; the residual has as many.
+                            unsafe {
+                                let mut v =
+                                    _mm512_maskz_loadu_ps(k, row.as_ptr().add(2 * lane + c));
+                                v = _mm512_add_ps(v, bias);
+                                if let Some(res) = epi.residual {
+                                    v = _mm512_add_ps(
+                                        v,
+                                        _mm512_maskz_loadu_ps(k, res.as_ptr().add(idx + c)),
+                                    );
+                                }
+                                if relu {
+                                    v = _mm512_max_ps(v, _mm512_setzero_ps());
+                                }
+                                _mm512_mask_storeu_ps(y.add(idx + c), k, v);
+                            }
+                        }
+                    }
+                    lane += run;
+                }
+            }
+        }
+    }
+
+    /// [`super::input_transform`] on AVX-512: per 16 tiles of a tile row, 16 loads from the
+    /// planes, `Bᵀ d B` in registers, 16 (masked) stores.
+    ///
+    /// # Safety
+    /// AVX-512F; see [`super::input_transform`].
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn input_transform(
+        s: &Conv2dShape,
+        g: &Grid,
+        plane: &[f32],
+        pl: &mut [f32],
+        v: *mut f32,
+        c: usize,
+    ) {
+        // SAFETY: forwarded contract.
+        unsafe { fill_planes(s, g, plane, pl) };
+        let pw = g.plane_w();
+        let stride_xi = s.in_c * g.padded;
+        let v = unsafe { v.add(c * g.padded) };
+        for ty in 0..g.th {
+            for tx0 in (0..g.tw).step_by(16) {
+                let n = (g.tw - tx0).min(16);
+                let mask: __mmask16 = if n == 16 { u16::MAX } else { (1u16 << n) - 1 };
+                // e[r][j]: row r of d B, for 16 tiles.
+                let mut e = [[_mm512_setzero_ps(); 4]; 4];
+                for (r, er) in e.iter_mut().enumerate() {
+                    let at = (2 * ty + r) * 2 * pw + tx0;
+                    // SAFETY: at + pw + 17 ≤ planes_len (rows < 2·th + 2, tx0 + 17 ≤ pw).
+                    let (d0, d1, d2, d3) = unsafe {
+                        let even = pl.as_ptr().add(at);
+                        let odd = even.add(pw);
+                        (
+                            _mm512_loadu_ps(even),
+                            _mm512_loadu_ps(odd),
+                            _mm512_loadu_ps(even.add(1)),
+                            _mm512_loadu_ps(odd.add(1)),
+                        )
+                    };
+                    *er = [
+                        _mm512_sub_ps(d0, d2),
+                        _mm512_add_ps(d1, d2),
+                        _mm512_sub_ps(d2, d1),
+                        _mm512_sub_ps(d1, d3),
+                    ];
+                }
+                let t0 = ty * g.tw + tx0;
+                #[allow(clippy::needless_range_loop)] // column j of every row of e
+                for j in 0..4 {
+                    let out = [
+                        _mm512_sub_ps(e[0][j], e[2][j]),
+                        _mm512_add_ps(e[1][j], e[2][j]),
+                        _mm512_sub_ps(e[2][j], e[1][j]),
+                        _mm512_sub_ps(e[1][j], e[3][j]),
+                    ];
+                    for (i, &o) in out.iter().enumerate() {
+                        // SAFETY: lanes t0 .. t0 + n ≤ tiles of row (ξ, c), this call's.
+                        unsafe {
+                            _mm512_mask_storeu_ps(v.add((i * 4 + j) * stride_xi + t0), mask, o)
+                        };
+                    }
+                }
+            }
+        }
+    }
+
+    /// 8 × (16·NV) tile over depth `k`: B row `p` at `b + p·ldb`; writes `c[r·NB + l]`.
+    ///
+    /// # Safety
+    /// AVX-512F; `a[r]` readable for `k`; `b + p·ldb .. + 16·NV` readable for `p < k`;
+    /// `c` holds `MR · NB`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn kernel<const NV: usize>(
+        k: usize,
+        a: &[*const f32; MR],
+        b: *const f32,
+        ldb: usize,
+        c: &mut [f32],
+    ) {
+        assert!(c.len() >= MR * NB);
+        // SAFETY: within the ranges the caller guarantees.
+        unsafe {
+            let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+            let mut bp = b;
+            for p in 0..k {
+                let mut bv = [_mm512_setzero_ps(); NV];
+                for (q, slot) in bv.iter_mut().enumerate() {
+                    *slot = _mm512_loadu_ps(bp.add(16 * q));
+                }
+                for r in 0..MR {
+                    let av = _mm512_set1_ps(*a[r].add(p));
+                    for q in 0..NV {
+                        acc[r][q] = _mm512_fmadd_ps(av, bv[q], acc[r][q]);
+                    }
+                }
+                bp = bp.add(ldb);
+            }
+            for (r, row) in acc.iter().enumerate() {
+                for (q, &val) in row.iter().enumerate() {
+                    _mm512_storeu_ps(c.as_mut_ptr().add(r * NB + 16 * q), val);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cpu::conv::reference_conv2d;
+
+    fn data(n: usize, seed: u64) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {
+        let x = data(s.input_len(), seed);
+        let w = data(s.weight_len(), seed + 1);
+        let b = bias.then(|| data(s.out_c, seed + 2));
+        let r = res.then(|| data(s.output_len(), seed + 3));
+        let mut want = vec![0.0; s.output_len()];
+        reference_conv2d(
+            &s,
+            &x,
+            &w,
+            b.as_deref(),
+            r.as_deref(),
+            act,
+            &mut want,
+            &mut [],
+        );
+        let wc = WinogradConv::new(&s, &w).expect("applies");
+        let scale = want.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+        for isa in [Isa::Avx512, Isa::Portable] {
+            // NaN-filled scratch and output: every output must be written, no stale read.
+            let mut y = vec![f32::NAN; s.output_len()];
+            let mut scratch = vec![f32::NAN; wc.scratch_len()];
+            wc.run_with(
+                isa,
+                &x,
+                b.as_deref(),
+                r.as_deref(),
+                act,
+                &mut y,
+                &mut scratch,
+            );
+            let err = y
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(
+                    0.0f32,
+                    |m, e| if e.is_nan() { f32::INFINITY } else { m.max(e) },
+                );
+            assert!(
+                err <= 1e-5 * scale,
+                "{s:?} {isa:?}: max error {err} (scale {scale})"
+            );
+        }
+    }
+
+    fn sh(in_c: usize, h: usize, w: usize, out_c: usize) -> Conv2dShape {
+        Conv2dShape {
+            in_c,
+            in_h: h,
+            in_w: w,
+            out_c,
+            kh: 3,
+            kw: 3,
+            stride: 1,
+            pad: 1,
+        }
+    }
+
+    #[test]
+    fn resnet_layer_shapes_match_the_direct_conv() {
+        // layer1 and layer2 at 120×160 (scaled down in channels to keep the test quick).
+        check(sh(16, 30, 40, 24), true, true, Activation::Relu, 1);
+        check(sh(24, 15, 20, 16), true, false, Activation::Relu, 2);
+    }
+
+    #[test]
+    fn ragged_shapes_match_the_direct_conv() {
+        // Odd sizes (half tiles at the bottom and right), channels not a multiple of 8,
+        // blocks of every width, a row of tiles longer than 16, GELU.
+        check(sh(5, 17, 35, 13), true, true, Activation::Gelu, 3);
+        check(sh(3, 23, 11, 9), false, false, Activation::None, 4);
+        check(sh(1, 16, 16, 1), true, true, Activation::Relu, 5);
+        check(sh(7, 31, 66, 17), false, true, Activation::Relu, 6);
+    }
+
+    #[test]
+    fn only_3x3_stride_1_pad_1_with_enough_tiles_applies() {
+        assert!(WinogradConv::applies(&sh(64, 30, 40, 64)));
+        assert!(WinogradConv::applies(&sh(128, 15, 20, 128)));
+        // layer3 / layer4 at 120×160: 20 and 6 tiles.
+        assert!(!WinogradConv::applies(&sh(256, 8, 10, 256)));
+        assert!(!WinogradConv::applies(&sh(512, 4, 5, 512)));
+        assert!(!WinogradConv::applies(&Conv2dShape {
+            stride: 2,
+            ..sh(64, 30, 40, 64)
+        }));
+        assert!(!WinogradConv::applies(&Conv2dShape {
+            pad: 0,
+            ..sh(64, 30, 40, 64)
+        }));
+        assert!(!WinogradConv::applies(&Conv2dShape {
+            kh: 1,
+            kw: 1,
+            pad: 0,
+            ..sh(64, 30, 40, 64)
+        }));
+        let s = sh(4, 16, 16, 4);
+        assert!(WinogradConv::new(&s, &vec![0.0; s.weight_len() - 1]).is_none());
+    }
+
+    #[test]
+    fn short_slices_leave_the_output_alone() {
+        let s = sh(2, 16, 16, 3);
+        let wc = WinogradConv::new(&s, &data(s.weight_len(), 9)).expect("applies");
+        let mut y = vec![7.0; s.output_len()];
+        let mut scratch = vec![0.0; wc.scratch_len() - 1];
+        wc.run(
+            &data(s.input_len(), 1),
+            None,
+            None,
+            Activation::None,
+            &mut y,
+            &mut scratch,
+        );
+        assert!(y.iter().all(|&v| v == 7.0));
+    }
+}
