@@ -4,7 +4,9 @@
 //! `scripts/bench/expert_vs_ort.sh` (which runs this and `scripts/bench/ort_resnet18.py`).
 //!
 //! Before criterion, prints the per-stage medians and minima (conv1+maxpool, layer1..4, pool+heads) of
-//! `STAGE_RUNS` observed runs as `stage <precision> <name> <median ms> <min ms>` lines.
+//! `STAGE_RUNS` observed runs as `stage <precision> <name> <median ms> <min ms>` lines, then
+//! `wall <precision> <median> <p10> <p90>` of as many whole runs (`MIDMOE_OPS=1` also prints
+//! each op's median as `op` lines).
 //!
 //! `cargo bench --bench expert` (`MIDMOE_ISA=avx2|portable` caps the kernels,
 //! `MIDMOE_THREADS=1` runs on one thread; `-- f32` or `-- int8` picks one).
@@ -102,6 +104,22 @@ fn print_stages(label: &str, plan: &Plan, ex: &mut CpuExecutor) {
     );
 }
 
+/// Median, p10 and p90 (ms) of `STAGE_RUNS` whole runs: the figure `expert_vs_ort.sh`
+/// sets beside ONNX Runtime's median (criterion's estimate is a mean, which a shared
+/// machine's bursts pull up).
+fn print_wall(label: &str, ex: &mut CpuExecutor) {
+    let mut v: Vec<f64> = (0..STAGE_RUNS)
+        .map(|_| {
+            let t = Instant::now();
+            ex.run();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    v.sort_by(f64::total_cmp);
+    let q = |p: f64| v[((p * v.len() as f64) as usize).min(v.len() - 1)];
+    println!("wall {label} {:.3} {:.3} {:.3}", q(0.5), q(0.1), q(0.9));
+}
+
 fn expert(c: &mut Criterion) {
     let cfg = ModelConfig::load("compact").expect("built-in config");
     let mut e = cfg.experts[0];
@@ -133,6 +151,7 @@ fn expert(c: &mut Criterion) {
         ex.set_input("image", &image).expect("input");
         ex.run();
         print_stages(label, p, &mut ex);
+        print_wall(label, &mut ex);
         g.bench_function(format!("compact_resnet18_{label}_120x160"), |b| {
             b.iter(|| ex.run())
         });
