@@ -249,7 +249,7 @@ unsafe fn store(
 ///
 /// # Safety
 /// See [`kernel`].
-unsafe fn kernel_dispatch(
+pub(super) unsafe fn kernel_dispatch(
     p: usize,
     kc: usize,
     col: *const f32,

@@ -1,6 +1,7 @@
 //! A convolution whose weights were transformed at load for a faster algorithm than
-//! [`super::conv::conv2d`] on this CPU: Winograd F(2×2, 3×3) for the wide 3×3 stride-1 convs,
-//! output-channel lanes for the ones with very few positions. The executor builds one per
+//! [`super::conv::conv2d`] on this CPU: Winograd F(2×2, 3×3) for the 3×3 stride-1 convs
+//! (tiles in the lanes where there are ≥ 64 tiles, output channels where there are 12–24),
+//! output-channel lanes for the convs with very few positions. The executor builds one per
 //! conv op where [`PreparedConv::new`] finds one, and runs `conv2d` for the rest.
 
 use super::Activation;
@@ -8,10 +9,14 @@ use super::conv::Conv2dShape;
 #[cfg(target_arch = "x86_64")]
 use super::conv_narrow::NarrowConv;
 use super::winograd::WinogradConv;
+#[cfg(target_arch = "x86_64")]
+use super::winograd_lanes::WinogradLanes;
 
 #[derive(Debug, Clone)]
 pub enum PreparedConv {
     Winograd(WinogradConv),
+    #[cfg(target_arch = "x86_64")]
+    WinogradLanes(WinogradLanes),
     #[cfg(target_arch = "x86_64")]
     Narrow(NarrowConv),
 }
@@ -24,6 +29,10 @@ impl PreparedConv {
         if NarrowConv::preferred(s) {
             return NarrowConv::new(s, w).map(Self::Narrow);
         }
+        #[cfg(target_arch = "x86_64")]
+        if WinogradLanes::preferred(s) {
+            return WinogradLanes::new(s, w).map(Self::WinogradLanes);
+        }
         if WinogradConv::preferred(s) {
             return WinogradConv::new(s, w).map(Self::Winograd);
         }
@@ -34,6 +43,8 @@ impl PreparedConv {
         match self {
             Self::Winograd(c) => c.shape(),
             #[cfg(target_arch = "x86_64")]
+            Self::WinogradLanes(c) => c.shape(),
+            #[cfg(target_arch = "x86_64")]
             Self::Narrow(c) => c.shape(),
         }
     }
@@ -43,6 +54,8 @@ impl PreparedConv {
         match self {
             Self::Winograd(c) => c.scratch_len(),
             #[cfg(target_arch = "x86_64")]
+            Self::WinogradLanes(c) => c.scratch_len(),
+            #[cfg(target_arch = "x86_64")]
             Self::Narrow(c) => c.scratch_len(),
         }
     }
@@ -51,6 +64,8 @@ impl PreparedConv {
     pub fn weight_bytes(&self) -> usize {
         match self {
             Self::Winograd(c) => c.weight_bytes(),
+            #[cfg(target_arch = "x86_64")]
+            Self::WinogradLanes(c) => c.weight_bytes(),
             #[cfg(target_arch = "x86_64")]
             Self::Narrow(c) => c.weight_bytes(),
         }
@@ -68,6 +83,8 @@ impl PreparedConv {
     ) {
         match self {
             Self::Winograd(c) => c.run(x, b, residual, act, y, scratch),
+            #[cfg(target_arch = "x86_64")]
+            Self::WinogradLanes(c) => c.run(x, b, residual, act, y, scratch),
             #[cfg(target_arch = "x86_64")]
             Self::Narrow(c) => c.run(x, b, residual, act, y, scratch),
         }

@@ -21,6 +21,8 @@ pub mod pool;
 pub mod sgemm;
 pub mod vmath;
 pub mod winograd;
+#[cfg(target_arch = "x86_64")]
+pub mod winograd_lanes;
 
 /// An activation fused into the op that produces its input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -28,7 +28,7 @@ use super::parallel;
 use super::sgemm::Isa;
 
 /// Transform points per tile (4 × 4).
-const XI: usize = 16;
+pub(super) const XI: usize = 16;
 /// Output channels per GEMM tile.
 const MR: usize = 8;
 /// Tiles per GEMM block (three 16-lane vectors); the last block is 16, 32 or 48 wide.
@@ -50,16 +50,16 @@ pub struct WinogradConv {
 /// Tile grid of a shape: rows, columns, count, padded count (a multiple of 16, full blocks
 /// of [`NB`] then the last one rounded up to 16).
 #[derive(Debug, Clone, Copy)]
-struct Grid {
-    th: usize,
-    tw: usize,
-    tiles: usize,
-    padded: usize,
+pub(super) struct Grid {
+    pub(super) th: usize,
+    pub(super) tw: usize,
+    pub(super) tiles: usize,
+    pub(super) padded: usize,
     blocks: usize,
 }
 
 impl Grid {
-    const fn of(s: &Conv2dShape) -> Self {
+    pub(super) const fn of(s: &Conv2dShape) -> Self {
         let (th, tw) = (s.out_h().div_ceil(2), s.out_w().div_ceil(2));
         let tiles = th * tw;
         let blocks = tiles.div_ceil(NB);
@@ -76,6 +76,16 @@ impl Grid {
             blocks,
         }
     }
+    /// The grid with V's rows `padded` long (≥ the tile count; for the output-channel-lane
+    /// form, which has no GEMM blocks).
+    pub(super) const fn with_padded(s: &Conv2dShape, padded: usize) -> Self {
+        let g = Self::of(s);
+        Self {
+            padded,
+            blocks: 1,
+            ..g
+        }
+    }
     /// Width of GEMM block `b` (16, 32 or 48).
     const fn block_width(&self, b: usize) -> usize {
         if b + 1 == self.blocks {
@@ -90,7 +100,7 @@ impl Grid {
         self.tw + 1 + 16
     }
     /// Floats of one channel's padded planes: `2·th + 2` rows × 2 phases × [`plane_w`].
-    const fn planes_len(&self) -> usize {
+    pub(super) const fn planes_len(&self) -> usize {
         (2 * self.th + 2) * 2 * self.plane_w()
     }
 }
@@ -113,10 +123,7 @@ impl WinogradConv {
     /// this CPU has the AVX-512 kernel it was measured with (`MIDMOE_WINOGRAD=0` turns it
     /// off, for comparisons).
     pub fn preferred(s: &Conv2dShape) -> bool {
-        use std::sync::OnceLock;
-        static OFF: OnceLock<bool> = OnceLock::new();
-        let off = *OFF.get_or_init(|| std::env::var("MIDMOE_WINOGRAD").is_ok_and(|v| v == "0"));
-        !off && Isa::detect() == Isa::Avx512 && Self::applies(s)
+        enabled() && Isa::detect() == Isa::Avx512 && Self::applies(s)
     }
 
     /// Transforms `w` (`[out_c, in_c, 3, 3]`); `None` if the shape does not
@@ -125,34 +132,10 @@ impl WinogradConv {
         if !Self::applies(s) || w.len() < s.weight_len() {
             return None;
         }
-        let (oc_n, ic_n) = (s.out_c, s.in_c);
-        let mut u = vec![0.0; XI * oc_n * ic_n];
-        for oc in 0..oc_n {
-            for ic in 0..ic_n {
-                let g = &w[(oc * ic_n + ic) * 9..][..9];
-                // t = G g (4×3), then U = t Gᵀ (4×4); G = [1 0 0; ½ ½ ½; ½ −½ ½; 0 0 1].
-                let mut t = [[0.0f32; 3]; 4];
-                for j in 0..3 {
-                    let (g0, g1, g2) = (g[j], g[3 + j], g[6 + j]);
-                    t[0][j] = g0;
-                    t[1][j] = 0.5 * (g0 + g1 + g2);
-                    t[2][j] = 0.5 * (g0 - g1 + g2);
-                    t[3][j] = g2;
-                }
-                for (i, r) in t.iter().enumerate() {
-                    let row = [
-                        r[0],
-                        0.5 * (r[0] + r[1] + r[2]),
-                        0.5 * (r[0] - r[1] + r[2]),
-                        r[2],
-                    ];
-                    for (j, &v) in row.iter().enumerate() {
-                        u[((i * 4 + j) * oc_n + oc) * ic_n + ic] = v;
-                    }
-                }
-            }
-        }
-        Some(Self { shape: *s, u })
+        Some(Self {
+            shape: *s,
+            u: transform_weights(s, w),
+        })
     }
 
     pub fn shape(&self) -> &Conv2dShape {
@@ -318,6 +301,46 @@ impl WinogradConv {
     }
 }
 
+/// False when `MIDMOE_WINOGRAD=0` (read once): both Winograd forms off, for comparisons.
+pub(super) fn enabled() -> bool {
+    use std::sync::OnceLock;
+    static OFF: OnceLock<bool> = OnceLock::new();
+    !*OFF.get_or_init(|| std::env::var("MIDMOE_WINOGRAD").is_ok_and(|v| v == "0"))
+}
+
+/// `U[ξ][out_c][in_c] = G g Gᵀ` of 3×3 weights `w` (`[out_c, in_c, 3, 3]`, at least
+/// `weight_len` long).
+pub(super) fn transform_weights(s: &Conv2dShape, w: &[f32]) -> Vec<f32> {
+    let (oc_n, ic_n) = (s.out_c, s.in_c);
+    let mut u = vec![0.0; XI * oc_n * ic_n];
+    for oc in 0..oc_n {
+        for ic in 0..ic_n {
+            let g = &w[(oc * ic_n + ic) * 9..][..9];
+            // t = G g (4×3), then U = t Gᵀ (4×4); G = [1 0 0; ½ ½ ½; ½ −½ ½; 0 0 1].
+            let mut t = [[0.0f32; 3]; 4];
+            for j in 0..3 {
+                let (g0, g1, g2) = (g[j], g[3 + j], g[6 + j]);
+                t[0][j] = g0;
+                t[1][j] = 0.5 * (g0 + g1 + g2);
+                t[2][j] = 0.5 * (g0 - g1 + g2);
+                t[3][j] = g2;
+            }
+            for (i, r) in t.iter().enumerate() {
+                let row = [
+                    r[0],
+                    0.5 * (r[0] + r[1] + r[2]),
+                    0.5 * (r[0] - r[1] + r[2]),
+                    r[2],
+                ];
+                for (j, &v) in row.iter().enumerate() {
+                    u[((i * 4 + j) * oc_n + oc) * ic_n + ic] = v;
+                }
+            }
+        }
+    }
+    u
+}
+
 /// A raw pointer the two halves share; each writes disjoint parts (see [`WinogradConv::run`]).
 #[derive(Clone, Copy)]
 struct Shared(*mut f32);
@@ -343,7 +366,7 @@ struct Epi<'a> {
 ///
 /// # Safety
 /// `v` holds `XI · in_c · g.padded` floats; no other thread writes channel `c`'s rows.
-unsafe fn input_transform(
+pub(super) unsafe fn input_transform(
     avx512: bool,
     s: &Conv2dShape,
     g: &Grid,

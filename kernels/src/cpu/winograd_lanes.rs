@@ -1,0 +1,430 @@
+//! Winograd F(2×2, 3×3) with output channels in the lanes, for the 3×3 stride-1 convs with
+//! 12–24 tiles (ResNet's layer3 at 120×160: 8×10 outputs, 4×5 tiles), AVX-512.
+//!
+//! [`super::winograd`] puts tiles in the lanes, which needs ≥ 64 tiles to fill its GEMM
+//! blocks; with 20 tiles that form re-reads `V` for every 8 output channels and lost to the
+//! direct conv in the network. Here each of the 16 GEMMs is
+//! `Mᵀ[ξ] (tiles × out_c) = Vᵀ[ξ] (tiles × in_c) · U[ξ] (in_c × out_c)` on
+//! [`super::conv_narrow`]'s kernel: per input channel one vector of 16 output channels'
+//! `U` and a broadcast of each tile's `V` (20 accumulators, every lane used), 2.25× fewer
+//! multiply-adds than the direct conv. `Vᵀ[ξ]` (`in_c × tiles`, 20 KiB at 256 channels)
+//! stays in L1 while the 16-channel blocks of `U[ξ]` stream past it in the order they are
+//! stored.
+//!
+//! Three phases, each split across [`super::parallel::join`]'s halves: the input transform
+//! (per input channel, the tiles-in-lanes code of [`super::winograd`]), the 16 GEMMs (per
+//! ξ), and the output transform with the epilogue (per 16 output channels).
+
+use std::arch::x86_64::*;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use super::Activation;
+use super::conv::{Conv2dShape, single_threaded};
+use super::conv_narrow::kernel_dispatch;
+use super::parallel;
+use super::sgemm::Isa;
+use super::winograd::{Grid, XI, input_transform, transform_weights};
+
+/// Tile counts this form runs: below, the weights (16/9 of the conv's) cost more than the
+/// multiply-adds saved; above, the tiles-in-lanes form or the direct conv.
+const MIN_TILES: usize = 12;
+const MAX_TILES: usize = 24;
+
+/// A 3×3 stride-1 pad-1 conv with 12–24 output tiles and its weights transformed and
+/// packed for [`WinogradLanes::run`].
+#[derive(Debug, Clone)]
+pub struct WinogradLanes {
+    shape: Conv2dShape,
+    /// `U[ξ][16-channel block][in_c][16]` (output channels zero-padded to 16).
+    packed: Vec<f32>,
+}
+
+impl WinogradLanes {
+    /// Whether the shape is one this runs (whatever the CPU): 3×3, stride 1, pad 1, 12–24
+    /// tiles, at least 64 input and output channels.
+    pub const fn applies(s: &Conv2dShape) -> bool {
+        let tiles = s.out_h().div_ceil(2) * s.out_w().div_ceil(2);
+        s.kh == 3
+            && s.kw == 3
+            && s.stride == 1
+            && s.pad == 1
+            && s.in_c >= 64
+            && s.out_c >= 64
+            && tiles >= MIN_TILES
+            && tiles <= MAX_TILES
+    }
+
+    /// It [`applies`](Self::applies) and the CPU has AVX-512 (`MIDMOE_WINOGRAD=0` turns it
+    /// off with the other Winograd form).
+    pub fn preferred(s: &Conv2dShape) -> bool {
+        super::winograd::enabled() && Isa::detect() == Isa::Avx512 && Self::applies(s)
+    }
+
+    /// Transforms and packs `w`; `None` if the shape does not apply, the CPU lacks
+    /// AVX-512, or `w` is too short.
+    pub fn new(s: &Conv2dShape, w: &[f32]) -> Option<Self> {
+        if !Self::applies(s) || Isa::detect() != Isa::Avx512 || w.len() < s.weight_len() {
+            return None;
+        }
+        let u = transform_weights(s, w);
+        let (oc_n, ic_n) = (s.out_c, s.in_c);
+        let blocks = oc_n.div_ceil(16);
+        let mut packed = vec![0.0; XI * blocks * ic_n * 16];
+        for xi in 0..XI {
+            for ob in 0..blocks {
+                for ic in 0..ic_n {
+                    for lane in 0..16 {
+                        let oc = ob * 16 + lane;
+                        if oc < oc_n {
+                            packed[((xi * blocks + ob) * ic_n + ic) * 16 + lane] =
+                                u[(xi * oc_n + oc) * ic_n + ic];
+                        }
+                    }
+                }
+            }
+        }
+        Some(Self { shape: *s, packed })
+    }
+
+    pub fn shape(&self) -> &Conv2dShape {
+        &self.shape
+    }
+
+    /// Bytes of the transformed weights (16/9 of the f32 weights).
+    pub fn weight_bytes(&self) -> usize {
+        self.packed.len() * 4
+    }
+
+    fn grid(&self) -> Grid {
+        let g = Grid::of(&self.shape);
+        Grid::with_padded(&self.shape, g.tiles.div_ceil(4) * 4)
+    }
+
+    /// Scratch floats [`run`](Self::run) needs: `Vᵀ`, `Mᵀ` and two sets of input planes.
+    pub fn scratch_len(&self) -> usize {
+        let g = self.grid();
+        let blocks = self.shape.out_c.div_ceil(16);
+        XI * self.shape.in_c * g.padded + XI * blocks * g.padded * 16 + 2 * g.planes_len()
+    }
+
+    /// y = act(conv(x, w) + b + residual). Slices shorter than the shape needs leave `y`
+    /// untouched (a checked plan never passes them).
+    pub fn run(
+        &self,
+        x: &[f32],
+        b: Option<&[f32]>,
+        residual: Option<&[f32]>,
+        act: Activation,
+        y: &mut [f32],
+        scratch: &mut [f32],
+    ) {
+        let s = &self.shape;
+        let g = self.grid();
+        let ok = x.len() >= s.input_len()
+            && y.len() >= s.output_len()
+            && scratch.len() >= self.scratch_len()
+            && b.is_none_or(|b| b.len() >= s.out_c)
+            && residual.is_none_or(|r| r.len() >= s.output_len());
+        if !ok {
+            return;
+        }
+        let (ic_n, p) = (s.in_c, g.padded);
+        let blocks = s.out_c.div_ceil(16);
+        let (v, rest) = scratch.split_at_mut(XI * ic_n * p);
+        let (m, planes) = rest.split_at_mut(XI * blocks * p * 16);
+        let (v_ptr, m_ptr, planes_ptr) = (
+            Shared(v.as_mut_ptr()),
+            Shared(m.as_mut_ptr()),
+            Shared(planes.as_mut_ptr()),
+        );
+        let y_ptr = Shared(y.as_mut_ptr());
+        let split = |f: &(dyn Fn(usize) + Sync)| {
+            if single_threaded() {
+                f(0);
+            } else {
+                parallel::join(|| f(0), || f(1));
+            }
+        };
+
+        // Phase 1: Vᵀ[ξ][c][tile] for every input channel.
+        let next = AtomicUsize::new(0);
+        split(&|h| {
+            // SAFETY: half h owns planes [h·len, (h+1)·len) (scratch_len holds two).
+            let pl = unsafe {
+                std::slice::from_raw_parts_mut(
+                    planes_ptr.ptr().add(h * g.planes_len()),
+                    g.planes_len(),
+                )
+            };
+            loop {
+                let c = next.fetch_add(1, Ordering::Relaxed);
+                if c >= ic_n {
+                    break;
+                }
+                let plane = &x[c * s.in_h * s.in_w..][..s.in_h * s.in_w];
+                // SAFETY: AVX-512F (checked in `new`); channel c's rows of V are written
+                // only by the half that claimed c.
+                unsafe { input_transform(true, s, &g, plane, pl, v_ptr.ptr(), c) };
+            }
+        });
+
+        // Phase 2: Mᵀ[ξ][block][tile][16] = Vᵀ[ξ] · U[ξ], per ξ.
+        let next = AtomicUsize::new(0);
+        split(&|_| {
+            loop {
+                let xi = next.fetch_add(1, Ordering::Relaxed);
+                if xi >= XI {
+                    break;
+                }
+                for ob in 0..blocks {
+                    // SAFETY: Vᵀ[ξ] holds in_c × p floats; U[ξ][ob] in_c × 16; Mᵀ[ξ][ob]
+                    // p × 16, written only by the half that claimed ξ.
+                    unsafe {
+                        let col = v_ptr.ptr().add(xi * ic_n * p);
+                        let w = self.packed.as_ptr().add(((xi * blocks + ob) * ic_n) * 16);
+                        let c = m_ptr.ptr().add((xi * blocks + ob) * p * 16);
+                        kernel_dispatch(p, ic_n, col, w, c, true);
+                    }
+                }
+            }
+        });
+
+        // Phase 3: Y = Aᵀ M A per tile, 16 output channels at a time, with the epilogue.
+        let next = AtomicUsize::new(0);
+        split(&|_| {
+            loop {
+                let ob = next.fetch_add(1, Ordering::Relaxed);
+                if ob >= blocks {
+                    break;
+                }
+                // SAFETY: AVX-512F; Mᵀ complete (phase 2 joined); block ob's outputs are
+                // written only by the half that claimed it.
+                unsafe {
+                    output_block(
+                        s,
+                        &g,
+                        m_ptr.ptr(),
+                        blocks,
+                        ob,
+                        b,
+                        residual,
+                        act,
+                        y_ptr.ptr(),
+                    )
+                };
+            }
+        });
+    }
+}
+
+/// A raw pointer the halves share; each writes disjoint parts (see [`WinogradLanes::run`]).
+#[derive(Clone, Copy)]
+struct Shared(*mut f32);
+// SAFETY: used only for disjoint writes (channels of V, ξ of M, channel blocks of y).
+unsafe impl Send for Shared {}
+unsafe impl Sync for Shared {}
+
+impl Shared {
+    // A method, not `.0`: closures must capture the `Sync` wrapper, not the raw field.
+    fn ptr(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// Output channels `16·ob ..` of every tile: `Aᵀ M A` on 16-lane vectors, then each of the
+/// tile's (up to) four outputs scattered to its 16 channel planes with the epilogue.
+///
+/// # Safety
+/// AVX-512F; `m` holds `XI · blocks · padded · 16` floats; `y` holds `out_c · out_h ·
+/// out_w`, channels `16·ob ..` this caller's.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f")]
+unsafe fn output_block(
+    s: &Conv2dShape,
+    g: &Grid,
+    m: *const f32,
+    blocks: usize,
+    ob: usize,
+    b: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Activation,
+    y: *mut f32,
+) {
+    let (oh, ow) = (s.out_h(), s.out_w());
+    let plane = oh * ow;
+    let lanes = 16.min(s.out_c - ob * 16);
+    let mask: __mmask16 = if lanes == 16 {
+        u16::MAX
+    } else {
+        (1u16 << lanes) - 1
+    };
+    // Channel lane l's plane starts l·plane floats after block ob's first.
+    let stride = _mm512_mullo_epi32(
+        _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+        _mm512_set1_epi32(plane as i32),
+    );
+    let base = ob * 16 * plane;
+    // SAFETY (all loads and stores below): Mᵀ indices < XI · blocks · padded · 16; output
+    // and residual lanes masked to the block's channels, positions < oh · ow.
+    unsafe {
+        let bias = match b {
+            Some(b) => _mm512_maskz_loadu_ps(mask, b.as_ptr().add(ob * 16)),
+            None => _mm512_setzero_ps(),
+        };
+        for tile in 0..g.tiles {
+            let mut mv = [_mm512_setzero_ps(); XI];
+            for (xi, v) in mv.iter_mut().enumerate() {
+                *v = _mm512_loadu_ps(m.add(((xi * blocks + ob) * g.padded + tile) * 16));
+            }
+            let mut t = [[_mm512_setzero_ps(); 2]; 4];
+            for (i, ti) in t.iter_mut().enumerate() {
+                let (m0, m1, m2, m3) = (mv[4 * i], mv[4 * i + 1], mv[4 * i + 2], mv[4 * i + 3]);
+                ti[0] = _mm512_add_ps(_mm512_add_ps(m0, m1), m2);
+                ti[1] = _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3);
+            }
+            let (oy, ox) = (2 * (tile / g.tw), 2 * (tile % g.tw));
+            #[allow(clippy::needless_range_loop)] // column dx of rows 0..4 of t
+            for dy in 0..2 {
+                if oy + dy >= oh {
+                    break;
+                }
+                for dx in 0..2 {
+                    if ox + dx >= ow {
+                        break;
+                    }
+                    let mut v = if dy == 0 {
+                        _mm512_add_ps(_mm512_add_ps(t[0][dx], t[1][dx]), t[2][dx])
+                    } else {
+                        _mm512_sub_ps(_mm512_sub_ps(t[1][dx], t[2][dx]), t[3][dx])
+                    };
+                    v = _mm512_add_ps(v, bias);
+                    let at = base + (oy + dy) * ow + ox + dx;
+                    if let Some(r) = residual {
+                        let rv = _mm512_mask_i32gather_ps::<4>(
+                            _mm512_setzero_ps(),
+                            mask,
+                            stride,
+                            r.as_ptr().add(at),
+                        );
+                        v = _mm512_add_ps(v, rv);
+                    }
+                    match act {
+                        Activation::None => {}
+                        Activation::Relu => v = _mm512_max_ps(v, _mm512_setzero_ps()),
+                        Activation::Gelu => {
+                            let mut tmp = [0.0f32; 16];
+                            _mm512_storeu_ps(tmp.as_mut_ptr(), v);
+                            for e in tmp.iter_mut() {
+                                *e = act.apply(*e);
+                            }
+                            v = _mm512_loadu_ps(tmp.as_ptr());
+                        }
+                    }
+                    _mm512_mask_i32scatter_ps::<4>(y.add(at), mask, stride, v);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cpu::conv::reference_conv2d;
+
+    fn data(n: usize, seed: u64) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {
+        let x = data(s.input_len(), seed);
+        let w = data(s.weight_len(), seed + 1);
+        let b = bias.then(|| data(s.out_c, seed + 2));
+        let r = res.then(|| data(s.output_len(), seed + 3));
+        let mut want = vec![0.0; s.output_len()];
+        reference_conv2d(
+            &s,
+            &x,
+            &w,
+            b.as_deref(),
+            r.as_deref(),
+            act,
+            &mut want,
+            &mut [],
+        );
+        let Some(wl) = WinogradLanes::new(&s, &w) else {
+            // No AVX-512 here: the executor never builds one either.
+            assert!(!WinogradLanes::preferred(&s));
+            return;
+        };
+        // NaN-filled scratch and output: every output must be written, no stale read.
+        let mut y = vec![f32::NAN; s.output_len()];
+        let mut scratch = vec![f32::NAN; wl.scratch_len()];
+        wl.run(&x, b.as_deref(), r.as_deref(), act, &mut y, &mut scratch);
+        let scale = want.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+        let err = y
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(
+                0.0f32,
+                |m, e| if e.is_nan() { f32::INFINITY } else { m.max(e) },
+            );
+        assert!(
+            err <= 1e-5 * scale,
+            "{s:?}: max error {err} (scale {scale})"
+        );
+    }
+
+    fn sh(in_c: usize, h: usize, w: usize, out_c: usize) -> Conv2dShape {
+        Conv2dShape {
+            in_c,
+            in_h: h,
+            in_w: w,
+            out_c,
+            kh: 3,
+            kw: 3,
+            stride: 1,
+            pad: 1,
+        }
+    }
+
+    #[test]
+    fn layer3_shapes_match_the_reference() {
+        // layer3 at 120×160 (channels scaled down): 8×10, 20 tiles; residual and ReLU.
+        check(sh(64, 8, 10, 96), true, true, Activation::Relu, 1);
+        check(sh(80, 8, 10, 64), true, false, Activation::Relu, 2);
+    }
+
+    #[test]
+    fn ragged_shapes_match_the_reference() {
+        // Odd sizes (half tiles), channels not a multiple of 16, every tile count class
+        // from 12 to 24, GELU and no activation.
+        check(sh(64, 7, 9, 70), true, true, Activation::Gelu, 3);
+        check(sh(65, 6, 8, 64), false, false, Activation::None, 4);
+        check(sh(64, 9, 9, 81), true, true, Activation::Relu, 5);
+        check(sh(72, 5, 11, 64), false, true, Activation::None, 6);
+    }
+
+    #[test]
+    fn only_12_to_24_tiles_apply() {
+        assert!(WinogradLanes::applies(&sh(256, 8, 10, 256)));
+        assert!(!WinogradLanes::applies(&sh(512, 4, 5, 512)));
+        assert!(!WinogradLanes::applies(&sh(128, 15, 20, 128)));
+        assert!(!WinogradLanes::applies(&sh(32, 8, 10, 256)));
+        assert!(!WinogradLanes::applies(&Conv2dShape {
+            stride: 2,
+            ..sh(256, 8, 10, 256)
+        }));
+        let s = sh(64, 8, 10, 64);
+        assert!(WinogradLanes::new(&s, &vec![0.0; s.weight_len() - 1]).is_none());
+    }
+}
