@@ -529,7 +529,8 @@ mod tests {
             7,
         );
         check(sh(5, 17, 40, 9, 5, 1, 2), false, true, Activation::Relu, 8);
-        // Stride-2 direct path (phase planes): conv1-like 7×7, ragged 3×3 and 1×1.
+        // Stride-2 direct path (phase planes): conv1-like 7×7 and ragged 3×3; the 1×1 s2
+        // downsample takes the packed path.
         check(sh(3, 60, 80, 16, 7, 2, 3), true, false, Activation::Relu, 9);
         check(sh(5, 30, 41, 13, 3, 2, 1), true, true, Activation::Relu, 10);
         check(sh(7, 30, 40, 9, 1, 2, 0), true, false, Activation::None, 11);

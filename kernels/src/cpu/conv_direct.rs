@@ -1,6 +1,7 @@
 //! Convolutions without im2col (AVX-512): ResNet's conv1 (7×7/2), layer1/layer2 3×3 convs
-//! and the stride-2 convs of layer2, where packing the larger im2col panels cost as much as
-//! a third of the multiply-adds.
+//! and layer2's stride-2 3×3, where packing the larger im2col panels cost as much as a third
+//! of the multiply-adds. (Not the 1×1 strided downsamples: they read a quarter of the input,
+//! and the packed path's gather took 0.4× the time of copying all of it into phase planes.)
 //!
 //! The input is copied once into a zero-padded buffer (per half, in its scratch), split into
 //! `stride²` phase planes `xpad[in_c][py][px][ph][pw]` (padded row `y` → plane row
@@ -42,7 +43,14 @@ pub const fn applies(s: &Conv2dShape) -> bool {
         return false;
     }
     let (_, pw) = plane_dims(s);
-    s.depth() <= MAX_DEPTH && s.kw <= NR && (pw - s.out_w()) * 10 <= pw && s.out_h() * pw >= 4 * NR
+    // A 1×1 strided conv reads a quarter of the input: copying all of it into phase planes
+    // costs more than the packed path's gather.
+    let pointwise_strided = s.kh == 1 && s.kw == 1 && s.stride > 1;
+    !pointwise_strided
+        && s.depth() <= MAX_DEPTH
+        && s.kw <= NR
+        && (pw - s.out_w()) * 10 <= pw
+        && s.out_h() * pw >= 4 * NR
 }
 
 /// Scratch floats one half needs (the padded phase planes + slack).
