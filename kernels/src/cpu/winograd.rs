@@ -3,22 +3,24 @@
 //! 16 multiplies instead of 36, so the convolution becomes 16 GEMMs
 //! `M[ξ] (out_c × tiles) = U[ξ] (out_c × in_c) · V[ξ] (in_c × tiles)` with 2.25× fewer
 //! multiply-adds than the direct conv (Lavin & Gray, "Fast Algorithms for Convolutional
-//! Neural Networks", 2016). Deeper layers have too few tiles to fill a GEMM block and weights
-//! 16/9 larger, so they stay on [`super::conv::conv2d`].
+//! Neural Networks", 2016). Deeper layers have too few tiles to fill a GEMM block: layer3's
+//! 12–24 tiles take the output-channel-lane form (`winograd_lanes`, AVX-512), layer4's
+//! handful `conv_narrow` (Winograd's weights are 16/9 larger, and layer4 is bound by them).
 //!
 //! - `U[ξ][out_c][in_c] = G g Gᵀ` is made once, at load ([`WinogradConv::new`]).
-//! - Phase 1 (input transform): per input channel, the zero-padded input is split into
-//!   even/odd column planes, so the 4×4 patches of 16 consecutive tiles of a tile row are 16
-//!   contiguous loads; `V[ξ][in_c][tiles] = Bᵀ d B` is stored 16 tiles at a time
-//!   (`tiles` rounded up to the GEMM block, the extra columns computed and dropped).
-//! - Phase 2: per work item (a block of 48 tiles × 8 output channels), the 16 GEMM tiles go
-//!   to a stack buffer (24 KiB, L1) and `Y = Aᵀ M A`, the bias, residual and activation are
-//!   written straight to the NCHW output.
+//! - Each half of [`super::parallel::join`] first splits every input channel, zero-padded,
+//!   into even/odd column planes (its own copy: no barrier), so the 4×4 patches of 16
+//!   consecutive tiles of a tile row are 16 contiguous loads.
+//! - Then it claims blocks of 48 tiles (and, where there are fewer than four blocks, half
+//!   of the output channels of one): `V[ξ][in_c][48] = Bᵀ d B` for the block goes to its
+//!   own scratch (≤ 400 KiB, L2), the 16 GEMM tiles of each 8 output channels to a stack
+//!   buffer (24 KiB, L1), and `Y = Aᵀ M A`, the bias, residual and activation straight to
+//!   the NCHW output. (A first version transformed every tile into one shared `V` before
+//!   the GEMMs: 1.2 MB for layer1, written to memory and read back across cores; blocks
+//!   made layer1's conv 22 % faster on two threads and 13 % on one.)
 //!
-//! Both phases split across [`super::parallel::join`]'s two halves by claiming channels /
-//! work items through an atomic counter (a late half just finds less work). Error against
-//! the direct conv is a few f32 ulps of the output's scale (the transforms only add,
-//! subtract and halve).
+//! Error against the direct conv is a few f32 ulps of the output's scale (the transforms
+//! only add, subtract and halve).
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -36,8 +38,6 @@ const NB: usize = 48;
 /// Fewer tiles than this: the direct conv is as fast (measured on layer3, 20 tiles, it is
 /// faster: its weights are 9/16 the size).
 const MIN_TILES: usize = 64;
-/// Input channels one claim of phase 1 transforms.
-const CHANNELS_PER_CLAIM: usize = 4;
 
 /// A 3×3 stride-1 pad-1 convolution with its weights transformed for Winograd F(2×2, 3×3).
 #[derive(Debug, Clone)]
@@ -147,10 +147,15 @@ impl WinogradConv {
         self.u.len() * 4
     }
 
-    /// Scratch floats [`run`](Self::run) needs: `V` and one set of padded planes per half.
+    /// Scratch floats [`run`](Self::run) needs: per half, every channel's padded planes and
+    /// one block's `V`.
     pub fn scratch_len(&self) -> usize {
+        2 * self.half_len()
+    }
+
+    fn half_len(&self) -> usize {
         let g = Grid::of(&self.shape);
-        XI * self.shape.in_c * g.padded + 2 * g.planes_len()
+        self.shape.in_c * g.planes_len() + XI * self.shape.in_c * NB
     }
 
     /// y = act(conv(x, w) + b + residual), on the kernels this CPU has. Slices shorter than
@@ -192,111 +197,109 @@ impl WinogradConv {
             return;
         }
         let avx512 = isa == Isa::Avx512 && Isa::detect() == Isa::Avx512;
-        let v_len = XI * s.in_c * g.padded;
-        let (v, planes) = scratch.split_at_mut(v_len);
-        let v_out = Shared(v.as_mut_ptr());
-        let planes_ptr = Shared(planes.as_mut_ptr());
+        let scratch_ptr = Shared(scratch.as_mut_ptr());
         let y_out = Shared(y.as_mut_ptr());
+        let oc_blocks = s.out_c.div_ceil(MR);
+        // Work items: tile blocks, each also split in two channel ranges when there are
+        // too few blocks to share (layer2 at 120×160 has two).
+        let parts = if g.blocks >= 4 { 1 } else { 2 };
+        let items = g.blocks * parts;
         let next = AtomicUsize::new(0);
-        let split = !single_threaded();
-
-        // Phase 1: V for every channel.
-        let transform = |h: usize| {
-            // SAFETY: half h owns planes [h·len, (h+1)·len) (scratch_len holds two).
-            let pl = unsafe {
+        let epi = Epi { b, residual, act };
+        let half = |h: usize| {
+            if next.load(Ordering::Relaxed) >= items {
+                return;
+            }
+            // SAFETY: half h owns scratch [h·half_len, (h+1)·half_len) (scratch_len holds
+            // two): every channel's planes, then one block's V[ξ][c][NB].
+            let own = unsafe {
                 std::slice::from_raw_parts_mut(
-                    planes_ptr.ptr().add(h * g.planes_len()),
-                    g.planes_len(),
+                    scratch_ptr.ptr().add(h * self.half_len()),
+                    self.half_len(),
                 )
             };
-            loop {
-                let c0 = next.fetch_add(1, Ordering::Relaxed) * CHANNELS_PER_CLAIM;
-                if c0 >= s.in_c {
-                    break;
-                }
-                for c in c0..(c0 + CHANNELS_PER_CLAIM).min(s.in_c) {
-                    let plane = &x[c * s.in_h * s.in_w..][..s.in_h * s.in_w];
-                    // SAFETY: channel c's rows of V (ξ·in_c + c) are written only by the
-                    // half that claimed c; all in bounds of v_len.
-                    unsafe { input_transform(avx512, s, &g, plane, pl, v_out.ptr(), c) };
-                }
+            let (planes, v) = own.split_at_mut(s.in_c * g.planes_len());
+            for (c, pl) in planes.chunks_exact_mut(g.planes_len()).enumerate() {
+                let plane = &x[c * s.in_h * s.in_w..][..s.in_h * s.in_w];
+                fill_planes(avx512, s, &g, plane, pl);
             }
-        };
-        if split {
-            parallel::join(|| transform(0), || transform(1));
-        } else {
-            transform(0);
-        }
-
-        // Phase 2: GEMMs and the output transform, per (tile block, 8 output channels).
-        let oc_blocks = s.out_c.div_ceil(MR);
-        let items = g.blocks * oc_blocks;
-        let next = AtomicUsize::new(0);
-        let v_in = Shared(v_out.ptr());
-        let epi = Epi { b, residual, act };
-        let gemm = |_: usize| {
             let mut m = [0.0f32; XI * MR * NB];
+            let mut transformed = usize::MAX;
             loop {
                 let item = next.fetch_add(1, Ordering::Relaxed);
                 if item >= items {
                     break;
                 }
-                let (blk, ob) = (item / oc_blocks, item % oc_blocks);
-                // SAFETY: V fully written by phase 1; this item's outputs (its 8 channels ×
-                // its block's tiles) are written by no other item.
-                unsafe {
-                    self.block_gemm(avx512, &g, v_in.ptr(), blk, ob * MR, &mut m);
-                    output_transform(avx512, s, &g, &m, blk, ob * MR, &epi, y_out.ptr());
+                let (blk, part) = (item / parts, item % parts);
+                let t0 = blk * NB;
+                let t1 = (t0 + NB).min(g.tiles);
+                if transformed != blk {
+                    for (c, pl) in planes.chunks_exact(g.planes_len()).enumerate() {
+                        // SAFETY: v holds XI · in_c · NB floats, this half's.
+                        unsafe {
+                            transform_tiles(avx512, s, &g, pl, v.as_mut_ptr(), c, NB, t0, t1)
+                        };
+                    }
+                    transformed = blk;
+                }
+                let ob_begin = oc_blocks * part / parts;
+                let ob_end = oc_blocks * (part + 1) / parts;
+                for ob in ob_begin..ob_end {
+                    // SAFETY: V of this block complete (above); this item's outputs (its
+                    // channel range × its block's tiles) are written by no other item.
+                    unsafe {
+                        self.block_gemm(avx512, g.block_width(blk), v.as_ptr(), ob * MR, &mut m);
+                        output_transform(avx512, s, &g, &m, blk, ob * MR, &epi, y_out.ptr());
+                    }
                 }
             }
         };
-        if split {
-            parallel::join(|| gemm(0), || gemm(1));
+        if single_threaded() {
+            half(0);
         } else {
-            gemm(0);
+            parallel::join(|| half(0), || half(1));
         }
     }
 
-    /// `m[ξ][r][l] = Σ_c U[ξ][oc0 + r][c] · V[ξ][c][blk·NB + l]` for the block's width.
+    /// `m[ξ][r][l] = Σ_c U[ξ][oc0 + r][c] · V[ξ][c][l]` for `l < width`, V one block's
+    /// (`[ξ][in_c][NB]`).
     ///
     /// # Safety
-    /// `v` holds `XI · in_c · g.padded` floats; `blk < g.blocks`, `oc0 < out_c`.
+    /// `v` holds `XI · in_c · NB` floats; `oc0 < out_c`; `width` is 16, 32 or 48.
     unsafe fn block_gemm(
         &self,
         avx512: bool,
-        g: &Grid,
+        width: usize,
         v: *const f32,
-        blk: usize,
         oc0: usize,
         m: &mut [f32; XI * MR * NB],
     ) {
         let (oc_n, ic_n) = (self.shape.out_c, self.shape.in_c);
-        let width = g.block_width(blk);
         for xi in 0..XI {
             // Rows past out_c repeat the last one (computed, never stored).
             let a: [*const f32; MR] = std::array::from_fn(|r| {
                 let oc = (oc0 + r).min(oc_n - 1);
                 self.u[(xi * oc_n + oc) * ic_n..].as_ptr()
             });
-            // SAFETY: the block's columns [blk·NB, blk·NB + width) ⊆ [0, padded).
-            let bp = unsafe { v.add(xi * ic_n * g.padded + blk * NB) };
+            // SAFETY: ξ's rows of the block's V.
+            let bp = unsafe { v.add(xi * ic_n * NB) };
             let c = &mut m[xi * MR * NB..(xi + 1) * MR * NB];
             #[cfg(target_arch = "x86_64")]
             if avx512 {
                 // SAFETY: AVX-512F detected; A rows hold in_c, B rows `width` ≤ NB floats
-                // at stride padded for in_c rows.
+                // at stride NB for in_c rows.
                 unsafe {
                     match width {
-                        16 => x86::kernel::<1>(ic_n, &a, bp, g.padded, c),
-                        32 => x86::kernel::<2>(ic_n, &a, bp, g.padded, c),
-                        _ => x86::kernel::<3>(ic_n, &a, bp, g.padded, c),
+                        16 => x86::kernel::<1>(ic_n, &a, bp, NB, c),
+                        32 => x86::kernel::<2>(ic_n, &a, bp, NB, c),
+                        _ => x86::kernel::<3>(ic_n, &a, bp, NB, c),
                     }
                 }
                 continue;
             }
             let _ = avx512;
             // SAFETY: as above.
-            unsafe { kernel_portable(ic_n, &a, bp, g.padded, width, c) };
+            unsafe { kernel_portable(ic_n, &a, bp, NB, width, c) };
         }
     }
 }
@@ -361,8 +364,8 @@ struct Epi<'a> {
     act: Activation,
 }
 
-/// Channel `c`'s `V[ξ][c][tiles]` from its input plane (`in_h × in_w`), via the padded
-/// even/odd column planes in `pl`.
+/// Channel `c`'s `V[ξ][c][tiles]` (rows `g.padded` long) from its input plane
+/// (`in_h × in_w`), via the padded even/odd column planes in `pl`.
 ///
 /// # Safety
 /// `v` holds `XI · in_c · g.padded` floats; no other thread writes channel `c`'s rows.
@@ -375,21 +378,71 @@ pub(super) unsafe fn input_transform(
     v: *mut f32,
     c: usize,
 ) {
+    fill_planes(avx512, s, g, plane, pl);
+    // SAFETY: the caller's contract.
+    unsafe { transform_tiles(avx512, s, g, pl, v, c, g.padded, 0, g.tiles) }
+}
+
+/// [`fill_planes_portable`], on AVX-512 where `avx512`.
+fn fill_planes(avx512: bool, s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if avx512 {
+        // SAFETY: AVX-512F detected.
+        return unsafe { x86::fill_planes(s, g, plane, pl) };
+    }
+    let _ = avx512;
+    fill_planes_portable(s, g, plane, pl);
+}
+
+/// `V[ξ][c][t − t0] = Bᵀ d B` of channel `c`'s tiles `t0 .. t1`, from its planes `pl`
+/// (made by [`fill_planes`]), into rows of `ld` floats.
+///
+/// # Safety
+/// `v` holds `XI · in_c · ld` floats, `t1 − t0 ≤ ld`; no other thread writes channel `c`'s
+/// rows.
+#[allow(clippy::too_many_arguments)]
+unsafe fn transform_tiles(
+    avx512: bool,
+    s: &Conv2dShape,
+    g: &Grid,
+    pl: &[f32],
+    v: *mut f32,
+    c: usize,
+    ld: usize,
+    t0: usize,
+    t1: usize,
+) {
     #[cfg(target_arch = "x86_64")]
     if avx512 {
         // SAFETY: AVX-512F detected; the rest is the caller's contract.
-        return unsafe { x86::input_transform(s, g, plane, pl, v, c) };
+        return unsafe { x86::transform_tiles(s, g, pl, v, c, ld, t0, t1) };
     }
     let _ = avx512;
     // SAFETY: the caller's contract.
-    unsafe { input_transform_portable(s, g, plane, pl, v, c) }
+    unsafe { transform_tiles_portable(s, g, pl, v, c, ld, t0, t1) }
+}
+
+/// Runs of at most 16 tiles of one tile row covering `t0 .. t1`: `(ty, tx0, n)`.
+fn tile_runs(g: &Grid, t0: usize, t1: usize) -> impl Iterator<Item = (usize, usize, usize)> {
+    let tw = g.tw;
+    let rows = if t1 > t0 {
+        t0 / tw..(t1 - 1) / tw + 1
+    } else {
+        0..0
+    };
+    rows.flat_map(move |ty| {
+        let lo = t0.max(ty * tw) - ty * tw;
+        let hi = t1.min((ty + 1) * tw) - ty * tw;
+        (lo..hi)
+            .step_by(16)
+            .map(move |tx0| (ty, tx0, (hi - tx0).min(16)))
+    })
 }
 
 /// Channel plane `plane` (`in_h × in_w`) into `pl`, zero-padded and split by column parity:
 /// padded row r (input row r − 1), column q (input column q − 1) lives at
 /// `pl[(r·2 + q % 2)·pw + q / 2]`.
-#[inline(always)]
-fn fill_planes(s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
+fn fill_planes_portable(s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
     let pw = g.plane_w();
     // Zero only what no input lands on: padded rows 0 and past the input, the left border
     // (even column 0) and the columns past the input (borders and load slack).
@@ -417,24 +470,25 @@ fn fill_planes(s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
     }
 }
 
-/// The portable tile transform of [`input_transform`].
+/// The portable [`transform_tiles`].
 ///
 /// # Safety
-/// See [`input_transform`].
-unsafe fn input_transform_portable(
+/// See [`transform_tiles`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn transform_tiles_portable(
     s: &Conv2dShape,
     g: &Grid,
-    plane: &[f32],
-    pl: &mut [f32],
+    pl: &[f32],
     v: *mut f32,
     c: usize,
+    ld: usize,
+    t0: usize,
+    t1: usize,
 ) {
-    fill_planes(s, g, plane, pl);
     let pw = g.plane_w();
-    let stride_xi = s.in_c * g.padded;
-    for ty in 0..g.th {
-        for tx0 in (0..g.tw).step_by(16) {
-            let n = (g.tw - tx0).min(16);
+    let stride_xi = s.in_c * ld;
+    for (ty, tx0, n) in tile_runs(g, t0, t1) {
+        {
             // d[r][j][l]: patch element (r, j) of tile tx0 + l.
             let mut d = [[[0.0f32; 16]; 4]; 4];
             for (r, dr) in d.iter_mut().enumerate() {
@@ -457,7 +511,7 @@ unsafe fn input_transform_portable(
                     e[r][3][l] = d1 - d3;
                 }
             }
-            let t0 = ty * g.tw + tx0;
+            let at = ty * g.tw + tx0 - t0;
             #[allow(clippy::needless_range_loop)] // column j of every row of e
             for j in 0..4 {
                 let mut out = [[0.0f32; 16]; 4];
@@ -470,9 +524,9 @@ unsafe fn input_transform_portable(
                 }
                 for (i, o) in out.iter().enumerate() {
                     let xi = i * 4 + j;
-                    let row = xi * stride_xi + c * g.padded;
-                    // SAFETY: t0 + n ≤ tiles ≤ padded; row (ξ, c) is this call's.
-                    let dst = unsafe { std::slice::from_raw_parts_mut(v.add(row + t0), n) };
+                    let row = xi * stride_xi + c * ld;
+                    // SAFETY: at + n ≤ t1 − t0 ≤ ld; row (ξ, c) is this call's.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(v.add(row + at), n) };
                     dst.copy_from_slice(&o[..n]);
                 }
             }
@@ -645,13 +699,13 @@ mod x86 {
 
     use super::{Activation, Conv2dShape, Epi, Grid, MR, NB, XI};
 
-    /// [`super::fill_planes`] on AVX-512: 32 input columns → 16 odd-plane and 16 even-plane
+    /// [`super::fill_planes_portable`] on AVX-512: 32 input columns → 16 odd-plane and 16 even-plane
     /// columns per two loads and two permutes.
     ///
     /// # Safety
     /// AVX-512F.
     #[target_feature(enable = "avx512f")]
-    unsafe fn fill_planes(s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
+    pub(super) unsafe fn fill_planes(s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
         let (pw, w) = (g.plane_w(), s.in_w);
         pl.fill(0.0);
         let even_idx = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
@@ -787,28 +841,28 @@ mod x86 {
         }
     }
 
-    /// [`super::input_transform`] on AVX-512: per 16 tiles of a tile row, 16 loads from the
+    /// [`super::transform_tiles`] on AVX-512: per 16 tiles of a tile row, 16 loads from the
     /// planes, `Bᵀ d B` in registers, 16 (masked) stores.
     ///
     /// # Safety
-    /// AVX-512F; see [`super::input_transform`].
+    /// AVX-512F; see [`super::transform_tiles`].
+    #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn input_transform(
+    pub(super) unsafe fn transform_tiles(
         s: &Conv2dShape,
         g: &Grid,
-        plane: &[f32],
-        pl: &mut [f32],
+        pl: &[f32],
         v: *mut f32,
         c: usize,
+        ld: usize,
+        t0: usize,
+        t1: usize,
     ) {
-        // SAFETY: forwarded contract.
-        unsafe { fill_planes(s, g, plane, pl) };
         let pw = g.plane_w();
-        let stride_xi = s.in_c * g.padded;
-        let v = unsafe { v.add(c * g.padded) };
-        for ty in 0..g.th {
-            for tx0 in (0..g.tw).step_by(16) {
-                let n = (g.tw - tx0).min(16);
+        let stride_xi = s.in_c * ld;
+        let v = unsafe { v.add(c * ld) };
+        for (ty, tx0, n) in super::tile_runs(g, t0, t1) {
+            {
                 let mask: __mmask16 = if n == 16 { u16::MAX } else { (1u16 << n) - 1 };
                 // e[r][j]: row r of d B, for 16 tiles.
                 let mut e = [[_mm512_setzero_ps(); 4]; 4];
@@ -832,7 +886,7 @@ mod x86 {
                         _mm512_sub_ps(d1, d3),
                     ];
                 }
-                let t0 = ty * g.tw + tx0;
+                let at = ty * g.tw + tx0 - t0;
                 #[allow(clippy::needless_range_loop)] // column j of every row of e
                 for j in 0..4 {
                     let out = [
@@ -842,9 +896,10 @@ mod x86 {
                         _mm512_sub_ps(e[1][j], e[3][j]),
                     ];
                     for (i, &o) in out.iter().enumerate() {
-                        // SAFETY: lanes t0 .. t0 + n ≤ tiles of row (ξ, c), this call's.
+                        // SAFETY: lanes at .. at + n ≤ t1 − t0 ≤ ld of row (ξ, c), this
+                        // call's.
                         unsafe {
-                            _mm512_mask_storeu_ps(v.add((i * 4 + j) * stride_xi + t0), mask, o)
+                            _mm512_mask_storeu_ps(v.add((i * 4 + j) * stride_xi + at), mask, o)
                         };
                     }
                 }
