@@ -533,6 +533,9 @@ mod tests {
         // downsample takes the packed path.
         check(sh(3, 60, 80, 16, 7, 2, 3), true, false, Activation::Relu, 9);
         check(sh(5, 30, 41, 13, 3, 2, 1), true, true, Activation::Relu, 10);
+        // Even padding (the phases swap) with an odd width, and no padding.
+        check(sh(4, 40, 45, 8, 5, 2, 2), true, true, Activation::Relu, 13);
+        check(sh(3, 41, 60, 8, 3, 2, 0), true, false, Activation::None, 14);
         check(sh(7, 30, 40, 9, 1, 2, 0), true, false, Activation::None, 11);
         check(
             sh(16, 20, 24, 21, 3, 1, 1),

@@ -127,6 +127,35 @@ pub unsafe fn run_half(
         for iy in 0..s.in_h {
             let src = &x[(ic * s.in_h + iy) * s.in_w..][..s.in_w];
             let yp = iy + s.pad;
+            if st == 2 {
+                // Both column phases at once from pairs of input columns (vectorises; the
+                // strided loop below does not). Column ix goes to phase (ix + pad) % 2,
+                // plane column (ix + pad) / 2.
+                let row0 = (ic * st + yp % st) * st * plane + (yp / st) * pw;
+                let (even_ix, odd_ix) = (s.pad % 2, (s.pad + 1) % 2);
+                let (a_at, b_at) = (
+                    row0 + even_ix * plane + s.pad / 2,
+                    row0 + odd_ix * plane + s.pad.div_ceil(2),
+                );
+                let pairs = s.in_w / 2;
+                {
+                    let (lo, hi) = xpad.split_at_mut(a_at.max(b_at));
+                    let (a, b) = if a_at < b_at {
+                        (&mut lo[a_at..a_at + pairs], &mut hi[..pairs])
+                    } else {
+                        (&mut hi[..pairs], &mut lo[b_at..b_at + pairs])
+                    };
+                    for ((da, db), pair) in a.iter_mut().zip(b.iter_mut()).zip(src.chunks_exact(2))
+                    {
+                        *da = pair[0];
+                        *db = pair[1];
+                    }
+                }
+                if s.in_w % 2 == 1 {
+                    xpad[a_at + pairs] = src[s.in_w - 1];
+                }
+                continue;
+            }
             for px in 0..st {
                 // Input columns of phase px: ix + pad ≡ px (mod stride).
                 let first = (px + st - s.pad % st) % st;
