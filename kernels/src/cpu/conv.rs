@@ -19,7 +19,7 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::Activation;
-use super::parallel;
+use super::parallel::{self, SharedMut};
 use super::sgemm::{self, Epilogue, Isa, KC, NR_MAX};
 
 /// Shape of one convolution.
@@ -92,20 +92,6 @@ impl Conv2dShape {
     }
 }
 
-/// A raw pointer the pool's threads share; each writes disjoint parts (see the schedules).
-#[derive(Clone, Copy)]
-struct Shared(*mut f32);
-// SAFETY: used only for disjoint writes (tiles / panels) by the two halves of a join.
-unsafe impl Send for Shared {}
-unsafe impl Sync for Shared {}
-
-impl Shared {
-    // A method, not `.0`: closures must capture the `Sync` wrapper, not the raw field.
-    fn ptr(self) -> *mut f32 {
-        self.0
-    }
-}
-
 /// y = act(conv(x, w) + b + residual).
 ///
 /// Slices shorter than the shape needs (which a checked plan never passes) take the
@@ -143,9 +129,9 @@ pub fn conv2d(
         act,
     };
     let next = AtomicUsize::new(0);
-    let col = Shared(scratch.as_mut_ptr());
-    let out = Shared(y.as_mut_ptr());
-    let wp = Shared(w.as_ptr().cast_mut());
+    let col = SharedMut(scratch.as_mut_ptr());
+    let out = SharedMut(y.as_mut_ptr());
+    let wp = SharedMut(w.as_ptr().cast_mut());
     // Panels (wide) or channel chunks (narrow) are claimed through `next`, so the two
     // halves never write the same tile or scratch, and a half that runs late (descheduled,
     // or run inline after the other when the helper is busy) just finds less work.

@@ -20,7 +20,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::Activation;
 use super::conv::{Conv2dShape, single_threaded};
-use super::parallel;
+use super::parallel::{self, SharedMut};
 use super::sgemm::Isa;
 
 /// Most output positions (one accumulator each, plus the weight vector: 25 of 32 registers).
@@ -129,8 +129,8 @@ impl NarrowConv {
         let blocks = s.out_c.div_ceil(16);
         let chunks = blocks.div_ceil(CHUNK);
         let next = AtomicUsize::new(0);
-        let acc_ptr = Shared(acc.as_mut_ptr());
-        let y_ptr = Shared(y.as_mut_ptr());
+        let acc_ptr = SharedMut(acc.as_mut_ptr());
+        let y_ptr = SharedMut(y.as_mut_ptr());
         let col = &*col;
         let half = |_: usize| loop {
             let ch = next.fetch_add(1, Ordering::Relaxed);
@@ -172,20 +172,6 @@ impl NarrowConv {
 /// Positions rounded up to the kernel's multiple of 4 (the extra im2col columns are zero).
 const fn positions(s: &Conv2dShape) -> usize {
     (s.out_h() * s.out_w()).div_ceil(4) * 4
-}
-
-/// A raw pointer the two halves share; each writes disjoint chunks.
-#[derive(Clone, Copy)]
-struct Shared(*mut f32);
-// SAFETY: used only for disjoint writes (a chunk's accumulators and outputs) by one half.
-unsafe impl Send for Shared {}
-unsafe impl Sync for Shared {}
-
-impl Shared {
-    // A method, not `.0`: closures must capture the `Sync` wrapper, not the raw field.
-    fn ptr(self) -> *mut f32 {
-        self.0
-    }
 }
 
 /// `col[d][q]`: depth index `d = (ic, ky, kx)` of output position `q` (zero in padding and

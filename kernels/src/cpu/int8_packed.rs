@@ -25,7 +25,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use super::Activation;
 use super::conv::{Conv2dShape, single_threaded};
 use super::int8::{ActivationQuant, QuantizedWeights};
-use super::parallel;
+use super::parallel::{self, SharedMut};
 
 /// Input channels per depth group (one i32 lane of `vpdpbusd`).
 const GROUP: usize = 4;
@@ -281,7 +281,7 @@ pub fn conv2d_int8_packed_with(
     let chunks = s.out_c.div_ceil(chunk);
     let items = panels * chunks;
     let next = AtomicUsize::new(0);
-    let out = SharedOut(y.as_mut_ptr());
+    let out = SharedMut(y.as_mut_ptr());
     let epi = Epi {
         aq,
         bias: b,
@@ -314,19 +314,6 @@ pub fn conv2d_int8_packed_with(
         parallel::join(half, half);
     } else {
         half();
-    }
-}
-
-/// The output pointer both halves write (disjoint tiles).
-#[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
-// SAFETY: each tile is claimed by exactly one half (see `conv2d_int8_packed_with`).
-unsafe impl Send for SharedOut {}
-unsafe impl Sync for SharedOut {}
-
-impl SharedOut {
-    fn ptr(self) -> *mut f32 {
-        self.0
     }
 }
 
@@ -412,7 +399,7 @@ unsafe fn tile(
     map: &PanelMap,
     m0: usize,
     epi: &Epi<'_>,
-    out: SharedOut,
+    out: SharedMut,
 ) {
     let (j0, nr) = (map.j0, map.nr);
     let s = &w.shape;

@@ -185,6 +185,22 @@ pub fn join<A: FnOnce() + Send, B: FnOnce() + Send>(a: A, b: B) {
     }
 }
 
+/// A raw output pointer the two halves of a [`join`] share. Sound only where each half
+/// writes parts the other never touches (every user claims disjoint tiles, channels or
+/// blocks through an atomic counter and says so at its use).
+#[derive(Clone, Copy)]
+pub(crate) struct SharedMut(pub(crate) *mut f32);
+// SAFETY: see the type's contract; the pointer itself is just an address.
+unsafe impl Send for SharedMut {}
+unsafe impl Sync for SharedMut {}
+
+impl SharedMut {
+    // A method, not `.0`: closures must capture the `Sync` wrapper, not the raw field.
+    pub(crate) fn ptr(self) -> *mut f32 {
+        self.0
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

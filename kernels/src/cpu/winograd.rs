@@ -26,7 +26,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::Activation;
 use super::conv::{Conv2dShape, single_threaded};
-use super::parallel;
+use super::parallel::{self, SharedMut};
 use super::sgemm::Isa;
 
 /// Transform points per tile (4 × 4).
@@ -197,8 +197,8 @@ impl WinogradConv {
             return;
         }
         let avx512 = isa == Isa::Avx512 && Isa::detect() == Isa::Avx512;
-        let scratch_ptr = Shared(scratch.as_mut_ptr());
-        let y_out = Shared(y.as_mut_ptr());
+        let scratch_ptr = SharedMut(scratch.as_mut_ptr());
+        let y_out = SharedMut(y.as_mut_ptr());
         let oc_blocks = s.out_c.div_ceil(MR);
         // Work items: tile blocks, each also split in two channel ranges when there are
         // too few blocks to share (layer2 at 120×160 has two).
@@ -342,20 +342,6 @@ pub(super) fn transform_weights(s: &Conv2dShape, w: &[f32]) -> Vec<f32> {
         }
     }
     u
-}
-
-/// A raw pointer the two halves share; each writes disjoint parts (see [`WinogradConv::run`]).
-#[derive(Clone, Copy)]
-struct Shared(*mut f32);
-// SAFETY: used only for disjoint writes (channels of V, tiles of y) by the halves of a join.
-unsafe impl Send for Shared {}
-unsafe impl Sync for Shared {}
-
-impl Shared {
-    // A method, not `.0`: closures must capture the `Sync` wrapper, not the raw field.
-    fn ptr(self) -> *mut f32 {
-        self.0
-    }
 }
 
 struct Epi<'a> {

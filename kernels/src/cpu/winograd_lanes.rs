@@ -21,7 +21,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use super::Activation;
 use super::conv::{Conv2dShape, single_threaded};
 use super::conv_narrow::kernel_dispatch;
-use super::parallel;
+use super::parallel::{self, SharedMut};
 use super::sgemm::Isa;
 use super::winograd::{Grid, XI, input_transform, transform_weights};
 
@@ -133,11 +133,11 @@ impl WinogradLanes {
         let (v, rest) = scratch.split_at_mut(XI * ic_n * p);
         let (m, planes) = rest.split_at_mut(XI * blocks * p * 16);
         let (v_ptr, m_ptr, planes_ptr) = (
-            Shared(v.as_mut_ptr()),
-            Shared(m.as_mut_ptr()),
-            Shared(planes.as_mut_ptr()),
+            SharedMut(v.as_mut_ptr()),
+            SharedMut(m.as_mut_ptr()),
+            SharedMut(planes.as_mut_ptr()),
         );
-        let y_ptr = Shared(y.as_mut_ptr());
+        let y_ptr = SharedMut(y.as_mut_ptr());
         let split = |f: &(dyn Fn(usize) + Sync)| {
             if single_threaded() {
                 f(0);
@@ -214,20 +214,6 @@ impl WinogradLanes {
                 };
             }
         });
-    }
-}
-
-/// A raw pointer the halves share; each writes disjoint parts (see [`WinogradLanes::run`]).
-#[derive(Clone, Copy)]
-struct Shared(*mut f32);
-// SAFETY: used only for disjoint writes (channels of V, ξ of M, channel blocks of y).
-unsafe impl Send for Shared {}
-unsafe impl Sync for Shared {}
-
-impl Shared {
-    // A method, not `.0`: closures must capture the `Sync` wrapper, not the raw field.
-    fn ptr(self) -> *mut f32 {
-        self.0
     }
 }
 
