@@ -446,40 +446,15 @@ pub fn reference_conv2d(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cpu::conv_testing::assert_matches_reference;
     use proptest::prelude::*;
 
-    /// Deterministic pseudo-random values in [-1, 1).
-    fn values(n: usize, seed: u64) -> Vec<f32> {
-        let mut z = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..n)
-            .map(|_| {
-                z ^= z << 13;
-                z ^= z >> 7;
-                z ^= z << 17;
-                ((z >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-            })
-            .collect()
-    }
-
     fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {
-        let x = values(s.input_len(), seed);
-        let w = values(s.weight_len(), seed + 1);
-        let b = values(s.out_c, seed + 2);
-        let r = values(s.output_len(), seed + 3);
-        let (b, r) = (bias.then_some(&b[..]), res.then_some(&r[..]));
-        let mut want = vec![0.0; s.output_len()];
-        reference_conv2d(&s, &x, &w, b, r, act, &mut want, &mut []);
-        // Poison output and scratch: the fast path must overwrite everything it reads.
-        let mut got = vec![f32::NAN; s.output_len()];
+        // Poison the scratch too: the fast path must overwrite everything it reads.
         let mut scratch = vec![f32::NAN; s.scratch_len()];
-        conv2d(&s, &x, &w, b, r, act, &mut got, &mut scratch);
-        let scale = want.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
-        for (i, (g, e)) in got.iter().zip(&want).enumerate() {
-            assert!(
-                (g - e).abs() <= 1e-4 * scale,
-                "{s:?} at {i}: {g} vs {e} (scale {scale})"
-            );
-        }
+        assert_matches_reference(&s, bias, res, act, seed, 1e-4, 1e-3, |x, w, b, r, y| {
+            conv2d(&s, x, w, b, r, act, y, &mut scratch)
+        });
     }
 
     #[test]

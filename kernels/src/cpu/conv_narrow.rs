@@ -295,59 +295,20 @@ unsafe fn kernel<const P: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::conv::reference_conv2d;
+    use crate::cpu::conv_testing::{assert_matches_reference, values};
     use proptest::prelude::*;
 
-    fn data(n: usize, seed: u64) -> Vec<f32> {
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..n)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-            })
-            .collect()
-    }
-
     fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {
-        let x = data(s.input_len(), seed);
-        let w = data(s.weight_len(), seed + 1);
-        let b = bias.then(|| data(s.out_c, seed + 2));
-        let r = res.then(|| data(s.output_len(), seed + 3));
-        let mut want = vec![0.0; s.output_len()];
-        reference_conv2d(
-            &s,
-            &x,
-            &w,
-            b.as_deref(),
-            r.as_deref(),
-            act,
-            &mut want,
-            &mut [],
-        );
-        let Some(nc) = NarrowConv::new(&s, &w) else {
+        let Some(form) = NarrowConv::new(&s, &values(s.weight_len(), seed + 1)) else {
             // No AVX-512 here: the executor never builds one either.
             assert!(!NarrowConv::preferred(&s));
             return;
         };
-        // NaN-filled scratch and output: every output must be written, no stale read.
-        let mut y = vec![f32::NAN; s.output_len()];
-        let mut scratch = vec![f32::NAN; nc.scratch_len()];
-        nc.run(&x, b.as_deref(), r.as_deref(), act, &mut y, &mut scratch);
-        let scale = want.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
-        let err = y
-            .iter()
-            .zip(&want)
-            .map(|(a, b)| (a - b).abs())
-            .fold(
-                0.0f32,
-                |m, e| if e.is_nan() { f32::INFINITY } else { m.max(e) },
-            );
-        assert!(
-            err <= 1e-5 * scale,
-            "{s:?}: max error {err} (scale {scale})"
-        );
+        // NaN-filled scratch: no stale read.
+        let mut scratch = vec![f32::NAN; form.scratch_len()];
+        assert_matches_reference(&s, bias, res, act, seed, 1e-5, 1e-6, |x, _, b, r, y| {
+            form.run(x, b, r, act, y, &mut scratch)
+        });
     }
 
     fn sh(

@@ -9,6 +9,8 @@ mod conv_direct;
 #[cfg(target_arch = "x86_64")]
 pub mod conv_narrow;
 pub mod conv_prepared;
+#[cfg(test)]
+mod conv_testing;
 pub mod elementwise;
 pub mod image;
 pub mod int8;

@@ -936,63 +936,16 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::conv::reference_conv2d;
-
-    fn data(n: usize, seed: u64) -> Vec<f32> {
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..n)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                (state >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-            })
-            .collect()
-    }
+    use crate::cpu::conv_testing::{assert_matches_reference, values};
 
     fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {
-        let x = data(s.input_len(), seed);
-        let w = data(s.weight_len(), seed + 1);
-        let b = bias.then(|| data(s.out_c, seed + 2));
-        let r = res.then(|| data(s.output_len(), seed + 3));
-        let mut want = vec![0.0; s.output_len()];
-        reference_conv2d(
-            &s,
-            &x,
-            &w,
-            b.as_deref(),
-            r.as_deref(),
-            act,
-            &mut want,
-            &mut [],
-        );
-        let wc = WinogradConv::new(&s, &w).expect("applies");
-        let scale = want.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+        let wc = WinogradConv::new(&s, &values(s.weight_len(), seed + 1)).expect("applies");
         for isa in [Isa::Avx512, Isa::Portable] {
-            // NaN-filled scratch and output: every output must be written, no stale read.
-            let mut y = vec![f32::NAN; s.output_len()];
+            // NaN-filled scratch: no stale read.
             let mut scratch = vec![f32::NAN; wc.scratch_len()];
-            wc.run_with(
-                isa,
-                &x,
-                b.as_deref(),
-                r.as_deref(),
-                act,
-                &mut y,
-                &mut scratch,
-            );
-            let err = y
-                .iter()
-                .zip(&want)
-                .map(|(a, b)| (a - b).abs())
-                .fold(
-                    0.0f32,
-                    |m, e| if e.is_nan() { f32::INFINITY } else { m.max(e) },
-                );
-            assert!(
-                err <= 1e-5 * scale,
-                "{s:?} {isa:?}: max error {err} (scale {scale})"
-            );
+            assert_matches_reference(&s, bias, res, act, seed, 1e-5, 1e-6, |x, _, b, r, y| {
+                wc.run_with(isa, x, b, r, act, y, &mut scratch)
+            });
         }
     }
 
@@ -1054,11 +1007,11 @@ mod tests {
     #[test]
     fn short_slices_leave_the_output_alone() {
         let s = sh(2, 16, 16, 3);
-        let wc = WinogradConv::new(&s, &data(s.weight_len(), 9)).expect("applies");
+        let wc = WinogradConv::new(&s, &values(s.weight_len(), 9)).expect("applies");
         let mut y = vec![7.0; s.output_len()];
         let mut scratch = vec![0.0; wc.scratch_len() - 1];
         wc.run(
-            &data(s.input_len(), 1),
+            &values(s.input_len(), 1),
             None,
             None,
             Activation::None,
