@@ -44,6 +44,13 @@ export MIDMOE_REQUIRE_GPU=1
 # Mesa's Vulkan WSI complains on every device open without one (harmless, but noisy).
 if [ -z "${XDG_RUNTIME_DIR:-}" ]; then XDG_RUNTIME_DIR=$(mktemp -d); export XDG_RUNTIME_DIR; fi
 
+# Disk: a clean build of the whole workspace (wgpu, naga, criterion, three profiles) is
+# many GB, and CI machines share their disk. Full debug info and incremental caches are
+# most of that and buy nothing in a one-shot run; line tables keep backtraces useful.
+export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
+export CARGO_PROFILE_DEV_DEBUG="${CARGO_PROFILE_DEV_DEBUG:-line-tables-only}"
+export CARGO_PROFILE_RELEASE_DEBUG="${CARGO_PROFILE_RELEASE_DEBUG:-0}"
+
 say "cargo fmt --check"
 cargo fmt --all -- --check
 
@@ -63,5 +70,8 @@ say "loom model checks (midmoe-sync)"
 RUSTFLAGS="--cfg loom" CARGO_TARGET_DIR=target/loom \
   cargo test -p midmoe-sync --release --test loom_triple_buffer
 
+# The benches build with the test build's dependencies (dev profile, already compiled
+# above) rather than a second optimised build of everything: this checks that they
+# compile and link; `cargo bench` measures with the bench profile.
 say "benches compile"
-cargo bench --workspace --no-run
+cargo build --workspace --all-features --benches
