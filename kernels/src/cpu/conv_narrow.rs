@@ -125,9 +125,21 @@ impl NarrowConv {
         }
         let (k, p, n) = (s.depth(), positions(s), s.out_h() * s.out_w());
         let (col, acc) = scratch.split_at_mut(k * p);
-        im2col_transposed(s, x, p, col);
         let blocks = s.out_c.div_ceil(16);
         let chunks = blocks.div_ceil(CHUNK);
+        let parallel = !single_threaded() && chunks >= 2;
+        if parallel && s.in_c >= 2 {
+            // Each half builds the rows of half the input channels: built by the caller
+            // alone, the matrix kept the helper waiting for a sixth of the conv's time.
+            let mid = s.in_c / 2;
+            let (lo, hi) = col.split_at_mut(mid * s.kh * s.kw * p);
+            parallel::join(
+                || im2col_transposed(s, x, p, 0..mid, lo),
+                || im2col_transposed(s, x, p, mid..s.in_c, hi),
+            );
+        } else {
+            im2col_transposed(s, x, p, 0..s.in_c, col);
+        }
         let next = AtomicUsize::new(0);
         let acc_ptr = SharedMut(acc.as_mut_ptr());
         let y_ptr = SharedMut(y.as_mut_ptr());
@@ -161,10 +173,10 @@ impl NarrowConv {
                 }
             }
         };
-        if single_threaded() || chunks < 2 {
-            half(0);
-        } else {
+        if parallel {
             parallel::join(|| half(0), || half(1));
+        } else {
+            half(0);
         }
     }
 }
@@ -174,27 +186,41 @@ const fn positions(s: &Conv2dShape) -> usize {
     (s.out_h() * s.out_w()).div_ceil(4) * 4
 }
 
-/// `col[d][q]`: depth index `d = (ic, ky, kx)` of output position `q` (zero in padding and
-/// for `q ≥ out_h · out_w`).
-fn im2col_transposed(s: &Conv2dShape, x: &[f32], p: usize, col: &mut [f32]) {
+/// `col[d][q]` for the depth indices `d = (ic, ky, kx)` of the channels `ics` (rows from
+/// `ics.start`'s first): the input value output position `q` reads (zero in padding and for
+/// `q ≥ out_h · out_w`).
+fn im2col_transposed(
+    s: &Conv2dShape,
+    x: &[f32],
+    p: usize,
+    ics: std::ops::Range<usize>,
+    col: &mut [f32],
+) {
     let (oh, ow) = (s.out_h(), s.out_w());
     let mut rows = col.chunks_exact_mut(p);
-    for ic in 0..s.in_c {
+    for ic in ics {
         let plane = &x[ic * s.in_h * s.in_w..(ic + 1) * s.in_h * s.in_w];
         for ky in 0..s.kh {
             for kx in 0..s.kw {
                 let Some(row) = rows.next() else { return };
                 row.fill(0.0);
+                // Output columns whose input column is inside the image: [ox_lo, ox_hi).
+                let ox_lo = s.pad.saturating_sub(kx).div_ceil(s.stride).min(ow);
+                let ox_hi = if s.in_w + s.pad > kx {
+                    ((s.in_w + s.pad - kx - 1) / s.stride + 1).min(ow)
+                } else {
+                    0
+                };
                 for oy in 0..oh {
                     let iy = (oy * s.stride + ky).wrapping_sub(s.pad);
-                    if iy >= s.in_h {
+                    if iy >= s.in_h || ox_hi <= ox_lo {
                         continue;
                     }
-                    for ox in 0..ow {
-                        let ix = (ox * s.stride + kx).wrapping_sub(s.pad);
-                        if ix < s.in_w {
-                            row[oy * ow + ox] = plane[iy * s.in_w + ix];
-                        }
+                    let src = &plane[iy * s.in_w..(iy + 1) * s.in_w];
+                    let ix0 = ox_lo * s.stride + kx - s.pad;
+                    let dst = &mut row[oy * ow + ox_lo..oy * ow + ox_hi];
+                    for (d, &v) in dst.iter_mut().zip(src[ix0..].iter().step_by(s.stride)) {
+                        *d = v;
                     }
                 }
             }
