@@ -129,6 +129,11 @@ pub fn conv2d(
         act,
     };
     let next = AtomicUsize::new(0);
+    // Wide convs: panels from both ends (see TwoEnded: neighbouring panels' outputs share
+    // cache lines).
+    let panels = parallel::TwoEnded::new(n_panels);
+    #[cfg(target_arch = "x86_64")]
+    let direct = parallel::TwoEnded::new(super::conv_direct::panels(s));
     let col = SharedMut(scratch.as_mut_ptr());
     let out = SharedMut(y.as_mut_ptr());
     let wp = SharedMut(w.as_ptr().cast_mut());
@@ -168,16 +173,14 @@ pub fn conv2d(
             let len = super::conv_direct::scratch_half(s);
             let xpad = unsafe { std::slice::from_raw_parts_mut(col.ptr().add(h * len), len) };
             // SAFETY: AVX-512 detected, the shape qualifies, slices sized by `sizes_ok`.
-            unsafe { super::conv_direct::run_half(s, x, wp.ptr(), out.ptr(), &epi, xpad, &next) };
+            unsafe {
+                super::conv_direct::run_half(s, x, wp.ptr(), out.ptr(), &epi, xpad, h, &direct)
+            };
             return;
         }
         if !narrow {
             let slot = unsafe { std::slice::from_raw_parts_mut(col.ptr().add(h * k * nr), k * nr) };
-            loop {
-                let p = next.fetch_add(1, Ordering::Relaxed);
-                if p >= n_panels {
-                    break;
-                }
+            while let Some(p) = panels.claim(h) {
                 pack_panel(s, x, p * nr, isa.panel_nr(n, p), slot);
                 for k0 in (0..k).step_by(KC) {
                     for m0 in (0..m).step_by(mr) {

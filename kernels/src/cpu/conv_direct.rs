@@ -15,10 +15,10 @@
 //! (`(kw − 1) / stride` of every `pw`; used only where that is ≤ 10 %).
 
 use std::arch::x86_64::*;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::Activation;
 use super::conv::Conv2dShape;
+use super::parallel::TwoEnded;
 use super::sgemm::Epilogue;
 
 const MR: usize = 8;
@@ -94,7 +94,13 @@ unsafe fn kernel(
     }
 }
 
-/// One half of a direct conv: pads `x` into `xpad`, then claims panels through `next`.
+/// 48-column panels of the output grid (the work items [`run_half`] claims).
+pub const fn panels(s: &Conv2dShape) -> usize {
+    (s.out_h() * plane_dims(s).1).div_ceil(NR)
+}
+
+/// Half `h` of a direct conv: pads `x` into `xpad`, then claims panels from its end of
+/// `work` (made for [`panels`]`(s)` items).
 ///
 /// # Safety
 /// AVX-512F; [`applies`]`(s)`; `x`, `w`, `y` and the epilogue slices as long as the shape
@@ -108,15 +114,15 @@ pub unsafe fn run_half(
     y: *mut f32,
     epi: &Epilogue<'_>,
     xpad: &mut [f32],
-    next: &AtomicUsize,
+    h: usize,
+    work: &TwoEnded,
 ) {
     let st = s.stride;
     let (ph, pw) = plane_dims(s);
     let (m, k, ow) = (s.out_c, s.depth(), s.out_w());
     let n = s.out_h() * ow;
     let grid = s.out_h() * pw;
-    let panels = grid.div_ceil(NR);
-    if next.load(Ordering::Relaxed) >= panels {
+    if work.done() {
         return;
     }
     // Zero-padded phase planes (borders and slack zero, interior copied row by row).
@@ -183,11 +189,7 @@ pub unsafe fn run_half(
         }
     }
     let mut tile = [0.0f32; MR * NR];
-    loop {
-        let p = next.fetch_add(1, Ordering::Relaxed);
-        if p >= panels {
-            break;
-        }
+    while let Some(p) = work.claim(h) {
         let j0 = p * NR;
         // Valid lanes of each 16-column vector and the output index of the first one,
         // once per panel: dropped columns sit at grid row ends, so a vector's valid lanes

@@ -20,12 +20,10 @@
 //! Micro-kernels: AVX-512 VNNI 8 channels × 32 (or 16) positions; AVX2 4 × 16
 //! (`vpmaddubsw` + `vpmaddwd`, no saturation with 7-bit activations); portable 4 × 16.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use super::Activation;
 use super::conv::{Conv2dShape, single_threaded};
 use super::int8::{ActivationQuant, QuantizedWeights};
-use super::parallel::{self, SharedMut};
+use super::parallel::{self, SharedMut, TwoEnded};
 
 /// Input channels per depth group (one i32 lane of `vpdpbusd`).
 const GROUP: usize = 4;
@@ -280,7 +278,8 @@ pub fn conv2d_int8_packed_with(
     let chunk = s.out_c.div_ceil(chunks).div_ceil(mr) * mr;
     let chunks = s.out_c.div_ceil(chunk);
     let items = panels * chunks;
-    let next = AtomicUsize::new(0);
+    // From both ends (see TwoEnded): neighbouring panels' outputs share cache lines.
+    let work = TwoEnded::new(items);
     let out = SharedMut(y.as_mut_ptr());
     let epi = Epi {
         aq,
@@ -288,12 +287,8 @@ pub fn conv2d_int8_packed_with(
         residual,
         act,
     };
-    let half = || {
-        loop {
-            let item = next.fetch_add(1, Ordering::Relaxed);
-            if item >= items {
-                break;
-            }
+    let half = |h: usize| {
+        while let Some(item) = work.claim(h) {
             let (p, c) = (item / chunks, item % chunks);
             let j0 = p * nr;
             let pnr = if kernel == Int8Kernel::Vnni512 && grid - j0 <= 16 {
@@ -311,9 +306,9 @@ pub fn conv2d_int8_packed_with(
         }
     };
     if parallel {
-        parallel::join(half, half);
+        parallel::join(|| half(0), || half(1));
     } else {
-        half();
+        half(0);
     }
 }
 

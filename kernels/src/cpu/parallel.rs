@@ -16,7 +16,7 @@ use std::any::Any;
 use std::cell::UnsafeCell;
 use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
 use std::sync::OnceLock;
-use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
 use std::thread::{self, Thread};
 
 const IDLE: u8 = 0;
@@ -201,6 +201,60 @@ impl SharedMut {
     }
 }
 
+/// Work items `0..n` that the two halves of a [`join`] claim from opposite ends: half 0 the
+/// lowest unclaimed, half 1 the highest. Each half's items stay contiguous (they meet once,
+/// wherever the faster half got to), so neighbouring items that share cache lines of the
+/// output (a panel's last columns, the next one's first) are written by one core: taken
+/// alternately from one counter, every boundary line went back and forth between cores.
+pub(crate) struct TwoEnded {
+    /// Low 32 bits: the next item from the front; high 32: one past the next from the back.
+    ends: AtomicU64,
+}
+
+impl TwoEnded {
+    /// Items `0..n` (`n` is capped at `u32::MAX`).
+    pub(crate) const fn new(n: usize) -> Self {
+        let n = if n > u32::MAX as usize {
+            u32::MAX as u64
+        } else {
+            n as u64
+        };
+        Self {
+            ends: AtomicU64::new(n << 32),
+        }
+    }
+
+    /// The next item of half `h` (0: from the front, otherwise from the back); `None` once
+    /// every item is claimed.
+    pub(crate) fn claim(&self, h: usize) -> Option<usize> {
+        let mut cur = self.ends.load(Ordering::Relaxed);
+        loop {
+            let (front, back) = (cur & u64::from(u32::MAX), cur >> 32);
+            if front >= back {
+                return None;
+            }
+            let (next, item) = if h == 0 {
+                (cur + 1, front)
+            } else {
+                (cur - (1 << 32), back - 1)
+            };
+            match self
+                .ends
+                .compare_exchange_weak(cur, next, Ordering::Relaxed, Ordering::Relaxed)
+            {
+                Ok(_) => return Some(item as usize),
+                Err(seen) => cur = seen,
+            }
+        }
+    }
+
+    /// Whether every item is claimed.
+    pub(crate) fn done(&self) -> bool {
+        let cur = self.ends.load(Ordering::Relaxed);
+        cur & u64::from(u32::MAX) >= cur >> 32
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -257,5 +311,23 @@ mod tests {
         let mut x = 0;
         join(|| {}, || x = 7);
         assert_eq!(x, 7);
+    }
+
+    #[test]
+    fn two_ended_claims_each_item_once_and_contiguously() {
+        for n in [0usize, 1, 2, 7, 1000] {
+            let work = TwoEnded::new(n);
+            let mut got = [Vec::new(), Vec::new()];
+            let (lo, hi) = got.split_at_mut(1);
+            join(
+                || lo[0].extend(std::iter::from_fn(|| work.claim(0))),
+                || hi[0].extend(std::iter::from_fn(|| work.claim(1))),
+            );
+            assert!(work.done());
+            // Half 0 counts up from 0, half 1 down from n − 1, and together they hold 0..n.
+            assert!(got[0].iter().enumerate().all(|(i, &v)| v == i));
+            assert!(got[1].iter().enumerate().all(|(i, &v)| v == n - 1 - i));
+            assert_eq!(got[0].len() + got[1].len(), n);
+        }
     }
 }

@@ -22,11 +22,9 @@
 //! Error against the direct conv is a few f32 ulps of the output's scale (the transforms
 //! only add, subtract and halve).
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use super::Activation;
 use super::conv::{Conv2dShape, single_threaded};
-use super::parallel::{self, SharedMut};
+use super::parallel::{self, SharedMut, TwoEnded};
 use super::sgemm::Isa;
 
 /// Transform points per tile (4 × 4).
@@ -204,10 +202,12 @@ impl WinogradConv {
         // too few blocks to share (layer2 at 120×160 has two).
         let parts = if g.blocks >= 4 { 1 } else { 2 };
         let items = g.blocks * parts;
-        let next = AtomicUsize::new(0);
+        // From both ends (see TwoEnded): a block's last output rows share lines with the
+        // next block's first.
+        let work = TwoEnded::new(items);
         let epi = Epi { b, residual, act };
         let half = |h: usize| {
-            if next.load(Ordering::Relaxed) >= items {
+            if work.done() {
                 return;
             }
             // SAFETY: half h owns scratch [h·half_len, (h+1)·half_len) (scratch_len holds
@@ -225,11 +225,7 @@ impl WinogradConv {
             }
             let mut m = [0.0f32; XI * MR * NB];
             let mut transformed = usize::MAX;
-            loop {
-                let item = next.fetch_add(1, Ordering::Relaxed);
-                if item >= items {
-                    break;
-                }
+            while let Some(item) = work.claim(h) {
                 let (blk, part) = (item / parts, item % parts);
                 let t0 = blk * NB;
                 let t1 = (t0 + NB).min(g.tiles);

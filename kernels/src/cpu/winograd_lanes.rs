@@ -21,7 +21,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use super::Activation;
 use super::conv::{Conv2dShape, single_threaded};
 use super::conv_narrow::kernel_dispatch;
-use super::parallel::{self, SharedMut};
+use super::parallel::{self, SharedMut, TwoEnded};
 use super::sgemm::Isa;
 use super::winograd::{Grid, XI, input_transform, transform_weights};
 
@@ -146,8 +146,9 @@ impl WinogradLanes {
             }
         };
 
-        // Phase 1: Vᵀ[ξ][c][tile] for every input channel.
-        let next = AtomicUsize::new(0);
+        // Phase 1: Vᵀ[ξ][c][tile] for every input channel, claimed from both ends (see
+        // TwoEnded: neighbouring channels' rows share cache lines).
+        let work = TwoEnded::new(ic_n);
         split(&|h| {
             // SAFETY: half h owns planes [h·len, (h+1)·len) (scratch_len holds two).
             let pl = unsafe {
@@ -156,11 +157,7 @@ impl WinogradLanes {
                     g.planes_len(),
                 )
             };
-            loop {
-                let c = next.fetch_add(1, Ordering::Relaxed);
-                if c >= ic_n {
-                    break;
-                }
+            while let Some(c) = work.claim(h) {
                 let plane = &x[c * s.in_h * s.in_w..][..s.in_h * s.in_w];
                 // SAFETY: AVX-512F (checked in `new`); channel c's rows of V are written
                 // only by the half that claimed c.
