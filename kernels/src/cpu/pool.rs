@@ -33,7 +33,21 @@ pub fn max_pool2d(
         (lo, hi)
     };
     let (y_lo, y_hi) = y[..c * oh * ow].split_at_mut(c / 2 * oh * ow);
+    #[cfg(target_arch = "x86_64")]
+    let stem_avx512 = k == 3
+        && stride == 2
+        && pad == 1
+        && super::sgemm::Isa::detect() == super::sgemm::Isa::Avx512;
     let channels = |c0: usize, out: &mut [f32]| {
+        #[cfg(target_arch = "x86_64")]
+        if stem_avx512 {
+            for (i, dst) in out.chunks_exact_mut(oh * ow).enumerate() {
+                let plane = &x[(c0 + i) * h * w..(c0 + i + 1) * h * w];
+                // SAFETY: AVX-512F detected; plane holds h·w, dst oh·ow (checked above).
+                unsafe { x86::max_pool_3x3_s2_p1(h, w, plane, dst) };
+            }
+            return;
+        }
         // Separable: the max over the window's rows (elementwise, vectorised) into a stack
         // row, then over the window's columns of that row.
         // The stack row is padded with −∞ (`pad` cells each side), so every window is
@@ -87,6 +101,72 @@ pub fn max_pool2d(
         channels(c / 2, y_hi);
     } else {
         parallel::join(|| channels(0, y_lo), || channels(c / 2, y_hi));
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    /// ResNet's stem pool (3×3, stride 2, padding 1) of one `h × w` plane, in registers:
+    /// per 16 outputs, the column max of 32 input columns over the window's rows, split
+    /// into even and odd columns (out[o] = max(v[2o − 1], v[2o], v[2o + 1]), where v[2o − 1]
+    /// is the odd vector shifted by one lane, its first lane the previous group's last).
+    /// Masked loads read nothing past a row (the lanes take −∞). On the stem's 64×60×80:
+    /// 41 µs against the separable path's 133 on one thread, 22–28 against 70 on two.
+    ///
+    /// # Safety
+    /// AVX-512F; `plane` holds `h · w` floats and `out` `oh · ow`; h, w ≥ 1.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn max_pool_3x3_s2_p1(h: usize, w: usize, plane: &[f32], out: &mut [f32]) {
+        let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+        let ninf = _mm512_set1_ps(f32::NEG_INFINITY);
+        let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+        let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+        let cols = |from: usize| -> u16 {
+            let n = w.saturating_sub(from).min(16);
+            ((1u32 << n) - 1) as u16
+        };
+        for oy in 0..oh {
+            let (r0, r1) = ((2 * oy).saturating_sub(1), (2 * oy + 1).min(h - 1));
+            let mut carry = ninf;
+            for g in 0..ow.div_ceil(16) {
+                let c0 = 32 * g;
+                let (m0, m1) = (cols(c0), cols(c0 + 16));
+                let (mut v0, mut v1) = (ninf, ninf);
+                for r in r0..=r1 {
+                    // SAFETY: masked lanes are columns < w of row r < h.
+                    unsafe {
+                        let row = plane.as_ptr().add(r * w);
+                        if m0 != 0 {
+                            v0 = _mm512_max_ps(v0, _mm512_mask_loadu_ps(ninf, m0, row.add(c0)));
+                        }
+                        if m1 != 0 {
+                            v1 =
+                                _mm512_max_ps(v1, _mm512_mask_loadu_ps(ninf, m1, row.add(c0 + 16)));
+                        }
+                    }
+                }
+                let e = _mm512_permutex2var_ps(v0, even, v1);
+                let o = _mm512_permutex2var_ps(v0, odd, v1);
+                // [carry[15], o[0..15]]: v[2o − 1] for this group's outputs.
+                let before = _mm512_castsi512_ps(_mm512_alignr_epi32::<15>(
+                    _mm512_castps_si512(o),
+                    _mm512_castps_si512(carry),
+                ));
+                let m = _mm512_max_ps(_mm512_max_ps(e, o), before);
+                let n = (ow - 16 * g).min(16);
+                // SAFETY: outputs oy·ow + 16g .. + n < oh·ow.
+                unsafe {
+                    _mm512_mask_storeu_ps(
+                        out.as_mut_ptr().add(oy * ow + 16 * g),
+                        ((1u32 << n) - 1) as u16,
+                        m,
+                    )
+                };
+                carry = o;
+            }
+        }
     }
 }
 
@@ -166,6 +246,23 @@ mod tests {
             let mut got = vec![f32::NAN; c * oh * ow];
             reference_max_pool2d(c, h, w, k, stride, pad, &x, &mut want);
             max_pool2d(c, h, w, k, stride, pad, &x, &mut got);
+            prop_assert_eq!(got, want);
+        }
+
+        /// The stem pool's vector path over several 16-output groups (the test above
+        /// stays within one): odd and even sizes, the group boundary's carried lane.
+        #[test]
+        fn stem_max_pool_matches_reference_on_wide_rows(
+            c in 1usize..4, h in 1usize..12, w in 20usize..100, seed in 0u32..1000,
+        ) {
+            let x: Vec<f32> = (0..c * h * w)
+                .map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) % 1000) as f32 - 500.0)
+                .collect();
+            let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+            let mut want = vec![0.0; c * oh * ow];
+            let mut got = vec![f32::NAN; c * oh * ow];
+            reference_max_pool2d(c, h, w, 3, 2, 1, &x, &mut want);
+            max_pool2d(c, h, w, 3, 2, 1, &x, &mut got);
             prop_assert_eq!(got, want);
         }
     }
