@@ -153,7 +153,7 @@ impl WinogradConv {
 
     fn half_len(&self) -> usize {
         let g = Grid::of(&self.shape);
-        self.shape.in_c * g.planes_len() + XI * self.shape.in_c * NB
+        self.shape.in_c * g.planes_len() + XI * xi_stride(self.shape.in_c, NB)
     }
 
     /// y = act(conv(x, w) + b + residual), on the kernels this CPU has. Slices shorter than
@@ -278,7 +278,7 @@ impl WinogradConv {
                 self.u[(xi * oc_n + oc) * ic_n..].as_ptr()
             });
             // SAFETY: ξ's rows of the block's V.
-            let bp = unsafe { v.add(xi * ic_n * NB) };
+            let bp = unsafe { v.add(xi * xi_stride(ic_n, NB)) };
             let c = &mut m[xi * MR * NB..(xi + 1) * MR * NB];
             #[cfg(target_arch = "x86_64")]
             if avx512 {
@@ -305,6 +305,13 @@ pub(super) fn enabled() -> bool {
     use std::sync::OnceLock;
     static OFF: OnceLock<bool> = OnceLock::new();
     !*OFF.get_or_init(|| std::env::var("MIDMOE_WINOGRAD").is_ok_and(|v| v == "0"))
+}
+
+/// Floats between the V rows of consecutive ξ: `in_c · ld` and one cache line more. At
+/// exactly `in_c · ld` (a multiple of 4 KiB at layer1's 64 × 48 and layer3's 256 × 20),
+/// the transform's 16 store streams all fell in one L1 set (and 4K-aliased the loads).
+pub(super) const fn xi_stride(in_c: usize, ld: usize) -> usize {
+    in_c * ld + 16
 }
 
 /// `U[ξ][out_c][in_c] = G g Gᵀ` of 3×3 weights `w` (`[out_c, in_c, 3, 3]`, at least
@@ -380,7 +387,7 @@ fn fill_planes(avx512: bool, s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut 
 /// (made by [`fill_planes`]), into rows of `ld` floats.
 ///
 /// # Safety
-/// `v` holds `XI · in_c · ld` floats, `t1 − t0 ≤ ld`; no other thread writes channel `c`'s
+/// `v` holds `XI ·` [`xi_stride`]`(in_c, ld)` floats, `t1 − t0 ≤ ld`; no other thread writes channel `c`'s
 /// rows.
 #[allow(clippy::too_many_arguments)]
 unsafe fn transform_tiles(
@@ -468,7 +475,7 @@ unsafe fn transform_tiles_portable(
     t1: usize,
 ) {
     let pw = g.plane_w();
-    let stride_xi = s.in_c * ld;
+    let stride_xi = xi_stride(s.in_c, ld);
     for (ty, tx0, n) in tile_runs(g, t0, t1) {
         {
             // d[r][j][l]: patch element (r, j) of tile tx0 + l.
@@ -841,7 +848,7 @@ mod x86 {
         t1: usize,
     ) {
         let pw = g.plane_w();
-        let stride_xi = s.in_c * ld;
+        let stride_xi = super::xi_stride(s.in_c, ld);
         let v = unsafe { v.add(c * ld) };
         for (ty, tx0, n) in super::tile_runs(g, t0, t1) {
             {

@@ -23,7 +23,7 @@ use super::conv::{Conv2dShape, single_threaded};
 use super::conv_narrow::kernel_dispatch;
 use super::parallel::{self, SharedMut, TwoEnded};
 use super::sgemm::Isa;
-use super::winograd::{Grid, XI, input_transform, transform_weights};
+use super::winograd::{Grid, XI, input_transform, transform_weights, xi_stride};
 
 /// Tile counts this form runs: below, the weights (16/9 of the conv's) cost more than the
 /// multiply-adds saved; above, the tiles-in-lanes form or the direct conv.
@@ -104,7 +104,9 @@ impl WinogradLanes {
     pub fn scratch_len(&self) -> usize {
         let g = self.grid();
         let blocks = self.shape.out_c.div_ceil(16);
-        XI * self.shape.in_c * g.padded + XI * blocks * g.padded * 16 + 2 * g.planes_len()
+        XI * xi_stride(self.shape.in_c, g.padded)
+            + XI * m_xi_stride(blocks, g.padded)
+            + 2 * g.planes_len()
     }
 
     /// y = act(conv(x, w) + b + residual). Slices shorter than the shape needs leave `y`
@@ -130,8 +132,8 @@ impl WinogradLanes {
         }
         let (ic_n, p) = (s.in_c, g.padded);
         let blocks = s.out_c.div_ceil(16);
-        let (v, rest) = scratch.split_at_mut(XI * ic_n * p);
-        let (m, planes) = rest.split_at_mut(XI * blocks * p * 16);
+        let (v, rest) = scratch.split_at_mut(XI * xi_stride(ic_n, p));
+        let (m, planes) = rest.split_at_mut(XI * m_xi_stride(blocks, p));
         let (v_ptr, m_ptr, planes_ptr) = (
             SharedMut(v.as_mut_ptr()),
             SharedMut(m.as_mut_ptr()),
@@ -177,9 +179,9 @@ impl WinogradLanes {
                     // SAFETY: Vᵀ[ξ] holds in_c × p floats; U[ξ][ob] in_c × 16; Mᵀ[ξ][ob]
                     // p × 16, written only by the half that claimed ξ.
                     unsafe {
-                        let col = v_ptr.ptr().add(xi * ic_n * p);
+                        let col = v_ptr.ptr().add(xi * xi_stride(ic_n, p));
                         let w = self.packed.as_ptr().add(((xi * blocks + ob) * ic_n) * 16);
-                        let c = m_ptr.ptr().add((xi * blocks + ob) * p * 16);
+                        let c = m_ptr.ptr().add(xi * m_xi_stride(blocks, p) + ob * p * 16);
                         kernel_dispatch(p, ic_n, col, w, c, true);
                     }
                 }
@@ -214,11 +216,18 @@ impl WinogradLanes {
     }
 }
 
+/// Floats between the Mᵀ of consecutive ξ: one cache line more than `blocks · p · 16`, which
+/// is a multiple of 4 KiB at layer3 (16 · 20 · 16), where the output transform's 16 loads
+/// per tile all fell in one L1 set (see [`xi_stride`]).
+const fn m_xi_stride(blocks: usize, p: usize) -> usize {
+    blocks * p * 16 + 16
+}
+
 /// Output channels `16·ob ..` of every tile: `Aᵀ M A` on 16-lane vectors, then each of the
 /// tile's (up to) four outputs scattered to its 16 channel planes with the epilogue.
 ///
 /// # Safety
-/// AVX-512F; `m` holds `XI · blocks · padded · 16` floats; `y` holds `out_c · out_h ·
+/// AVX-512F; `m` holds `XI · m_xi_stride(blocks, padded)` floats; `y` holds `out_c · out_h ·
 /// out_w`, channels `16·ob ..` this caller's.
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f")]
@@ -247,7 +256,7 @@ unsafe fn output_block(
         _mm512_set1_epi32(plane as i32),
     );
     let base = ob * 16 * plane;
-    // SAFETY (all loads and stores below): Mᵀ indices < XI · blocks · padded · 16; output
+    // SAFETY (all loads and stores below): Mᵀ indices < XI · m_xi_stride; output
     // and residual lanes masked to the block's channels, positions < oh · ow.
     unsafe {
         let bias = match b {
@@ -257,7 +266,8 @@ unsafe fn output_block(
         for tile in 0..g.tiles {
             let mut mv = [_mm512_setzero_ps(); XI];
             for (xi, v) in mv.iter_mut().enumerate() {
-                *v = _mm512_loadu_ps(m.add(((xi * blocks + ob) * g.padded + tile) * 16));
+                let at = xi * m_xi_stride(blocks, g.padded) + (ob * g.padded + tile) * 16;
+                *v = _mm512_loadu_ps(m.add(at));
             }
             let mut t = [[_mm512_setzero_ps(); 2]; 4];
             for (i, ti) in t.iter_mut().enumerate() {
