@@ -133,7 +133,7 @@ pub fn conv2d(
     // cache lines).
     let panels = parallel::TwoEnded::new(n_panels);
     #[cfg(target_arch = "x86_64")]
-    let direct = parallel::TwoEnded::new(super::conv_direct::panels(s));
+    let direct = parallel::TwoEnded::new(super::conv_direct::items(s));
     let col = SharedMut(scratch.as_mut_ptr());
     let out = SharedMut(y.as_mut_ptr());
     let wp = SharedMut(w.as_ptr().cast_mut());

@@ -94,13 +94,24 @@ unsafe fn kernel(
     }
 }
 
-/// 48-column panels of the output grid (the work items [`run_half`] claims).
-pub const fn panels(s: &Conv2dShape) -> usize {
+/// 48-column panels of the output grid.
+const fn panels(s: &Conv2dShape) -> usize {
     (s.out_h() * plane_dims(s).1).div_ceil(NR)
 }
 
-/// Half `h` of a direct conv: pads `x` into `xpad`, then claims panels from its end of
-/// `work` (made for [`panels`]`(s)` items).
+/// Output-channel parts each panel is split into: two where panels are too few to share
+/// evenly (layer2's 3×3 s2 at 120×160 has 7: one core had 4, the other 3 and waited).
+const fn parts(s: &Conv2dShape) -> usize {
+    if panels(s) < 16 && s.out_c > MR { 2 } else { 1 }
+}
+
+/// The work items [`run_half`] claims: every panel's [`parts`].
+pub const fn items(s: &Conv2dShape) -> usize {
+    panels(s) * parts(s)
+}
+
+/// Half `h` of a direct conv: pads `x` into `xpad`, then claims work items (a panel's
+/// part of the output channels) from its end of `work` (made for [`items`]`(s)`).
 ///
 /// # Safety
 /// AVX-512F; [`applies`]`(s)`; `x`, `w`, `y` and the epilogue slices as long as the shape
@@ -189,7 +200,9 @@ pub unsafe fn run_half(
         }
     }
     let mut tile = [0.0f32; MR * NR];
-    while let Some(p) = work.claim(h) {
+    let (parts, m_tiles) = (parts(s), m.div_ceil(MR));
+    while let Some(item) = work.claim(h) {
+        let (p, part) = (item / parts, item % parts);
         let j0 = p * NR;
         // Valid lanes of each 16-column vector and the output index of the first one,
         // once per panel: dropped columns sit at grid row ends, so a vector's valid lanes
@@ -209,7 +222,8 @@ pub unsafe fn run_half(
                 (oy, ox) = (oy + 1, 0);
             }
         }
-        for m0 in (0..m).step_by(MR) {
+        let tiles = m_tiles * part / parts..m_tiles * (part + 1) / parts;
+        for m0 in tiles.map(|t| t * MR) {
             // SAFETY: rows clamped to m − 1; B reads end before the planes + SLACK (the
             // largest offset plus the last panel's 48 columns, see SLACK).
             let a: [*const f32; MR] =
