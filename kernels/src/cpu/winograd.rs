@@ -97,9 +97,14 @@ impl Grid {
     const fn plane_w(&self) -> usize {
         self.tw + 1 + 16
     }
-    /// Floats of one channel's padded planes: `2·th + 2` rows × 2 phases × [`plane_w`].
+    /// Padded rows of one channel's planes: `2·th + 2`.
+    const fn plane_rows(&self) -> usize {
+        2 * self.th + 2
+    }
+    /// Floats of one channel's padded planes: [`plane_rows`](Self::plane_rows) × 2 phases ×
+    /// [`plane_w`](Self::plane_w).
     pub(super) const fn planes_len(&self) -> usize {
-        (2 * self.th + 2) * 2 * self.plane_w()
+        self.plane_rows() * 2 * self.plane_w()
     }
 }
 
@@ -219,16 +224,39 @@ impl WinogradConv {
                 )
             };
             let (planes, v) = own.split_at_mut(s.in_c * g.planes_len());
-            for (c, pl) in planes.chunks_exact_mut(g.planes_len()).enumerate() {
-                let plane = &x[c * s.in_h * s.in_w..][..s.in_h * s.in_w];
-                fill_planes(avx512, s, &g, plane, pl);
-            }
+            // Padded rows of this half's planes filled so far: only the rows its blocks read
+            // (a half's blocks are contiguous, from its end). Filled up front for every row,
+            // the planes had been paid by both halves.
+            let mut filled = 0..0;
             let mut m = [0.0f32; XI * MR * NB];
             let mut transformed = usize::MAX;
             while let Some(item) = work.claim(h) {
                 let (blk, part) = (item / parts, item % parts);
                 let t0 = blk * NB;
                 let t1 = (t0 + NB).min(g.tiles);
+                let need = tile_rows(&g, t0, t1);
+                if need.start < filled.start || need.end > filled.end {
+                    // The missing rows on either side (all of them if the ranges are apart).
+                    let apart = need.end < filled.start || need.start > filled.end;
+                    let (lo, hi) = if apart || filled.is_empty() {
+                        (need.clone(), 0..0)
+                    } else {
+                        (
+                            need.start..filled.start.max(need.start),
+                            filled.end.min(need.end)..need.end,
+                        )
+                    };
+                    for (c, pl) in planes.chunks_exact_mut(g.planes_len()).enumerate() {
+                        let plane = &x[c * s.in_h * s.in_w..][..s.in_h * s.in_w];
+                        fill_plane_rows(avx512, s, &g, plane, pl, lo.clone());
+                        fill_plane_rows(avx512, s, &g, plane, pl, hi.clone());
+                    }
+                    filled = if apart || filled.is_empty() {
+                        need
+                    } else {
+                        filled.start.min(need.start)..filled.end.max(need.end)
+                    };
+                }
                 if transformed != blk {
                     for (c, pl) in planes.chunks_exact(g.planes_len()).enumerate() {
                         // SAFETY: v holds XI · in_c · NB floats, this half's.
@@ -372,15 +400,35 @@ pub(super) unsafe fn input_transform(
     unsafe { transform_tiles(avx512, s, g, pl, v, c, g.padded, 0, g.tiles) }
 }
 
-/// [`fill_planes_portable`], on AVX-512 where `avx512`.
+/// [`fill_plane_rows`] of every padded row.
 fn fill_planes(avx512: bool, s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
+    fill_plane_rows(avx512, s, g, plane, pl, 0..g.plane_rows());
+}
+
+/// [`fill_plane_rows_portable`], on AVX-512 where `avx512`.
+fn fill_plane_rows(
+    avx512: bool,
+    s: &Conv2dShape,
+    g: &Grid,
+    plane: &[f32],
+    pl: &mut [f32],
+    rows: std::ops::Range<usize>,
+) {
     #[cfg(target_arch = "x86_64")]
     if avx512 {
         // SAFETY: AVX-512F detected.
-        return unsafe { x86::fill_planes(s, g, plane, pl) };
+        return unsafe { x86::fill_plane_rows(s, g, plane, pl, rows) };
     }
     let _ = avx512;
-    fill_planes_portable(s, g, plane, pl);
+    fill_plane_rows_portable(s, g, plane, pl, rows);
+}
+
+/// The padded rows tiles `t0 .. t1` read: tile row `ty` reads rows `2·ty .. 2·ty + 4`.
+fn tile_rows(g: &Grid, t0: usize, t1: usize) -> std::ops::Range<usize> {
+    if t1 <= t0 {
+        return 0..0;
+    }
+    2 * (t0 / g.tw)..2 * ((t1 - 1) / g.tw) + 4
 }
 
 /// `V[ξ][c][t − t0] = Bᵀ d B` of channel `c`'s tiles `t0 .. t1`, from its planes `pl`
@@ -428,19 +476,27 @@ fn tile_runs(g: &Grid, t0: usize, t1: usize) -> impl Iterator<Item = (usize, usi
     })
 }
 
-/// Channel plane `plane` (`in_h × in_w`) into `pl`, zero-padded and split by column parity:
-/// padded row r (input row r − 1), column q (input column q − 1) lives at
-/// `pl[(r·2 + q % 2)·pw + q / 2]`.
-fn fill_planes_portable(s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
+/// Padded rows `rows` of channel plane `plane` (`in_h × in_w`) into `pl`, zero-padded and
+/// split by column parity: padded row r (input row r − 1), column q (input column q − 1)
+/// lives at `pl[(r·2 + q % 2)·pw + q / 2]`. Every float of those rows is written (rows 0 and
+/// past the input, the left border and the columns past the input are zero).
+fn fill_plane_rows_portable(
+    s: &Conv2dShape,
+    g: &Grid,
+    plane: &[f32],
+    pl: &mut [f32],
+    rows: std::ops::Range<usize>,
+) {
     let pw = g.plane_w();
-    // Zero only what no input lands on: padded rows 0 and past the input, the left border
-    // (even column 0) and the columns past the input (borders and load slack).
     let (w, row_len) = (s.in_w, 2 * pw);
-    pl[..row_len].fill(0.0);
-    pl[(s.in_h + 1) * row_len..].fill(0.0);
-    for iy in 0..s.in_h {
-        let src = &plane[iy * w..(iy + 1) * w];
-        let (even, odd) = pl[(iy + 1) * row_len..(iy + 2) * row_len].split_at_mut(pw);
+    for r in rows {
+        let (even, odd) = pl[r * row_len..(r + 1) * row_len].split_at_mut(pw);
+        if r == 0 || r > s.in_h {
+            even.fill(0.0);
+            odd.fill(0.0);
+            continue;
+        }
+        let src = &plane[(r - 1) * w..r * w];
         // Input column ix is padded column ix + 1: odd plane ix / 2 for even ix, even plane
         // ix / 2 + 1 for odd ix.
         even[0] = 0.0;
@@ -694,13 +750,19 @@ mod x86 {
     /// # Safety
     /// AVX-512F.
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn fill_planes(s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
+    pub(super) unsafe fn fill_plane_rows(
+        s: &Conv2dShape,
+        g: &Grid,
+        plane: &[f32],
+        pl: &mut [f32],
+        rows: std::ops::Range<usize>,
+    ) {
         let (pw, w) = (g.plane_w(), s.in_w);
-        pl.fill(0.0);
+        pl[rows.start * 2 * pw..rows.end * 2 * pw].fill(0.0);
         let even_idx = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
         let odd_idx = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
         let lanes = |n: usize| -> __mmask16 { if n >= 16 { u16::MAX } else { (1u16 << n) - 1 } };
-        for iy in 0..s.in_h {
+        for iy in rows.start.max(1) - 1..rows.end.min(s.in_h + 1).saturating_sub(1) {
             let src = plane[iy * w..(iy + 1) * w].as_ptr();
             let row = (iy + 1) * 2 * pw;
             for k in (0..w).step_by(32) {
