@@ -3,7 +3,9 @@
 //! of the multiply-adds. (Not the 1×1 strided downsamples: they read a quarter of the input,
 //! and the packed path's gather took 0.4× the time of copying all of it into phase planes.)
 //!
-//! The input is copied once into a zero-padded buffer (per half, in its scratch), split into
+//! The input is copied into a zero-padded buffer (per half, in its scratch: only the rows
+//! that half's panels read, as it claims them; shared, half of it would be read from the
+//! other core's cache), split into
 //! `stride²` phase planes `xpad[in_c][py][px][ph][pw]` (padded row `y` → plane row
 //! `y / stride` of phase `y % stride`, columns likewise; one plane of `(h + 2p) × (w + 2p)`
 //! at stride 1). On the plane width `pw`, output position `j' = oy·pw + ox` of depth index
@@ -136,58 +138,13 @@ pub unsafe fn run_half(
     if work.done() {
         return;
     }
-    // Zero-padded phase planes (borders and slack zero, interior copied row by row).
+    // Zero-padded phase planes, filled per claimed panel: only the padded rows this half's
+    // panels read (its panels are contiguous, from its end of `work`). Filled up front, the
+    // whole copy had been paid by both halves.
     let plane = ph * pw;
     let total = s.in_c * st * st * plane;
-    xpad[..total + SLACK].fill(0.0);
-    for ic in 0..s.in_c {
-        for iy in 0..s.in_h {
-            let src = &x[(ic * s.in_h + iy) * s.in_w..][..s.in_w];
-            let yp = iy + s.pad;
-            if st == 2 {
-                // Both column phases at once from pairs of input columns (vectorises; the
-                // strided loop below does not). Column ix goes to phase (ix + pad) % 2,
-                // plane column (ix + pad) / 2.
-                let row0 = (ic * st + yp % st) * st * plane + (yp / st) * pw;
-                let (even_ix, odd_ix) = (s.pad % 2, (s.pad + 1) % 2);
-                let (a_at, b_at) = (
-                    row0 + even_ix * plane + s.pad / 2,
-                    row0 + odd_ix * plane + s.pad.div_ceil(2),
-                );
-                let pairs = s.in_w / 2;
-                {
-                    let (lo, hi) = xpad.split_at_mut(a_at.max(b_at));
-                    let (a, b) = if a_at < b_at {
-                        (&mut lo[a_at..a_at + pairs], &mut hi[..pairs])
-                    } else {
-                        (&mut hi[..pairs], &mut lo[b_at..b_at + pairs])
-                    };
-                    for ((da, db), pair) in a.iter_mut().zip(b.iter_mut()).zip(src.chunks_exact(2))
-                    {
-                        *da = pair[0];
-                        *db = pair[1];
-                    }
-                }
-                if s.in_w % 2 == 1 {
-                    xpad[a_at + pairs] = src[s.in_w - 1];
-                }
-                continue;
-            }
-            for px in 0..st {
-                // Input columns of phase px: ix + pad ≡ px (mod stride).
-                let first = (px + st - s.pad % st) % st;
-                if first >= s.in_w {
-                    continue;
-                }
-                let at = ((ic * st + yp % st) * st + px) * plane + (yp / st) * pw;
-                let at = at + (first + s.pad) / st;
-                let row = &mut xpad[at..at + (s.in_w - first).div_ceil(st)];
-                for (d, &v) in row.iter_mut().zip(src[first..].iter().step_by(st)) {
-                    *d = v;
-                }
-            }
-        }
-    }
+    xpad[total..total + SLACK].fill(0.0);
+    let mut filled = 0..0;
     let mut offs = [0u32; MAX_DEPTH];
     let mut d = 0;
     for ic in 0..s.in_c {
@@ -204,6 +161,22 @@ pub unsafe fn run_half(
     while let Some(item) = work.claim(h) {
         let (p, part) = (item / parts, item % parts);
         let j0 = p * NR;
+        // Padded rows grid rows oy0 ..= oy1 read: st·oy0 .. st·oy1 + kh. (Dropped columns
+        // at a row's end may read past it, into rows not filled here: their lanes are never
+        // stored.)
+        let (oy0, oy1) = (j0 / pw, ((j0 + NR).min(grid) - 1) / pw);
+        let need = st * oy0..(st * oy1 + s.kh).min(ph * st);
+        if need.start < filled.start || need.end > filled.end {
+            let apart = filled.is_empty() || need.end < filled.start || need.start > filled.end;
+            if apart {
+                fill_rows(s, x, xpad, need.clone());
+                filled = need;
+            } else {
+                fill_rows(s, x, xpad, need.start..filled.start.max(need.start));
+                fill_rows(s, x, xpad, filled.end.min(need.end)..need.end);
+                filled = filled.start.min(need.start)..filled.end.max(need.end);
+            }
+        }
         // Valid lanes of each 16-column vector and the output index of the first one,
         // once per panel: dropped columns sit at grid row ends, so a vector's valid lanes
         // land on consecutive outputs (compress-stored below).
@@ -237,6 +210,67 @@ pub unsafe fn run_half(
                     // SAFETY: the enabled lanes are outputs row·n + at + rank < m·n of this
                     // half's panel; the residual has m·n elements (checked by conv2d).
                     unsafe { store_row(src, mask, bias, epi, y.add(row * n + at), row * n + at) };
+                }
+            }
+        }
+    }
+}
+
+/// Padded rows `ys` of every channel into their phase planes: each plane row (one per
+/// column phase) zeroed, then the input row's values de-interleaved by column phase.
+fn fill_rows(s: &Conv2dShape, x: &[f32], xpad: &mut [f32], ys: std::ops::Range<usize>) {
+    let st = s.stride;
+    let (ph, pw) = plane_dims(s);
+    let plane = ph * pw;
+    for ic in 0..s.in_c {
+        for yp in ys.clone() {
+            let row0 = (ic * st + yp % st) * st * plane + (yp / st) * pw;
+            for px in 0..st {
+                xpad[row0 + px * plane..][..pw].fill(0.0);
+            }
+            let iy = yp.wrapping_sub(s.pad);
+            if iy >= s.in_h {
+                continue;
+            }
+            let src = &x[(ic * s.in_h + iy) * s.in_w..][..s.in_w];
+            if st == 2 {
+                // Both column phases at once from pairs of input columns (vectorises; the
+                // strided loop below does not). Column ix goes to phase (ix + pad) % 2,
+                // plane column (ix + pad) / 2.
+                let (even_ix, odd_ix) = (s.pad % 2, (s.pad + 1) % 2);
+                let (a_at, b_at) = (
+                    row0 + even_ix * plane + s.pad / 2,
+                    row0 + odd_ix * plane + s.pad.div_ceil(2),
+                );
+                let pairs = s.in_w / 2;
+                {
+                    let (lo, hi) = xpad.split_at_mut(a_at.max(b_at));
+                    let (a, b) = if a_at < b_at {
+                        (&mut lo[a_at..a_at + pairs], &mut hi[..pairs])
+                    } else {
+                        (&mut hi[..pairs], &mut lo[b_at..b_at + pairs])
+                    };
+                    for ((da, db), pair) in a.iter_mut().zip(b.iter_mut()).zip(src.chunks_exact(2))
+                    {
+                        *da = pair[0];
+                        *db = pair[1];
+                    }
+                }
+                if s.in_w % 2 == 1 {
+                    xpad[a_at + pairs] = src[s.in_w - 1];
+                }
+                continue;
+            }
+            for px in 0..st {
+                // Input columns of phase px: ix + pad ≡ px (mod stride).
+                let first = (px + st - s.pad % st) % st;
+                if first >= s.in_w {
+                    continue;
+                }
+                let at = row0 + px * plane + (first + s.pad) / st;
+                let row = &mut xpad[at..at + (s.in_w - first).div_ceil(st)];
+                for (d, &v) in row.iter_mut().zip(src[first..].iter().step_by(st)) {
+                    *d = v;
                 }
             }
         }

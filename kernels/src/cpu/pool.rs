@@ -1,6 +1,6 @@
 //! Pooling over NCHW feature maps.
 
-use super::parallel;
+use super::parallel::{self, SharedMut};
 
 /// Max pooling `k×k`, stride, zero-free padding (padded cells never win), like PyTorch.
 /// Channels are split in two halves ([`parallel::join`]); windows are clamped to the image
@@ -32,22 +32,34 @@ pub fn max_pool2d(
         let hi = (start + k - pad).min(len);
         (lo, hi)
     };
-    let (y_lo, y_hi) = y[..c * oh * ow].split_at_mut(c / 2 * oh * ow);
+    let two_threads = c * oh * ow * k * k >= 1 << 16 && !super::conv::single_threaded();
     #[cfg(target_arch = "x86_64")]
-    let stem_avx512 = k == 3
-        && stride == 2
-        && pad == 1
-        && super::sgemm::Isa::detect() == super::sgemm::Isa::Avx512;
-    let channels = |c0: usize, out: &mut [f32]| {
-        #[cfg(target_arch = "x86_64")]
-        if stem_avx512 {
-            for (i, dst) in out.chunks_exact_mut(oh * ow).enumerate() {
-                let plane = &x[(c0 + i) * h * w..(c0 + i + 1) * h * w];
-                // SAFETY: AVX-512F detected; plane holds h·w, dst oh·ow (checked above).
-                unsafe { x86::max_pool_3x3_s2_p1(h, w, plane, dst) };
+    if k == 3 && stride == 2 && pad == 1 && super::sgemm::Isa::detect() == super::sgemm::Isa::Avx512
+    {
+        // Split by output rows, not channels: the stem conv before (and layer1's Winograd
+        // after) split the image the same way (top half on one core), so each core pools
+        // what it wrote and writes what it will read.
+        let out = SharedMut(y.as_mut_ptr());
+        let rows = |r: std::ops::Range<usize>| {
+            for ch in 0..c {
+                let plane = &x[ch * h * w..(ch + 1) * h * w];
+                // SAFETY: AVX-512F detected; plane holds h·w and y c·oh·ow (checked above);
+                // the halves' row ranges are disjoint.
+                unsafe {
+                    let dst = out.ptr().add(ch * oh * ow);
+                    x86::max_pool_3x3_s2_p1(h, w, plane, dst, r.clone());
+                }
             }
-            return;
+        };
+        if two_threads {
+            parallel::join(|| rows(0..oh / 2), || rows(oh / 2..oh));
+        } else {
+            rows(0..oh);
         }
+        return;
+    }
+    let (y_lo, y_hi) = y[..c * oh * ow].split_at_mut(c / 2 * oh * ow);
+    let channels = |c0: usize, out: &mut [f32]| {
         // Separable: the max over the window's rows (elementwise, vectorised) into a stack
         // row, then over the window's columns of that row.
         // The stack row is padded with −∞ (`pad` cells each side), so every window is
@@ -96,11 +108,11 @@ pub fn max_pool2d(
             }
         }
     };
-    if c * oh * ow * k * k < 1 << 16 || super::conv::single_threaded() {
+    if two_threads {
+        parallel::join(|| channels(0, y_lo), || channels(c / 2, y_hi));
+    } else {
         channels(0, y_lo);
         channels(c / 2, y_hi);
-    } else {
-        parallel::join(|| channels(0, y_lo), || channels(c / 2, y_hi));
     }
 }
 
@@ -115,10 +127,19 @@ mod x86 {
     /// Masked loads read nothing past a row (the lanes take −∞). On the stem's 64×60×80:
     /// 41 µs against the separable path's 133 on one thread, 22–28 against 70 on two.
     ///
+    /// Output rows `rows` only.
+    ///
     /// # Safety
-    /// AVX-512F; `plane` holds `h · w` floats and `out` `oh · ow`; h, w ≥ 1.
+    /// AVX-512F; `plane` holds `h · w` floats and `out` `oh · ow`; h, w ≥ 1; no one else
+    /// writes these rows.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn max_pool_3x3_s2_p1(h: usize, w: usize, plane: &[f32], out: &mut [f32]) {
+    pub unsafe fn max_pool_3x3_s2_p1(
+        h: usize,
+        w: usize,
+        plane: &[f32],
+        out: *mut f32,
+        rows: std::ops::Range<usize>,
+    ) {
         let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
         let ninf = _mm512_set1_ps(f32::NEG_INFINITY);
         let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
@@ -127,7 +148,7 @@ mod x86 {
             let n = w.saturating_sub(from).min(16);
             ((1u32 << n) - 1) as u16
         };
-        for oy in 0..oh {
+        for oy in rows.start..rows.end.min(oh) {
             let (r0, r1) = ((2 * oy).saturating_sub(1), (2 * oy + 1).min(h - 1));
             let mut carry = ninf;
             for g in 0..ow.div_ceil(16) {
@@ -158,11 +179,7 @@ mod x86 {
                 let n = (ow - 16 * g).min(16);
                 // SAFETY: outputs oy·ow + 16g .. + n < oh·ow.
                 unsafe {
-                    _mm512_mask_storeu_ps(
-                        out.as_mut_ptr().add(oy * ow + 16 * g),
-                        ((1u32 << n) - 1) as u16,
-                        m,
-                    )
+                    _mm512_mask_storeu_ps(out.add(oy * ow + 16 * g), ((1u32 << n) - 1) as u16, m)
                 };
                 carry = o;
             }
@@ -229,6 +246,23 @@ pub fn global_avg_pool(c: usize, hw: usize, x: &[f32], y: &mut [f32]) {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// Shapes large enough for two threads (the proptests' are not): the stem's, and odd
+    /// sizes whose row split is uneven.
+    #[test]
+    fn two_thread_max_pool_matches_reference() {
+        for (c, h, w) in [(64, 60, 80), (17, 61, 45), (9, 33, 130)] {
+            let x: Vec<f32> = (0..c * h * w)
+                .map(|i| ((i as u32).wrapping_mul(2654435761) % 1000) as f32 - 500.0)
+                .collect();
+            let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+            let mut want = vec![0.0; c * oh * ow];
+            let mut got = vec![f32::NAN; c * oh * ow];
+            reference_max_pool2d(c, h, w, 3, 2, 1, &x, &mut want);
+            max_pool2d(c, h, w, 3, 2, 1, &x, &mut got);
+            assert_eq!(got, want, "{c}x{h}x{w}");
+        }
+    }
 
     proptest! {
         #[test]
