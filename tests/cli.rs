@@ -679,7 +679,7 @@ fn run_on_wgpu_drives_the_arms() {
         "--camera-size",
         "48x64",
         "--duration",
-        "3",
+        "8",
         "--report",
         report.to_str().unwrap(),
     ]);
@@ -690,7 +690,9 @@ fn run_on_wgpu_drives_the_arms() {
     assert_eq!(r["backend"], "wgpu");
     // How many chunks depends on lavapipe's speed beside the other tests (a debug build,
     // first-dispatch shader compilation): at least one made it from the device to the arms.
-    assert_eq!(r["ticks"], 150, "{r}");
+    // Alone, the first chunk reaches the arms after 4 ticks; 3 s were once not enough on a
+    // loaded machine (every tick still holding), hence 8.
+    assert_eq!(r["ticks"], 400, "{r}");
     assert!(r["chunks"].as_u64().unwrap() >= 1, "{r}");
     assert!(r["policy_ms"]["p50"].as_f64().unwrap() > 0.0, "{r}");
     for e in r["experts"].as_object().unwrap().values() {
