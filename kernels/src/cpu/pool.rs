@@ -3,10 +3,11 @@
 use super::parallel::{self, SharedMut};
 
 /// Max pooling `k×k`, stride, zero-free padding (padded cells never win), like PyTorch.
-/// Channels are split in two halves ([`parallel::join`]); windows are clamped to the image
-/// (no per-tap bounds tests) and the max is separable (rows, then columns). Short slices, a
-/// window that does not fit, rows wider than 2048 or padding over 8 take
-/// [`reference_max_pool2d`].
+/// ResNet's stem pool (3×3, stride 2, padding 1) runs in AVX-512 registers where the CPU
+/// has it, its output rows split in two halves ([`parallel::join`]); otherwise channels are
+/// split in two, windows are clamped to the image (no per-tap bounds tests) and the max is
+/// separable (rows, then columns). Short slices, a window that does not fit, rows wider
+/// than 2048 or padding over 8 take [`reference_max_pool2d`].
 pub fn max_pool2d(
     c: usize,
     h: usize,
@@ -124,10 +125,9 @@ mod x86 {
     /// per 16 outputs, the column max of 32 input columns over the window's rows, split
     /// into even and odd columns (out[o] = max(v[2o − 1], v[2o], v[2o + 1]), where v[2o − 1]
     /// is the odd vector shifted by one lane, its first lane the previous group's last).
-    /// Masked loads read nothing past a row (the lanes take −∞). On the stem's 64×60×80:
-    /// 41 µs against the separable path's 133 on one thread, 22–28 against 70 on two.
-    ///
-    /// Output rows `rows` only.
+    /// Masked loads read nothing past a row (the lanes take −∞). Writes output rows `rows`
+    /// only. On the stem's 64×60×80: 41 µs against the separable path's 133 on one thread,
+    /// 22–28 against 70 on two.
     ///
     /// # Safety
     /// AVX-512F; `plane` holds `h · w` floats and `out` `oh · ow`; h, w ≥ 1; no one else
