@@ -435,8 +435,8 @@ fn tile_rows(g: &Grid, t0: usize, t1: usize) -> std::ops::Range<usize> {
 /// (made by [`fill_planes`]), into rows of `ld` floats.
 ///
 /// # Safety
-/// `v` holds `XI ·` [`xi_stride`]`(in_c, ld)` floats, `t1 − t0 ≤ ld`; no other thread writes channel `c`'s
-/// rows.
+/// `v` holds `XI ·` [`xi_stride`]`(in_c, ld)` floats, `t1 − t0 ≤ ld`; no other thread
+/// writes channel `c`'s rows.
 #[allow(clippy::too_many_arguments)]
 unsafe fn transform_tiles(
     avx512: bool,
