@@ -670,28 +670,37 @@ fn run_on_wgpu_drives_the_arms() {
         return;
     }
     let report = std::env::temp_dir().join(format!("midmoe-run-wgpu-{}.json", std::process::id()));
-    let out = midmoe(&[
-        "run",
-        "--model",
-        "tiny",
-        "--backend",
-        "wgpu",
-        "--camera-size",
-        "48x64",
-        "--duration",
-        "8",
-        "--report",
-        report.to_str().unwrap(),
-    ]);
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{text}{}", stderr(&out));
+    // How many chunks an 8 s run makes depends on lavapipe beside the other tests' `midmoe
+    // run` processes: alone the first chunk reaches the arms after 4–7 ticks and a run makes
+    // 11–124 chunks, but with two other runs beside it (their real-time bus and simulator
+    // threads preempting lavapipe's workers) a run once made none. So up to three runs;
+    // the assertions below hold for the last one, which must have made a chunk.
+    let mut attempts = 0;
+    let (text, r) = loop {
+        attempts += 1;
+        let out = midmoe(&[
+            "run",
+            "--model",
+            "tiny",
+            "--backend",
+            "wgpu",
+            "--camera-size",
+            "48x64",
+            "--duration",
+            "8",
+            "--report",
+            report.to_str().unwrap(),
+        ]);
+        let text = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(out.status.success(), "{text}{}", stderr(&out));
+        let r = report_of(&report);
+        if r["chunks"].as_u64().unwrap() >= 1 || attempts == 3 {
+            break (text, r);
+        }
+        eprintln!("run_on_wgpu_drives_the_arms: attempt {attempts} made no chunk, retrying");
+    };
     assert!(text.contains("backend wgpu (on "), "{text}");
-    let r = report_of(&report);
     assert_eq!(r["backend"], "wgpu");
-    // How many chunks depends on lavapipe's speed beside the other tests (a debug build,
-    // first-dispatch shader compilation): at least one made it from the device to the arms.
-    // Alone, the first chunk reaches the arms after 4 ticks; 3 s were once not enough on a
-    // loaded machine (every tick still holding), hence 8.
     assert_eq!(r["ticks"], 400, "{r}");
     assert!(r["chunks"].as_u64().unwrap() >= 1, "{r}");
     assert!(r["policy_ms"]["p50"].as_f64().unwrap() > 0.0, "{r}");
