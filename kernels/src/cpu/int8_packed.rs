@@ -701,20 +701,9 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cpu::conv_testing::values;
     use crate::cpu::int8::{QuantizedWeights, conv2d_int8, scratch_len};
     use proptest::prelude::*;
-
-    fn values(n: usize, seed: u64) -> Vec<f32> {
-        let mut z = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..n)
-            .map(|_| {
-                z ^= z << 13;
-                z ^= z >> 7;
-                z ^= z << 17;
-                ((z >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-            })
-            .collect()
-    }
 
     /// Every available kernel equals the reference int8 conv bit for bit.
     fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {

@@ -247,19 +247,35 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    /// `max_pool2d` (into NaN-filled output) and the reference on seeded integer-valued
+    /// data: (fast, reference).
+    fn fast_and_reference(
+        c: usize,
+        h: usize,
+        w: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        seed: u32,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let x: Vec<f32> = (0..c * h * w)
+            .map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) % 1000) as f32 - 500.0)
+            .collect();
+        let oh = (h + 2 * pad - k) / stride + 1;
+        let ow = (w + 2 * pad - k) / stride + 1;
+        let mut want = vec![0.0; c * oh * ow];
+        let mut got = vec![f32::NAN; c * oh * ow];
+        reference_max_pool2d(c, h, w, k, stride, pad, &x, &mut want);
+        max_pool2d(c, h, w, k, stride, pad, &x, &mut got);
+        (got, want)
+    }
+
     /// Shapes large enough for two threads (the proptests' are not): the stem's, and odd
     /// sizes whose row split is uneven.
     #[test]
     fn two_thread_max_pool_matches_reference() {
         for (c, h, w) in [(64, 60, 80), (17, 61, 45), (9, 33, 130)] {
-            let x: Vec<f32> = (0..c * h * w)
-                .map(|i| ((i as u32).wrapping_mul(2654435761) % 1000) as f32 - 500.0)
-                .collect();
-            let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
-            let mut want = vec![0.0; c * oh * ow];
-            let mut got = vec![f32::NAN; c * oh * ow];
-            reference_max_pool2d(c, h, w, 3, 2, 1, &x, &mut want);
-            max_pool2d(c, h, w, 3, 2, 1, &x, &mut got);
+            let (got, want) = fast_and_reference(c, h, w, 3, 2, 1, 0);
             assert_eq!(got, want, "{c}x{h}x{w}");
         }
     }
@@ -271,15 +287,7 @@ mod tests {
             stride in 1usize..3, pad in 0usize..2, seed in 0u32..1000,
         ) {
             prop_assume!(h + 2 * pad >= k && w + 2 * pad >= k);
-            let x: Vec<f32> = (0..c * h * w)
-                .map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) % 1000) as f32 - 500.0)
-                .collect();
-            let oh = (h + 2 * pad - k) / stride + 1;
-            let ow = (w + 2 * pad - k) / stride + 1;
-            let mut want = vec![0.0; c * oh * ow];
-            let mut got = vec![f32::NAN; c * oh * ow];
-            reference_max_pool2d(c, h, w, k, stride, pad, &x, &mut want);
-            max_pool2d(c, h, w, k, stride, pad, &x, &mut got);
+            let (got, want) = fast_and_reference(c, h, w, k, stride, pad, seed);
             prop_assert_eq!(got, want);
         }
 
@@ -289,14 +297,7 @@ mod tests {
         fn stem_max_pool_matches_reference_on_wide_rows(
             c in 1usize..4, h in 1usize..12, w in 20usize..100, seed in 0u32..1000,
         ) {
-            let x: Vec<f32> = (0..c * h * w)
-                .map(|i| ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) % 1000) as f32 - 500.0)
-                .collect();
-            let (oh, ow) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
-            let mut want = vec![0.0; c * oh * ow];
-            let mut got = vec![f32::NAN; c * oh * ow];
-            reference_max_pool2d(c, h, w, 3, 2, 1, &x, &mut want);
-            max_pool2d(c, h, w, 3, 2, 1, &x, &mut got);
+            let (got, want) = fast_and_reference(c, h, w, 3, 2, 1, seed);
             prop_assert_eq!(got, want);
         }
     }
