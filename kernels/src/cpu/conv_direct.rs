@@ -20,7 +20,7 @@ use std::arch::x86_64::*;
 
 use super::Activation;
 use super::conv::Conv2dShape;
-use super::parallel::TwoEnded;
+use super::parallel::{TwoEnded, rows_to_fill};
 use super::sgemm::Epilogue;
 
 const MR: usize = 8;
@@ -166,16 +166,8 @@ pub unsafe fn run_half(
         // stored.)
         let (oy0, oy1) = (j0 / pw, ((j0 + NR).min(grid) - 1) / pw);
         let need = st * oy0..(st * oy1 + s.kh).min(ph * st);
-        if need.start < filled.start || need.end > filled.end {
-            let apart = filled.is_empty() || need.end < filled.start || need.start > filled.end;
-            if apart {
-                fill_rows(s, x, xpad, need.clone());
-                filled = need;
-            } else {
-                fill_rows(s, x, xpad, need.start..filled.start.max(need.start));
-                fill_rows(s, x, xpad, filled.end.min(need.end)..need.end);
-                filled = filled.start.min(need.start)..filled.end.max(need.end);
-            }
+        for rows in rows_to_fill(&mut filled, need) {
+            fill_rows(s, x, xpad, rows);
         }
         // Valid lanes of each 16-column vector and the output index of the first one,
         // once per panel: dropped columns sit at grid row ends, so a vector's valid lanes

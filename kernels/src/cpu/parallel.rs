@@ -14,6 +14,7 @@
 
 use std::any::Any;
 use std::cell::UnsafeCell;
+use std::ops::Range;
 use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
 use std::sync::OnceLock;
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU64, Ordering};
@@ -255,6 +256,26 @@ impl TwoEnded {
     }
 }
 
+/// The rows of `need` not yet in `filled` (at most two runs, one on each side), with
+/// `filled` grown to cover `need`: for a half that fills its padded input rows as it
+/// claims items from its end of a [`TwoEnded`] (its items, so its rows, stay contiguous).
+/// Ranges apart from `filled` replace it.
+pub(crate) fn rows_to_fill(filled: &mut Range<usize>, need: Range<usize>) -> [Range<usize>; 2] {
+    if need.start >= filled.start && need.end <= filled.end {
+        return [0..0, 0..0];
+    }
+    if filled.start >= filled.end || need.end < filled.start || need.start > filled.end {
+        *filled = need.clone();
+        return [need, 0..0];
+    }
+    let runs = [
+        need.start..filled.start.max(need.start),
+        filled.end.min(need.end)..need.end,
+    ];
+    *filled = filled.start.min(need.start)..filled.end.max(need.end);
+    runs
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -329,5 +350,19 @@ mod tests {
             assert!(got[1].iter().enumerate().all(|(i, &v)| v == n - 1 - i));
             assert_eq!(got[0].len() + got[1].len(), n);
         }
+    }
+
+    #[test]
+    fn rows_to_fill_returns_only_missing_rows() {
+        let mut filled = 0..0;
+        assert_eq!(rows_to_fill(&mut filled, 4..10), [4..10, 0..0]);
+        assert_eq!(filled, 4..10);
+        assert_eq!(rows_to_fill(&mut filled, 6..9), [0..0, 0..0]);
+        assert_eq!(rows_to_fill(&mut filled, 8..14), [8..8, 10..14]);
+        assert_eq!(rows_to_fill(&mut filled, 1..6), [1..4, 6..6]);
+        assert_eq!(filled, 1..14);
+        // Apart from what is filled: the new range replaces it.
+        assert_eq!(rows_to_fill(&mut filled, 20..24), [20..24, 0..0]);
+        assert_eq!(filled, 20..24);
     }
 }

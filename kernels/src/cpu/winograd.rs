@@ -24,7 +24,7 @@
 
 use super::Activation;
 use super::conv::{Conv2dShape, single_threaded};
-use super::parallel::{self, SharedMut, TwoEnded};
+use super::parallel::{self, SharedMut, TwoEnded, rows_to_fill};
 use super::sgemm::Isa;
 
 /// Transform points per tile (4 × 4).
@@ -234,28 +234,14 @@ impl WinogradConv {
                 let (blk, part) = (item / parts, item % parts);
                 let t0 = blk * NB;
                 let t1 = (t0 + NB).min(g.tiles);
-                let need = tile_rows(&g, t0, t1);
-                if need.start < filled.start || need.end > filled.end {
-                    // The missing rows on either side (all of them if the ranges are apart).
-                    let apart = need.end < filled.start || need.start > filled.end;
-                    let (lo, hi) = if apart || filled.is_empty() {
-                        (need.clone(), 0..0)
-                    } else {
-                        (
-                            need.start..filled.start.max(need.start),
-                            filled.end.min(need.end)..need.end,
-                        )
-                    };
+                for rows in rows_to_fill(&mut filled, tile_rows(&g, t0, t1)) {
+                    if rows.is_empty() {
+                        continue;
+                    }
                     for (c, pl) in planes.chunks_exact_mut(g.planes_len()).enumerate() {
                         let plane = &x[c * s.in_h * s.in_w..][..s.in_h * s.in_w];
-                        fill_plane_rows(avx512, s, &g, plane, pl, lo.clone());
-                        fill_plane_rows(avx512, s, &g, plane, pl, hi.clone());
+                        fill_plane_rows(avx512, s, &g, plane, pl, rows.clone());
                     }
-                    filled = if apart || filled.is_empty() {
-                        need
-                    } else {
-                        filled.start.min(need.start)..filled.end.max(need.end)
-                    };
                 }
                 if transformed != blk {
                     for (c, pl) in planes.chunks_exact(g.planes_len()).enumerate() {
