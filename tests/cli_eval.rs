@@ -417,7 +417,7 @@ mod offline {
         gpu_args.extend(["--backend", "wgpu"]);
         let gpu = eval(&gpu_args, &dir.join("gpu.json"));
         assert!(
-            gpu["backend"].as_str().unwrap().starts_with("wgpu on "),
+            gpu["backend"].as_str().unwrap().starts_with("wgpu (on "),
             "{}",
             gpu["backend"]
         );

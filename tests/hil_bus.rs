@@ -204,7 +204,7 @@ fn hardware_error_raises_the_alert_and_is_decoded() {
 #[test]
 fn a_bus_that_disappears_mid_run_ends_the_loop_with_a_link_error() {
     use runtime::bus_cycle::{BusCycleConfig, BusCycleError, run_bus_cycles};
-    let (arm, sim, mut driver) = aloha_on_pty();
+    let (arm, sim, driver) = aloha_on_pty();
     let stopper = std::thread::spawn(move || {
         std::thread::sleep(Duration::from_millis(500));
         sim.stop().expect("simulator stops");
@@ -214,7 +214,7 @@ fn a_bus_that_disappears_mid_run_ends_the_loop_with_a_link_error() {
         ..BusCycleConfig::default()
     };
     let started = std::time::Instant::now();
-    let result = run_bus_cycles(&mut driver, &arm, &MonotonicClock, &cfg);
+    let result = run_bus_cycles(driver, &arm, &MonotonicClock, &cfg);
     stopper.join().unwrap();
     assert!(matches!(result, Err(BusCycleError::Link(_))), "{result:?}");
     // Generous: the point is that it ended long before its 20 s of cycles.

@@ -8,6 +8,8 @@
 //! observation and a DDIM sample allocate nothing.
 
 pub mod full;
+#[cfg(feature = "gpu")]
+pub mod placement;
 pub mod plans;
 
 pub use full::{ExpertRunner, Frame, Policy, PolicyParts, preprocess_camera};

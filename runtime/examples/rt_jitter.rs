@@ -4,6 +4,8 @@
 //! (defaults 1000 Hz, 5000 ticks, no FIFO, no pinning; FIFO also asks for mlockall).
 //! Prints what the setup applied, its warning if any, and the lateness percentiles in µs.
 
+use std::sync::atomic::AtomicBool;
+
 use runtime::clock::MonotonicClock;
 use runtime::jitter::bare_sleep_loop;
 use runtime::latency::LatencyRecorder;
@@ -24,7 +26,13 @@ fn main() {
     let handle = std::thread::spawn(move || {
         let outcome = apply_to_current_thread(&req);
         let mut rec = LatencyRecorder::with_capacity(ticks as usize);
-        bare_sleep_loop(&MonotonicClock, rate_hz, ticks, &mut rec);
+        bare_sleep_loop(
+            &MonotonicClock,
+            rate_hz,
+            ticks,
+            &AtomicBool::new(false),
+            &mut rec,
+        );
         (outcome, rec.summary(1e-3))
     });
     let Ok((outcome, s)) = handle.join() else {

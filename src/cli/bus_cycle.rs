@@ -89,9 +89,8 @@ pub fn run(args: BusCycleArgs) -> Result<(), CliError> {
         return_delay_us: u16::from(delay_units) * 2,
         ..DriverConfig::default()
     };
-    let mut driver = Driver::new(transport, config).map_err(CliError::Driver)?;
-    let report =
-        run_bus_cycles(&mut driver, &arm, &MonotonicClock, &cfg).map_err(CliError::BusCycle)?;
+    let driver = Driver::new(transport, config).map_err(CliError::Driver)?;
+    let report = run_bus_cycles(driver, &arm, &MonotonicClock, &cfg).map_err(CliError::BusCycle)?;
     print_report(&report);
     if let Some(sim) = sim {
         let stats = sim.stop().map_err(|e| CliError::Sim(e.into()))?;

@@ -11,7 +11,6 @@ mod run;
 mod scan;
 mod schedule;
 mod servo_sim;
-mod signal;
 
 use std::path::PathBuf;
 
@@ -170,10 +169,14 @@ pub enum CliError {
     Eval(#[source] eval::EvalError),
     #[error("{0}")]
     Calibration(#[source] models::calibration::CalibrationFileError),
-    #[error("wgpu backend: {0}")]
-    Gpu(#[source] models::policy::PolicyError),
     #[error(transparent)]
     Dataset(dataset::DatasetError),
+    #[error("policy")]
+    Placement(#[from] models::policy::placement::PlacementError<models::policy::PolicyError>),
+    #[error(transparent)]
+    Launch(#[from] runtime::launch::LaunchError),
+    #[error("--bus")]
+    Bus(#[source] runtime::launch::arms::BadBusSpec),
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {

@@ -15,6 +15,7 @@ use models::exec_gpu::GpuExecutor;
 use models::expert::expert_plan;
 use models::npy::NpyArray;
 use models::plan::Plan;
+use models::policy::placement::place_policy;
 use models::policy::plans::{self, Cameras, Dims};
 use models::policy::{Frame, Policy, policy_spec};
 use models::quant;
@@ -38,7 +39,8 @@ pub enum Backend {
 }
 
 impl Backend {
-    fn pref(self) -> BackendPref {
+    /// The kernels' backend preference.
+    pub(crate) fn pref(self) -> BackendPref {
         match self {
             Backend::Auto => BackendPref::Auto,
             Backend::Cpu => BackendPref::Cpu,
@@ -50,41 +52,6 @@ impl Backend {
     /// says why), `Wgpu` without an adapter is an error.
     fn choose(self) -> Result<Choice, CliError> {
         kernels::gpu::choose(self.pref()).map_err(|e| CliError::Argument(format!("wgpu: {e}")))
-    }
-}
-
-/// Builds the policy (always on the CPU: int8 calibration runs there) and moves it to the
-/// device when the backend says so. `auto` takes wgpu on a real GPU only and falls back to
-/// the CPU — rebuilding the policy — when the device refuses the plans (too large, a shader
-/// that does not compile, device lost); `wgpu` makes those errors. Returns the policy, the
-/// backend's name and why.
-pub(super) fn place_policy(
-    backend: Backend,
-    build: impl Fn() -> Result<Policy, CliError>,
-) -> Result<(Policy, &'static str, String), CliError> {
-    use kernels::gpu::{BackendPref, Choice, choose};
-    let pref = match backend {
-        Backend::Cpu => return Ok((build()?, "cpu", "as asked".to_owned())),
-        Backend::Wgpu => BackendPref::Wgpu,
-        Backend::Auto => BackendPref::Auto,
-    };
-    let ctx = match choose(pref) {
-        Ok(Choice::Wgpu(ctx)) => ctx,
-        Ok(Choice::Cpu(reason)) => return Ok((build()?, "cpu", format!("auto: {reason}"))),
-        Err(e) if backend == Backend::Auto => {
-            return Ok((build()?, "cpu", format!("auto: no GPU ({e})")));
-        }
-        Err(e) => return Err(CliError::Argument(format!("--backend wgpu: {e}"))),
-    };
-    let adapter = format!("{} ({:?})", ctx.info.name, ctx.info.device_type);
-    match build()?.to_gpu(&ctx) {
-        Ok(p) => Ok((p, "wgpu", format!("on {adapter}"))),
-        Err(e) if backend == Backend::Auto => Ok((
-            build()?,
-            "cpu",
-            format!("auto: {adapter} refused the plans ({e}); fell back to the CPU"),
-        )),
-        Err(e) => Err(CliError::Gpu(e)),
     }
 }
 
@@ -371,20 +338,14 @@ fn forward_policy(cfg: &ModelConfig, ws: &WeightSet, args: &ForwardArgs) -> Resu
         Some(path) => Some(CalibrationFile::load(path, &cfg.name).map_err(CliError::Calibration)?),
         None => None,
     };
-    let build = || {
-        match &file {
-            Some(file) => Policy::with_calibration_file(cfg, ws, file, args.seed),
-            None => Policy::new(cfg, ws, &[frames.clone()], args.seed),
-        }
-        .map_err(|e| match e {
-            models::policy::PolicyError::CalibrationFile(e) => CliError::Calibration(e),
-            e => build_err(e),
-        })
+    let build = || match &file {
+        Some(file) => Policy::with_calibration_file(cfg, ws, file, args.seed),
+        None => Policy::new(cfg, ws, &[frames.clone()], args.seed),
     };
     // Built (and calibrated) on the CPU, then moved to the device when the backend says so.
-    let (mut policy, backend, why) = place_policy(args.backend, build)?;
+    let (mut policy, placement) = place_policy(args.backend.pref(), build)?;
     if args.backend != Backend::Cpu {
-        eprintln!("policy on {backend} ({why})");
+        eprintln!("policy on {placement}");
     }
     let mut actions = vec![0f32; cfg.action.chunk * cfg.action.dim];
     match args.inputs.get(n + 1) {

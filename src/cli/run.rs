@@ -6,29 +6,28 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use clap::Args;
 use firmware_bridge::arm::ArmDescription;
-use firmware_bridge::driver::{Driver, DriverConfig, SyncReadMode};
-use firmware_bridge::sim::{PtySim, SimConfig, serve_pty};
-use firmware_bridge::transport::Transport;
-use firmware_bridge::transport::serial::SerialTransport;
+use firmware_bridge::sim::SimStats;
 use models::calibration::CalibrationFile;
 use models::config::ModelConfig;
-use models::policy::{Frame, Policy, PolicyError, policy_spec};
+use models::policy::policy_spec;
 use models::weights::WeightSet;
 use runtime::chunk::Blend;
 use runtime::clock::{Clock, MonotonicClock};
-use runtime::observe::Camera;
+use runtime::launch::policy::{Calibration, build_policy};
+use runtime::launch::{
+    BusSpec, FinishedRun, LaunchConfig, PlacedPolicy, SimOptions, WeightsOrigin, launch,
+};
 use runtime::observe::synthetic::aloha_synthetic_cameras;
-use runtime::system::bus::ArmBus;
+use runtime::observe::{Camera, parse_camera_size};
+use runtime::system::SystemConfig;
 use runtime::system::policy_thread::OnStale;
-use runtime::system::{ReadyArm, RunLabels, SystemConfig, run_system};
 use serde::Deserialize;
 
-use super::model_cmds::{Backend, place_policy};
-use super::{CliError, FaultArgs, signal};
+use super::model_cmds::Backend;
+use super::{CliError, FaultArgs};
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -87,6 +86,10 @@ pub struct RunArgs {
     /// Leave torque on when the run ends.
     #[arg(long)]
     keep_torque: bool,
+    /// Let seeded (untrained) weights drive a serial or CAN bus. Without it such a run is
+    /// refused at start: random weights make random motions.
+    #[arg(long)]
+    allow_untrained: bool,
     /// Fault injection: expert J stops after S seconds, `J@S`.
     #[arg(long, value_name = "J@S")]
     stall_expert: Option<String>,
@@ -117,61 +120,9 @@ struct RunFile {
     report: Option<PathBuf>,
     replay: Option<PathBuf>,
     camera_size: Option<String>,
+    allow_untrained: Option<bool>,
     #[serde(default)]
     run: Option<SystemConfig>,
-}
-
-enum BusSpec {
-    Sim,
-    Serial(PathBuf),
-    Can(String, u8),
-}
-
-fn parse_bus(s: &str) -> Result<BusSpec, CliError> {
-    let bad = || {
-        CliError::Argument(format!(
-            "--bus {s:?}: expected sim, serial:PATH or can:IFACE[:BUS]"
-        ))
-    };
-    if s == "sim" {
-        return Ok(BusSpec::Sim);
-    }
-    if let Some(p) = s.strip_prefix("serial:") {
-        return if p.is_empty() {
-            Err(bad())
-        } else {
-            Ok(BusSpec::Serial(p.into()))
-        };
-    }
-    if let Some(rest) = s.strip_prefix("can:") {
-        let (iface, bus) = match rest.split_once(':') {
-            Some((i, b)) => (i, b.parse::<u8>().map_err(|_| bad())?),
-            None => (rest, 0),
-        };
-        return if iface.is_empty() {
-            Err(bad())
-        } else {
-            Ok(BusSpec::Can(iface.into(), bus))
-        };
-    }
-    Err(bad())
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize), CliError> {
-    let bad = || {
-        CliError::Argument(format!(
-            "camera size {s:?}: expected HEIGHTxWIDTH, e.g. 480x640"
-        ))
-    };
-    let (h, w) = s.split_once('x').ok_or_else(bad)?;
-    let (h, w) = (
-        h.parse::<usize>().map_err(|_| bad())?,
-        w.parse::<usize>().map_err(|_| bad())?,
-    );
-    if h < 8 || w < 8 || h > 4096 || w > 4096 {
-        return Err(bad());
-    }
-    Ok((h, w))
 }
 
 fn arg_err(e: impl std::fmt::Display) -> CliError {
@@ -190,39 +141,39 @@ fn backend_of(s: &str) -> Result<Backend, CliError> {
 }
 
 pub fn run(args: RunArgs) -> Result<(), CliError> {
-    let done = run_report(args)?;
+    let (done, report_path) = run_report(args)?;
     print!("{}", done.report.table());
-    for line in &done.sim_summaries {
-        println!("{line}");
+    for stats in &done.sims {
+        println!("{}", sim_summary(stats));
     }
-    if let Some(path) = done.report_path {
+    if let Some(path) = report_path {
         write_report(&path, &done.report)?;
         println!("report: {}", path.display());
     }
     Ok(())
 }
 
-/// What a finished run hands back: the report, one summary line per simulated bus, and
-/// where `--report` asked the JSON to go.
-pub(super) struct FinishedRun {
-    pub report: runtime::telemetry::RunReport,
-    pub sim_summaries: Vec<String>,
-    pub report_path: Option<PathBuf>,
+/// One line per simulated bus.
+fn sim_summary(s: &SimStats) -> String {
+    format!(
+        "simulated bus: {} requests, {} replies, {} dropped, {} corrupted, {} late",
+        s.requests, s.replies, s.dropped, s.corrupted, s.late
+    )
 }
 
-/// The whole run (`midmoe run` and `midmoe bench --system`): everything but printing the
-/// report and writing it.
-pub(super) fn run_report(args: RunArgs) -> Result<FinishedRun, CliError> {
-    let file: RunFile = match &args.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .map_err(|e| CliError::Argument(format!("--config {}: {e}", p.display())))?;
-            toml::from_str(&text)
-                .map_err(|e| CliError::Argument(format!("--config {}: {e}", p.display())))?
-        }
-        None => RunFile::default(),
+/// Reads `--config FILE`.
+fn read_run_file(path: Option<&Path>) -> Result<RunFile, CliError> {
+    let Some(p) = path else {
+        return Ok(RunFile::default());
     };
-    let mut sys = file.run.unwrap_or_default();
+    let text = std::fs::read_to_string(p)
+        .map_err(|e| CliError::Argument(format!("--config {}: {e}", p.display())))?;
+    toml::from_str(&text).map_err(|e| CliError::Argument(format!("--config {}: {e}", p.display())))
+}
+
+/// The `[run]` table with the flags given on the command line applied over it.
+fn system_config(args: &RunArgs, file: Option<SystemConfig>) -> Result<SystemConfig, CliError> {
+    let mut sys = file.unwrap_or_default();
     if let Some(v) = args.duration {
         sys.duration_s = v;
     }
@@ -270,6 +221,14 @@ pub(super) fn run_report(args: RunArgs) -> Result<FinishedRun, CliError> {
     if let Some(v) = args.run_seed {
         sys.seed = v;
     }
+    Ok(sys)
+}
+
+/// The whole run (`midmoe run` and `midmoe bench --system`): everything but printing the
+/// report and writing it; also where `--report` asked the JSON to go.
+pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>), CliError> {
+    let file = read_run_file(args.config.as_deref())?;
+    let system = system_config(&args, file.run)?;
     let model = args
         .model
         .clone()
@@ -285,14 +244,18 @@ pub(super) fn run_report(args: RunArgs) -> Result<FinishedRun, CliError> {
     let report_path = args.report.clone().or(file.report);
     let replay = args.replay.clone().or(file.replay);
     let camera_size = match args.camera_size.as_ref().or(file.camera_size.as_ref()) {
-        Some(s) => parse_size(s)?,
+        Some(s) => parse_camera_size(s).map_err(arg_err)?,
         None => (480, 640),
     };
-    let buses: Vec<BusSpec> = match (&args.bus[..], file.bus) {
-        ([], Some(b)) => b.iter().map(|s| parse_bus(s)).collect::<Result<_, _>>()?,
-        ([], None) => vec![BusSpec::Sim, BusSpec::Sim],
-        (b, _) => b.iter().map(|s| parse_bus(s)).collect::<Result<_, _>>()?,
+    let bus_words = match (&args.bus[..], file.bus) {
+        ([], Some(b)) => b,
+        ([], None) => vec!["sim".to_owned(), "sim".to_owned()],
+        (b, _) => b.to_vec(),
     };
+    let buses = bus_words
+        .iter()
+        .map(|s| s.parse::<BusSpec>().map_err(CliError::Bus))
+        .collect::<Result<Vec<_>, _>>()?;
     let arm = match args.arm.as_ref().or(file.arm.as_ref()) {
         Some(p) => ArmDescription::from_path(p).map_err(CliError::Arm)?,
         None => ArmDescription::aloha_follower(),
@@ -307,6 +270,24 @@ pub(super) fn run_report(args: RunArgs) -> Result<FinishedRun, CliError> {
             dir.display()
         )));
     }
+    let launch_cfg = LaunchConfig {
+        system,
+        buses,
+        arm,
+        sim: SimOptions {
+            faults: args.faults.rates()?,
+            seed: args.faults.seed,
+        },
+        silence_after_s: args.silence_after,
+        allow_untrained: args.allow_untrained || file.allow_untrained.unwrap_or(false),
+        record: false,
+    };
+    let origin = match &weights {
+        Some(path) => WeightsOrigin::Checkpoint(path.clone()),
+        None => WeightsOrigin::Seeded,
+    };
+    // Before anything is loaded or opened.
+    launch_cfg.check_weights(&origin)?;
 
     let cfg = ModelConfig::load(&model).map_err(CliError::Model)?;
     let ws = match &weights {
@@ -316,6 +297,7 @@ pub(super) fn run_report(args: RunArgs) -> Result<FinishedRun, CliError> {
             WeightSet::deterministic(&spec)
         }
     };
+    let sys = &launch_cfg.system;
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
     let start = clock.now_ns();
     let mut cameras = open_cameras(replay.as_deref(), camera_size, sys.seed, start)?;
@@ -325,158 +307,33 @@ pub(super) fn run_report(args: RunArgs) -> Result<FinishedRun, CliError> {
     };
     // int8 plans without a file: input ranges calibrated on frames from the same cameras
     // at start-up.
-    let calibration = match file {
-        Some(_) => Vec::new(),
-        None => calibration_frames(&mut cameras, start)?,
+    let calibration = match &file {
+        Some(file) => Calibration::File(file),
+        None => Calibration::Cameras { start_ns: start },
     };
-    let build = || {
-        let policy = match &file {
-            Some(file) => Policy::with_calibration_file(&cfg, &ws, file, sys.seed),
-            None => {
-                let views: Vec<Vec<Frame<'_>>> = calibration
-                    .iter()
-                    .map(|set| {
-                        set.iter()
-                            .map(|(data, h, w)| Frame {
-                                data,
-                                height: *h,
-                                width: *w,
-                            })
-                            .collect()
-                    })
-                    .collect();
-                Policy::new(&cfg, &ws, &views, sys.seed)
-            }
-        };
-        policy.map_err(|e| match e {
-            PolicyError::CalibrationFile(e) => CliError::Calibration(e),
-            e => CliError::Weights(e.to_string()),
-        })
-    };
-    let (policy, backend_name, why) = place_policy(backend, build)?;
+    let (policy, placement) = build_policy(
+        &cfg,
+        &ws,
+        calibration,
+        &mut cameras,
+        sys.seed,
+        backend.pref(),
+    )?;
     println!(
-        "model {} ({} experts, {} cameras {}x{}), backend {backend_name} ({why}), {} arms, {} s at {} Hz, blend {:?}",
+        "model {} ({} experts, {} cameras {}x{}), backend {placement}, {} arms, {} s at {} Hz, blend {:?}",
         cfg.name,
         cfg.experts.len(),
         cameras.len(),
         cameras[0].height(),
         cameras[0].width(),
-        buses.len(),
+        launch_cfg.buses.len(),
         sys.duration_s,
         sys.rate_hz,
         sys.blend
     );
-
-    let mut sims: Vec<PtySim> = Vec::new();
-    let mut arms = Vec::new();
-    for (i, spec) in buses.iter().enumerate() {
-        let transport: Box<dyn Transport> = match spec {
-            BusSpec::Sim => {
-                let mut config = SimConfig::from_arm(&arm);
-                config.return_delay = Some(0);
-                config.faults = args.faults.rates()?;
-                config.seed = args.faults.seed.wrapping_add(i as u64);
-                let sim = serve_pty(config, None).map_err(CliError::Sim)?;
-                // The simulator stands in for servos, which never wait for the host's CPU.
-                if let Some(p) = sys.fifo_priority
-                    && let Err(errno) = sim.set_realtime(p.saturating_sub(2).max(1))
-                {
-                    eprintln!(
-                        "warning: simulated bus {i}: SCHED_FIFO not permitted (errno {errno}); under load its replies may time out"
-                    );
-                }
-                let t = SerialTransport::open(sim.client_path(), arm.baud_rate())
-                    .map_err(CliError::Transport)?;
-                sims.push(sim);
-                Box::new(t)
-            }
-            BusSpec::Serial(path) => {
-                let t =
-                    SerialTransport::open(path, arm.baud_rate()).map_err(CliError::Transport)?;
-                if let Some(w) = t.latency_warning() {
-                    eprintln!("warning: {w}");
-                }
-                Box::new(t)
-            }
-            BusSpec::Can(iface, bus) => open_can(iface, *bus, arm.baud_rate())?,
-        };
-        let config = DriverConfig {
-            return_delay_us: 0,
-            ..DriverConfig::default()
-        };
-        let driver = Driver::new(transport, config).map_err(CliError::Driver)?;
-        let (bus, initial) = ArmBus::bring_up(
-            driver,
-            arm.clone(),
-            SyncReadMode::Fast,
-            sys.torque_off_at_exit,
-        )
-        .map_err(|e| CliError::Argument(format!("arm {i}: {e}")))?;
-        let name = match (buses.len(), i) {
-            (2, 0) => "left".to_owned(),
-            (2, 1) => "right".to_owned(),
-            _ => format!("arm{i}"),
-        };
-        arms.push(ReadyArm { name, bus, initial });
-    }
-
-    signal::install();
-    let stop = Arc::new(AtomicBool::new(false));
-    let watcher_stop = Arc::clone(&stop);
-    let silence_after = args.silence_after;
-    let controls: Vec<_> = sims.iter().map(|s| s.control().clone()).collect();
-    let done = Arc::new(AtomicBool::new(false));
-    let watcher_done = Arc::clone(&done);
-    // Ctrl-C → the stop flag (the signal handler can only set an atomic); and the
-    // simulated-bus silence of --silence-after.
-    let watcher = std::thread::spawn(move || {
-        let t0 = std::time::Instant::now();
-        let mut silenced = false;
-        while !watcher_done.load(Ordering::Relaxed) {
-            if signal::stop_requested() {
-                watcher_stop.store(true, Ordering::Release);
-            }
-            if let Some(s) = silence_after
-                && !silenced
-                && t0.elapsed().as_secs_f64() >= s
-            {
-                for c in &controls {
-                    c.set_silent(true);
-                }
-                silenced = true;
-            }
-            std::thread::sleep(std::time::Duration::from_millis(5));
-        }
-    });
-    let labels = RunLabels {
-        model: cfg.name.clone(),
-        backend: backend_name.to_owned(),
-    };
-    let result = run_system(
-        &sys,
-        policy.into_parts(),
-        cameras,
-        arms,
-        clock,
-        stop,
-        labels,
-    );
-    done.store(true, Ordering::Relaxed);
-    let _ = watcher.join();
-    let report = result.map_err(|e| CliError::Argument(format!("run: {e}")))?;
-    let mut sim_summaries = Vec::with_capacity(sims.len());
-    for sim in sims {
-        let stats = sim.stop().map_err(|e| CliError::Sim(e.into()))?;
-        sim_summaries.push(format!(
-            "simulated bus: {} requests, {} replies, {} dropped, {} corrupted, {} late",
-            stats.requests, stats.replies, stats.dropped, stats.corrupted, stats.late
-        ));
-    }
-    Ok(FinishedRun {
-        report,
-        sim_summaries,
-        report_path,
-    })
+    let placed = PlacedPolicy::new(policy, &placement, origin);
+    let done = launch(&launch_cfg, placed, cameras, clock)?;
+    Ok((done, report_path))
 }
 
 /// Writes the report whole or not at all: a temporary file renamed over the target.
@@ -486,28 +343,6 @@ fn write_report(path: &Path, report: &runtime::telemetry::RunReport) -> Result<(
     std::fs::write(&tmp, json)
         .and_then(|()| std::fs::rename(&tmp, path))
         .map_err(|e| CliError::Argument(format!("--report {}: {e}", path.display())))
-}
-
-type CalibrationSet = Vec<(Vec<u8>, usize, usize)>;
-
-/// Four frame sets a quarter second apart from the run's own cameras.
-fn calibration_frames(
-    cameras: &mut [Box<dyn Camera>],
-    start: u64,
-) -> Result<Vec<CalibrationSet>, CliError> {
-    (0..4u64)
-        .map(|k| {
-            cameras
-                .iter_mut()
-                .map(|c| {
-                    let mut buf = vec![0; c.height() * c.width() * 3];
-                    c.capture(start + k * 250_000_000, &mut buf)
-                        .map_err(|e| CliError::Argument(format!("camera {}: {e}", c.name())))?;
-                    Ok((buf, c.height(), c.width()))
-                })
-                .collect()
-        })
-        .collect()
 }
 
 fn open_cameras(
@@ -543,21 +378,5 @@ fn open_replay(path: &Path, _start: u64) -> Result<Vec<Box<dyn Camera>>, CliErro
     Err(CliError::Argument(format!(
         "--replay {}: this midmoe was built without HDF5 support (build with --features hdf5; needs libhdf5-dev)",
         path.display()
-    )))
-}
-
-#[cfg(feature = "socketcan")]
-fn open_can(iface: &str, bus: u8, baud: u32) -> Result<Box<dyn Transport>, CliError> {
-    use firmware_bridge::can::BusId;
-    use firmware_bridge::transport::socketcan::CanBridgeTransport;
-    Ok(Box::new(
-        CanBridgeTransport::open(iface, BusId::new(bus), baud).map_err(CliError::Transport)?,
-    ))
-}
-
-#[cfg(not(feature = "socketcan"))]
-fn open_can(iface: &str, _bus: u8, _baud: u32) -> Result<Box<dyn Transport>, CliError> {
-    Err(CliError::Argument(format!(
-        "--bus can:{iface}: this midmoe was built without SocketCAN support (build with --features socketcan)"
     )))
 }

@@ -6,7 +6,9 @@ use std::time::{Duration, Instant};
 use clap::Args;
 use firmware_bridge::sim::{SimConfig, serve_pty};
 
-use super::{ArmArgs, CliError, FaultArgs, return_delay_units, signal};
+use runtime::launch::signal;
+
+use super::{ArmArgs, CliError, FaultArgs, return_delay_units};
 
 #[derive(Debug, Args)]
 pub struct ServoSimArgs {

@@ -76,3 +76,37 @@ pub(crate) fn check_buffer(want: usize, out: &[u8]) -> Result<(), CameraError> {
         })
     }
 }
+
+/// A camera size that is not `HEIGHTxWIDTH` with each side from 8 to 4096 pixels.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("camera size {0:?}: expected HEIGHTxWIDTH, e.g. 480x640, each side 8 to 4096")]
+pub struct BadCameraSize(pub String);
+
+/// Parses a camera size `HEIGHTxWIDTH`, e.g. `480x640`, into (height, width).
+pub fn parse_camera_size(s: &str) -> Result<(usize, usize), BadCameraSize> {
+    let bad = || BadCameraSize(s.to_owned());
+    let (h, w) = s.split_once('x').ok_or_else(bad)?;
+    let (h, w) = (
+        h.parse::<usize>().map_err(|_| bad())?,
+        w.parse::<usize>().map_err(|_| bad())?,
+    );
+    if !(8..=4096).contains(&h) || !(8..=4096).contains(&w) {
+        return Err(bad());
+    }
+    Ok((h, w))
+}
+
+#[cfg(test)]
+mod size_tests {
+    use super::*;
+
+    #[test]
+    fn camera_sizes_parse_or_are_refused() {
+        assert_eq!(parse_camera_size("48x64"), Ok((48, 64)));
+        assert_eq!(parse_camera_size("4096x8"), Ok((4096, 8)));
+        for bad in ["48", "4x64", "64x4097", "axb", "x", ""] {
+            let e = parse_camera_size(bad).unwrap_err();
+            assert!(e.to_string().contains(&format!("{bad:?}")), "{e}");
+        }
+    }
+}

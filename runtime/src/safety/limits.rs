@@ -2,13 +2,10 @@
 
 use std::time::Duration;
 
-use firmware_bridge::arm::ArmDescription;
+use firmware_bridge::arm::{ArmDescription, MAX_JOINTS};
 use serde::Deserialize;
 
 use super::SafetyError;
-
-/// Most joints one arm may have (the state lives in fixed arrays of this size).
-pub const MAX_JOINTS: usize = 16;
 
 /// LeRobot's ALOHA `max_relative_target`: 5° per step.
 pub const ALOHA_MAX_STEP_RAD: f32 = 5.0 * std::f32::consts::PI / 180.0;

@@ -34,9 +34,11 @@
 mod intervention;
 mod limits;
 
+use firmware_bridge::arm::MAX_JOINTS;
+
 pub use intervention::{ArmMode, Intervention, InterventionCounts};
 pub use limits::{
-    ALOHA_GRIPPER_MAX_STEP, ALOHA_MAX_STEP_RAD, JointLimit, MAX_JOINTS, SafetyConfig, aloha_limits,
+    ALOHA_GRIPPER_MAX_STEP, ALOHA_MAX_STEP_RAD, JointLimit, SafetyConfig, aloha_limits,
 };
 
 /// Why limits or a config were refused.

@@ -5,11 +5,11 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use firmware_bridge::arm::ArmDescription;
+use firmware_bridge::arm::{ArmDescription, MAX_JOINTS};
 use firmware_bridge::driver::{Driver, DriverError, ServoState, SyncReadMode};
 use firmware_bridge::transport::Transport;
 
-use super::messages::{ArmCommandKind, ArmCommandMsg, ArmStateMsg, MAX_JOINTS, ReadStatus};
+use super::messages::{ArmCommandKind, ArmCommandMsg, ArmStateMsg, ReadStatus};
 use crate::clock::Clock;
 use crate::latency::LatencyRecorder;
 use crate::sync::triple_buffer::{Reader, Writer};
@@ -22,37 +22,72 @@ const SETUP_ATTEMPTS: u32 = 5;
 /// Why an arm's bus could not be brought up.
 #[derive(Debug, thiserror::Error)]
 pub enum BusSetupError {
-    #[error("arm '{arm}': servo {id} does not answer ping: {source}")]
+    /// A servo did not answer its ping.
+    #[error("arm '{arm}': servo {id} does not answer ping")]
     Ping {
+        /// The arm's name in its description.
         arm: String,
+        /// The servo.
         id: u8,
+        /// What the last attempt got.
         #[source]
         source: DriverError,
     },
-    #[error("arm '{arm}': cannot read the start-up state: {source}")]
+    /// The first state read failed.
+    #[error("arm '{arm}': cannot read the start-up state")]
     InitialRead {
+        /// The arm's name in its description.
         arm: String,
+        /// What the last attempt got.
         #[source]
         source: DriverError,
     },
-    #[error("arm '{arm}': cannot switch torque on: {source}")]
+    /// Writing the start pose as the goal, or torque on, failed.
+    #[error("arm '{arm}': cannot switch torque on")]
     Torque {
+        /// The arm's name in its description.
         arm: String,
+        /// What the last attempt got.
         #[source]
         source: DriverError,
     },
+    /// A joint starts outside its limits: nothing is commanded.
     #[error(
         "arm '{arm}': joint {joint} is at {value:.4}, outside its limits [{min:.4}, {max:.4}] — move it inside by hand (or fix the arm description) before starting"
     )]
     OutsideLimits {
+        /// The arm's name in its description.
         arm: String,
+        /// The joint.
         joint: String,
+        /// Where it is (rad, or normalised for a gripper).
         value: f64,
+        /// Its lower limit.
         min: f64,
+        /// Its upper limit.
         max: f64,
     },
-    #[error("arm '{arm}' has {0} joints; at most {MAX_JOINTS}", arm = .1)]
-    TooManyJoints(usize, String),
+    /// More joints than the fixed per-arm arrays hold.
+    #[error("arm '{arm}' has {joints} joints; at most {MAX_JOINTS}")]
+    TooManyJoints {
+        /// How many joints the description has.
+        joints: usize,
+        /// The arm's name in its description.
+        arm: String,
+    },
+}
+
+impl BusSetupError {
+    /// Whether a fresh bring-up can help: a reply lost or damaged on the wire (a busy host,
+    /// a bus just powered). A joint outside its limits or a refused request would fail again.
+    pub fn is_retryable(&self) -> bool {
+        match self {
+            Self::Ping { source, .. }
+            | Self::InitialRead { source, .. }
+            | Self::Torque { source, .. } => source.is_retryable(),
+            Self::OutsideLimits { .. } | Self::TooManyJoints { .. } => false,
+        }
+    }
 }
 
 /// What the bus thread measured, handed back when it stops.
@@ -93,7 +128,10 @@ impl<T: Transport> ArmBus<T> {
         let name = arm.name().to_owned();
         let n = arm.joints().len();
         if n > MAX_JOINTS {
-            return Err(BusSetupError::TooManyJoints(n, name));
+            return Err(BusSetupError::TooManyJoints {
+                joints: n,
+                arm: name,
+            });
         }
         for id in arm.all_ids() {
             retry(|| driver.ping(id).map(drop)).map_err(|source| BusSetupError::Ping {
@@ -115,7 +153,7 @@ impl<T: Transport> ArmBus<T> {
         };
         let mut first = ArmStateMsg::new(n);
         retry(|| {
-            bus.cycle(None, &mut first, 0);
+            let _ = bus.cycle(None, &mut first, 0);
             match first.status {
                 ReadStatus::Ok => Ok(()),
                 _ => Err(bus.first_error()),
@@ -165,11 +203,20 @@ impl<T: Transport> ArmBus<T> {
             .unwrap_or(DriverError::Aborted { id: 0 })
     }
 
-    /// One cycle: optional goal write, one state read into `out`. Returns false when the
-    /// link itself is gone.
-    fn cycle(&mut self, goals: Option<&[f32]>, out: &mut ArmStateMsg, now_ns: u64) -> bool {
+    /// One cycle: the goals written (unless `goals` is None: hold), then one state read
+    /// into `out`, stamped `now_ns`. A goal the arm description refuses writes nothing this
+    /// cycle (never a part of the goals).
+    pub fn cycle(
+        &mut self,
+        goals: Option<&[f32]>,
+        out: &mut ArmStateMsg,
+        now_ns: u64,
+    ) -> CycleOutcome {
         let n = self.arm.joints().len();
-        let mut link_ok = true;
+        let mut outcome = CycleOutcome {
+            write: WriteOutcome::NotAsked,
+            link_error: None,
+        };
         if let Some(goals) = goals {
             let mut refused = false;
             for ((joint, slot), &g) in self.arm.joints().iter().zip(&mut self.goals).zip(goals) {
@@ -183,19 +230,29 @@ impl<T: Transport> ArmBus<T> {
                     Err(_) => refused = true,
                 }
             }
-            // A goal the arm description refuses: write nothing this tick (never a part).
-            if refused {
+            outcome.write = if refused {
                 out.bus_errors += 1;
-            } else if let Err(e) = self.driver.sync_write_goal_positions(&self.goals[..n]) {
-                out.bus_errors += 1;
-                link_ok &= !matches!(e, DriverError::Transport(_));
-            }
+                WriteOutcome::Refused
+            } else {
+                match self.driver.sync_write_goal_positions(&self.goals[..n]) {
+                    Ok(()) => WriteOutcome::Written,
+                    Err(DriverError::Transport(e)) => {
+                        out.bus_errors += 1;
+                        outcome.link_error = Some(e);
+                        WriteOutcome::Failed(None)
+                    }
+                    Err(e) => {
+                        out.bus_errors += 1;
+                        WriteOutcome::Failed(Some(e))
+                    }
+                }
+            };
         }
         let read = self
             .driver
             .read_state(&self.ids, self.mode, &mut self.states[..n]);
-        if let Err(DriverError::Transport(_)) = read {
-            link_ok = false;
+        if let Err(DriverError::Transport(e)) = read {
+            outcome.link_error.get_or_insert(e);
         }
         let mut status = ReadStatus::Ok;
         for ((joint, state), pos) in self
@@ -231,12 +288,45 @@ impl<T: Transport> ArmBus<T> {
         out.status = status;
         out.time_ns = now_ns;
         out.joints = n;
-        link_ok
+        outcome
     }
 
-    fn torque_off(&mut self) -> Result<(), DriverError> {
+    /// Every servo's result of the last state read, in joint order.
+    pub fn last_states(&self) -> &[Result<ServoState, DriverError>] {
+        &self.states[..self.arm.joints().len()]
+    }
+
+    /// The goals of the last write, `(servo id, pulses)` in joint order.
+    pub fn last_goals(&self) -> &[(u8, i32)] {
+        &self.goals[..self.arm.joints().len()]
+    }
+
+    /// Turns torque off on every servo (the hold at the end of a run).
+    pub fn torque_off(&mut self) -> Result<(), DriverError> {
         self.driver.torque_enable(&self.write_ids, false)
     }
+}
+
+/// What became of a cycle's goal write.
+#[derive(Debug)]
+pub enum WriteOutcome {
+    /// The cycle held: nothing was to be written.
+    NotAsked,
+    /// The goals went out.
+    Written,
+    /// A goal was outside its joint's limits: nothing was written.
+    Refused,
+    /// The write failed (`None`: at the link, see [`CycleOutcome::link_error`]).
+    Failed(Option<DriverError>),
+}
+
+/// What one [`ArmBus::cycle`] did beyond the state it wrote.
+#[derive(Debug)]
+pub struct CycleOutcome {
+    /// The goal write.
+    pub write: WriteOutcome,
+    /// The link itself failed (nothing more can be commanded or read).
+    pub link_error: Option<firmware_bridge::transport::TransportError>,
 }
 
 fn retry(mut f: impl FnMut() -> Result<(), DriverError>) -> Result<(), DriverError> {
@@ -312,7 +402,7 @@ pub fn run_bus<T: Transport>(
         let began = clock.now_ns();
         let out = state.input();
         out.bus_errors = last_errors;
-        let link_ok = match cmd.kind {
+        let outcome = match cmd.kind {
             ArmCommandKind::Write => {
                 stats.writes += 1;
                 bus.cycle(Some(&cmd.goals[..cmd.joints]), out, began)
@@ -336,7 +426,7 @@ pub fn run_bus<T: Transport>(
         last_errors = out.bus_errors;
         stats.cycle_ns.record(out.cycle_ns);
         state.publish();
-        if !link_ok && stats.link_error.is_none() {
+        if outcome.link_error.is_some() && stats.link_error.is_none() {
             stats.link_error = Some(format!("arm '{}': the bus link failed", bus.arm().name()));
         }
     }

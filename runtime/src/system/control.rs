@@ -1,15 +1,17 @@
 //! The control thread: at every tick of an absolute-deadline ticker it takes each arm's
 //! latest state, hands the joint state to the policy, plays the latest chunk back for the
 //! tick's time, passes each arm's target through its safety layer and publishes the
-//! command to that arm's bus thread. A tick reads and writes only preallocated buffers
-//! through wait-free triple buffers: no allocation, no lock, no system call but the
-//! bus threads' unpark and the clocks.
+//! command to that arm's bus thread, which picks it up on its own timer (see
+//! [`super::bus::BusSchedule`]: it is never woken). A tick reads and writes only
+//! preallocated buffers through wait-free triple buffers: no allocation, no lock, no
+//! system call but the clocks.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::thread::Thread;
+
+use firmware_bridge::arm::MAX_JOINTS;
 
 use super::messages::{
-    ArmCommandKind, ArmCommandMsg, ArmStateMsg, ChunkMsg, JointStateMsg, MAX_JOINTS, ReadStatus,
+    ArmCommandKind, ArmCommandMsg, ArmStateMsg, ChunkMsg, JointStateMsg, ReadStatus,
 };
 use super::record::TickRecorder;
 use crate::chunk::{ChunkPlayer, Playback};
@@ -27,8 +29,6 @@ pub struct ArmPort {
     pub joints: usize,
     pub state: Reader<ArmStateMsg>,
     pub command: Writer<ArmCommandMsg>,
-    /// Woken after each command (None in tests that step the bus by hand).
-    pub bus_thread: Option<Thread>,
     pub safety: ArmSafety,
     seq: u64,
     pub writes: u64,
@@ -50,7 +50,6 @@ impl ArmPort {
         joints: usize,
         state: Reader<ArmStateMsg>,
         command: Writer<ArmCommandMsg>,
-        bus_thread: Option<Thread>,
         safety: ArmSafety,
     ) -> Self {
         Self {
@@ -59,7 +58,6 @@ impl ArmPort {
             joints,
             state,
             command,
-            bus_thread,
             safety,
             seq: 0,
             writes: 0,
@@ -222,9 +220,6 @@ impl ControlLoop {
                 out.kind = ArmCommandKind::Hold;
                 arm.warmup_ticks += 1;
                 arm.command.publish();
-                if let Some(t) = &arm.bus_thread {
-                    t.unpark();
-                }
                 continue;
             }
             match arm.safety.step(now_ns, read, t, self.last_fresh_ns) {
@@ -246,9 +241,6 @@ impl ControlLoop {
                 arm.writes_while_failing = 0;
             }
             arm.command.publish();
-            if let Some(t) = &arm.bus_thread {
-                t.unpark();
-            }
         }
     }
 }

@@ -51,7 +51,6 @@ pub fn two_arm_loop(period_ns: u64, blend: Blend, capacity: usize) -> TwoArmLoop
             n,
             state_rx,
             cmd_tx,
-            None,
             safety,
         ));
         buses.push((cmd_rx, state_tx, initial));

@@ -2,8 +2,7 @@
 //! (its vectors sized at start-up) and then overwritten in place: a publish never allocates.
 //! Times are on the injected clock, nanoseconds.
 
-/// The most joints one arm has (the arm description allows 16).
-pub const MAX_JOINTS: usize = 16;
+use firmware_bridge::arm::MAX_JOINTS;
 
 /// All cameras' latest frames (camera thread → policy thread).
 #[derive(Debug, Clone)]

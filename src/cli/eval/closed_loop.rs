@@ -19,50 +19,29 @@
 //!
 
 use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
 
 use firmware_bridge::arm::ArmDescription;
-use firmware_bridge::driver::{Driver, DriverConfig, SyncReadMode};
-use firmware_bridge::sim::{PtySim, SimConfig, serve_pty};
-use firmware_bridge::transport::Transport;
-use firmware_bridge::transport::serial::SerialTransport;
 use models::metrics::{TaskSuccessPerformance, robustness_index};
-use models::policy::{Frame, Policy};
+use models::policy::placement::Placement;
 use runtime::clock::{Clock, MonotonicClock};
+use runtime::launch::policy::{Calibration, build_policy};
+use runtime::launch::{BusSpec, LaunchConfig, LaunchError, PlacedPolicy, SimOptions, launch};
 use runtime::observe::{Camera, aloha_synthetic_cameras};
-use runtime::system::bus::ArmBus;
+use runtime::system::SystemConfig;
 use runtime::system::record::{Recording, TickRecorder};
-use runtime::system::{ReadyArm, RunLabels, SystemConfig, run_system_recorded};
 use runtime::telemetry::RunReport;
 
 use super::plots::{PlotRequest, plot_expert};
 use super::report::{EvalReport, Robustness};
 use super::score::{ExpertTally, Scorer, decode};
 use super::success::judge;
-use super::{EvalError, EvalSetup, place_policy, stream_seed};
+use super::{EvalError, EvalSetup, stream_seed};
 
 pub(crate) struct ClosedLoopOptions {
     pub duration_s: f64,
     pub camera_size: (usize, usize),
     pub expert_hz: f64,
     pub success_radius_m: f64,
-}
-
-pub(crate) fn parse_size(s: &str) -> Result<(usize, usize), EvalError> {
-    let bad = || {
-        EvalError::Model(format!(
-            "--camera-size {s:?}: expected HEIGHTxWIDTH, e.g. 480x640"
-        ))
-    };
-    let (h, w) = s.split_once('x').ok_or_else(bad)?;
-    let (h, w) = (
-        h.parse::<usize>().map_err(|_| bad())?,
-        w.parse::<usize>().map_err(|_| bad())?,
-    );
-    if !(8..=4096).contains(&h) || !(8..=4096).contains(&w) {
-        return Err(bad());
-    }
-    Ok((h, w))
 }
 
 pub(crate) fn evaluate(
@@ -84,14 +63,17 @@ pub(crate) fn evaluate(
         } else {
             (stream_seed(setup.seed, r, 0), setup.sigma)
         };
-        let (report, recording) = one_run(setup, opts, &arm, seed, sigma)
-            .map_err(|why| EvalError::Run { run: r, why })?;
+        let (report, recording, placement) =
+            one_run(setup, opts, &arm, seed, sigma).map_err(|e| EvalError::Run {
+                run: r,
+                source: Box::new(e),
+            })?;
         let outcome = judge(r, seed, sigma, &report, &recording, &arm, setup, opts)?;
         let mut p = TaskSuccessPerformance::new();
         p.add_episode(outcome.success);
         performance.push(p.value()?);
         if r == 0 {
-            backend = report.backend.clone();
+            backend = placement.to_string();
             frames = recording.ticks.len() as u64;
             let unscored =
                 score_recording(setup, &scorer, &recording, opts, &mut tallies, &mut plots)?;
@@ -136,23 +118,34 @@ pub(crate) fn evaluate(
     })
 }
 
-/// One recorded run of the whole system on two simulated arms.
+/// One recorded run of the whole system on two simulated arms; also where the policy ran.
 fn one_run(
     setup: &EvalSetup,
     opts: &ClosedLoopOptions,
     arm: &ArmDescription,
     seed: u64,
     sigma: f32,
-) -> Result<(RunReport, Recording), String> {
+) -> Result<(RunReport, Recording, Placement), EvalError> {
     let cfg = &setup.cfg;
-    let sys = SystemConfig {
-        duration_s: opts.duration_s,
-        perturb_sigma: sigma,
-        seed,
-        expert_hz: opts.expert_hz,
-        ..SystemConfig::default()
+    let launch_cfg = LaunchConfig {
+        system: SystemConfig {
+            duration_s: opts.duration_s,
+            perturb_sigma: sigma,
+            seed,
+            expert_hz: opts.expert_hz,
+            ..SystemConfig::default()
+        },
+        buses: vec![BusSpec::Sim, BusSpec::Sim],
+        arm: arm.clone(),
+        sim: SimOptions {
+            seed,
+            ..SimOptions::default()
+        },
+        silence_after_s: None,
+        allow_untrained: false,
+        record: true,
     };
-    sys.validate().map_err(|e| e.to_string())?;
+    launch_cfg.system.validate().map_err(LaunchError::from)?;
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
     let start = clock.now_ns();
     let (h, w) = opts.camera_size;
@@ -161,111 +154,21 @@ fn one_run(
         .map(|c| Box::new(c) as Box<dyn Camera>)
         .collect();
     // int8 experts: input ranges calibrated on frames of the run's own cameras.
-    let mut calibration: Vec<Vec<Vec<u8>>> = Vec::new();
-    for k in 0..4u64 {
-        let mut set = Vec::new();
-        for c in cameras.iter_mut() {
-            let mut buf = vec![0u8; c.frame_len()];
-            c.capture(start + k * 250_000_000, &mut buf)
-                .map_err(|e| format!("camera {}: {e}", c.name()))?;
-            set.push(buf);
-        }
-        calibration.push(set);
+    let (policy, placement) = build_policy(
+        cfg,
+        &setup.weights,
+        Calibration::Cameras { start_ns: start },
+        &mut cameras,
+        seed,
+        setup.backend.pref(),
+    )?;
+    let placed = PlacedPolicy::new(policy, &placement, setup.weights_origin.clone());
+    let done = launch(&launch_cfg, placed, cameras, clock)?;
+    if done.interrupted {
+        return Err(EvalError::Interrupted);
     }
-    let views: Vec<Vec<Frame<'_>>> = calibration
-        .iter()
-        .map(|set| {
-            set.iter()
-                .map(|data| Frame {
-                    data,
-                    height: h,
-                    width: w,
-                })
-                .collect()
-        })
-        .collect();
-    let (policy, backend) = place_policy(setup.backend, || {
-        Policy::new(cfg, &setup.weights, &views, seed).map_err(|e| EvalError::Model(e.to_string()))
-    })
-    .map_err(|e| e.to_string())?;
-    let mut sims: Vec<PtySim> = Vec::new();
-    let mut arms = Vec::new();
-    for (i, name) in ["left", "right"].into_iter().enumerate() {
-        let (sim, ready) = simulated_arm(arm, name, seed.wrapping_add(i as u64))?;
-        sims.push(sim);
-        arms.push(ready);
-    }
-    let labels = RunLabels {
-        model: cfg.name.clone(),
-        backend: backend.clone(),
-    };
-    let stop = Arc::new(AtomicBool::new(false));
-    let result = run_system_recorded(
-        &sys,
-        policy.into_parts(),
-        cameras,
-        arms,
-        clock,
-        stop,
-        labels,
-        true,
-    );
-    for sim in sims {
-        let _ = sim.stop();
-    }
-    let (report, recording) = result.map_err(|e| e.to_string())?;
-    let recording = recording.ok_or("the run returned no record")?;
-    Ok((report, recording))
-}
-
-/// Bring-up attempts of a simulated arm: on a loaded machine the simulator's first replies
-/// can miss a ping's deadline; a fresh simulator is tried before giving up.
-const BRING_UP_ATTEMPTS: usize = 3;
-/// The driver's slack for the simulated bus: it runs on the host's CPUs beside the policy,
-/// so it gets more room than a real adapter's 3 ms before a reply counts as missing.
-const SIM_HOST_LATENCY: std::time::Duration = std::time::Duration::from_millis(10);
-
-/// One simulated ALOHA follower on a pseudo-terminal, opened as a U2D2 would be.
-fn simulated_arm(
-    arm: &ArmDescription,
-    name: &str,
-    seed: u64,
-) -> Result<(PtySim, ReadyArm), String> {
-    let mut last = String::new();
-    for _ in 0..BRING_UP_ATTEMPTS {
-        let mut config = SimConfig::from_arm(arm);
-        config.return_delay = Some(0);
-        config.seed = seed;
-        let sim = serve_pty(config, None).map_err(|e| format!("simulator: {e}"))?;
-        let transport: Box<dyn Transport> = Box::new(
-            SerialTransport::open(sim.client_path(), arm.baud_rate())
-                .map_err(|e| format!("bus: {e}"))?,
-        );
-        let driver = Driver::new(
-            transport,
-            DriverConfig {
-                return_delay_us: 0,
-                host_latency: SIM_HOST_LATENCY,
-                ..DriverConfig::default()
-            },
-        )
-        .map_err(|e| format!("driver: {e}"))?;
-        match ArmBus::bring_up(driver, arm.clone(), SyncReadMode::Fast, true) {
-            Ok((bus, initial)) => {
-                let ready = ReadyArm {
-                    name: name.to_owned(),
-                    bus,
-                    initial,
-                };
-                return Ok((sim, ready));
-            }
-            Err(e) => {
-                last = format!("arm {name}: {e}");
-                let _ = sim.stop();
-            }
-        }
-    }
-    Err(last)
+    let recording = done.recording.ok_or(EvalError::NoRecord)?;
+    Ok((done.report, recording, placement))
 }
 
 /// How many ticks a point of τ may fall after the last complete joint read (the arms'
@@ -409,13 +312,5 @@ mod tests {
                 None
             ]
         );
-    }
-
-    #[test]
-    fn camera_sizes_parse_or_are_refused() {
-        assert_eq!(parse_size("48x64").unwrap(), (48, 64));
-        assert!(parse_size("48").is_err());
-        assert!(parse_size("4x64").is_err());
-        assert!(parse_size("axb").is_err());
     }
 }

@@ -16,7 +16,6 @@
 //! for the grasp plan and λ × metres for the depth trace), so it does not depend on the
 //! image size; see `models::metrics`.
 
-mod backend;
 mod closed_loop;
 #[cfg(feature = "hdf5")]
 mod episodes;
@@ -33,12 +32,12 @@ use clap::Args;
 use models::config::ModelConfig;
 use models::geometry::{GeometryError, RigConfig};
 use models::metrics::{MetricError, SEED_LAMBDA_DEPTH};
-use models::policy::policy_spec;
+use models::policy::placement::PlacementError;
+use models::policy::{PolicyError, policy_spec};
 use models::weights::WeightSet;
 
 use super::CliError;
 use super::model_cmds::Backend;
-pub(crate) use backend::place_policy;
 pub use report::{EvalReport, EvalTable};
 
 #[derive(Debug, Args)]
@@ -137,8 +136,8 @@ pub enum EvalError {
     },
     #[error("{0}")]
     Model(String),
-    #[error("--backend {0}")]
-    Backend(String),
+    #[error("policy")]
+    Placement(#[from] PlacementError<PolicyError>),
     #[error("--{what}: {got} given for {models} --model(s); give none or one per model")]
     PerModel {
         what: &'static str,
@@ -152,8 +151,18 @@ pub enum EvalError {
     #[cfg_attr(not(feature = "hdf5"), allow(dead_code))]
     #[error("episode {path}: {why}")]
     Episode { path: PathBuf, why: String },
-    #[error("run {run}: {why}")]
-    Run { run: usize, why: String },
+    #[error("run {run}")]
+    Run {
+        run: usize,
+        #[source]
+        source: Box<EvalError>,
+    },
+    #[error(transparent)]
+    Launch(#[from] runtime::launch::LaunchError),
+    #[error("interrupted (Ctrl-C)")]
+    Interrupted,
+    #[error("the run returned no record")]
+    NoRecord,
     #[error("{what} {path}: {why}")]
     Output {
         what: &'static str,
@@ -171,6 +180,8 @@ pub enum EvalError {
 pub(crate) struct EvalSetup {
     pub cfg: ModelConfig,
     pub weights: WeightSet,
+    /// Where `weights` came from.
+    pub weights_origin: runtime::launch::WeightsOrigin,
     pub rig: RigConfig,
     pub sigma: f32,
     pub realisations: usize,
@@ -270,7 +281,8 @@ fn evaluate(args: &EvalArgs) -> Result<EvalTable, EvalError> {
             return Err(EvalError::Radius(args.success_radius));
         }
     }
-    let camera_size = closed_loop::parse_size(&args.camera_size)?;
+    let camera_size = runtime::observe::parse_camera_size(&args.camera_size)
+        .map_err(|e| EvalError::Model(e.to_string()))?;
     let mut rows = Vec::with_capacity(models);
     for (i, cfg) in cfgs.into_iter().enumerate() {
         let label = args
@@ -325,6 +337,10 @@ fn model_setup(
             WeightSet::deterministic(&spec)
         }
     };
+    let weights_origin = match args.weights.get(i) {
+        Some(path) => runtime::launch::WeightsOrigin::Checkpoint(path.clone()),
+        None => runtime::launch::WeightsOrigin::Seeded,
+    };
     let plots = args.plots.as_ref().map(|dir| {
         if args.model.len() > 1 {
             dir.join(sanitise(&label))
@@ -343,6 +359,7 @@ fn model_setup(
         label,
         cfg,
         weights,
+        weights_origin,
         rig: rig.clone(),
         sigma: args.sigma as f32,
         realisations: args.realisations,

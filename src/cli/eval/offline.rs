@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 
 use models::ddim::{GaussianNoise, NoiseSource};
 use models::metrics::{ActionErrorPerformance, robustness_index};
+use models::policy::placement::place_policy;
 use models::policy::plans::io;
 use models::policy::{Frame, Policy, PolicyParts, preprocess_camera};
 use runtime::observe::Episode;
@@ -29,7 +30,7 @@ use super::episodes::{list_episodes, plot_indices};
 use super::plots::{PlotRequest, plot_expert};
 use super::report::{EvalReport, Robustness};
 use super::score::{ExpertTally, Scorer, decode};
-use super::{EvalError, EvalSetup, place_policy, stream_seed};
+use super::{EvalError, EvalSetup, stream_seed};
 
 /// Everything one policy evaluation pass holds.
 struct Evaluator<'s> {
@@ -151,10 +152,10 @@ impl<'s> Evaluator<'s> {
                     .collect()
             })
             .collect();
-        let (policy, backend) = place_policy(setup.backend, || {
+        let (policy, placement) = place_policy(setup.backend.pref(), || {
             Policy::new(cfg, &setup.weights, &views, setup.seed)
-                .map_err(|e| EvalError::Model(e.to_string()))
         })?;
+        let backend = placement.to_string();
         let parts = policy.into_parts();
         let m = setup.realisations;
         let k = parts.experts.len();

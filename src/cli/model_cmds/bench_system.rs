@@ -139,7 +139,7 @@ pub fn bench_system(b: &SystemBench<'_>) -> Result<(), CliError> {
     let run = RunCommandLine::try_parse_from(words)
         .map_err(|e| CliError::Argument(format!("bench --system: {e}")))?
         .run;
-    let report = run_report(run)?.report;
+    let report = run_report(run)?.0.report;
     let rows = components(&report);
     println!(
         "system bench: model {}, backend {}, {} CPU threads, {:.1} s at {} Hz: {} ticks ({} missed), {} chunks",

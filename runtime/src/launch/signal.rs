@@ -20,6 +20,7 @@ pub fn install() {
     }
 }
 
+/// Whether SIGINT or SIGTERM arrived since [`install`].
 pub fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
 }

@@ -1,0 +1,188 @@
+//! Wiring: every buffer between the threads and every thread's state, allocated and checked
+//! before any thread starts (a bad option or limit is an error, never a half-started run).
+
+use firmware_bridge::arm::MAX_JOINTS;
+use models::policy::PolicyParts;
+
+use super::messages::{CameraFrame, ChunkMsg, ExpertOutput, FrameSet, JointStateMsg};
+use super::policy_thread::{NanAfter, PolicyWorker};
+use super::record::ExpertRecorder;
+use super::workers::{CameraWorker, ExpertWorker, StallAfter};
+use super::{ReadyArm, SystemConfig, SystemError, check};
+use crate::chunk::{ChunkPlayer, PlayerConfig};
+use crate::observe::Camera;
+use crate::rt::RtRequest;
+use crate::safety::{ArmSafety, aloha_limits};
+use crate::sync::triple_buffer::{Reader, Writer, triple_buffer};
+
+/// The seed of expert `j`'s robustness-probe noise: one stream per expert.
+fn expert_seed(seed: u64, j: usize) -> u64 {
+    seed ^ (0x9E37_79B9_7F4A_7C15u64.wrapping_mul(j as u64 + 1))
+}
+
+/// Everything the threads of one run own, ready to start.
+pub(super) struct Wiring {
+    pub cfg: SystemConfig,
+    /// Joints of all arms together (= the model's action width).
+    pub dim: usize,
+    pub period_ns: u64,
+    pub ticks: u64,
+    /// Samples each per-tick recorder holds.
+    pub capacity: usize,
+    pub record: bool,
+    pub camera: CameraWorker,
+    pub experts: Vec<ExpertWorker>,
+    pub policy: PolicyWorker,
+    pub player: ChunkPlayer,
+    pub chunks: Reader<ChunkMsg>,
+    pub joints: Writer<JointStateMsg>,
+    pub arms: Vec<(ReadyArm, ArmSafety)>,
+    /// The control thread's real-time settings (the bare-loop peer takes the same).
+    pub control_rt: RtRequest,
+    pub bus_rt: RtRequest,
+}
+
+/// Checks the run against the model and allocates everything it needs.
+pub(super) fn wire(
+    cfg: &SystemConfig,
+    parts: PolicyParts,
+    cameras: Vec<Box<dyn Camera>>,
+    arms: Vec<ReadyArm>,
+    record: bool,
+) -> Result<Wiring, SystemError> {
+    check(cfg)?;
+    let model = &parts.cfg;
+    if cameras.len() != model.cameras.count {
+        return Err(SystemError::Count {
+            what: "cameras",
+            got: cameras.len(),
+            want: model.cameras.count,
+        });
+    }
+    let (h, w) = cameras.first().map_or((0, 0), |c| (c.height(), c.width()));
+    if let Some(c) = cameras.iter().find(|c| (c.height(), c.width()) != (h, w)) {
+        return Err(SystemError::CameraSize {
+            name: c.name().to_owned(),
+            height: c.height(),
+            width: c.width(),
+        });
+    }
+    let dim = model.action.dim;
+    let joints: usize = arms.iter().map(|a| a.bus.arm().joints().len()).sum();
+    if joints != dim || dim > 2 * MAX_JOINTS {
+        return Err(SystemError::ActionWidth { joints, dim });
+    }
+    let period_ns = (1e9 / cfg.rate_hz) as u64;
+    let ticks = (cfg.duration_s * cfg.rate_hz).round().max(1.0) as u64;
+    let capacity = (ticks as usize + 16).min(1 << 20);
+    // An expert publishes at most once per camera frame.
+    let expert_capacity = ((cfg.duration_s * cfg.camera_hz).ceil() as usize + 16).min(1 << 20);
+
+    let (to_policy, frames_for_policy) = triple_buffer(&FrameSet::new(cameras.len(), h, w));
+    let (chunk_tx, chunk_rx) = triple_buffer(&ChunkMsg::new(model.action.chunk * dim));
+    let (joint_tx, joint_rx) = triple_buffer(&JointStateMsg::new());
+    let mut to_experts = Vec::new();
+    let mut experts = Vec::new();
+    let mut expert_readers = Vec::new();
+    for (j, runner) in parts.experts.into_iter().enumerate() {
+        let (ftx, frx) = triple_buffer(&CameraFrame::new(h, w));
+        to_experts.push((runner.camera(), ftx));
+        let out = ExpertOutput::new(runner.head_output().len(), runner.embed().len());
+        let (etx, erx) = triple_buffer(&out);
+        expert_readers.push(erx);
+        let kind = model.experts[j].kind;
+        experts.push(ExpertWorker {
+            name: format!("{j}:{}", kind.name()),
+            runner,
+            frames: frx,
+            out: etx,
+            period_ns: if cfg.expert_hz > 0.0 {
+                (1e9 / cfg.expert_hz) as u64
+            } else {
+                0
+            },
+            perturb_sigma: cfg.perturb_sigma,
+            seed: expert_seed(cfg.seed, j),
+            stall: cfg
+                .stall_expert
+                .filter(|(e, _)| *e == j)
+                .map(|(_, s)| StallAfter {
+                    after_ns: (s * 1e9) as u64,
+                }),
+            record: record.then(|| ExpertRecorder::new(kind.out_dim(), expert_capacity)),
+        });
+    }
+    let camera = CameraWorker {
+        cameras,
+        to_policy,
+        to_experts,
+        period_ns: (1e9 / cfg.camera_hz) as u64,
+    };
+    let policy = PolicyWorker {
+        cfg: model.clone(),
+        head: parts.head,
+        frames: frames_for_policy,
+        joints: joint_rx,
+        experts: expert_readers,
+        chunks: chunk_tx,
+        staleness: cfg.staleness,
+        seed: cfg.seed,
+        nan_after: cfg.nan_after_s.map(|s| NanAfter {
+            after_ns: (s * 1e9) as u64,
+        }),
+    };
+    let player = ChunkPlayer::new(PlayerConfig {
+        dim,
+        chunk_len: model.action.chunk,
+        step_ns: period_ns,
+        blend: cfg.blend,
+        max_chunks: model.action.chunk.max(2),
+    })?;
+    let control_rt = RtRequest {
+        fifo_priority: cfg.fifo_priority,
+        cpu: Some(
+            cfg.control_cpu
+                .unwrap_or_else(|| crate::rt::cpu_count().saturating_sub(1)),
+        ),
+        lock_memory: cfg.mlockall,
+    };
+    let bus_rt = RtRequest {
+        fifo_priority: cfg.fifo_priority.map(|p| p.saturating_sub(1).max(1)),
+        cpu: None,
+        lock_memory: false,
+    };
+    let arms = arms
+        .into_iter()
+        .map(|arm| {
+            let err = |source| SystemError::Safety {
+                arm: arm.name.clone(),
+                source,
+            };
+            let limits = aloha_limits(
+                arm.bus.arm(),
+                cfg.max_step_deg.to_radians(),
+                cfg.gripper_max_step,
+            )
+            .map_err(err)?;
+            let safety = ArmSafety::new(&limits, cfg.safety).map_err(err)?;
+            Ok((arm, safety))
+        })
+        .collect::<Result<Vec<_>, SystemError>>()?;
+    Ok(Wiring {
+        cfg: cfg.clone(),
+        dim,
+        period_ns,
+        ticks,
+        capacity,
+        record,
+        camera,
+        experts,
+        policy,
+        player,
+        chunks: chunk_rx,
+        joints: joint_tx,
+        arms,
+        control_rt,
+        bus_rt,
+    })
+}
