@@ -1,11 +1,4 @@
-//! Dynamixel Protocol 2.0 for midmoe.
-//!
-//! The core — [`protocol`] (codec and streaming parser), [`control_table`] and [`can`] (our
-//! Dynamixel-over-CAN-FD framing and the bridge board's side of it) — is `no_std`, allocation
-//! free and panic free on any input, so it can run on a microcontroller. With the `std`
-//! feature (default) the host side is built: [`transport`]s (serial tty, SocketCAN,
-//! in-memory), the host [`driver`], the simulated servo bus ([`sim`]) and the [`arm`]
-//! description.
+#![doc = include_str!("../README.md")]
 #![cfg_attr(not(any(feature = "std", test)), no_std)]
 
 pub mod can;

@@ -1,7 +1,4 @@
-//! midmoe's models: [`config`]s, execution [`plan`]s (ops over tensor ids, arena offsets
-//! from lifetimes) and the CPU executor that runs them ([`exec_cpu`]), [`ddim`] (numerically
-//! equal to diffusers' `DDIMScheduler`) and [`npy`] I/O. The ResNet experts and the Mid-Level
-//! MoE policy build on these; the architecture contract is `models/ARCHITECTURE.md`.
+#![doc = include_str!("../README.md")]
 
 pub mod calibration;
 pub mod config;

@@ -1,7 +1,4 @@
-//! midmoe's run time. Today: the injected [`clock`], absolute-deadline rate limiting
-//! ([`ticker`]), fixed-capacity latency statistics ([`latency`]) and the [`bus_cycle`] loop
-//! that drives a servo bus at a fixed rate. The expert/policy/control threads, triple buffers,
-//! chunk execution and safety layer build on these (see the README's roadmap).
+#![doc = include_str!("../README.md")]
 
 pub mod alloc_count;
 pub mod bus_cycle;

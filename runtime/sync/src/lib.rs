@@ -1,10 +1,4 @@
-//! Lock-free handoffs between the run time's threads (expert → policy → control).
-//!
-//! The primitives here are built on a tiny shim so the same code runs under
-//! [loom](https://docs.rs/loom) (`RUSTFLAGS="--cfg loom"`), which explores every interleaving
-//! of the atomics and checks each `UnsafeCell` access against the happens-before order. In a
-//! normal build the shim is core's atomics and a zero-cost `UnsafeCell` wrapper with loom's
-//! closure-based API (the pattern rtic-sync and embassy use).
+#![doc = include_str!("../README.md")]
 
 pub mod triple_buffer;
 
