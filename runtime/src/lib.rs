@@ -1,9 +1,4 @@
-//! midmoe's run time: the system [`launch`]er (arms brought up per bus spec, Ctrl-C, the
-//! report) over the threads of [`system`] (cameras, experts, policy, the fixed-rate control
-//! loop, one bus thread per arm, joined by the lock-free triple buffers of [`sync`]), with
-//! [`chunk`] execution, the [`safety`] layer, camera sources ([`observe`]), [`telemetry`],
-//! the injected [`clock`], absolute-deadline rate limiting ([`ticker`]), real-time thread
-//! settings ([`rt`]) and the bus layer alone at a fixed rate ([`bus_cycle`]).
+#![doc = include_str!("../README.md")]
 
 pub mod alloc_count;
 pub mod bus_cycle;
