@@ -9,7 +9,7 @@ use clap::Parser;
 
 /// Counts heap allocations for the run report's `allocations_after_start`.
 #[global_allocator]
-static ALLOC: runtime::alloc_count::CountingAllocator = runtime::alloc_count::CountingAllocator;
+static ALLOC: midmoe_alloc_count::CountingAllocator = midmoe_alloc_count::CountingAllocator;
 
 fn main() -> ExitCode {
     let args = cli::Cli::parse();

@@ -28,10 +28,10 @@ use runtime::system::bus::ArmBus;
 use runtime::system::{ReadyArm, RunLabels, SystemConfig, run_system};
 use runtime::telemetry::RunReport;
 
-// Counts the run's own threads only (see runtime::alloc_count): libtest and the
+// Counts the run's own threads only (see midmoe_alloc_count): libtest and the
 // simulators in this process do not count.
 #[global_allocator]
-static ALLOC: runtime::alloc_count::CountingAllocator = runtime::alloc_count::CountingAllocator;
+static ALLOC: midmoe_alloc_count::CountingAllocator = midmoe_alloc_count::CountingAllocator;
 
 /// What the wire saw: every Goal Position written, checked as it goes.
 #[derive(Default)]

@@ -3,52 +3,12 @@
 //! only, so the test harness's own threads do not count) proves it over 100 cycles in each
 //! read mode against a fake bus that answers from fixed buffers.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use firmware_bridge::driver::{Driver, DriverConfig, DriverError, ServoState, SyncReadMode};
 use firmware_bridge::protocol::{FastBlock, Instruction, Status, StatusError, encode_fast_reply};
 use firmware_bridge::transport::{Transport, TransportError};
-
-struct CountingAllocator;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    static ARMED: Cell<bool> = const { Cell::new(false) };
-}
-
-fn note_allocation() {
-    // try_with: the allocator also runs while thread locals are torn down.
-    if ARMED.try_with(Cell::get).unwrap_or(false) {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-    }
-}
-
-// SAFETY: every call is forwarded unchanged to the system allocator.
-unsafe impl GlobalAlloc for CountingAllocator {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note_allocation();
-        // SAFETY: the caller's contract for `alloc` is passed on as is.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note_allocation();
-        // SAFETY: as for `alloc`.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note_allocation();
-        // SAFETY: `ptr` came from this allocator, i.e. from `System`.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: `ptr` came from this allocator, i.e. from `System`.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
+use midmoe_alloc_count::{CountingAllocator, allocations_in};
 
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
@@ -160,31 +120,32 @@ fn cycle_path_allocates_nothing() {
         std::array::from_fn(|_| Err(DriverError::Timeout { id: 0 }));
 
     // Control: the counter sees an allocation on this thread.
-    ARMED.with(|a| a.set(true));
-    drop(std::hint::black_box(Box::new(0u64)));
     assert!(
-        ALLOCATIONS.swap(0, Ordering::Relaxed) > 0,
+        allocations_in(|| drop(std::hint::black_box(Box::new(0u64)))) > 0,
         "the counter counts"
     );
 
-    for cycle in 0..200 {
-        let mode = if cycle % 2 == 0 {
-            SyncReadMode::Plain
-        } else {
-            SyncReadMode::Fast
-        };
-        for (i, goal) in goals.iter_mut().enumerate() {
-            goal.1 = 2048 + cycle + i as i32;
+    let allocations = allocations_in(|| {
+        for cycle in 0..200 {
+            let mode = if cycle % 2 == 0 {
+                SyncReadMode::Plain
+            } else {
+                SyncReadMode::Fast
+            };
+            for (i, goal) in goals.iter_mut().enumerate() {
+                goal.1 = 2048 + cycle + i as i32;
+            }
+            driver.sync_write_goal_positions(&goals).unwrap();
+            driver.read_state(&ARM, mode, &mut states).unwrap();
+            for (state, id) in states.iter().zip(ARM) {
+                assert!(
+                    matches!(state, Ok(s) if s.id == id && s.position_raw == 2000 + i32::from(id))
+                );
+            }
         }
-        driver.sync_write_goal_positions(&goals).unwrap();
-        driver.read_state(&ARM, mode, &mut states).unwrap();
-        for (state, id) in states.iter().zip(ARM) {
-            assert!(matches!(state, Ok(s) if s.id == id && s.position_raw == 2000 + i32::from(id)));
-        }
-    }
-    ARMED.with(|a| a.set(false));
+    });
 
-    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0);
+    assert_eq!(allocations, 0);
     assert_eq!(driver.transport().sync_writes, 200);
     assert_eq!(driver.stats().timeouts, 0);
 }

@@ -5,12 +5,11 @@
 //! Every thread's allocations count (the kernel helper's too), so this binary has no test
 //! harness: libtest's own threads allocate now and then and would make the count noisy.
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use kernels::cpu::Activation;
 use kernels::cpu::conv::Conv2dShape;
+use midmoe_alloc_count::{CountingAllocator, all_allocations};
 use models::config::ModelConfig;
 use models::exec_cpu::CpuExecutor;
 use models::expert::{expert_plan, expert_spec};
@@ -18,26 +17,8 @@ use models::plan::{Op, PlanBuilder};
 use models::quant::{calibrate, quantize};
 use models::weights::{WeightSet, deterministic_tensor};
 
-struct Counting;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        unsafe { System.realloc(ptr, layout, new) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 fn values(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed;
@@ -189,22 +170,22 @@ fn running_plans_allocates_nothing() {
             ex.set_input(name, v).unwrap();
         }
         ex.run(); // warm-up: the kernel helper thread starts on first use
-        let before = ALLOCATIONS.load(Ordering::SeqCst);
+        let before = all_allocations();
         for _ in 0..50 {
             for (name, v) in &inputs {
                 ex.set_input(name, v).unwrap();
             }
             ex.run();
         }
-        let after = ALLOCATIONS.load(Ordering::SeqCst);
+        let after = all_allocations();
         assert_eq!(after - before, 0, "allocations during 50 runs after load");
         assert!(ex.output("out").unwrap().iter().all(|v| v.is_finite()));
     }
 
     // The counter counts (a control, so the test can fail).
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = all_allocations();
     let v = std::hint::black_box(vec![1u8; 16]);
-    assert!(ALLOCATIONS.load(Ordering::SeqCst) > before && v.len() == 16);
+    assert!(all_allocations() > before && v.len() == 16);
 }
 
 /// After load, running each tiny expert (trunk, pooling, heads) allocates nothing.
@@ -220,14 +201,14 @@ fn expert_runs_allocate_nothing() {
         ex.run(); // warm-up: starts the kernel helper thread, detects the ISA
         // No harness threads here (see the file's doc), so every round must be clean: a
         // one-off allocation (e.g. a lazily built thread handle) is a bug too.
-        let rounds: Vec<usize> = (0..3)
+        let rounds: Vec<u64> = (0..3)
             .map(|_| {
-                let before = ALLOCATIONS.load(Ordering::Relaxed);
+                let before = all_allocations();
                 for _ in 0..20 {
                     ex.set_input("image", &image).unwrap();
                     ex.run();
                 }
-                ALLOCATIONS.load(Ordering::Relaxed) - before
+                all_allocations() - before
             })
             .collect();
         assert!(

@@ -4,39 +4,18 @@
 //! Inputs are the reference's own trunk feature maps and expert embeddings, so this checks
 //! everything after the ResNets. Tolerance: max |Δ| ≤ 1e-4 · max |golden|.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
+use midmoe_alloc_count::{CountingAllocator, allocations_in};
 use models::config::{Fusion, ModelConfig};
 use models::npy::NpyArray;
 use models::policy::{Frame, Policy, PolicyHead, plans::io};
 use models::weights::WeightSet;
 
-/// Counts allocations made by threads that opted in (tests run in parallel; only the
-/// no-allocation test counts its own thread).
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-thread_local! {
-    static COUNT_HERE: Cell<bool> = const { Cell::new(false) };
-}
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNT_HERE.with(Cell::get) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
+// Counts only the threads that opt in (tests run in parallel; only the no-allocation test
+// counts its own thread).
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 fn golden_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/tiny")
@@ -249,18 +228,18 @@ fn observation_and_sampling_allocate_nothing() {
         })
         .collect();
     let mut actions = vec![0.0; noisy.len()];
-    COUNT_HERE.with(|c| c.set(true));
-    for _ in 0..3 {
-        policy.infer(&frames, &qpos, &mut actions).unwrap();
-        head.observe(&f, &e, &qpos).unwrap();
-        head.denoise_step(&noisy, 37, &mut out).unwrap();
-        sample.copy_from_slice(&noisy);
-        head.sample(&mut sample).unwrap();
-        big.observe(&bf, &be, &qpos).unwrap();
-        big.sample(&mut big_x).unwrap();
-    }
-    COUNT_HERE.with(|c| c.set(false));
-    assert_eq!(ALLOCS.load(Ordering::Relaxed), 0);
+    let allocations = allocations_in(|| {
+        for _ in 0..3 {
+            policy.infer(&frames, &qpos, &mut actions).unwrap();
+            head.observe(&f, &e, &qpos).unwrap();
+            head.denoise_step(&noisy, 37, &mut out).unwrap();
+            sample.copy_from_slice(&noisy);
+            head.sample(&mut sample).unwrap();
+            big.observe(&bf, &be, &qpos).unwrap();
+            big.sample(&mut big_x).unwrap();
+        }
+    });
+    assert_eq!(allocations, 0);
     assert_close("final actions", &sample, &golden("ddim_final_actions"));
 }
 

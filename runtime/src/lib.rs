@@ -3,7 +3,6 @@
 //! that drives a servo bus at a fixed rate. The expert/policy/control threads, triple buffers,
 //! chunk execution and safety layer build on these (see the README's roadmap).
 
-pub mod alloc_count;
 pub mod bus_cycle;
 pub mod chunk;
 pub mod clock;

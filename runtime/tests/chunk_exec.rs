@@ -6,13 +6,13 @@
 use runtime::chunk::{Blend, ChunkError, ChunkPlayer, Playback, PlayerConfig};
 use runtime::safety::{ArmRead, ArmSafety, Command, SafetyConfig, aloha_limits};
 
-// Counts only the threads that opt in (runtime::alloc_count), so other test threads do not.
+// Counts only the threads that opt in (midmoe_alloc_count), so other test threads do not.
 #[global_allocator]
-static GLOBAL: runtime::alloc_count::CountingAllocator = runtime::alloc_count::CountingAllocator;
+static GLOBAL: midmoe_alloc_count::CountingAllocator = midmoe_alloc_count::CountingAllocator;
 
 /// Allocations made by `f` on this thread.
 fn allocations_in(f: impl FnOnce()) -> usize {
-    runtime::alloc_count::allocations_in(f) as usize
+    midmoe_alloc_count::allocations_in(f) as usize
 }
 
 const STEP: u64 = 20_000_000;

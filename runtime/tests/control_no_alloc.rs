@@ -5,7 +5,7 @@
 //!
 //! No test harness: one thread, and nothing but this loop runs while counting.
 
-use runtime::alloc_count::{self, CountingAllocator};
+use midmoe_alloc_count::CountingAllocator;
 use runtime::chunk::Blend;
 use runtime::system::loop_fixture::{TwoArmLoop, two_arm_loop};
 use runtime::system::messages::{ArmCommandKind, ReadStatus};
@@ -35,8 +35,8 @@ fn main() {
     let mut counted_from = None;
     for tick in 0..TICKS {
         if tick == 10 {
-            alloc_count::count_this_thread();
-            counted_from = alloc_count::allocations();
+            midmoe_alloc_count::count_this_thread();
+            counted_from = midmoe_alloc_count::allocations();
         }
         let now = 1_000_000_000 + tick * PERIOD_NS;
         // The fake policy: a new chunk every 5 ticks, none in ticks 3000..3030 (starving),
@@ -100,7 +100,7 @@ fn main() {
         }
         joint_rx.update();
     }
-    let allocs = alloc_count::allocations().unwrap() - counted_from.unwrap();
+    let allocs = midmoe_alloc_count::allocations().unwrap() - counted_from.unwrap();
     println!(
         "{TICKS} ticks: {writes} writes, {holds} holds, {} chunks, {} starved ticks, {allocs} allocations",
         ctl.stats.chunks, ctl.stats.starved

@@ -1,56 +1,16 @@
 //! The observation sources: synthetic cameras (always) and ALOHA episode replay (feature
 //! `hdf5`, against the files scripts/golden/make_episode.py writes into tests/data).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
-
+use midmoe_alloc_count::allocations_in;
 use runtime::observe::synthetic::{SHAPE_COUNT, Shape, ShapeKind};
 use runtime::observe::{
     ALOHA_CAMERA_NAMES, Camera, CameraError, SyntheticCamera, aloha_synthetic_cameras,
 };
 
-/// Counts allocations made by threads that opted in, so libtest's other threads (running
-/// other tests at the same time) do not count.
-struct CountingAlloc;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-// SAFETY: defers every call to the system allocator; only adds a counter.
-unsafe impl GlobalAlloc for CountingAlloc {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        }
-        // SAFETY: same contract as ours.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as ours.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        }
-        // SAFETY: same contract as ours.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
+// Counts only the threads that opt in, so libtest's other threads (running other tests at
+// the same time) do not count.
 #[global_allocator]
-static GLOBAL: CountingAlloc = CountingAlloc;
-
-/// Allocations `f` makes on this thread.
-fn allocations_in(f: impl FnOnce()) -> usize {
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
-    COUNTING.with(|c| c.set(true));
-    f();
-    COUNTING.with(|c| c.set(false));
-    ALLOCATIONS.load(Ordering::SeqCst) - before
-}
+static GLOBAL: midmoe_alloc_count::CountingAllocator = midmoe_alloc_count::CountingAllocator;
 
 const MS: u64 = 1_000_000;
 

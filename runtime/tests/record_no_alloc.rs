@@ -8,7 +8,7 @@ use runtime::system::messages::ArmCommandKind;
 use runtime::system::record::{ExpertRecorder, TickRecorder};
 
 #[global_allocator]
-static GLOBAL: runtime::alloc_count::CountingAllocator = runtime::alloc_count::CountingAllocator;
+static GLOBAL: midmoe_alloc_count::CountingAllocator = midmoe_alloc_count::CountingAllocator;
 
 const PERIOD_NS: u64 = 20_000_000;
 const TICKS: usize = 2_000;
@@ -29,7 +29,7 @@ fn a_recorded_control_loop_allocates_nothing_and_records_what_it_read() {
     // What each tick should have recorded: the state the fake bus published before it.
     let mut expected = vec![0.0f32; TICKS * dim];
     let mut chunk_seq = 0;
-    let allocations = runtime::alloc_count::allocations_in(|| {
+    let allocations = midmoe_alloc_count::allocations_in(|| {
         for tick in 0..TICKS {
             let now = 1_000_000_000 + tick as u64 * PERIOD_NS;
             if tick % 5 == 0 {
@@ -84,7 +84,7 @@ fn a_recorded_control_loop_allocates_nothing_and_records_what_it_read() {
 fn recording_expert_outputs_allocates_nothing() {
     let mut rec = ExpertRecorder::new(20, 100);
     let head: Vec<f32> = (0..20).map(|i| i as f32).collect();
-    let allocations = runtime::alloc_count::allocations_in(|| {
+    let allocations = midmoe_alloc_count::allocations_in(|| {
         for i in 0..150u64 {
             rec.record(i * 10, i * 10 + 3, &head);
         }

@@ -24,10 +24,10 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread;
 
 use firmware_bridge::transport::Transport;
+use midmoe_alloc_count as alloc_count;
 use models::policy::PolicyParts;
 use serde::Deserialize;
 
-use crate::alloc_count;
 use crate::chunk::{Blend, ChunkPlayer, PlayerConfig};
 use crate::clock::Clock;
 use crate::jitter::bare_sleep_loop;

@@ -4,38 +4,12 @@
 //! Every thread's allocations count, so this binary has no test harness: libtest's own
 //! threads allocate now and then and would make the count noisy (the house pattern, as in
 //! models/tests/no_alloc.rs).
-#![cfg_attr(loom, allow(dead_code))]
+#![cfg_attr(loom, allow(dead_code, unused_imports))]
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-struct Counting;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        // SAFETY: the caller's contract for `alloc`, passed on unchanged.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: `ptr` came from `System` through this allocator with this layout.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
-        // SAFETY: the caller's contract for `realloc`, passed on unchanged.
-        unsafe { System.realloc(ptr, layout, new) }
-    }
-}
+use midmoe_alloc_count::{CountingAllocator, all_allocations};
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocations() -> usize {
-    ALLOCATIONS.load(Ordering::SeqCst)
-}
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[cfg(not(loom))]
 fn main() {
@@ -52,10 +26,10 @@ fn main() {}
 /// Guards against a counter that never counts (which would pass the tests below).
 #[cfg(not(loom))]
 fn the_counter_counts() {
-    let before = allocations();
+    let before = all_allocations();
     let v = std::hint::black_box(vec![1u8; 64]);
     assert!(
-        allocations() > before,
+        all_allocations() > before,
         "the counting allocator saw no allocation"
     );
     drop(v);
@@ -69,7 +43,7 @@ fn one_thread_allocates_nothing() {
     let (mut w, mut r) = triple_buffer(&vec![0.0f32; 512]);
     // A plain array payload, moved in whole by `write`.
     let (mut aw, mut ar) = triple_buffer(&[0u64; 16]);
-    let before = allocations();
+    let before = all_allocations();
     let mut sum = 0.0f32;
     for k in 0..1_000u32 {
         for (i, x) in w.input().iter_mut().enumerate() {
@@ -83,7 +57,7 @@ fn one_thread_allocates_nothing() {
         aw.write([u64::from(k); 16]);
         assert_eq!(ar.read()[15], u64::from(k));
     }
-    let after = allocations();
+    let after = all_allocations();
     std::hint::black_box(sum);
     assert_eq!(after - before, 0, "allocations after construction");
 }
@@ -111,7 +85,7 @@ fn two_threads_allocate_nothing() {
     });
     let [ready, go, done] = &*barriers;
     ready.wait();
-    let before = allocations();
+    let before = all_allocations();
     go.wait();
     let mut last = 0;
     while last < PUBLISHES {
@@ -119,7 +93,7 @@ fn two_threads_allocate_nothing() {
         std::hint::spin_loop();
     }
     done.wait();
-    let after = allocations();
+    let after = all_allocations();
     writer.join().unwrap();
     assert_eq!(after - before, 0, "allocations while two threads hand off");
 }
