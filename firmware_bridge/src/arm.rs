@@ -40,7 +40,9 @@ pub const MAX_SERVO_ID: u8 = 252;
 /// Maps the policy's gripper command (0 closed, 1 open) to a joint angle.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GripperMapping {
+    /// Joint angle at command 0 (closed), rad.
     pub closed_radians: f64,
+    /// Joint angle at command 1 (open), rad.
     pub open_radians: f64,
 }
 
@@ -81,20 +83,27 @@ impl GripperMapping {
 /// One joint and the servo that drives it (its primary).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Joint {
+    /// Unique within the arm, e.g. "waist"; names the joint in commands and errors.
     pub name: String,
+    /// Bus ID of the joint's primary servo.
     pub id: u8,
+    /// The primary servo's model.
     pub model: ServoModel,
     /// Drive Mode bit 0 on the servo (see the module notes: no sign change on the host).
     pub reverse: bool,
+    /// The mode the servo runs in (position for arm joints, current-based position for
+    /// grippers).
     pub operating_mode: OperatingMode,
     /// Joint limits the host enforces on every command.
     pub min_radians: f64,
+    /// Upper joint limit, rad (see `min_radians`).
     pub max_radians: f64,
     /// Added to the servo's angle to give the joint angle (calibration).
     pub offset_radians: f64,
     /// The servo's Min/Max Position Limit (52/48) in pulses; the servo enforces them in
     /// Position mode only.
     pub min_position_limit: i32,
+    /// Upper position limit, pulses (see `min_position_limit`).
     pub max_position_limit: i32,
     /// Present on the gripper joint.
     pub gripper: Option<GripperMapping>,
@@ -184,7 +193,9 @@ impl Joint {
 pub struct Shadow {
     /// The joint whose primary it follows.
     pub joint: String,
+    /// Its own bus ID.
     pub id: u8,
+    /// Its model (the same as its primary's).
     pub model: ServoModel,
     /// Its own Drive Mode bit 0 (opposite to the primary's when mounted mirrored).
     pub reverse: bool,
@@ -193,23 +204,32 @@ pub struct Shadow {
 /// Whether a servo drives a joint or shadows one.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ServoRole {
+    /// Drives a joint; answers reads and takes the goals.
     Primary,
+    /// Follows a primary through its Secondary ID; never addressed in the cycle.
     Shadow,
 }
 
 /// The EEPROM values one servo must hold for this arm (write each by its own ID, torque off).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ServoSetup {
+    /// Bus ID.
     pub id: u8,
+    /// Model.
     pub model: ServoModel,
+    /// Primary or shadow.
     pub role: ServoRole,
     /// Index into [`ArmDescription::joints`].
     pub joint: usize,
+    /// Drive Mode (10): the reverse bit (see [`drive_mode`]).
     pub drive_mode: u8,
     /// The primary's ID for a shadow, [`SECONDARY_ID_DISABLED`] for a primary.
     pub secondary_id: u8,
+    /// Operating Mode (11).
     pub operating_mode: OperatingMode,
+    /// Min Position Limit (52), pulses.
     pub min_position_limit: i32,
+    /// Max Position Limit (48), pulses.
     pub max_position_limit: i32,
 }
 
@@ -311,6 +331,7 @@ impl ArmDescription {
         Ok(toml::to_string_pretty(&ArmFile::from_description(self))?)
     }
 
+    /// The arm's name, from the description.
     pub fn name(&self) -> &str {
         &self.name
     }
@@ -325,14 +346,17 @@ impl ArmDescription {
         &self.joints
     }
 
+    /// Second servos on joints, each following its joint's primary.
     pub fn shadows(&self) -> &[Shadow] {
         &self.shadows
     }
 
+    /// The index of the joint named `name` in [`joints`](Self::joints), if any.
     pub fn joint_index(&self, name: &str) -> Option<usize> {
         self.joints.iter().position(|j| j.name == name)
     }
 
+    /// The joint named `name`; [`ArmError::UnknownJoint`] if there is none.
     pub fn joint(&self, name: &str) -> Result<&Joint, ArmError> {
         self.joints
             .iter()
@@ -573,9 +597,12 @@ fn validate_joint(joint: &Joint) -> Result<(), ArmError> {
 /// Why an arm description is invalid or a joint command was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum ArmError {
+    /// The description file cannot be read.
     #[error("cannot read arm description {path}: {source}", path = path.display())]
     Io {
+        /// The file.
         path: PathBuf,
+        /// The I/O error.
         #[source]
         source: std::io::Error,
     },
@@ -583,90 +610,200 @@ pub enum ArmError {
     /// crate's, which names the line and column; they are also given as numbers (1-based).
     #[error("malformed arm description: {message}")]
     Toml {
+        /// 1-based line of the error, when the toml crate gives a position.
         line: Option<usize>,
+        /// 1-based column of the error.
         column: Option<usize>,
+        /// The toml crate's message.
         message: String,
     },
+    /// The description cannot be written as TOML.
     #[error("cannot write the arm description as TOML: {0}")]
     Serialize(#[from] toml::ser::Error),
+    /// A servo names a model this crate does not know.
     #[error("{servo}: unknown servo model {model:?} (known: XM430-W350, XM540-W270)")]
-    UnknownModel { servo: String, model: String },
+    UnknownModel {
+        /// Which servo, e.g. `joint "elbow"` or `shadow of "elbow"`.
+        servo: String,
+        /// The model name given.
+        model: String,
+    },
+    /// A joint names an operating mode that is not one of [`OperatingMode::name`]'s.
     #[error(
         "joint {joint:?}: unknown operating mode {mode:?} (known: current, velocity, position, \
          extended_position, current_based_position, pwm)"
     )]
-    UnknownOperatingMode { joint: String, mode: String },
+    UnknownOperatingMode {
+        /// The joint's name.
+        joint: String,
+        /// The mode name given.
+        mode: String,
+    },
+    /// A servo ID outside `0..=`[`MAX_SERVO_ID`].
     #[error("{servo}: ID {id} is outside 0..=252")]
-    InvalidId { servo: String, id: i64 },
+    InvalidId {
+        /// Which servo, e.g. `joint "elbow"` or `shadow of "elbow"`.
+        servo: String,
+        /// The ID given.
+        id: i64,
+    },
+    /// Two servos share an ID.
     #[error("ID {id} is used by both {first} and {second}")]
     DuplicateId {
+        /// The ID.
         id: u8,
+        /// The servo that claimed it first (e.g. `joint "elbow"`).
         first: String,
+        /// The second servo using it.
         second: String,
     },
+    /// Two joints share a name.
     #[error("joint name {name:?} is used more than once")]
-    DuplicateJointName { name: String },
+    DuplicateJointName {
+        /// The name.
+        name: String,
+    },
+    /// A joint's name is empty.
     #[error("a joint has an empty name")]
     EmptyJointName,
+    /// A shadow names a joint the arm does not have.
     #[error("shadow ID {id} follows unknown joint {joint:?}")]
-    ShadowOfUnknownJoint { id: u8, joint: String },
+    ShadowOfUnknownJoint {
+        /// The shadow's ID.
+        id: u8,
+        /// The joint name given.
+        joint: String,
+    },
+    /// A shadow is another model than the primary it follows.
     #[error(
         "shadow ID {id} is an {shadow_model} but joint {joint:?} is driven by an {joint_model}"
     )]
     ShadowModelMismatch {
+        /// The shadow's ID.
         id: u8,
+        /// The joint's name.
         joint: String,
+        /// The shadow's model.
         shadow_model: ServoModel,
+        /// The primary's model.
         joint_model: ServoModel,
     },
+    /// Joint limits that are not finite or not `min < max`.
     #[error("joint {joint:?}: limits {min}..={max} rad must be finite with min < max")]
-    InvalidLimits { joint: String, min: f64, max: f64 },
+    InvalidLimits {
+        /// The joint's name.
+        joint: String,
+        /// Lower limit given, rad.
+        min: f64,
+        /// Upper limit given, rad.
+        max: f64,
+    },
+    /// Servo position limits outside `0 <= min < max <= 4095`.
     #[error(
         "joint {joint:?}: position limits {min}..={max} pulses must satisfy 0 <= min < max <= 4095"
     )]
-    InvalidPositionLimits { joint: String, min: i64, max: i64 },
+    InvalidPositionLimits {
+        /// The joint's name.
+        joint: String,
+        /// Min Position Limit given, pulses.
+        min: i64,
+        /// Max Position Limit given, pulses.
+        max: i64,
+    },
+    /// A joint limit maps to a Goal Position the servo would refuse.
     #[error(
         "joint {joint:?}: limit {radians} rad is beyond what the servo accepts ({min}..={max} pulses)"
     )]
     LimitBeyondServo {
+        /// The joint's name.
         joint: String,
+        /// The limit, rad.
         radians: f64,
+        /// Lowest Goal Position the servo accepts, pulses.
         min: i32,
+        /// Highest Goal Position the servo accepts, pulses.
         max: i32,
     },
+    /// A calibration offset that is not finite.
     #[error("joint {joint:?}: offset {offset} rad is not finite")]
-    InvalidOffset { joint: String, offset: f64 },
+    InvalidOffset {
+        /// The joint's name.
+        joint: String,
+        /// The offset given, rad.
+        offset: f64,
+    },
+    /// Gripper angles that are equal or outside the joint limits.
     #[error(
         "joint {joint:?}: gripper closed {closed} / open {open} rad must differ and lie within the joint limits"
     )]
     InvalidGripper {
+        /// The joint's name.
         joint: String,
+        /// Closed angle given, rad.
         closed: f64,
+        /// Open angle given, rad.
         open: f64,
     },
+    /// A bus bit rate the X-series has no Baud Rate code for.
     #[error(
         "unsupported baud rate {baud_rate} bps (X-series: 9600, 57600, 115200, 1M, 2M, 3M, 4M, 4.5M)"
     )]
-    UnsupportedBaudRate { baud_rate: u32 },
+    UnsupportedBaudRate {
+        /// The rate given, bits per second.
+        baud_rate: u32,
+    },
+    /// No joints, or more than [`MAX_JOINTS`].
     #[error("an arm has 1..={MAX_JOINTS} joints, this one has {count}")]
-    JointCount { count: usize },
+    JointCount {
+        /// Joints given.
+        count: usize,
+    },
+    /// More than [`MAX_SERVOS`] servos (primaries and shadows).
     #[error("an arm has at most {MAX_SERVOS} servos, this one has {count}")]
-    ServoCount { count: usize },
+    ServoCount {
+        /// Servos given.
+        count: usize,
+    },
+    /// No joint has this name.
     #[error("unknown joint {name:?}")]
-    UnknownJoint { name: String },
+    UnknownJoint {
+        /// The name asked for.
+        name: String,
+    },
+    /// A joint vector of the wrong length.
     #[error("expected {expected} joint values, got {actual}")]
-    WrongJointCount { expected: usize, actual: usize },
+    WrongJointCount {
+        /// Joints the arm has.
+        expected: usize,
+        /// Values given.
+        actual: usize,
+    },
+    /// A commanded angle outside the joint limits (or NaN): refused, never clamped.
     #[error("joint {joint:?}: {radians} rad is outside its limits {min}..={max} rad")]
     OutOfLimits {
+        /// The joint's name.
         joint: String,
+        /// The angle commanded, rad.
         radians: f64,
+        /// Lower joint limit, rad.
         min: f64,
+        /// Upper joint limit, rad.
         max: f64,
     },
+    /// A gripper command for a joint without a [`GripperMapping`].
     #[error("joint {joint:?} is not a gripper")]
-    NotAGripper { joint: String },
+    NotAGripper {
+        /// The joint's name.
+        joint: String,
+    },
+    /// A gripper command outside `0..=1` (or NaN).
     #[error("joint {joint:?}: gripper command {value} is outside 0..=1")]
-    GripperCommandOutOfRange { joint: String, value: f64 },
+    GripperCommandOutOfRange {
+        /// The joint's name.
+        joint: String,
+        /// The command given.
+        value: f64,
+    },
 }
 
 fn toml_error(text: &str, error: &toml::de::Error) -> ArmError {

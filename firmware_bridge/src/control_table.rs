@@ -53,7 +53,9 @@ pub enum Area {
 /// Whether the host may write a register.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Access {
+    /// The servo sets it; a write is status error 7 (access).
     ReadOnly,
+    /// The host may write it (EEPROM ones only with torque off).
     ReadWrite,
 }
 
@@ -136,10 +138,12 @@ pub enum ValueRule {
 /// (data limit), not 4.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum LimitedBy {
+    /// Only the register's own fixed range applies.
     Nothing,
     /// `-limit..=limit`, where `limit` is the register at `limit_address` (Goal PWM by PWM
     /// Limit, Goal Current by Current Limit, Goal Velocity by Velocity Limit).
     Magnitude {
+        /// Address of the register holding the limit.
         limit_address: u16,
     },
     /// Min Position Limit..=Max Position Limit, in Position Control Mode (3) only; the other
@@ -152,10 +156,13 @@ pub enum LimitedBy {
 pub struct Register {
     /// The e-manual name, e.g. "Goal Position".
     pub name: &'static str,
+    /// First byte in the control table.
     pub address: u16,
     /// Width in bytes: 1, 2 or 4, little-endian on the wire.
     pub size: u8,
+    /// EEPROM or RAM (derived from the address).
     pub area: Area,
+    /// Whether the host may write it.
     pub access: Access,
     /// Two's complement (positions, velocities, currents, PWM, Homing Offset, Bus Watchdog).
     pub signed: bool,
@@ -163,10 +170,13 @@ pub struct Register {
     pub min: i32,
     /// Largest value a write may carry; for read-only registers, the largest the bytes hold.
     pub max: i32,
+    /// Which values inside `min..=max` a write may carry.
     pub rule: ValueRule,
     /// Factory default (EEPROM) or power-up value (RAM); `None` where the e-manual gives none.
     pub default: Option<i32>,
+    /// What one raw unit is physically.
     pub unit: Unit,
+    /// A bound held in another register, checked against the servo's state.
     pub limited_by: LimitedBy,
 }
 
@@ -274,6 +284,7 @@ impl Register {
         self.address as u32 + self.size as u32
     }
 
+    /// Width in bytes (1, 2 or 4).
     pub const fn len(&self) -> usize {
         self.size as usize
     }
@@ -283,10 +294,12 @@ impl Register {
         self.size == 0
     }
 
+    /// Whether the host may write it.
     pub const fn is_writable(&self) -> bool {
         matches!(self.access, Access::ReadWrite)
     }
 
+    /// Whether it lives in EEPROM (below [`RAM_START`]).
     pub const fn is_eeprom(&self) -> bool {
         matches!(self.area, Area::Eeprom)
     }
@@ -418,66 +431,115 @@ impl Register {
 /// Why a value does not fit a register.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum RegisterError {
+    /// The value is outside the register's fixed range: status error 4.
     #[error("{register}: {value} is outside {min}..={max}")]
     OutOfRange {
+        /// The register's e-manual name.
         register: &'static str,
+        /// The value refused.
         value: i32,
+        /// Smallest value accepted.
         min: i32,
+        /// Largest value accepted.
         max: i32,
     },
+    /// A bit field got bits outside its mask: status error 4.
     #[error("{register}: {value:#x} sets bits outside {mask:#x}")]
     InvalidBits {
+        /// The register's e-manual name.
         register: &'static str,
+        /// The value refused.
         value: i32,
+        /// The bits that may be set.
         mask: u32,
     },
+    /// An enumeration got a value it does not list: status error 4.
     #[error("{register}: {value} is not one of {allowed:?}")]
     NotAllowed {
+        /// The register's e-manual name.
         register: &'static str,
+        /// The value refused.
         value: i32,
+        /// The values it accepts.
         allowed: &'static [i32],
     },
+    /// The value cannot be held by the register's bytes at all.
     #[error("{register}: {value} does not fit in {size} byte(s)")]
     DoesNotFit {
+        /// The register's e-manual name.
         register: &'static str,
+        /// The value refused.
         value: i32,
+        /// The register's width in bytes.
         size: u8,
     },
+    /// The byte slice is not the register's width.
     #[error("{register}: needs {expected} byte(s), got {actual}")]
     Length {
+        /// The register's e-manual name.
         register: &'static str,
+        /// The register's width in bytes.
         expected: u8,
+        /// Bytes given (or room in the output buffer).
         actual: usize,
     },
+    /// Four unsigned bytes with the top bit set, which an `i32` cannot hold.
     #[error("{register}: raw value {raw:#x} does not fit an i32")]
-    Unrepresentable { register: &'static str, raw: u32 },
+    Unrepresentable {
+        /// The register's e-manual name.
+        register: &'static str,
+        /// The raw bits read.
+        raw: u32,
+    },
 }
 
 /// Why a servo would refuse a Write; [`WriteError::status_error`] is its Protocol 2.0 number.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum WriteError {
+    /// No data bytes: status error 5.
     #[error("empty write at address {address}")]
-    Empty { address: u16 },
+    Empty {
+        /// Where the write starts.
+        address: u16,
+    },
+    /// A byte lands on an address with no register (status error 7).
     #[error("address {address} is not a register")]
-    Undefined { address: u16 },
+    Undefined {
+        /// The first such address.
+        address: u16,
+    },
+    /// The write starts or ends inside a register: status error 5.
     #[error("the write splits {register} (address {address}, {size} bytes)")]
     SplitsRegister {
+        /// The register's e-manual name.
         register: &'static str,
+        /// The register's address.
         address: u16,
+        /// The register's width in bytes.
         size: u8,
     },
+    /// The write covers a read-only register: status error 7.
     #[error("{register} (address {address}) is read-only")]
     ReadOnly {
+        /// The register's e-manual name.
         register: &'static str,
+        /// The register's address.
         address: u16,
     },
+    /// A value outside its register's fixed range or rule (status error 4).
     #[error(transparent)]
     Value(#[from] RegisterError),
+    /// A value beyond a limit held in another register (e.g. Goal Current above Current
+    /// Limit); the servo answers status error 4.
     #[error("{register}: {value} exceeds its limit {min}..={max}")]
     ExceedsLimit {
+        /// The register's e-manual name.
         register: &'static str,
+        /// The value refused.
         value: i32,
+        /// Smallest value the limit allows.
         min: i32,
+        /// Largest value the limit allows.
         max: i32,
     },
 }
@@ -505,6 +567,7 @@ pub const MODEL_NAME_CAPACITY: usize = 32;
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("unknown servo model {name:?} (known: XM430-W350, XM540-W270)")]
 pub struct ParseModelError {
+    /// The name given, cut to [`MODEL_NAME_CAPACITY`] bytes.
     pub name: heapless::String<MODEL_NAME_CAPACITY>,
 }
 
@@ -512,7 +575,9 @@ pub struct ParseModelError {
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 #[error("{value} {unit} has no raw register value")]
 pub struct ConversionError {
+    /// The quantity given, in `unit`.
     pub value: f64,
+    /// Its SI unit symbol, e.g. "rad".
     pub unit: &'static str,
 }
 
@@ -543,11 +608,15 @@ mod common {
     const OPERATING_MODE_VALUES: &[i32] = &[0, 1, 3, 4, 5, 16];
 
     // EEPROM                                         name                    addr size  min         max   default
+    /// Model-specific information (4 raw bytes).
     pub const MODEL_INFORMATION: Register     = ro("Model Information",       2, 4, Raw);
+    /// The firmware version number.
     pub const FIRMWARE_VERSION: Register      = ro("Firmware Version",        6, 1, Raw);
+    /// The servo's bus ID, 0..=252 (253..=255 are reserved by the protocol).
     pub const ID: Register                    = rw("ID",                      7, 1,          0,        252, Some(1), Raw);
     /// Codes 0..=7, see [`baud_rate_bps`](super::baud_rate_bps).
     pub const BAUD_RATE: Register             = rw("Baud Rate",               8, 1,          0,          7, Some(1), Raw);
+    /// How long the servo waits before a status reply, in 2 µs units (250: 500 µs).
     pub const RETURN_DELAY_TIME: Register     = rw("Return Delay Time",       9, 1,          0,        254, Some(250), Microseconds2);
     /// 0, 1, 3, 4, 5 or 16: see [`OperatingMode`](super::OperatingMode).
     pub const OPERATING_MODE: Register        = rw("Operating Mode",         11, 1,          0,         16, Some(3), Raw)
@@ -557,15 +626,22 @@ mod common {
     pub const SECONDARY_ID: Register          = rw("Secondary ID",           12, 1,          0,        255, Some(255), Raw);
     /// 1 or 2: writing 1 switches the servo to Protocol 1.0.
     pub const PROTOCOL_TYPE: Register         = rw("Protocol Type",          13, 1,          1,          2, Some(2), Raw);
+    /// Added to the encoder's position to give Present Position, in pulses.
     pub const HOMING_OFFSET: Register         = rw("Homing Offset",          20, 4, -1_044_479,  1_044_479, Some(0), Pulse).signed();
+    /// Speed above which the servo reports itself Moving (122).
     pub const MOVING_THRESHOLD: Register      = rw("Moving Threshold",       24, 4,          0,       1023, Some(10), Rpm0229);
+    /// Temperature above which the servo raises its overheating error, °C.
     pub const TEMPERATURE_LIMIT: Register     = rw("Temperature Limit",      31, 1,          0,        100, Some(80), Celsius);
     /// 95..=160 on both 12 V models (one XM430-W350 page revision prints 110..=300, the
     /// XH430's 24 V range, which would reject its own default).
     pub const MAX_VOLTAGE_LIMIT: Register     = rw("Max Voltage Limit",      32, 2,         95,        160, Some(160), Volt01);
+    /// Input voltage below which the servo raises its input voltage error, 0.1 V.
     pub const MIN_VOLTAGE_LIMIT: Register     = rw("Min Voltage Limit",      34, 2,         95,        160, Some(95), Volt01);
+    /// Upper bound of the output PWM and of Goal PWM, 0.113 % units.
     pub const PWM_LIMIT: Register             = rw("PWM Limit",              36, 2,          0,        885, Some(885), Pwm0113);
+    /// Upper bound of Goal Position in Position Control Mode, pulses.
     pub const MAX_POSITION_LIMIT: Register    = rw("Max Position Limit",     48, 4,          0,       4095, Some(4095), Pulse);
+    /// Lower bound of Goal Position in Position Control Mode, pulses.
     pub const MIN_POSITION_LIMIT: Register    = rw("Min Position Limit",     52, 4,          0,       4095, Some(0), Pulse);
     /// Firmware v45+: bit 0 torque on at startup, bit 1 restore RAM from the backup.
     pub const STARTUP_CONFIGURATION: Register = rw("Startup Configuration",  60, 1,          0,       0x03, Some(0), Raw)
@@ -575,23 +651,34 @@ mod common {
         .with_rule(ValueRule::Bits(0x3D));
 
     // RAM
+    /// 1 switches the motor on (and locks EEPROM against writes), 0 off.
     pub const TORQUE_ENABLE: Register         = rw("Torque Enable",          64, 1,          0,          1, Some(0), Raw);
+    /// 1 lights the LED.
     pub const LED: Register                   = rw("LED",                    65, 1,          0,          1, Some(0), Raw);
     /// 0 ping only, 1 ping and reads, 2 everything.
     pub const STATUS_RETURN_LEVEL: Register   = rw("Status Return Level",    68, 1,          0,          2, Some(2), Raw);
+    /// 1 while a Reg Write is waiting for an Action.
     pub const REGISTERED_INSTRUCTION: Register = ro("Registered Instruction", 69, 1, Raw);
     /// Bits in [`hardware_error`](super::hardware_error).
     pub const HARDWARE_ERROR_STATUS: Register = ro("Hardware Error Status",  70, 1, Raw);
+    /// Velocity loop integral gain (raw; KvI = value / 65536).
     pub const VELOCITY_I_GAIN: Register       = rw("Velocity I Gain",        76, 2,          0,      16383, Some(1920), Raw);
+    /// Velocity loop proportional gain (raw; KvP = value / 128).
     pub const VELOCITY_P_GAIN: Register       = rw("Velocity P Gain",        78, 2,          0,      16383, Some(100), Raw);
+    /// Position loop derivative gain (raw; KpD = value / 16).
     pub const POSITION_D_GAIN: Register       = rw("Position D Gain",        80, 2,          0,      16383, Some(0), Raw);
+    /// Position loop integral gain (raw; KpI = value / 65536).
     pub const POSITION_I_GAIN: Register       = rw("Position I Gain",        82, 2,          0,      16383, Some(0), Raw);
+    /// Position loop proportional gain (raw; KpP = value / 128).
     pub const POSITION_P_GAIN: Register       = rw("Position P Gain",        84, 2,          0,      16383, Some(800), Raw);
+    /// Acceleration feedforward gain (raw; KFF2nd = value / 4).
     pub const FEEDFORWARD_2ND_GAIN: Register  = rw("Feedforward 2nd Gain",   88, 2,          0,      16383, Some(0), Raw);
+    /// Velocity feedforward gain (raw; KFF1st = value / 4).
     pub const FEEDFORWARD_1ST_GAIN: Register  = rw("Feedforward 1st Gain",   90, 2,          0,      16383, Some(0), Raw);
     /// Signed: the servo itself sets −1 when the watchdog fires; writes carry 0 (off, clears
     /// the error) or 1..=127.
     pub const BUS_WATCHDOG: Register          = rw("Bus Watchdog",           98, 1,          0,        127, Some(0), Milliseconds20).signed();
+    /// The PWM the servo drives in PWM Control Mode; the servo's PWM Limit (36) bounds it.
     pub const GOAL_PWM: Register              = rw("Goal PWM",              100, 2,       -885,        885, None, Pwm0113).signed()
         .with_limit(LimitedBy::Magnitude { limit_address: PWM_LIMIT.address });
     /// ±1023, the largest Velocity Limit; the servo's Velocity Limit (44) bounds it further.
@@ -599,6 +686,8 @@ mod common {
         .with_limit(LimitedBy::Magnitude { limit_address: VELOCITY_LIMIT_BASE.address });
     /// 0..=32767 (a time-based profile takes 0..=32737 ms; the wider range is kept).
     pub const PROFILE_ACCELERATION: Register  = rw("Profile Acceleration",  108, 4,          0,      32767, Some(0), RevPerMinSq214577);
+    /// Maximum speed of the velocity profile toward a goal (0: unlimited), 0.229 rev/min
+    /// (or the profile's time in ms with a time-based profile).
     pub const PROFILE_VELOCITY: Register      = rw("Profile Velocity",      112, 4,          0,      32767, Some(0), Rpm0229);
     /// ±1,048,575 (the extended position modes); in Position Control Mode the servo's
     /// Min/Max Position Limit bound it further.
@@ -606,15 +695,25 @@ mod common {
         .with_limit(LimitedBy::PositionLimits);
     /// Milliseconds, wrapping at 32767.
     pub const REALTIME_TICK: Register         = ro("Realtime Tick",         120, 2, Millisecond);
+    /// 1 while the servo is moving faster than Moving Threshold (24).
     pub const MOVING: Register                = ro("Moving",                122, 1, Raw);
+    /// Bits on the profile's progress (in position, profile ongoing, following error).
     pub const MOVING_STATUS: Register         = ro("Moving Status",         123, 1, Raw);
+    /// The output PWM now, 0.113 % units.
     pub const PRESENT_PWM: Register           = ro_signed("Present PWM",           124, 2, Pwm0113);
+    /// The motor current now, 2.69 mA units (the torque proxy).
     pub const PRESENT_CURRENT: Register       = ro_signed("Present Current",       126, 2, MilliAmp269);
+    /// The speed now, 0.229 rev/min units.
     pub const PRESENT_VELOCITY: Register      = ro_signed("Present Velocity",      128, 4, Rpm0229);
+    /// The position now, pulses (Homing Offset applied).
     pub const PRESENT_POSITION: Register      = ro_signed("Present Position",      132, 4, Pulse);
+    /// The velocity the profile asks for now.
     pub const VELOCITY_TRAJECTORY: Register   = ro_signed("Velocity Trajectory",   136, 4, Rpm0229);
+    /// The position the profile asks for now.
     pub const POSITION_TRAJECTORY: Register   = ro_signed("Position Trajectory",   140, 4, Pulse);
+    /// The supply voltage now, 0.1 V units.
     pub const PRESENT_INPUT_VOLTAGE: Register = ro("Present Input Voltage", 144, 2, Volt01);
+    /// The internal temperature now, °C.
     pub const PRESENT_TEMPERATURE: Register   = ro("Present Temperature",   146, 1, Celsius);
     /// Firmware v45+: 1 when a Control Table Backup is stored.
     pub const BACKUP_READY: Register          = ro("Backup Ready",          147, 1, Raw);
@@ -630,10 +729,15 @@ mod common {
 
 /// Bits of [`HARDWARE_ERROR_STATUS`] and [`SHUTDOWN`].
 pub mod hardware_error {
+    /// Input voltage outside Min/Max Voltage Limit.
     pub const INPUT_VOLTAGE: u8 = 0x01;
+    /// Internal temperature above Temperature Limit.
     pub const OVERHEATING: u8 = 0x04;
+    /// The encoder misbehaves.
     pub const MOTOR_ENCODER: u8 = 0x08;
+    /// An electrical short in the motor or circuit.
     pub const ELECTRICAL_SHOCK: u8 = 0x10;
+    /// A sustained load beyond the motor's capacity.
     pub const OVERLOAD: u8 = 0x20;
 }
 
@@ -658,11 +762,15 @@ pub const SECONDARY_ID_DISABLED: u8 = 255;
 pub mod xm430_w350 {
     use super::*;
 
+    /// Model Number (0), read only: 1020.
     pub const MODEL_NUMBER: Register   = MODEL_NUMBER_BASE.with_default(Some(1020));
     /// Bits 0, 2 and 3 (no dual-joint mode on the X430).
     pub const DRIVE_MODE: Register     = DRIVE_MODE_BASE.with_max(0x0D).with_rule(ValueRule::Bits(0x0D));
+    /// Upper bound of Goal Current, up to 1193 × 2.69 mA (≈ 3.2 A).
     pub const CURRENT_LIMIT: Register  = CURRENT_LIMIT_BASE.with_max(1193).with_default(Some(1193));
+    /// Upper bound of Goal Velocity; 200 × 0.229 rev/min by default.
     pub const VELOCITY_LIMIT: Register = VELOCITY_LIMIT_BASE.with_default(Some(200));
+    /// The current the servo drives in the current modes, ±1193 (Current Limit bounds it).
     pub const GOAL_CURRENT: Register   = GOAL_CURRENT_BASE.with_magnitude(1193);
 
     /// Sorted by address, no overlaps.
@@ -687,20 +795,29 @@ pub mod xm430_w350 {
 pub mod xm540_w270 {
     use super::*;
 
+    /// Model Number (0), read only: 1120.
     pub const MODEL_NUMBER: Register   = MODEL_NUMBER_BASE.with_default(Some(1120));
     /// Bits 0..=3 (the X540 has the dual-joint bit).
     pub const DRIVE_MODE: Register     = DRIVE_MODE_BASE.with_max(0x0F).with_rule(ValueRule::Bits(0x0F));
+    /// Upper bound of Goal Current, up to 2047 × 2.69 mA (≈ 5.5 A).
     pub const CURRENT_LIMIT: Register  = CURRENT_LIMIT_BASE.with_max(2047).with_default(Some(2047));
+    /// Upper bound of Goal Velocity; 128 × 0.229 rev/min by default.
     pub const VELOCITY_LIMIT: Register = VELOCITY_LIMIT_BASE.with_default(Some(128));
+    /// The current the servo drives in the current modes, ±2047 (Current Limit bounds it).
     pub const GOAL_CURRENT: Register   = GOAL_CURRENT_BASE.with_magnitude(2047);
 
     //                                                        name                 addr size min  max  default
+    /// Port 1: 0 analog in, 1 digital in (pull-up), 2 digital in (pull-down), 3 digital out.
     pub const EXTERNAL_PORT_MODE_1: Register = common::rw("External Port Mode 1",  56, 1, 0,      3, Some(3), Unit::Raw);
+    /// Port 2, as port 1.
     pub const EXTERNAL_PORT_MODE_2: Register = common::rw("External Port Mode 2",  57, 1, 0,      3, Some(3), Unit::Raw);
+    /// Port 3, as port 1.
     pub const EXTERNAL_PORT_MODE_3: Register = common::rw("External Port Mode 3",  58, 1, 0,      3, Some(3), Unit::Raw);
     /// Meaning depends on the port mode (analog in, digital in/out): the raw 16 bits.
     pub const EXTERNAL_PORT_DATA_1: Register = common::rw("External Port Data 1", 152, 2, 0, 0xFFFF, None, Unit::Raw);
+    /// Port 2's value (see [`EXTERNAL_PORT_DATA_1`]).
     pub const EXTERNAL_PORT_DATA_2: Register = common::rw("External Port Data 2", 154, 2, 0, 0xFFFF, None, Unit::Raw);
+    /// Port 3's value (see [`EXTERNAL_PORT_DATA_1`]).
     pub const EXTERNAL_PORT_DATA_3: Register = common::rw("External Port Data 3", 156, 2, 0, 0xFFFF, None, Unit::Raw);
 
     /// Sorted by address, no overlaps.
@@ -728,11 +845,14 @@ pub mod xm540_w270 {
 /// A supported servo model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum ServoModel {
+    /// XM430-W350, model number 1020 (X430 frame, 12 V).
     Xm430W350,
+    /// XM540-W270, model number 1120 (X540 frame, 12 V, dual-joint capable).
     Xm540W270,
 }
 
 impl ServoModel {
+    /// Every supported model.
     pub const ALL: [ServoModel; 2] = [ServoModel::Xm430W350, ServoModel::Xm540W270];
 
     /// What Model Number (0) and a Ping reply carry.
@@ -743,6 +863,7 @@ impl ServoModel {
         }
     }
 
+    /// The model with this Model Number (0), if supported.
     pub const fn from_model_number(model_number: u16) -> Option<Self> {
         match model_number {
             1020 => Some(ServoModel::Xm430W350),
@@ -1015,6 +1136,7 @@ pub struct CheckedWrite<'d> {
 }
 
 impl<'d> CheckedWrite<'d> {
+    /// The first address written.
     pub fn address(&self) -> u16 {
         self.address
     }
@@ -1054,7 +1176,9 @@ impl<'d> CheckedWrite<'d> {
 /// Operating Mode (11).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum OperatingMode {
+    /// 0: current (torque) control; position and velocity are not controlled.
     Current,
+    /// 1: velocity control.
     Velocity,
     /// One turn, bounded by Min/Max Position Limit.
     Position,
@@ -1062,10 +1186,12 @@ pub enum OperatingMode {
     ExtendedPosition,
     /// Multi-turn with current limiting (grippers); position limits ignored.
     CurrentBasedPosition,
+    /// 16: PWM (voltage) control.
     Pwm,
 }
 
 impl OperatingMode {
+    /// Every mode, in raw-value order.
     pub const ALL: [OperatingMode; 6] = [
         OperatingMode::Current,
         OperatingMode::Velocity,
@@ -1075,6 +1201,7 @@ impl OperatingMode {
         OperatingMode::Pwm,
     ];
 
+    /// The Operating Mode (11) value.
     pub const fn raw(self) -> u8 {
         match self {
             OperatingMode::Current => 0,
@@ -1086,6 +1213,7 @@ impl OperatingMode {
         }
     }
 
+    /// The mode of an Operating Mode (11) value, if it is one.
     pub const fn from_raw(raw: u8) -> Option<Self> {
         match raw {
             0 => Some(OperatingMode::Current),
@@ -1110,6 +1238,7 @@ impl OperatingMode {
         }
     }
 
+    /// The mode of a [`name`](Self::name), if it is one.
     pub fn parse(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|mode| mode.name() == name)
     }
@@ -1137,11 +1266,15 @@ pub fn baud_rate_code(bps: u32) -> Option<u8> {
 // Unit conversions
 // ---------------------------------------------------------------------------------------------
 
+/// Pulses of one full turn (the encoder's resolution).
 pub const PULSES_PER_REVOLUTION: i32 = 4096;
 /// The pulse that is 0 rad (the middle of the one-turn range).
 pub const CENTER_PULSE: i32 = 2048;
+/// One pulse in radians (≈ 1.53 mrad).
 pub const RADIANS_PER_PULSE: f64 = TAU / PULSES_PER_REVOLUTION as f64;
+/// One Velocity unit (0.229 rev/min) in rad/s.
 pub const RAD_PER_S_PER_VELOCITY_UNIT: f64 = 0.229 * TAU / 60.0;
+/// One Current unit in amperes (2.69 mA).
 pub const AMPS_PER_CURRENT_UNIT: f64 = 0.00269;
 
 /// Rounds half away from zero; `None` when not finite or beyond `i32`. (`f64::round` needs

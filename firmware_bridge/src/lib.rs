@@ -7,6 +7,7 @@
 //! in-memory), the host [`driver`], the simulated servo bus ([`sim`]) and the [`arm`]
 //! description.
 #![cfg_attr(not(any(feature = "std", test)), no_std)]
+#![warn(missing_docs)]
 
 pub mod can;
 pub mod control_table;

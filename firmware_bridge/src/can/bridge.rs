@@ -29,6 +29,7 @@ const MIN_STATUS_LEN: usize = 11;
 /// On a half-duplex line the implementation drives the direction pin and must keep the line's
 /// echo of its own bytes out of [`Bridge::uart_rx`], or the host gets its instruction back.
 pub trait UartTx {
+    /// The UART driver's error.
     type Error;
     /// Sends one whole instruction packet.
     fn write_all(&mut self, bytes: &[u8]) -> Result<(), Self::Error>;
@@ -44,7 +45,10 @@ pub enum CanSendError<C> {
     Can(C),
     /// The peripheral's frame type cannot carry the payload (a classic-only controller).
     #[error("the CAN peripheral cannot carry a {len}-byte frame")]
-    FrameUnsupported { len: usize },
+    FrameUnsupported {
+        /// Payload bytes of the frame.
+        len: usize,
+    },
     /// The message cannot be segmented (unreachable: the buffer bound keeps it in range).
     #[error("cannot segment the message: {0}")]
     Framing(CanFramingError),
@@ -76,7 +80,10 @@ pub enum HostEvent {
     /// A segment was taken (or dropped as the rest of an already rejected message).
     Pending,
     /// A complete packet of `len` bytes went out on the UART.
-    Forwarded { len: usize },
+    Forwarded {
+        /// Packet bytes sent.
+        len: usize,
+    },
     /// A reset request was carried out.
     Reset,
     /// The UART now runs at this baud rate.
@@ -222,6 +229,9 @@ pub struct Bridge<const N: usize> {
 }
 
 impl<const N: usize> Bridge<N> {
+    /// A bridge for bus `bus` with empty buffers. `N` bounds a packet either way: at least
+    /// 11 (a status packet), at most [`MAX_MESSAGE_LEN`](super::MAX_MESSAGE_LEN), checked at
+    /// compile time.
     pub const fn new(bus: BusId) -> Self {
         const {
             assert!(
@@ -241,6 +251,7 @@ impl<const N: usize> Bridge<N> {
         }
     }
 
+    /// The bus this bridge serves (its frames carry this [`BusId`](super::BusId)).
     pub const fn bus(&self) -> BusId {
         self.bus
     }

@@ -68,10 +68,12 @@ pub fn extended_parts<F: Frame>(frame: &F) -> Option<(u32, &[u8])> {
 pub struct BusId(u8);
 
 impl BusId {
+    /// Bus `id` (0..=255).
     pub const fn new(id: u8) -> Self {
         Self(id)
     }
 
+    /// The bus number.
     pub const fn get(self) -> u8 {
         self.0
     }
@@ -87,8 +89,11 @@ impl core::fmt::Display for BusId {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum Kind {
+    /// Control requests and their answers (reset, set baud).
     Control = 0,
+    /// Bridge → host fault reports ([`ErrorFrame`]).
     Error = 1,
+    /// Segments of a Dynamixel packet.
     Data = 2,
 }
 
@@ -96,15 +101,20 @@ pub enum Kind {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum Direction {
+    /// From the host to the bridge board.
     HostToBridge = 0,
+    /// From the bridge board to the host.
     BridgeToHost = 1,
 }
 
 /// A decoded 29-bit identifier of the framing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct FrameId {
+    /// What the frame carries.
     pub kind: Kind,
+    /// Which way it travels.
     pub direction: Direction,
+    /// Which Dynamixel bus behind the bridge.
     pub bus: BusId,
 }
 
@@ -113,6 +123,7 @@ impl FrameId {
     /// acceptance filter matches `to_raw()` under this mask.
     pub const ROUTE_MASK: u32 = !(KIND_MASK << KIND_SHIFT) & EXTENDED_MAX;
 
+    /// The identifier of a frame of `kind` going `direction` on bus `bus`.
     pub const fn new(kind: Kind, direction: Direction, bus: BusId) -> Self {
         Self {
             kind,
@@ -121,6 +132,7 @@ impl FrameId {
         }
     }
 
+    /// The 29-bit extended identifier.
     pub const fn to_raw(self) -> u32 {
         (MARKER << MARKER_SHIFT)
             | ((self.kind as u32) << KIND_SHIFT)
@@ -152,6 +164,7 @@ impl FrameId {
         })
     }
 
+    /// As an `embedded_can` [`ExtendedId`] (for building frames).
     pub const fn extended_id(self) -> ExtendedId {
         // `to_raw` never sets a bit above 28, so `new` always succeeds; the fallback only
         // keeps this panic free.
@@ -403,6 +416,7 @@ impl<const N: usize> Default for Reassembler<N> {
 }
 
 impl<const N: usize> Reassembler<N> {
+    /// An empty reassembler (no message open).
     pub const fn new() -> Self {
         Self {
             buf: Vec::new(),
@@ -560,18 +574,23 @@ impl<const N: usize> Reassembler<N> {
 pub struct ErrorFrame {
     /// The message concerned (see the error frame table).
     pub seq: u8,
+    /// What went wrong.
     pub fault: BridgeFault,
 }
 
 impl ErrorFrame {
+    /// Bytes of the encoded payload (padding after them is ignored on decode).
     pub const LEN: usize = 4;
 
+    /// `[code, seq, detail lo, detail hi]`.
     pub const fn encode(self) -> [u8; Self::LEN] {
         let (code, detail) = self.fault.to_wire();
         let [lo, hi] = detail.to_le_bytes();
         [code, self.seq, lo, hi]
     }
 
+    /// Reads an error frame payload; [`CanFramingError::TooShort`] below
+    /// [`LEN`](Self::LEN) bytes. Unknown codes decode as [`BridgeFault::Unknown`].
     pub fn decode(payload: &[u8]) -> Result<Self, CanFramingError> {
         let [code, seq, lo, hi, ..] = payload else {
             return Err(CanFramingError::TooShort { len: payload.len() });
@@ -593,9 +612,12 @@ pub enum Control {
 }
 
 impl Control {
+    /// Opcode of [`Control::Reset`].
     pub const OP_RESET: u8 = 0x01;
+    /// Opcode of [`Control::SetBaud`].
     pub const OP_SET_BAUD: u8 = 0x02;
 
+    /// The request's opcode byte.
     pub const fn opcode(self) -> u8 {
         match self {
             Self::Reset => Self::OP_RESET,
@@ -603,6 +625,7 @@ impl Control {
         }
     }
 
+    /// `[opcode, arguments…]` (the baud rate as u32 LE).
     pub const fn encode(self) -> Vec<u8, 8> {
         match self {
             Self::Reset => Vec::from_array([Self::OP_RESET]),
@@ -613,6 +636,8 @@ impl Control {
         }
     }
 
+    /// Reads a request; an unknown opcode or short arguments is
+    /// [`CanFramingError::BadControl`], an empty payload [`CanFramingError::TooShort`].
     pub fn decode(payload: &[u8]) -> Result<Self, CanFramingError> {
         match payload {
             [] => Err(CanFramingError::TooShort { len: 0 }),
@@ -629,6 +654,7 @@ impl Control {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum AckStatus {
+    /// Carried out.
     Done = 0,
     /// A valid request the UART could not carry out (an unsupported baud rate).
     Refused = 1,
@@ -639,17 +665,22 @@ pub enum AckStatus {
 /// A bridge → host control answer: `[opcode | 0x80, status]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ControlAck {
+    /// The opcode of the request answered.
     pub opcode: u8,
+    /// The outcome.
     pub status: AckStatus,
 }
 
 impl ControlAck {
     const ANSWER: u8 = 0x80;
 
+    /// `[opcode | 0x80, status]`.
     pub const fn encode(self) -> [u8; 2] {
         [self.opcode | Self::ANSWER, self.status as u8]
     }
 
+    /// Reads an answer; an unknown status or a missing answer bit (0x80) is
+    /// [`CanFramingError::BadControl`].
     pub fn decode(payload: &[u8]) -> Result<Self, CanFramingError> {
         let [answer, status, ..] = payload else {
             return Err(CanFramingError::TooShort { len: payload.len() });

@@ -146,34 +146,77 @@ pub enum CanFramingError {
     /// The payload is shorter than its header (2 bytes, 4 for a first segment, 4 for an error
     /// frame, 1 for a control frame, 2 for a control answer).
     #[error("{len}-byte payload is shorter than its header")]
-    TooShort { len: usize },
+    TooShort {
+        /// Payload bytes received.
+        len: usize,
+    },
     /// A later segment arrived with no message open: its first segment was lost.
     #[error("segment {index} of message {seq} arrived without its first segment")]
-    MissingStart { seq: u8, index: u8 },
+    MissingStart {
+        /// The message's sequence number.
+        seq: u8,
+        /// The segment's index.
+        index: u8,
+    },
     /// A segment arrived ahead of its turn: one is missing or the frames were reordered.
     #[error("message {seq}: expected segment {expected}, got {got}")]
-    OutOfOrder { seq: u8, expected: u8, got: u8 },
+    OutOfOrder {
+        /// The message's sequence number.
+        seq: u8,
+        /// The segment index due.
+        expected: u8,
+        /// The index received.
+        got: u8,
+    },
     /// A segment arrived again after the receiver had moved past it.
     #[error("message {seq}: segment {index} arrived twice")]
-    Duplicate { seq: u8, index: u8 },
+    Duplicate {
+        /// The message's sequence number.
+        seq: u8,
+        /// The segment's index.
+        index: u8,
+    },
     /// A segment of another message arrived while message `expected` was still open.
     #[error("message {expected} is open, got a segment of message {got}")]
-    SequenceMismatch { expected: u8, got: u8 },
+    SequenceMismatch {
+        /// The open message's sequence number.
+        expected: u8,
+        /// The sequence number received.
+        got: u8,
+    },
     /// The segment's payload length disagrees with the declared message length (a short
     /// middle segment, a last segment too short or too long, a missing LAST flag).
     #[error(
         "message {seq}, segment {index}: a {len}-byte payload disagrees with the message length"
     )]
-    LengthMismatch { seq: u8, index: u8, len: usize },
+    LengthMismatch {
+        /// The message's sequence number.
+        seq: u8,
+        /// The segment's index.
+        index: u8,
+        /// The segment's payload bytes.
+        len: usize,
+    },
     /// The message is longer than the receiver's buffer or than the framing can carry.
     #[error("a {len}-byte message exceeds the {max}-byte limit")]
-    TooLong { len: usize, max: usize },
+    TooLong {
+        /// The message's declared length, bytes.
+        len: usize,
+        /// The limit, bytes.
+        max: usize,
+    },
     /// A control frame with an unknown opcode, short arguments or an unknown answer status.
     #[error("malformed control frame (opcode {opcode:#04x})")]
-    BadControl { opcode: u8 },
+    BadControl {
+        /// The opcode byte received (or answered).
+        opcode: u8,
+    },
     /// The local CAN interface cannot build a frame with this payload (a classic-only device).
     #[error("the CAN interface cannot carry a {len}-byte frame")]
-    FrameUnsupported { len: usize },
+    FrameUnsupported {
+        /// Payload bytes of the frame.
+        len: usize,
+    },
     /// The bridge board reported a fault with an error frame.
     #[error("bridge reported: {0}")]
     Bridge(BridgeFault),
@@ -215,22 +258,36 @@ pub enum UartFault {
 pub enum BridgeFault {
     /// Bus timeout: the UART went idle after `received` bytes of a status packet.
     #[error("bus timeout after {received} bytes of a status packet")]
-    UartTimeout { received: u16 },
+    UartTimeout {
+        /// Bytes of the packet received before the gap.
+        received: u16,
+    },
     /// A UART receive fault; the packet in progress was dropped.
     #[error("UART {0:?} error")]
     Uart(UartFault),
     /// A status packet of `len` bytes (LEN + 7, saturated) did not fit the bridge's buffer.
     #[error("a {len}-byte status packet exceeds the bridge's buffer")]
-    PacketTooLong { len: u16 },
+    PacketTooLong {
+        /// LEN + 7, saturated at `u16::MAX`.
+        len: u16,
+    },
     /// The bridge rejected the host's frames; `reason` is [`CanFramingError::code`].
     #[error("the bridge rejected the host's frames (reason {reason})")]
-    HostFraming { reason: u8 },
+    HostFraming {
+        /// [`CanFramingError::code`] of the rejection.
+        reason: u8,
+    },
     /// The UART refused to transmit the host's packet.
     #[error("the bridge's UART refused to transmit")]
     UartWrite,
     /// A code this version does not know (a newer bridge firmware).
     #[error("unknown bridge fault {code} (detail {detail})")]
-    Unknown { code: u8, detail: u16 },
+    Unknown {
+        /// The fault code received.
+        code: u8,
+        /// Its detail field.
+        detail: u16,
+    },
 }
 
 impl BridgeFault {

@@ -11,44 +11,73 @@ use crate::transport::TransportError;
 pub enum DriverError {
     /// No usable reply from the servo before the transaction's deadline.
     #[error("servo {id}: no reply before the deadline")]
-    Timeout { id: u8 },
+    Timeout {
+        /// The servo asked.
+        id: u8,
+    },
     /// Bytes arrived where the servo's reply was expected but did not make a packet (bad
     /// CRC, truncated at the deadline, bad LEN). `id` is the servo whose reply was expected:
     /// a corrupted packet's own ID byte cannot be trusted.
     #[error("servo {id}: unreadable reply: {error}")]
     Parse {
+        /// The servo whose reply was expected.
         id: u8,
+        /// What was wrong with the bytes.
         #[source]
         error: ParseError,
     },
     /// The servo answered with an error number in its status packet.
     #[error("servo {id} reported {}{}", status_error_name(.error), alert_suffix(*.alert))]
     Status {
+        /// The servo.
         id: u8,
+        /// The error number.
         error: StatusErrorKind,
+        /// The servo's hardware alert bit was set too.
         alert: bool,
     },
     /// Hardware Error Status (address 70) is non-zero: the servo is in its alert state (and
     /// has usually dropped torque).
     #[error("servo {id} hardware error: {status}")]
-    HardwareAlert { id: u8, status: HardwareErrorStatus },
+    HardwareAlert {
+        /// The servo.
+        id: u8,
+        /// Its Hardware Error Status bits.
+        status: HardwareErrorStatus,
+    },
     /// Only a different servo answered (an ID conflict or a misrouted reply); its packet was
     /// ignored.
     #[error("expected a reply from servo {expected_id}, only servo {got_id} answered")]
-    UnexpectedReply { expected_id: u8, got_id: u8 },
+    UnexpectedReply {
+        /// The servo asked.
+        expected_id: u8,
+        /// The servo that answered.
+        got_id: u8,
+    },
     /// The servo's reply was a valid packet with the wrong shape.
     #[error("servo {id}: bad reply: {reason}")]
-    BadReply { id: u8, reason: BadReplyReason },
+    BadReply {
+        /// The servo.
+        id: u8,
+        /// What was wrong with it.
+        reason: BadReplyReason,
+    },
     /// This servo was not read because the group transaction failed as a whole; the
     /// operation's own return value says why.
     #[error("servo {id}: not read (the group transaction failed)")]
-    Aborted { id: u8 },
+    Aborted {
+        /// The servo not read.
+        id: u8,
+    },
     /// The link failed.
     #[error("transport: {0}")]
     Transport(#[from] TransportError),
     /// The request cannot be sent as asked; nothing went on the wire.
     #[error("invalid argument: {reason}")]
-    InvalidArgument { reason: ArgumentError },
+    InvalidArgument {
+        /// What is wrong with the request.
+        reason: ArgumentError,
+    },
 }
 
 impl DriverError {
@@ -108,15 +137,23 @@ impl From<ArgumentError> for DriverError {
 pub enum BadReplyReason {
     /// The status packet carried a different number of data bytes than requested.
     #[error("{got} data bytes, expected {expected}")]
-    Length { expected: usize, got: usize },
+    Length {
+        /// Data bytes requested.
+        expected: usize,
+        /// Data bytes received.
+        got: usize,
+    },
     /// The Fast Sync/Bulk Read reply could not be split into blocks.
     #[error("fast reply: {0}")]
     FastReply(FastReplyError),
     /// The fast reply's blocks are not the servos asked for, in the order asked.
     #[error("fast reply block {position} is for {got_id:?}, expected {expected_id:?}")]
     FastBlockOrder {
+        /// Index of the block in the reply.
         position: usize,
+        /// The servo asked for at that position (`None`: more blocks than servos asked).
         expected_id: Option<u8>,
+        /// The servo the block is for (`None`: fewer blocks than servos asked).
         got_id: Option<u8>,
     },
 }
@@ -124,24 +161,50 @@ pub enum BadReplyReason {
 /// Why a request was refused before anything was sent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum ArgumentError {
+    /// The packet cannot be built (e.g. it exceeds the largest packet).
     #[error("cannot encode the request: {0}")]
     Encode(EncodeError),
+    /// An ID outside 0..=252 (or the broadcast ID where one servo must answer).
     #[error("{0} is not a servo ID (0..=252) here")]
     InvalidId(u8),
+    /// A group request lists a servo twice.
     #[error("servo {0} is listed twice")]
     DuplicateId(u8),
+    /// A group request lists no servo.
     #[error("no servos listed")]
     Empty,
+    /// The output slice's length is not the number of servos listed.
     #[error("{requested} servos listed but {slots} output slots given")]
-    OutputLength { requested: usize, slots: usize },
+    OutputLength {
+        /// Servos listed.
+        requested: usize,
+        /// Output slots given.
+        slots: usize,
+    },
+    /// The data buffer is shorter than the entries need.
     #[error("the data buffer has {got} bytes, the entries need {needed}")]
-    DataLength { needed: usize, got: usize },
+    DataLength {
+        /// Bytes the entries need.
+        needed: usize,
+        /// Bytes given.
+        got: usize,
+    },
+    /// A read or write of zero bytes.
     #[error("a read or write needs at least one byte")]
     ZeroLength,
+    /// The expected reply exceeds the driver's receive buffer.
     #[error("the reply ({bytes} bytes) would not fit the {capacity}-byte receive buffer")]
-    ReplyTooLong { bytes: usize, capacity: usize },
+    ReplyTooLong {
+        /// Bytes of the expected reply.
+        bytes: usize,
+        /// Bytes the receive buffer holds.
+        capacity: usize,
+    },
+    /// A read, while the configuration says the servos only answer Ping (Status Return
+    /// Level 0).
     #[error("servos at Status Return Level 0 (ping only) do not answer reads")]
     ReadsUnanswered,
+    /// The transport's baud rate is 0, so no timeout can be computed.
     #[error("the transport reports baud rate 0")]
     ZeroBaud,
 }

@@ -153,6 +153,7 @@ impl<T: Transport> Driver<T> {
         })
     }
 
+    /// The configuration it was built with.
     pub fn config(&self) -> &DriverConfig {
         &self.config
     }
@@ -162,6 +163,7 @@ impl<T: Transport> Driver<T> {
         &self.timing
     }
 
+    /// Counters of transactions, retries and errors since it was built.
     pub fn stats(&self) -> &DriverStats {
         &self.stats
     }
@@ -171,14 +173,18 @@ impl<T: Transport> Driver<T> {
         self.parser.skipped_bytes()
     }
 
+    /// The link it drives.
     pub fn transport(&self) -> &T {
         &self.transport
     }
 
+    /// The link, mutably. The deadlines stay those computed from its baud rate when the
+    /// driver was built.
     pub fn transport_mut(&mut self) -> &mut T {
         &mut self.transport
     }
 
+    /// Gives the link back, dropping the driver.
     pub fn into_transport(self) -> T {
         self.transport
     }

@@ -95,18 +95,21 @@ impl<T: Transport> Driver<T> {
         })
     }
 
+    /// Reads a 1-byte register.
     pub fn read_u8(&mut self, id: u8, address: u16) -> Result<u8, DriverError> {
         let mut b = [0; 1];
         self.read(id, address, &mut b)?;
         Ok(b[0])
     }
 
+    /// Reads a 2-byte register (little-endian on the wire).
     pub fn read_u16(&mut self, id: u8, address: u16) -> Result<u16, DriverError> {
         let mut b = [0; 2];
         self.read(id, address, &mut b)?;
         Ok(u16::from_le_bytes(b))
     }
 
+    /// Reads a 4-byte register (little-endian on the wire).
     pub fn read_u32(&mut self, id: u8, address: u16) -> Result<u32, DriverError> {
         let mut b = [0; 4];
         self.read(id, address, &mut b)?;

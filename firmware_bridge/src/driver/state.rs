@@ -24,6 +24,7 @@ pub enum SyncReadMode {
 }
 
 impl SyncReadMode {
+    /// Whether this is the Fast Sync Read.
     pub const fn is_fast(self) -> bool {
         matches!(self, Self::Fast)
     }
@@ -32,6 +33,7 @@ impl SyncReadMode {
 /// One servo's present current, velocity and position, read in one transaction.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct ServoState {
+    /// The servo read.
     pub id: u8,
     /// Present Current (126), 2.69 mA per unit on the X series.
     pub current_raw: i16,
@@ -86,7 +88,9 @@ pub struct Ack {
 /// `N` bytes read from one servo by a group read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct Reading<const N: usize> {
+    /// The servo read.
     pub id: u8,
+    /// The bytes read, in address order.
     pub data: [u8; N],
     /// The servo's hardware alert bit (the data is valid).
     pub alert: bool,

@@ -18,6 +18,7 @@ pub enum FactoryResetMode {
 }
 
 impl FactoryResetMode {
+    /// The option byte on the wire.
     pub const fn code(self) -> u8 {
         match self {
             Self::All => 0xFF,
@@ -25,6 +26,7 @@ impl FactoryResetMode {
             Self::ExceptIdAndBaud => 0x02,
         }
     }
+    /// The mode of an option byte, if it is one.
     pub const fn from_code(code: u8) -> Option<Self> {
         match code {
             0xFF => Some(Self::All),
@@ -70,6 +72,7 @@ impl<'a> SyncWriteData<'a> {
         }
         Ok(Self { length, raw })
     }
+    /// The parameter bytes, `[id, data × length]` repeated.
     pub fn raw(&self) -> &'a [u8] {
         self.raw
     }
@@ -84,8 +87,11 @@ impl<'a> SyncWriteData<'a> {
 /// One `(id, address, length)` entry of Bulk Read / Fast Bulk Read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct BulkReadEntry {
+    /// The servo read.
     pub id: u8,
+    /// First control-table address.
     pub address: u16,
+    /// Bytes to read.
     pub length: u16,
 }
 
@@ -96,6 +102,8 @@ pub struct BulkReadList<'a> {
 }
 
 impl<'a> BulkReadList<'a> {
+    /// Checks `raw` (a whole number of 5-byte entries, at least one);
+    /// [`DecodeError::ParamLength`] otherwise.
     pub fn new(raw: &'a [u8]) -> Result<Self, DecodeError> {
         if raw.is_empty() || !raw.len().is_multiple_of(5) {
             return Err(DecodeError::ParamLength {
@@ -105,9 +113,11 @@ impl<'a> BulkReadList<'a> {
         }
         Ok(Self { raw })
     }
+    /// The parameter bytes, 5 per entry.
     pub fn raw(&self) -> &'a [u8] {
         self.raw
     }
+    /// The entries, in the order listed.
     pub fn iter(&self) -> impl Iterator<Item = BulkReadEntry> + 'a {
         self.raw.chunks_exact(5).map(|c| BulkReadEntry {
             id: c[0],
@@ -120,8 +130,11 @@ impl<'a> BulkReadList<'a> {
 /// One entry of Bulk Write.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct BulkWriteEntry<'a> {
+    /// The servo written.
     pub id: u8,
+    /// First control-table address.
     pub address: u16,
+    /// The bytes written there.
     pub data: &'a [u8],
 }
 
@@ -132,6 +145,8 @@ pub struct BulkWriteList<'a> {
 }
 
 impl<'a> BulkWriteList<'a> {
+    /// Checks `raw` (whole entries with a non-zero length, at least one);
+    /// [`DecodeError::ParamLength`] otherwise.
     pub fn new(raw: &'a [u8]) -> Result<Self, DecodeError> {
         let bad = DecodeError::ParamLength {
             instruction: Instruction::BulkWrite,
@@ -149,9 +164,11 @@ impl<'a> BulkWriteList<'a> {
         }
         Ok(Self { raw })
     }
+    /// The parameter bytes.
     pub fn raw(&self) -> &'a [u8] {
         self.raw
     }
+    /// The entries, in the order listed.
     pub fn iter(&self) -> impl Iterator<Item = BulkWriteEntry<'a>> + 'a {
         let mut rest = self.raw;
         core::iter::from_fn(move || {
@@ -180,47 +197,78 @@ fn bulk_write_entry(raw: &[u8]) -> Option<(BulkWriteEntry<'_>, &[u8])> {
 /// An instruction with its parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Command<'a> {
+    /// Is a servo there? It answers with its model number and firmware version.
     Ping,
+    /// Read `length` bytes from `address`.
     Read {
+        /// First control-table address.
         address: u16,
+        /// Bytes to read.
         length: u16,
     },
+    /// Write `data` at `address`, now.
     Write {
+        /// First control-table address.
         address: u16,
+        /// The bytes to write.
         data: &'a [u8],
     },
+    /// Write `data` at `address` when an [`Action`](Self::Action) arrives.
     RegWrite {
+        /// First control-table address.
         address: u16,
+        /// The bytes to write.
         data: &'a [u8],
     },
+    /// Carry out the registered writes.
     Action,
+    /// Reset the control table to the factory values.
     FactoryReset(FactoryResetMode),
+    /// Restart the servo.
     Reboot,
     /// Clear with its option byte (0x01 = multi-turn); the fixed tail is implied.
     Clear {
+        /// The option byte.
         option: u8,
     },
+    /// Store or restore the control table backup.
     ControlTableBackup(BackupOperation),
+    /// Read the same `length` bytes at `address` from each of `ids`, one status packet each.
     SyncRead {
+        /// First control-table address.
         address: u16,
+        /// Bytes to read from each servo.
         length: u16,
+        /// The servos, in the order they answer.
         ids: &'a [u8],
     },
+    /// As [`SyncRead`](Self::SyncRead), but all servos answer in one packet (see
+    /// [`fast`](super::fast)).
     FastSyncRead {
+        /// First control-table address.
         address: u16,
+        /// Bytes to read from each servo.
         length: u16,
+        /// The servos, in the order their blocks come.
         ids: &'a [u8],
     },
+    /// Write the same register range on several servos, each its own data; no reply.
     SyncWrite {
+        /// First control-table address.
         address: u16,
+        /// Each servo's bytes.
         data: SyncWriteData<'a>,
     },
+    /// Read each entry's own range from its servo, one status packet each.
     BulkRead(BulkReadList<'a>),
+    /// As [`BulkRead`](Self::BulkRead), but all servos answer in one packet.
     FastBulkRead(BulkReadList<'a>),
+    /// Write each entry's own range on its servo; no reply.
     BulkWrite(BulkWriteList<'a>),
 }
 
 impl<'a> Command<'a> {
+    /// The instruction byte this command is sent with.
     pub const fn instruction(&self) -> Instruction {
         match self {
             Self::Ping => Instruction::Ping,

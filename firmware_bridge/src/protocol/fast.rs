@@ -10,26 +10,47 @@ use super::{BROADCAST_ID, EncodeError, HEADER, Instruction, StatusError, crc};
 /// One servo's part of a fast reply.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FastBlock<'a> {
+    /// The servo.
     pub id: u8,
+    /// Its status error byte.
     pub error: StatusError,
+    /// The bytes it returned.
     pub data: &'a [u8],
 }
 
 /// Why a fast reply could not be split into blocks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum FastReplyError {
+    /// The packet is not a status from the broadcast ID, which a fast reply is.
     #[error("not a fast reply (ID {id:#04x}, instruction {instruction:#04x})")]
-    NotFastReply { id: u8, instruction: u8 },
+    NotFastReply {
+        /// The packet's ID.
+        id: u8,
+        /// The packet's instruction byte.
+        instruction: u8,
+    },
+    /// A block is cut short.
     #[error("fast reply block for ID {id} is truncated")]
-    Truncated { id: u8 },
+    Truncated {
+        /// The block's servo (0 when even its ID byte is missing).
+        id: u8,
+    },
+    /// A block is for a servo not asked for.
     #[error("fast reply names ID {id}, which was not asked for")]
-    UnexpectedId { id: u8 },
+    UnexpectedId {
+        /// The block's servo.
+        id: u8,
+    },
+    /// A block's CRC does not match: the blocks before it may be good, this one is not.
     #[error(
         "fast reply inner CRC for ID {id} is wrong (computed {computed:#06x}, received {received:#06x})"
     )]
     BadInnerCrc {
+        /// The block's servo.
         id: u8,
+        /// CRC of the packet so far.
         computed: u16,
+        /// CRC carried by the block.
         received: u16,
     },
 }

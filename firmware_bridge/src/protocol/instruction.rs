@@ -4,21 +4,37 @@
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum Instruction {
+    /// Is a servo there (model number, firmware version).
     Ping = 0x01,
+    /// Read a register range.
     Read = 0x02,
+    /// Write a register range now.
     Write = 0x03,
+    /// Write a register range, held until Action.
     RegWrite = 0x04,
+    /// Carry out the held writes.
     Action = 0x05,
+    /// Reset the control table to factory values.
     FactoryReset = 0x06,
+    /// Restart the servo.
     Reboot = 0x08,
+    /// Clear a state, e.g. the multi-turn count.
     Clear = 0x10,
+    /// Store or restore the control table backup.
     ControlTableBackup = 0x20,
+    /// A servo's reply.
     Status = 0x55,
+    /// Read one range from several servos, one reply each.
     SyncRead = 0x82,
+    /// Write one range on several servos.
     SyncWrite = 0x83,
+    /// Read one range from several servos, one reply for all.
     FastSyncRead = 0x8A,
+    /// Read per-servo ranges, one reply each.
     BulkRead = 0x92,
+    /// Write per-servo ranges.
     BulkWrite = 0x93,
+    /// Read per-servo ranges, one reply for all.
     FastBulkRead = 0x9A,
 }
 
@@ -155,10 +171,15 @@ impl StatusErrorKind {
 pub struct HardwareErrorStatus(pub u8);
 
 impl HardwareErrorStatus {
+    /// Bit 0: input voltage outside its limits.
     pub const INPUT_VOLTAGE: u8 = 1 << 0;
+    /// Bit 2: internal temperature above Temperature Limit.
     pub const OVERHEATING: u8 = 1 << 2;
+    /// Bit 3: the encoder misbehaves.
     pub const MOTOR_ENCODER: u8 = 1 << 3;
+    /// Bit 4: an electrical short in the motor or circuit.
     pub const ELECTRICAL_SHOCK: u8 = 1 << 4;
+    /// Bit 5: a sustained load beyond the motor's capacity.
     pub const OVERLOAD: u8 = 1 << 5;
 
     const NAMES: [(u8, &'static str); 5] = [
@@ -169,18 +190,23 @@ impl HardwareErrorStatus {
         (Self::OVERLOAD, "overload"),
     ];
 
+    /// Whether [`INPUT_VOLTAGE`](Self::INPUT_VOLTAGE) is set.
     pub const fn input_voltage(self) -> bool {
         self.0 & Self::INPUT_VOLTAGE != 0
     }
+    /// Whether [`OVERHEATING`](Self::OVERHEATING) is set.
     pub const fn overheating(self) -> bool {
         self.0 & Self::OVERHEATING != 0
     }
+    /// Whether [`MOTOR_ENCODER`](Self::MOTOR_ENCODER) is set.
     pub const fn motor_encoder(self) -> bool {
         self.0 & Self::MOTOR_ENCODER != 0
     }
+    /// Whether [`ELECTRICAL_SHOCK`](Self::ELECTRICAL_SHOCK) is set.
     pub const fn electrical_shock(self) -> bool {
         self.0 & Self::ELECTRICAL_SHOCK != 0
     }
+    /// Whether [`OVERLOAD`](Self::OVERLOAD) is set.
     pub const fn overload(self) -> bool {
         self.0 & Self::OVERLOAD != 0
     }

@@ -53,21 +53,40 @@ pub const fn wire_time_ns(bytes: usize, baud: u32) -> u64 {
 /// Why bytes received could not become a packet.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum ParseError {
+    /// The packet CRC does not match its bytes.
     #[error("bad CRC (computed {computed:#06x}, received {received:#06x})")]
-    BadCrc { computed: u16, received: u16 },
+    BadCrc {
+        /// CRC of the bytes received.
+        computed: u16,
+        /// CRC the packet carried.
+        received: u16,
+    },
+    /// LEN below 3 (instruction or error byte plus CRC).
     #[error("bad LEN field {0} (a packet needs at least 3)")]
     BadLength(u16),
+    /// The packet would not fit the parser's buffer.
     #[error("LEN {len} exceeds the parser's {capacity}-byte buffer")]
-    TooLong { len: u16, capacity: usize },
+    TooLong {
+        /// The LEN field.
+        len: u16,
+        /// Bytes the buffer holds.
+        capacity: usize,
+    },
+    /// The header's ID is neither 0..=252 nor broadcast (0xFE).
     #[error("bad ID {0:#04x} in a packet header")]
     BadId(u8),
+    /// The bytes end before the packet does.
     #[error("truncated packet: {have} bytes received of {expected:?}")]
     Truncated {
+        /// Bytes received.
         have: usize,
+        /// Bytes the packet needs (`None` before its LEN arrived).
         expected: Option<usize>,
     },
+    /// The bytes do not start with `FF FF FD 00`.
     #[error("bytes do not start with the packet header FF FF FD 00")]
     NoHeader,
+    /// The parameters, unstuffed, do not fit the output buffer.
     #[error("unstuffed parameters do not fit the buffer")]
     Unstuffing,
 }
@@ -75,17 +94,24 @@ pub enum ParseError {
 /// Why a packet's parameters do not make a valid instruction or status.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum DecodeError {
+    /// An instruction byte Protocol 2.0 does not have.
     #[error("unknown instruction {0:#04x}")]
     UnknownInstruction(u8),
+    /// The parameters have the wrong length for the instruction.
     #[error("{instruction:?} cannot have {len} parameter bytes")]
     ParamLength {
+        /// The instruction.
         instruction: Instruction,
+        /// Parameter bytes given.
         len: usize,
     },
+    /// A status packet where an instruction was expected.
     #[error("a status packet is not an instruction")]
     NotAnInstruction,
+    /// An instruction packet (this instruction byte) where a status was expected.
     #[error("instruction {0:#04x} is not a status packet")]
     NotAStatus(u8),
+    /// A status packet with no error byte.
     #[error("status packet without its error byte")]
     MissingErrorByte,
 }
@@ -93,16 +119,26 @@ pub enum DecodeError {
 /// Why a packet could not be encoded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum EncodeError {
+    /// The output buffer cannot hold the packet.
     #[error("output buffer too small")]
     BufferTooSmall,
+    /// The packet exceeds what LEN (u16) can express.
     #[error("packet longer than LEN can express")]
     TooLong,
+    /// An ID outside 0..=252 (and not broadcast where broadcast is allowed).
     #[error("invalid ID {0}")]
     InvalidId(u8),
+    /// An entry's length is wrong: Sync Write data not the common length, or a Bulk entry
+    /// of 0 (or more than 65535) bytes.
     #[error("data for ID {id} does not have the entry's length")]
-    EntryLength { id: u8 },
+    EntryLength {
+        /// The entry's servo.
+        id: u8,
+    },
+    /// A group instruction with no entries.
     #[error("no entries to send")]
     NoEntries,
+    /// A fast reply's declared length does not match its blocks.
     #[error("fast reply length does not match its blocks")]
     LengthMismatch,
 }

@@ -57,8 +57,11 @@ impl<'a> Packet<'a> {
 /// A status packet: who answered, its error byte and the data it returned.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Status<'a> {
+    /// The servo that answered.
     pub id: u8,
+    /// Its error byte (error number and alert bit).
     pub error: StatusError,
+    /// The data returned (a Read's bytes, a Ping's model and firmware).
     pub data: &'a [u8],
 }
 

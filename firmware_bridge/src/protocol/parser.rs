@@ -116,6 +116,7 @@ impl<const N: usize> Default for Parser<N> {
 }
 
 impl<const N: usize> Parser<N> {
+    /// An empty parser.
     pub const fn new() -> Self {
         Self {
             raw: [0; N],

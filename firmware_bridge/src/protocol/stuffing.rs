@@ -8,6 +8,7 @@ pub struct PatternTracker {
 }
 
 impl PatternTracker {
+    /// A tracker that has seen nothing.
     pub const fn new() -> Self {
         Self { matched: 0 }
     }

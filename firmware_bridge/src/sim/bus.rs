@@ -56,8 +56,10 @@ impl Reply {
 /// Why a servo could not join the bus.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum BusError {
+    /// Another servo on the bus already has this ID.
     #[error("servo ID {0} is already on the bus")]
     DuplicateId(u8),
+    /// The ID is above 252 (253 is reserved, 254 broadcast).
     #[error("servo ID {0} is not 0..=252")]
     InvalidId(u8),
 }
@@ -162,6 +164,7 @@ fn encode_status(id: u8, servo: &Servo, number: u8, data: &[u8]) -> Option<Vec<u
 }
 
 impl ServoBus {
+    /// An empty bus at `baud` bits per second (the rate its wire times are computed at).
     pub fn new(baud: u32) -> Self {
         Self {
             servos: Vec::new(),
@@ -182,10 +185,12 @@ impl ServoBus {
         Ok(())
     }
 
+    /// Bits per second.
     pub fn baud(&self) -> u32 {
         self.baud
     }
 
+    /// The servos, in the order they were added.
     pub fn servos(&self) -> &[Servo] {
         &self.servos
     }
@@ -195,6 +200,7 @@ impl ServoBus {
         self.servos.iter().find(|s| s.id() == id)
     }
 
+    /// The servo whose ID is `id` now, mutably.
     pub fn servo_mut(&mut self, id: u8) -> Option<&mut Servo> {
         self.servos.iter_mut().find(|s| s.id() == id)
     }

@@ -21,10 +21,12 @@ pub struct SplitMix64 {
 }
 
 impl SplitMix64 {
+    /// A generator starting from `seed` (any value, 0 included).
     pub const fn new(seed: u64) -> Self {
         Self { state: seed }
     }
 
+    /// The next 64 random bits.
     pub fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.state;
@@ -65,10 +67,20 @@ pub struct FaultRates {
 /// Why fault rates were refused.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum FaultRatesError {
+    /// A probability outside `[0, 1]` (or NaN).
     #[error("fault probability {name} = {value} is not in [0, 1]")]
-    OutOfRange { name: &'static str, value: f64 },
+    OutOfRange {
+        /// Which one: "drop", "corrupt" or "late".
+        name: &'static str,
+        /// The value given.
+        value: f64,
+    },
+    /// The three probabilities add up to more than 1.
     #[error("fault probabilities sum to {sum}, more than 1")]
-    SumAboveOne { sum: f64 },
+    SumAboveOne {
+        /// Their sum.
+        sum: f64,
+    },
 }
 
 impl FaultRates {
@@ -80,6 +92,7 @@ impl FaultRates {
         late_by: Duration::ZERO,
     };
 
+    /// Checks each probability is in `[0, 1]` and that they sum to at most 1.
     pub fn validate(&self) -> Result<(), FaultRatesError> {
         for (name, value) in [
             ("drop", self.drop),
@@ -107,13 +120,18 @@ impl FaultRates {
 /// What happens to one reply on its way to the client.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ReplyFate {
+    /// Sent as is, on time.
     Deliver,
+    /// Never sent.
     Drop,
     /// Flip the byte at this index (always inside the packet, never the header).
     Corrupt {
+        /// Index of the byte to flip.
         index: usize,
     },
+    /// Sent `by` after it was due.
     Late {
+        /// How late.
         by: Duration,
     },
 }
@@ -130,6 +148,7 @@ pub struct FaultInjector {
 }
 
 impl FaultInjector {
+    /// An injector whose draws follow from `seed`.
     pub const fn new(seed: u64) -> Self {
         Self {
             rng: SplitMix64::new(seed),
@@ -165,10 +184,15 @@ pub fn corrupt_byte(bytes: &mut [u8], index: usize) {
 /// A hardware error a test can raise in one servo.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum HardwareFault {
+    /// Input voltage outside Min/Max Voltage Limit.
     InputVoltage,
+    /// Internal temperature above Temperature Limit.
     Overheating,
+    /// The encoder misbehaves.
     MotorEncoder,
+    /// An electrical short.
     ElectricalShock,
+    /// A sustained overload.
     Overload,
 }
 
@@ -188,6 +212,7 @@ impl HardwareFault {
 /// Why a control request could not be carried out.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum SimControlError {
+    /// No servo on the bus has this ID.
     #[error("no servo with ID {0} on the simulated bus")]
     NoSuchServo(u8),
 }
@@ -230,16 +255,20 @@ impl SimControl {
         self.shared.silent.store(silent, Ordering::SeqCst);
     }
 
+    /// Whether the bus is playing unplugged (see [`set_silent`](Self::set_silent)).
     pub fn is_silent(&self) -> bool {
         self.shared.silent.load(Ordering::SeqCst)
     }
 
+    /// Replaces the fault rates from the next reply on; invalid ones are refused and the
+    /// old ones kept.
     pub fn set_fault_rates(&self, rates: FaultRates) -> Result<(), FaultRatesError> {
         rates.validate()?;
         *lock(&self.shared.rates) = rates;
         Ok(())
     }
 
+    /// The fault rates now.
     pub fn fault_rates(&self) -> FaultRates {
         *lock(&self.shared.rates)
     }

@@ -50,12 +50,15 @@ pub use servo::{Servo, ServoError};
 /// One servo on the simulated bus.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ServoSpec {
+    /// Its bus ID.
     pub id: u8,
+    /// Its model (sets the control table and limits).
     pub model: ServoModel,
     /// Secondary (Shadow) ID (12): the servo also executes writes addressed to it, silently.
     pub secondary_id: Option<u8>,
     /// Drive Mode (10); bit 0 reverses the direction.
     pub drive_mode: u8,
+    /// Operating Mode (11) at start-up.
     pub operating_mode: OperatingMode,
     /// Min/Max Position Limit (52/48), enforced in Position Control Mode.
     pub position_limits: (i32, i32),
@@ -77,26 +80,31 @@ impl ServoSpec {
         }
     }
 
+    /// The same servo in another Operating Mode.
     pub const fn with_operating_mode(mut self, mode: OperatingMode) -> Self {
         self.operating_mode = mode;
         self
     }
 
+    /// The same servo with Min/Max Position Limit `min..=max`, pulses.
     pub const fn with_position_limits(mut self, min: i32, max: i32) -> Self {
         self.position_limits = (min, max);
         self
     }
 
+    /// The same servo also listening on `secondary_id` (a shadow).
     pub const fn with_secondary_id(mut self, secondary_id: u8) -> Self {
         self.secondary_id = Some(secondary_id);
         self
     }
 
+    /// The same servo with another Drive Mode (10).
     pub const fn with_drive_mode(mut self, drive_mode: u8) -> Self {
         self.drive_mode = drive_mode;
         self
     }
 
+    /// The same servo starting at Present Position `position`, pulses.
     pub const fn at_position(mut self, position: i32) -> Self {
         self.initial_position = position;
         self
@@ -106,12 +114,14 @@ impl ServoSpec {
 /// Everything a simulated bus needs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SimConfig {
+    /// The servos on the bus; IDs must differ.
     pub servos: Vec<ServoSpec>,
     /// Bus baud rate in bits per second, for wire-time emulation.
     pub baud: u32,
     /// Return Delay Time (9) every servo starts with, in 2 µs units (0 for a fast bus);
     /// `None` keeps the factory 250 (500 µs). The host may still rewrite it.
     pub return_delay: Option<u8>,
+    /// Per-reply probabilities of dropped, corrupted and late replies.
     pub faults: FaultRates,
     /// Seed of the fault injector: same seed and requests, same faults.
     pub seed: u64,
@@ -120,14 +130,19 @@ pub struct SimConfig {
 /// Why a simulated bus could not be set up.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
+    /// The configuration's baud rate is 0.
     #[error("baud rate 0")]
     ZeroBaud,
+    /// A servo could not join the bus.
     #[error(transparent)]
     Bus(#[from] BusError),
+    /// The fault rates are invalid.
     #[error(transparent)]
     Faults(#[from] FaultRatesError),
+    /// The pseudo-terminal could not be set up.
     #[error(transparent)]
     Pty(#[from] PtyError),
+    /// The server thread could not start.
     #[error(transparent)]
     Server(#[from] ServerError),
 }
@@ -238,10 +253,12 @@ impl PtySim {
         self.server.set_realtime(priority)
     }
 
+    /// Run-time control: silence the bus, change fault rates, raise hardware errors.
     pub fn control(&self) -> &SimControl {
         self.server.control()
     }
 
+    /// What the server has seen and done so far.
     pub fn stats(&self) -> SimStats {
         self.server.stats()
     }

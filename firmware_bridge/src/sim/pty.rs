@@ -32,31 +32,42 @@ pub enum PtyError {
     /// Creating the pseudo-terminal failed.
     #[error("cannot create a pseudo-terminal: {what}: {source}")]
     Create {
+        /// The step that failed.
         what: &'static str,
+        /// The OS error.
         #[source]
         source: io::Error,
     },
     /// Raw mode could not be set on the client side.
     #[error("cannot set raw mode on {path}: {source}")]
     RawMode {
+        /// The client side's device path.
         path: PathBuf,
+        /// The OS error.
         #[source]
         source: io::Error,
     },
     /// The symlink could not be created (or a stale one removed).
     #[error("cannot link {link} to {target}: {source}")]
     Link {
+        /// The symlink path.
         link: PathBuf,
+        /// The pty device it should point to.
         target: PathBuf,
+        /// The OS error.
         #[source]
         source: io::Error,
     },
     /// Something other than a symlink already lives at the link path; it is left alone.
     #[error("refusing to replace {link}: it exists and is not a symbolic link")]
-    LinkOccupied { link: PathBuf },
+    LinkOccupied {
+        /// The path asked for.
+        link: PathBuf,
+    },
     /// The server side could not be handed out.
     #[error("cannot open the server side of the pty: {source}")]
     Server {
+        /// The OS error.
         #[source]
         source: io::Error,
     },

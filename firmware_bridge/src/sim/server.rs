@@ -47,8 +47,11 @@ pub struct SimStats {
     pub requests: u64,
     /// Status packets written (corrupted and late ones included).
     pub replies: u64,
+    /// Replies never sent (fault injection).
     pub dropped: u64,
+    /// Replies sent with a flipped byte.
     pub corrupted: u64,
+    /// Replies sent late.
     pub late: u64,
     /// Bytes skipped while looking for a packet header.
     pub garbage_bytes: u64,
@@ -97,8 +100,10 @@ impl Counters {
 /// Why the server could not start or did not end cleanly.
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
+    /// The OS refused to start the thread.
     #[error("cannot start the simulator thread: {0}")]
     Spawn(#[source] std::io::Error),
+    /// The server thread panicked; its stats are lost.
     #[error("the simulator thread panicked")]
     Panicked,
 }
@@ -172,6 +177,7 @@ impl SimServer {
         if rc == 0 { Ok(()) } else { Err(rc) }
     }
 
+    /// What the server has seen and done so far.
     pub fn stats(&self) -> SimStats {
         self.counters.snapshot()
     }

@@ -68,26 +68,49 @@ const TICK_WRAP_MS: f64 = 32768.0;
 /// Why a servo refused an instruction. [`ServoError::number`] is the status error it sends.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum ServoError {
+    /// An EEPROM write while the torque is on: status error 7.
     #[error("EEPROM (address {address}) is locked while the torque is on")]
-    EepromLocked { address: u16 },
+    EepromLocked {
+        /// The first address written.
+        address: u16,
+    },
+    /// An EEPROM write addressed to the Secondary ID: status error 7.
     #[error("EEPROM (address {address}) cannot be written through the Secondary ID")]
-    EepromViaSecondaryId { address: u16 },
+    EepromViaSecondaryId {
+        /// The first address written.
+        address: u16,
+    },
+    /// The write itself is invalid for the control table.
     #[error(transparent)]
     Write(#[from] WriteError),
+    /// A read beyond the control table: status error 7.
     #[error("a read of {length} bytes at {address} leaves the control table")]
-    ReadOutsideTable { address: u16, length: u16 },
+    ReadOutsideTable {
+        /// First address asked.
+        address: u16,
+        /// Bytes asked.
+        length: u16,
+    },
+    /// A read of zero bytes: status error 5.
     #[error("a read of zero bytes")]
     EmptyRead,
+    /// Torque on refused while a hardware error that Shutdown selects is latched (these
+    /// bits); only a reboot clears it.
     #[error("torque stays off until a reboot clears hardware error {0:#04x}")]
     ShutdownLatched(u8),
+    /// Action with nothing registered by Reg Write: status error 2.
     #[error("Action without a registered instruction")]
     NothingRegistered,
+    /// Clear while the servo moves: status error 1.
     #[error("Clear needs the servo at rest")]
     ClearWhileMoving,
+    /// Clear with an option other than 0x01: status error 1.
     #[error("Clear option {0:#04x} is reserved")]
     UnknownClearOption(u8),
+    /// Control Table Backup while the torque is on: status error 7.
     #[error("Control Table Backup needs the torque off")]
     BackupWhileTorqueOn,
+    /// Restore with nothing stored: status error 1.
     #[error("no Control Table Backup to restore")]
     NoBackup,
 }
@@ -111,7 +134,9 @@ impl ServoError {
 /// answered).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Addressed {
+    /// Its own ID: answered (subject to Status Return Level).
     Primary,
+    /// Its Secondary ID: executed silently; EEPROM writes refused.
     Secondary,
 }
 
@@ -200,10 +225,12 @@ impl Servo {
     // -----------------------------------------------------------------------------------
     // Identity and state
 
+    /// Its model.
     pub fn model(&self) -> ServoModel {
         self.model
     }
 
+    /// Its bus ID now (ID (7) can be rewritten over the bus).
     pub fn id(&self) -> u8 {
         self.get(&ct::ID) as u8
     }
@@ -216,6 +243,7 @@ impl Servo {
             .filter(|&id| id <= crate::protocol::MAX_ID)
     }
 
+    /// Status Return Level (68): 0 ping only, 1 ping and reads, 2 everything.
     pub fn status_return_level(&self) -> u8 {
         self.get(&ct::STATUS_RETURN_LEVEL) as u8
     }
@@ -225,18 +253,22 @@ impl Servo {
         self.get(&ct::RETURN_DELAY_TIME).max(0) as u64 * 2_000
     }
 
+    /// Torque Enable (64).
     pub fn torque_enabled(&self) -> bool {
         self.get(&ct::TORQUE_ENABLE) == 1
     }
 
+    /// Hardware Error Status (70): the latched hardware errors.
     pub fn hardware_error_status(&self) -> HardwareErrorStatus {
         HardwareErrorStatus(self.get(&ct::HARDWARE_ERROR_STATUS) as u8)
     }
 
+    /// Goal Position (116), pulses.
     pub fn goal_position(&self) -> i32 {
         self.get(&ct::GOAL_POSITION)
     }
 
+    /// Present Position (132), pulses (Drive Mode reverse and Homing Offset applied).
     pub fn present_position(&self) -> i32 {
         self.get(&ct::PRESENT_POSITION)
     }
@@ -251,10 +283,13 @@ impl Servo {
         self.get(&ct::PRESENT_CURRENT)
     }
 
+    /// The modelled internal temperature, °C (it rises with current and cools toward
+    /// ambient).
     pub fn temperature_c(&self) -> f64 {
         self.temperature_c
     }
 
+    /// Whether the shaft moves faster than Moving Threshold (24), as Moving (122) says.
     pub fn is_moving(&self) -> bool {
         self.get(&ct::MOVING) == 1
     }
@@ -326,6 +361,7 @@ impl Servo {
         self.write(address, &data, Addressed::Primary)
     }
 
+    /// Whether a Reg Write is waiting for an Action.
     pub fn has_registered_instruction(&self) -> bool {
         self.registered.is_some()
     }

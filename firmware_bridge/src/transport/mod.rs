@@ -50,28 +50,43 @@ pub enum TransportError {
     /// The device path does not exist or cannot be opened.
     #[error("cannot open {path}: {source}")]
     Open {
+        /// The device path.
         path: String,
+        /// The OS error.
         #[source]
         source: std::io::Error,
     },
     /// The device cannot be configured (raw mode, baud rate, latency).
     #[error("cannot configure {path}: {what}: {source}")]
     Configure {
+        /// The device path.
         path: String,
+        /// The setting that failed.
         what: &'static str,
+        /// The OS error.
         #[source]
         source: std::io::Error,
     },
     /// The requested baud rate cannot be set on this link.
     #[error("baud rate {baud} is not supported by {path}")]
-    UnsupportedBaud { path: String, baud: u32 },
+    UnsupportedBaud {
+        /// The device path.
+        path: String,
+        /// The rate asked for, bits per second.
+        baud: u32,
+    },
     /// The link went away (adapter unplugged, pty closed, peer dropped).
     #[error("the link is closed")]
     Closed,
     /// A write made no progress for too long (the peer stopped reading, the adapter stalled);
     /// `unsent` of the packet's `total` bytes never left.
     #[error("write timed out with {unsent} of {total} bytes unsent")]
-    WriteTimeout { unsent: usize, total: usize },
+    WriteTimeout {
+        /// Bytes never written.
+        unsent: usize,
+        /// Bytes of the packet.
+        total: usize,
+    },
     /// Any other I/O failure while reading or writing.
     #[error("I/O error: {0}")]
     Io(#[from] std::io::Error),

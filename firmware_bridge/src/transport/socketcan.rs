@@ -172,10 +172,12 @@ where
         }
     }
 
+    /// The bus behind the bridge this transport talks to.
     pub fn bus(&self) -> BusId {
         self.bus
     }
 
+    /// Gives the socket back.
     pub fn into_inner(self) -> S {
         self.socket
     }

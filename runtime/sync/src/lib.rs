@@ -5,6 +5,7 @@
 //! of the atomics and checks each `UnsafeCell` access against the happens-before order. In a
 //! normal build the shim is core's atomics and a zero-cost `UnsafeCell` wrapper with loom's
 //! closure-based API (the pattern rtic-sync and embassy use).
+#![warn(missing_docs)]
 
 pub mod triple_buffer;
 
