@@ -58,6 +58,7 @@ pub struct SimClock {
 }
 
 impl SimClock {
+    /// A clock starting at `start_ns`, ns.
     pub const fn new(start_ns: u64) -> Self {
         Self {
             now: AtomicU64::new(start_ns),

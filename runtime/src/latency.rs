@@ -4,11 +4,17 @@
 /// Percentiles of recorded samples, in the unit they were recorded in.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Summary {
+    /// Samples recorded (kept or not).
     pub count: u64,
+    /// Median of the kept samples (nearest rank).
     pub p50: f64,
+    /// 99th percentile of the kept samples.
     pub p99: f64,
+    /// 99.9th percentile of the kept samples.
     pub p999: f64,
+    /// Largest sample recorded (kept or not).
     pub max: f64,
+    /// Mean of all samples recorded.
     pub mean: f64,
 }
 
@@ -23,6 +29,7 @@ pub struct LatencyRecorder {
 }
 
 impl LatencyRecorder {
+    /// A recorder keeping up to `capacity` samples; the only allocation it makes.
     pub fn with_capacity(capacity: usize) -> Self {
         Self {
             samples: Vec::with_capacity(capacity),
@@ -47,6 +54,7 @@ impl LatencyRecorder {
         &self.samples
     }
 
+    /// Samples recorded, including those past the capacity.
     pub fn count(&self) -> u64 {
         self.count
     }

@@ -23,13 +23,28 @@ pub enum RtError {
     NotRequested,
     /// The kernel refused for lack of privilege or limit (EPERM, or ENOMEM from mlockall).
     #[error("{what} not permitted (errno {errno})")]
-    NotPermitted { what: &'static str, errno: i32 },
+    NotPermitted {
+        /// The part or call, e.g. "mlockall".
+        what: &'static str,
+        /// The OS error number.
+        errno: i32,
+    },
     /// The value asked for is out of range (a priority outside 1..=99, a CPU not present).
     #[error("{what}: invalid value (errno {errno})")]
-    Invalid { what: &'static str, errno: i32 },
+    Invalid {
+        /// The part or call.
+        what: &'static str,
+        /// The OS error number.
+        errno: i32,
+    },
     /// Any other failure of the call.
     #[error("{what} failed (errno {errno})")]
-    Failed { what: &'static str, errno: i32 },
+    Failed {
+        /// The part or call.
+        what: &'static str,
+        /// The OS error number.
+        errno: i32,
+    },
 }
 
 /// What [`apply_to_current_thread`] did: per part, the value applied or why not.

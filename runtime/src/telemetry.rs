@@ -13,31 +13,42 @@ use crate::latency::{LatencyRecorder, Summary};
 /// p50 / p99 / max.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct P3 {
+    /// Median.
     pub p50: f64,
+    /// 99th percentile.
     pub p99: f64,
+    /// Largest.
     pub max: f64,
 }
 
 /// p50 / p99 / p99.9 / max.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct P4 {
+    /// Median.
     pub p50: f64,
+    /// 99th percentile.
     pub p99: f64,
+    /// 99.9th percentile.
     pub p999: f64,
+    /// Largest.
     pub max: f64,
 }
 
 /// p50 / p99.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct P2 {
+    /// Median.
     pub p50: f64,
+    /// 99th percentile.
     pub p99: f64,
 }
 
 /// p50 / max.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct P50Max {
+    /// Median.
     pub p50: f64,
+    /// Largest.
     pub max: f64,
 }
 
@@ -88,6 +99,7 @@ pub struct ExpertReport {
     /// How old its output was when the policy used it (policy observation time − the
     /// expert's observation time), ms; a masked use counts with its age.
     pub staleness_ms: P50Max,
+    /// Times the expert ran.
     pub runs: u64,
     /// Policy inferences that masked this expert (too stale, or none yet).
     pub masked: u64,
@@ -96,6 +108,7 @@ pub struct ExpertReport {
 /// One arm's figures.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct ArmReport {
+    /// The arm's name, from its description.
     pub name: String,
     /// Ticks that wrote goals to the bus.
     pub writes: u64,
@@ -121,8 +134,11 @@ pub struct ArmReport {
 /// Real-time settings applied to the control thread.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct RtReport {
+    /// The SCHED_FIFO priority it got, if any.
     pub sched_fifo: Option<u8>,
+    /// The CPU it was pinned to, if any.
     pub cpu: Option<usize>,
+    /// Whether the process's memory was locked (`mlockall`).
     pub mlockall: bool,
     /// Why something requested was not applied.
     pub warning: Option<String>,
@@ -131,11 +147,17 @@ pub struct RtReport {
 /// Everything `midmoe run --report FILE` writes (each field is documented in the README).
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct RunReport {
+    /// The model config's name.
     pub model: String,
+    /// The backend that ran the policy (`cpu` today).
     pub backend: String,
+    /// Wall time of the run, s.
     pub duration_s: f64,
+    /// The control rate, Hz.
     pub rate_hz: f64,
+    /// Control ticks run.
     pub ticks: u64,
+    /// Ticks skipped by the overrun policy.
     pub missed_ticks: u64,
     /// Wake-up lateness of the control thread against its absolute deadlines, µs.
     pub tick_jitter_us: P4,
@@ -149,21 +171,32 @@ pub struct RunReport {
     pub policy_ms: P3,
     /// The camera trunks, the rest of the observation (encoder, fusion, K/V), one DDIM step, ms.
     pub trunks_ms: P3,
+    /// The rest of the observation (token projections, encoder, fusion, K/V), ms.
     pub encoder_ms: P3,
+    /// One denoising step, ms.
     pub ddim_step_ms: P3,
+    /// Chunks taken by the control loop.
     pub chunks: u64,
     /// Control ticks with no chunk covering the time (the arm holds).
     pub chunks_starved: u64,
     /// Age of the chunk in use when a tick sampled it (now − its observation time), ms.
     pub chunk_age_ms: P3,
+    /// Per expert, keyed by its name.
     pub experts: BTreeMap<String, ExpertReport>,
+    /// Safety interventions in all (ticks × kinds).
     pub safety_interventions: u64,
+    /// Safety interventions per kind, keyed by
+    /// [`Intervention::name`](crate::safety::Intervention::name).
     pub safety_by_kind: BTreeMap<String, u64>,
+    /// Bus faults on every arm, recovered by a retry or not.
     pub bus_errors: u64,
+    /// Per arm.
     pub arms: Vec<ArmReport>,
-    /// Heap allocations in the whole process between the end of warm-up and the end of the
-    /// run (`null` when the counting allocator is not installed).
+    /// Heap allocations by the run's own threads (camera, experts, policy, control, bus)
+    /// between the end of warm-up and the end of the run (`null` when the counting allocator
+    /// is not installed).
     pub allocations_after_start: Option<u64>,
+    /// The real-time setup the control thread got.
     pub rt: RtReport,
     /// Robustness probe: σ of the Gaussian noise added to the expert outputs (0 = off).
     pub perturb_sigma: f32,
@@ -179,11 +212,12 @@ pub fn samples_ms(r: &LatencyRecorder) -> Vec<f64> {
     r.samples().iter().map(|&ns| ns as f64 * 1e-6).collect()
 }
 
-/// `recorder`'s percentiles scaled from ns.
+/// `recorder`'s percentiles scaled from ns to ms.
 pub fn ms(r: &LatencyRecorder) -> Summary {
     r.summary(1e-6)
 }
 
+/// `recorder`'s percentiles scaled from ns to µs.
 pub fn us(r: &LatencyRecorder) -> Summary {
     r.summary(1e-3)
 }

@@ -47,6 +47,7 @@ impl Ticker {
         }
     }
 
+    /// The tick period, ns.
     pub const fn period_ns(&self) -> u64 {
         self.period_ns
     }

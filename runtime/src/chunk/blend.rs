@@ -19,10 +19,16 @@ pub enum Blend {
     None,
     /// ACT temporal ensembling: every kept chunk that covers the control time, weighted
     /// `exp(−m·i)` with `i = 0` the oldest, normalised.
-    Ensemble { m: f32 },
+    Ensemble {
+        /// Decay per chunk of age; larger favours the newest chunks (ACT uses 0.01).
+        m: f32,
+    },
     /// When a newer chunk takes over, fade linearly from the previous chunk to the new one
     /// over `ticks` samples (0 = switch at once).
-    CrossFade { ticks: u32 },
+    CrossFade {
+        /// Control ticks the fade lasts.
+        ticks: u32,
+    },
 }
 
 impl Default for Blend {
@@ -36,8 +42,10 @@ impl Default for Blend {
 /// Why a blend spelling was refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum ParseBlendError {
+    /// Not `none`, `ensemble` or `crossfade`.
     #[error("unknown blend mode (expected none, ensemble or crossfade)")]
     UnknownMode,
+    /// A mode with a missing, extra or unreadable parameter.
     #[error("bad blend parameter (ensemble:<finite m>, crossfade:<ticks>; none takes none)")]
     BadParameter,
 }

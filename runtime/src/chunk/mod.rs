@@ -28,6 +28,7 @@ pub struct PlayerConfig {
     pub chunk_len: usize,
     /// Time between a chunk's steps, ns.
     pub step_ns: u64,
+    /// How overlapping chunks combine.
     pub blend: Blend,
     /// Chunks kept; at least `chunk_len` for [`Blend::Ensemble`] (a chunk pushed every step
     /// still covers the control time `chunk_len` steps later).
@@ -37,22 +38,46 @@ pub struct PlayerConfig {
 /// Why a config or a chunk was refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum ChunkError {
+    /// `dim`, `chunk_len`, `step_ns` or `max_chunks` is 0.
     #[error("dim, chunk_len, step_ns and max_chunks must all be at least 1")]
     ZeroSize,
+    /// [`Blend::Ensemble`] with fewer kept chunks than steps per chunk.
     #[error("ensembling needs max_chunks ≥ chunk_len ({chunk_len}), got {max_chunks}")]
-    TooFewChunksForEnsemble { chunk_len: usize, max_chunks: usize },
+    TooFewChunksForEnsemble {
+        /// Steps per chunk.
+        chunk_len: usize,
+        /// Chunks kept.
+        max_chunks: usize,
+    },
+    /// `max_chunks × chunk_len × dim` overflows `usize`.
     #[error("chunk storage of {max_chunks} × {chunk_len} × {dim} values overflows")]
     TooLarge {
+        /// Chunks kept.
         max_chunks: usize,
+        /// Steps per chunk.
         chunk_len: usize,
+        /// Values per step.
         dim: usize,
     },
+    /// [`Blend::Ensemble`] with a NaN or infinite `m`.
     #[error("ensemble decay m must be finite")]
     BadEnsembleDecay,
+    /// A chunk of the wrong length.
     #[error("a chunk needs {expected} values (chunk_len × dim), got {got}")]
-    WrongLength { expected: usize, got: usize },
+    WrongLength {
+        /// `chunk_len × dim`.
+        expected: usize,
+        /// Values given.
+        got: usize,
+    },
+    /// A chunk observed before the newest one kept.
     #[error("chunk observed at {got_ns} ns is older than the newest kept chunk ({newest_ns} ns)")]
-    OutOfOrder { newest_ns: u64, got_ns: u64 },
+    OutOfOrder {
+        /// Observation time of the newest kept chunk, ns.
+        newest_ns: u64,
+        /// Observation time of the chunk pushed, ns.
+        got_ns: u64,
+    },
 }
 
 /// What [`ChunkPlayer::sample`] produced.
@@ -60,7 +85,12 @@ pub enum ChunkError {
 pub enum Playback {
     /// `out` holds the target. `chunk_seq` is the newest chunk that contributed; `age_ns` is
     /// `now − ` its observation time.
-    Fresh { chunk_seq: u64, age_ns: u64 },
+    Fresh {
+        /// Sequence number of the newest contributing chunk.
+        chunk_seq: u64,
+        /// `now` minus that chunk's observation time, ns.
+        age_ns: u64,
+    },
     /// No kept chunk covers `now` (or `out` has the wrong length): `out` is untouched.
     Starved,
 }
@@ -144,6 +174,7 @@ impl ChunkPlayer {
         })
     }
 
+    /// The shape and blend it was built with.
     pub fn config(&self) -> &PlayerConfig {
         &self.cfg
     }

@@ -21,6 +21,7 @@ pub const ALOHA_CAMERA_NAMES: [&str; 4] =
     ["cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"];
 /// ALOHA's camera frame size (rows, columns).
 pub const ALOHA_HEIGHT: usize = 480;
+/// ALOHA's camera frame width, columns (see [`ALOHA_HEIGHT`]).
 pub const ALOHA_WIDTH: usize = 640;
 
 /// What a capture produced, besides the pixels.
@@ -39,10 +40,16 @@ pub struct FrameMeta {
 pub enum CameraError {
     /// `out` must hold exactly `height * width * 3` bytes.
     #[error("frame buffer holds {got} bytes, the camera writes {want} (height*width*3)")]
-    WrongBuffer { want: usize, got: usize },
+    WrongBuffer {
+        /// Bytes one frame takes.
+        want: usize,
+        /// Bytes the buffer holds.
+        got: usize,
+    },
     /// The source has no more frames (a live stream that closed).
     #[error("the camera has no more frames")]
     Ended,
+    /// Reading the source failed.
     #[error("camera I/O: {0}")]
     Io(#[from] std::io::Error),
     /// Reading a recorded episode failed.
@@ -53,8 +60,11 @@ pub enum CameraError {
 
 /// A source of RGB frames (HWC, 8 bits a channel).
 pub trait Camera: Send {
+    /// The camera's name, e.g. "cam_high" (one of [`ALOHA_CAMERA_NAMES`] for ALOHA).
     fn name(&self) -> &str;
+    /// Rows of a frame.
     fn height(&self) -> usize;
+    /// Columns of a frame.
     fn width(&self) -> usize;
     /// Bytes one frame takes: `height * width * 3`.
     fn frame_len(&self) -> usize {

@@ -34,55 +34,101 @@ const ACTION: &str = "action";
 /// leading `/`.
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
+    /// The file is not a readable HDF5 file.
     #[error("{path}: not a readable HDF5 file (not HDF5, truncated or unreadable): {source}")]
     Open {
+        /// The file.
         path: PathBuf,
+        /// The HDF5 library's error.
         #[source]
         source: hdf5::Error,
     },
+    /// The image dataset holds JPEG-compressed frames; replay needs raw ones.
     #[error(
         "/{dataset} holds JPEG-compressed frames (an ALOHA episode saved with compress=True); \
          replay needs raw uint8 [T, H, W, 3] images: decode the episode first"
     )]
-    Compressed { dataset: String },
+    Compressed {
+        /// The dataset (HDF5 path without the leading `/`).
+        dataset: String,
+    },
+    /// A dataset the ALOHA layout needs is absent.
     #[error("dataset /{dataset} is missing")]
-    Missing { dataset: String },
+    Missing {
+        /// The dataset (HDF5 path without the leading `/`).
+        dataset: String,
+    },
+    /// A dataset has another element type than the layout needs.
     #[error("/{dataset} has dtype {got}, want {want}")]
     WrongDtype {
+        /// The dataset (HDF5 path without the leading `/`).
         dataset: String,
+        /// The type needed, e.g. "uint8".
         want: &'static str,
+        /// The type found.
         got: String,
     },
+    /// A dataset has another number of dimensions than the layout needs.
     #[error("/{dataset} has shape {got:?} (rank {}), want rank {want}", got.len())]
     WrongRank {
+        /// The dataset (HDF5 path without the leading `/`).
         dataset: String,
+        /// Dimensions needed.
         want: usize,
+        /// The shape found.
         got: Vec<usize>,
     },
     /// `want` is the shape the rest of the file implies; `because` says what fixed it.
     #[error("/{dataset} has shape {got:?}, want {want:?} ({because})")]
     WrongShape {
+        /// The dataset (HDF5 path without the leading `/`).
         dataset: String,
+        /// The shape needed.
         want: Vec<usize>,
+        /// The shape found.
         got: Vec<usize>,
+        /// What fixed the shape needed (e.g. the length of another dataset).
         because: &'static str,
     },
+    /// The episode has no time steps.
     #[error("the episode has no time steps (T = 0)")]
     Empty,
+    /// A replay of no cameras was asked for.
     #[error("no cameras asked for")]
     NoCameras,
+    /// Reading a dataset failed.
     #[error("reading /{dataset}: {source}")]
     Read {
+        /// The dataset (HDF5 path without the leading `/`).
         dataset: String,
+        /// The HDF5 library's error.
         #[source]
         source: hdf5::Error,
     },
+    /// A camera index past the episode's cameras.
     #[error("camera {camera} asked for, the episode has {cameras}")]
-    NoSuchCamera { camera: usize, cameras: usize },
+    NoSuchCamera {
+        /// The index asked for.
+        camera: usize,
+        /// Cameras in the episode.
+        cameras: usize,
+    },
+    /// A time step past the episode's end.
     #[error("time step {t} asked for, the episode has {len}")]
-    NoSuchStep { t: usize, len: usize },
+    NoSuchStep {
+        /// The step asked for.
+        t: usize,
+        /// Steps in the episode.
+        len: usize,
+    },
+    /// A frame buffer of the wrong size.
     #[error("frame buffer holds {got} bytes, a frame is {want} (H*W*3)")]
-    WrongBuffer { want: usize, got: usize },
+    WrongBuffer {
+        /// Bytes a frame takes (H × W × 3).
+        want: usize,
+        /// Bytes the buffer holds.
+        got: usize,
+    },
 }
 
 /// A validated episode: joint positions and actions in memory, frames read on demand.
@@ -209,6 +255,7 @@ impl Episode {
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }
+    /// The cameras' names, in the episode's order.
     pub fn camera_names(&self) -> &[String] {
         &self.camera_names
     }
@@ -314,6 +361,7 @@ impl ReplayCamera {
         self.ended
     }
 
+    /// The episode this camera reads.
     pub fn episode(&self) -> &Arc<Episode> {
         &self.episode
     }

@@ -23,6 +23,7 @@ const PALETTE: [[u8; 3]; 8] = [
     [130, 60, 230],
 ];
 
+/// The outline of a synthetic shape.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ShapeKind {
     /// Axis-aligned rectangle: rows `centre_y ± half_height`, columns `centre_x ± half_width`.
@@ -34,11 +35,17 @@ pub enum ShapeKind {
 /// Where one shape is at an instant (pixel coordinates, inclusive extents).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Shape {
+    /// Rectangle or disc.
     pub kind: ShapeKind,
+    /// Its RGB fill.
     pub colour: [u8; 3],
+    /// Centre row, pixels.
     pub centre_y: usize,
+    /// Centre column, pixels.
     pub centre_x: usize,
+    /// Rows from the centre to the edge.
     pub half_height: usize,
+    /// Columns from the centre to the edge.
     pub half_width: usize,
 }
 

@@ -26,6 +26,7 @@ pub enum Intervention {
 }
 
 impl Intervention {
+    /// Every kind, in counting order.
     pub const ALL: [Intervention; 9] = [
         Intervention::Clamped,
         Intervention::RateLimited,
@@ -38,6 +39,7 @@ impl Intervention {
         Intervention::NoState,
     ];
 
+    /// The snake_case name used in reports and telemetry.
     pub const fn name(self) -> &'static str {
         match self {
             Intervention::Clamped => "clamped",
@@ -70,6 +72,7 @@ pub struct InterventionCounts {
 }
 
 impl InterventionCounts {
+    /// Ticks on which `kind` acted.
     pub fn get(&self, kind: Intervention) -> u64 {
         self.counts[kind.index()]
     }
@@ -79,6 +82,7 @@ impl InterventionCounts {
         Intervention::ALL.iter().map(|&kind| (kind, self.get(kind)))
     }
 
+    /// Ticks with an intervention, summed over kinds (a tick with two counts twice).
     pub fn total(&self) -> u64 {
         self.counts.iter().sum()
     }

@@ -18,7 +18,9 @@ pub const ALOHA_GRIPPER_MAX_STEP: f32 = 0.1;
 /// Where one joint may be commanded, in action units (radians; normalised for a gripper).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 pub struct JointLimit {
+    /// Lowest command, action units.
     pub min: f32,
+    /// Highest command, action units.
     pub max: f32,
     /// Largest change of the command from one write to the next.
     pub max_step: f32,

@@ -42,12 +42,22 @@ pub use limits::{
 /// Why limits or a config were refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum SafetyError {
+    /// No joint limits given.
     #[error("an arm needs at least one joint")]
     NoJoints,
+    /// More than [`MAX_JOINTS`] joints.
     #[error("at most {MAX_JOINTS} joints per arm, got {got}")]
-    TooManyJoints { got: usize },
+    TooManyJoints {
+        /// Joints given.
+        got: usize,
+    },
+    /// A joint limit that is not finite, has `min >= max`, or a `max_step` of 0 or less.
     #[error("joint {joint}: limits must be finite with min < max and max_step > 0")]
-    BadLimit { joint: usize },
+    BadLimit {
+        /// Index of the joint.
+        joint: usize,
+    },
+    /// `max_failed_reads` or `hold_after_ns` is 0.
     #[error("max_failed_reads and hold_after_ns must be at least 1")]
     BadConfig,
 }
@@ -98,6 +108,8 @@ pub struct ArmSafety {
 }
 
 impl ArmSafety {
+    /// The state machine for an arm with these joint limits (in command order), starting
+    /// with no measured state.
     pub fn new(limits: &[JointLimit], cfg: SafetyConfig) -> Result<Self, SafetyError> {
         if limits.is_empty() {
             return Err(SafetyError::NoJoints);
@@ -184,10 +196,12 @@ impl ArmSafety {
         self.write_towards(target)
     }
 
+    /// Ticks on which each kind of intervention acted so far.
     pub fn interventions(&self) -> &InterventionCounts {
         &self.counts
     }
 
+    /// The mode the arm is in now.
     pub fn state(&self) -> ArmMode {
         self.mode
     }
@@ -197,6 +211,7 @@ impl ArmSafety {
         self.ever_written.then(|| &self.last_write[..self.joints])
     }
 
+    /// Number of joints.
     pub fn joints(&self) -> usize {
         self.joints
     }
