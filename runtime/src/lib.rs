@@ -1,6 +1,5 @@
 #![doc = include_str!("../README.md")]
 
-pub mod alloc_count;
 pub mod bus_cycle;
 pub mod chunk;
 pub mod clock;

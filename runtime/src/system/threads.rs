@@ -6,6 +6,8 @@
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::{self, Scope, ScopedJoinHandle};
 
+use midmoe_alloc_count as alloc_count;
+
 use super::SystemError;
 use super::bus::{BusSchedule, BusStats, run_bus};
 use super::control::{ArmPort, ControlLoop, ControlTiming, run_control};
@@ -14,7 +16,6 @@ use super::policy_thread::PolicyStats;
 use super::record::TickRecorder;
 use super::wire::Wiring;
 use super::workers::ExpertStats;
-use crate::alloc_count;
 use crate::clock::Clock;
 use crate::jitter::bare_sleep_loop;
 use crate::latency::LatencyRecorder;
