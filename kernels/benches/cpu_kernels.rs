@@ -25,12 +25,13 @@ use criterion::{
 };
 use kernels::cpu::Activation;
 use kernels::cpu::attention::attention;
-use kernels::cpu::conv::{Conv2dShape, conv2d};
-use kernels::cpu::conv_prepared::PreparedConv;
+use kernels::cpu::conv::Conv2dShape;
+use kernels::cpu::conv::gemm::conv2d;
+use kernels::cpu::conv::int8::{ActivationQuant, QuantizedWeights};
+use kernels::cpu::conv::int8_packed::{PackedInt8Conv, conv2d_int8_packed};
+use kernels::cpu::conv::prepared::PreparedConv;
 use kernels::cpu::elementwise::{add, add_row, gelu};
 use kernels::cpu::image::{ResizeShape, resize_normalize};
-use kernels::cpu::int8::{ActivationQuant, QuantizedWeights};
-use kernels::cpu::int8_packed::{PackedInt8Conv, conv2d_int8_packed};
 use kernels::cpu::layout::transpose;
 use kernels::cpu::linear::linear;
 use kernels::cpu::norm::{layer_norm, softmax_rows};

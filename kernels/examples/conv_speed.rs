@@ -4,7 +4,8 @@
 use std::time::Instant;
 
 use kernels::cpu::Activation;
-use kernels::cpu::conv::{Conv2dShape, conv2d};
+use kernels::cpu::conv::Conv2dShape;
+use kernels::cpu::conv::gemm::conv2d;
 
 fn main() {
     let sh = |in_c, in_h, in_w, out_c, k, stride, pad| Conv2dShape {

@@ -6,8 +6,9 @@
 use std::time::Instant;
 
 use kernels::cpu::Activation;
-use kernels::cpu::conv::{Conv2dShape, conv2d};
-use kernels::cpu::int8::{ActivationQuant, QuantizedWeights, conv2d_int8, scratch_len};
+use kernels::cpu::conv::Conv2dShape;
+use kernels::cpu::conv::gemm::conv2d;
+use kernels::cpu::conv::int8::{ActivationQuant, QuantizedWeights, conv2d_int8, scratch_len};
 use kernels::gpu::ops::conv::int8::{self as gpu_int8, Conv2dInt8Params, pack_int8_weights};
 use kernels::gpu::ops::conv::{self as gpu_conv, Conv2dParams, ConvOperands};
 use kernels::gpu::testing::random;

@@ -6,9 +6,10 @@
 
 use std::sync::Arc;
 
-use kernels::cpu::conv_prepared::PreparedConv;
-use kernels::cpu::int8_packed::{self, PackedInt8Conv};
-use kernels::cpu::{attention, conv, elementwise, int8, layout, linear, norm, pool};
+use kernels::cpu::conv::int8_packed::{self, PackedInt8Conv};
+use kernels::cpu::conv::prepared::PreparedConv;
+use kernels::cpu::conv::{gemm, int8};
+use kernels::cpu::{attention, elementwise, layout, linear, norm, pool};
 
 use crate::plan::{Op, Plan, Storage, TensorId};
 
@@ -208,7 +209,7 @@ impl CpuExecutor {
                 ..
             } => match &self.prepared[index] {
                 Some(fast) => fast.run(view(x), b.map(view), residual.map(view), act, y, scratch),
-                None => conv::conv2d(
+                None => gemm::conv2d(
                     &shape,
                     view(x),
                     view(w),

@@ -5,7 +5,7 @@
 use kernels::arena::{self, ArenaLayout, Lifetime};
 use kernels::cpu::Activation;
 use kernels::cpu::conv::Conv2dShape;
-use kernels::cpu::int8::{ActivationQuant, QuantizedWeights};
+use kernels::cpu::conv::int8::{ActivationQuant, QuantizedWeights};
 
 /// A tensor of a plan.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]

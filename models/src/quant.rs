@@ -1,11 +1,11 @@
 //! int8 for the expert ResNets, as a pass over a finished f32 plan: calibrate the input range
 //! of every selected convolution on sample inputs, then replace those `Conv2d` ops by
 //! `Conv2dInt8` with per-output-channel symmetric int8 weights and a per-tensor 7-bit input
-//! quantisation (see `kernels::cpu::int8` for why 7 bits).
+//! quantisation (see `kernels::cpu::conv::int8` for why 7 bits).
 
 use std::sync::Arc;
 
-use kernels::cpu::int8::{self, ActivationQuant, QuantizedWeights};
+use kernels::cpu::conv::int8::{self, ActivationQuant, QuantizedWeights};
 
 use crate::exec_cpu::{CpuExecutor, ExecError};
 use crate::plan::{Op, Plan, TensorDesc};

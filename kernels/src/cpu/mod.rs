@@ -4,17 +4,8 @@
 
 pub mod attention;
 pub mod conv;
-#[cfg(target_arch = "x86_64")]
-mod conv_direct;
-#[cfg(target_arch = "x86_64")]
-pub mod conv_narrow;
-pub mod conv_prepared;
-#[cfg(test)]
-mod conv_testing;
 pub mod elementwise;
 pub mod image;
-pub mod int8;
-pub mod int8_packed;
 pub mod layout;
 pub mod linear;
 pub mod norm;
@@ -22,9 +13,6 @@ pub mod parallel;
 pub mod pool;
 pub mod sgemm;
 pub mod vmath;
-pub mod winograd;
-#[cfg(target_arch = "x86_64")]
-pub mod winograd_lanes;
 
 /// An activation fused into the op that produces its input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

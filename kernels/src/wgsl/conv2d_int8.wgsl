@@ -1,4 +1,4 @@
-// Conv2d int8 (plan op Conv2dInt8), the arithmetic of kernels::cpu::int8::conv2d_int8:
+// Conv2d int8 (plan op Conv2dInt8), the arithmetic of kernels::cpu::conv::int8::conv2d_int8:
 //   q(x)  = u32(clamp(x · inv_scale + zero_point, 0, 127) + 0.5)   (7-bit, per tensor)
 //   acc   = Σₖ q(x)ₖ · wₖ   (int32; taps outside the image are q = zero_point)
 //   y     = act(f32(acc − zero_point · row_sum[c]) · (x_scale · w_scale[c]) + bias + residual)

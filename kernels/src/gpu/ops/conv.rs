@@ -1,7 +1,7 @@
 //! Convolution kernels: plan ops `Conv2d` (f32, `conv2d.wgsl`) and `Conv2dInt8`
 //! ([`int8`], `conv2d_int8.wgsl`).
 //!
-//! [`WGSL`] computes exactly what [`crate::cpu::conv::conv2d`] does: batch 1, NCHW input
+//! [`WGSL`] computes exactly what [`crate::cpu::conv::gemm::conv2d`] does: batch 1, NCHW input
 //! `[in_c, in_h, in_w]`, weights `[out_c, in_c, kh, kw]`, output and residual
 //! `[out_c, out_h, out_w]`, `y = act(conv(x, w) + bias + residual)` (bias, then residual,
 //! then the activation, as the CPU epilogue). Every invocation computes 4 output channels ×

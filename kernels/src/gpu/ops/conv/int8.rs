@@ -1,4 +1,4 @@
-//! Plan op `Conv2dInt8` on the GPU: [`crate::cpu::int8::conv2d_int8`]'s arithmetic, with
+//! Plan op `Conv2dInt8` on the GPU: [`crate::cpu::conv::int8::conv2d_int8`]'s arithmetic, with
 //! int32 accumulators equal to the CPU's bit for bit (see the header of
 //! `conv2d_int8.wgsl`): per-output-channel symmetric int8 weights, the input quantised per
 //! tensor to 7 bits with a zero point ([`ActivationQuant`]), `dot4I8Packed`, then
@@ -10,7 +10,7 @@
 use super::{ConvOperands, HAS_BIAS, HAS_RESIDUAL, ParamsError, act_code, dim, grid, tiles, word};
 use crate::cpu::Activation;
 use crate::cpu::conv::Conv2dShape;
-use crate::cpu::int8::{ActivationQuant, QuantizedWeights};
+use crate::cpu::conv::int8::{ActivationQuant, QuantizedWeights};
 
 /// The int8 convolution shader (entry point `main`).
 pub const WGSL: &str = include_str!("../../../wgsl/conv2d_int8.wgsl");

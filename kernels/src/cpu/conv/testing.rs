@@ -1,8 +1,9 @@
 //! Test support shared by the convolution forms: deterministic data and the check of a form
-//! against [`super::conv::reference_conv2d`] on NaN-poisoned outputs.
+//! against [`super::reference::reference_conv2d`] on NaN-poisoned outputs.
 
-use super::Activation;
-use super::conv::{Conv2dShape, reference_conv2d};
+use super::Conv2dShape;
+use super::reference::reference_conv2d;
+use crate::cpu::Activation;
 
 /// Deterministic pseudo-random values in [-1, 1).
 pub(crate) fn values(n: usize, seed: u64) -> Vec<f32> {

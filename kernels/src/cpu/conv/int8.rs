@@ -11,8 +11,8 @@
 //! 32); the input is quantised and im2col'ed into `[out_h·out_w, k_padded]` (each output
 //! pixel's patch contiguous), padding pixels = the zero point (i.e. 0.0).
 
-use super::Activation;
-use super::conv::Conv2dShape;
+use super::Conv2dShape;
+use crate::cpu::Activation;
 
 /// Elements of k per SIMD step.
 pub const K_BLOCK: usize = 32;
@@ -162,7 +162,7 @@ pub fn conv2d_int8(
         run(0, half, y_lo);
         run(half, w.out_c, y_hi);
     } else {
-        super::parallel::join(|| run(0, half, y_lo), || run(half, w.out_c, y_hi));
+        crate::cpu::parallel::join(|| run(0, half, y_lo), || run(half, w.out_c, y_hi));
     }
 }
 
@@ -404,7 +404,7 @@ unsafe fn dot_u8_i8_avx2(a: &[u8], b: &[i8]) -> i32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::conv::conv2d;
+    use crate::cpu::conv::gemm::conv2d;
     use proptest::prelude::*;
 
     proptest! {

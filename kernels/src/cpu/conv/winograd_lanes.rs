@@ -5,25 +5,25 @@
 //! blocks; with 20 tiles that form re-reads `V` for every 8 output channels and lost to the
 //! direct conv in the network. Here each of the 16 GEMMs is
 //! `Mᵀ[ξ] (tiles × out_c) = Vᵀ[ξ] (tiles × in_c) · U[ξ] (in_c × out_c)` on
-//! [`super::conv_narrow`]'s kernel: per input channel one vector of 16 output channels'
+//! [`super::narrow`]'s kernel: per input channel one vector of 16 output channels'
 //! `U` and a broadcast of each tile's `V` (20 accumulators, every lane used), 2.25× fewer
 //! multiply-adds than the direct conv. `Vᵀ[ξ]` (`in_c × tiles`, 20 KiB at 256 channels)
 //! stays in L1 while the 16-channel blocks of `U[ξ]` stream past it in the order they are
 //! stored.
 //!
-//! Three phases, each split across [`super::parallel::join`]'s halves: the input transform
+//! Three phases, each split across [`crate::cpu::parallel::join`]'s halves: the input transform
 //! (per input channel, the tiles-in-lanes code of [`super::winograd`]), the 16 GEMMs (per
 //! ξ), and the output transform with the epilogue (per 16 output channels).
 
 use std::arch::x86_64::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use super::Activation;
-use super::conv::{Conv2dShape, single_threaded};
-use super::conv_narrow::kernel_dispatch;
-use super::parallel::{self, SharedMut, TwoEnded};
-use super::sgemm::Isa;
+use super::narrow::kernel_dispatch;
 use super::winograd::{Grid, XI, input_transform, transform_weights, xi_stride};
+use super::{Conv2dShape, single_threaded};
+use crate::cpu::Activation;
+use crate::cpu::parallel::{self, SharedMut, TwoEnded};
+use crate::cpu::sgemm::Isa;
 
 /// Tile counts this form runs: below, the weights (16/9 of the conv's) cost more than the
 /// multiply-adds saved; above, the tiles-in-lanes form or the direct conv.
@@ -323,7 +323,7 @@ unsafe fn output_block(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::conv_testing::{assert_matches_reference, values};
+    use crate::cpu::conv::testing::{assert_matches_reference, values};
 
     fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {
         let Some(form) = WinogradLanes::new(&s, &values(s.weight_len(), seed + 1)) else {

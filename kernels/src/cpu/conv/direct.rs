@@ -18,10 +18,10 @@
 
 use std::arch::x86_64::*;
 
-use super::Activation;
-use super::conv::Conv2dShape;
-use super::parallel::{TwoEnded, rows_to_fill};
-use super::sgemm::Epilogue;
+use super::Conv2dShape;
+use crate::cpu::Activation;
+use crate::cpu::parallel::{TwoEnded, rows_to_fill};
+use crate::cpu::sgemm::Epilogue;
 
 const MR: usize = 8;
 const NR: usize = 48;

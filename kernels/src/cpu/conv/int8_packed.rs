@@ -20,17 +20,15 @@
 //! Micro-kernels: AVX-512 VNNI 8 channels × 32 (or 16) positions; AVX2 4 × 16
 //! (`vpmaddubsw` + `vpmaddwd`, no saturation with 7-bit activations); portable 4 × 16.
 
-use super::Activation;
-use super::conv::{Conv2dShape, single_threaded};
 use super::int8::{ActivationQuant, QuantizedWeights};
-use super::parallel::{self, SharedMut, TwoEnded};
+use super::{Conv2dShape, PARALLEL_MACS, single_threaded};
+use crate::cpu::Activation;
+use crate::cpu::parallel::{self, SharedMut, TwoEnded};
 
 /// Input channels per depth group (one i32 lane of `vpdpbusd`).
 const GROUP: usize = 4;
 const MR_MAX: usize = 8;
 const NR_MAX: usize = 32;
-/// Below this many multiply-adds a fork/join costs more than it saves.
-const PARALLEL_MACS: usize = 1 << 18;
 
 /// Which int8 micro-kernel runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -532,7 +530,7 @@ unsafe fn epilogue_scalar(
 mod x86 {
     use super::{Epi, GROUP, MR_MAX, NR_MAX, PackedInt8Conv, PanelMap};
     use crate::cpu::Activation;
-    use crate::cpu::conv_direct::{compress_store, expand_load};
+    use crate::cpu::conv::direct::{compress_store, expand_load};
     use std::arch::x86_64::*;
 
     /// AVX-512 VNNI 8 × (16·V): 8·V accumulators; per tap V B loads, 8 broadcasts.
@@ -701,8 +699,8 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::conv_testing::values;
-    use crate::cpu::int8::{QuantizedWeights, conv2d_int8, scratch_len};
+    use crate::cpu::conv::int8::{QuantizedWeights, conv2d_int8, scratch_len};
+    use crate::cpu::conv::testing::values;
     use proptest::prelude::*;
 
     /// Every available kernel equals the reference int8 conv bit for bit.

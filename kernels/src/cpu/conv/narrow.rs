@@ -2,7 +2,7 @@
 //! AVX-512, with output channels as the vector dimension.
 //!
 //! Such a conv is weight-bandwidth bound: a 512→512 3×3 streams 9.4 MB of weights for 20
-//! positions. [`super::conv::conv2d`] puts positions in the lanes (20 of 32 used) and reads
+//! positions. [`super::gemm::conv2d`] puts positions in the lanes (20 of 32 used) and reads
 //! its weights as stored, eight rows at a time; here every lane is an output channel, and
 //! the weights are repacked once, at load, in the exact order the kernel reads them
 //! (`[chunk of 64 output channels][depth block][16 channels][depth][16]`), so each half's
@@ -18,10 +18,10 @@
 use std::arch::x86_64::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use super::Activation;
-use super::conv::{Conv2dShape, single_threaded};
-use super::parallel::{self, SharedMut};
-use super::sgemm::Isa;
+use super::{Conv2dShape, single_threaded};
+use crate::cpu::Activation;
+use crate::cpu::parallel::{self, SharedMut};
+use crate::cpu::sgemm::Isa;
 
 /// Most output positions (one accumulator each, plus the weight vector: 25 of 32 registers).
 const MAX_POSITIONS: usize = 24;
@@ -321,7 +321,7 @@ unsafe fn kernel<const P: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::conv_testing::{assert_matches_reference, values};
+    use crate::cpu::conv::testing::{assert_matches_reference, values};
     use proptest::prelude::*;
 
     fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {

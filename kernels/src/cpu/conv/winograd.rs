@@ -5,10 +5,10 @@
 //! multiply-adds than the direct conv (Lavin & Gray, "Fast Algorithms for Convolutional
 //! Neural Networks", 2016). Deeper layers have too few tiles to fill a GEMM block: layer3's
 //! 12–24 tiles take the output-channel-lane form (`winograd_lanes`, AVX-512), layer4's
-//! handful `conv_narrow` (Winograd's weights are 16/9 larger, and layer4 is bound by them).
+//! handful `narrow` (Winograd's weights are 16/9 larger, and layer4 is bound by them).
 //!
 //! - `U[ξ][out_c][in_c] = G g Gᵀ` is made once, at load ([`WinogradConv::new`]).
-//! - Each half of [`super::parallel::join`] first splits every input channel, zero-padded,
+//! - Each half of [`crate::cpu::parallel::join`] first splits every input channel, zero-padded,
 //!   into even/odd column planes (its own copy: no barrier), so the 4×4 patches of 16
 //!   consecutive tiles of a tile row are 16 contiguous loads.
 //! - Then it claims blocks of 48 tiles (and, where there are fewer than four blocks, half
@@ -22,10 +22,10 @@
 //! Error against the direct conv is a few f32 ulps of the output's scale (the transforms
 //! only add, subtract and halve).
 
-use super::Activation;
-use super::conv::{Conv2dShape, single_threaded};
-use super::parallel::{self, SharedMut, TwoEnded, rows_to_fill};
-use super::sgemm::Isa;
+use super::{Conv2dShape, single_threaded};
+use crate::cpu::Activation;
+use crate::cpu::parallel::{self, SharedMut, TwoEnded, rows_to_fill};
+use crate::cpu::sgemm::Isa;
 
 /// Transform points per tile (4 × 4).
 pub(super) const XI: usize = 16;
@@ -987,7 +987,7 @@ mod x86 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::conv_testing::{assert_matches_reference, values};
+    use crate::cpu::conv::testing::{assert_matches_reference, values};
 
     fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {
         let wc = WinogradConv::new(&s, &values(s.weight_len(), seed + 1)).expect("applies");

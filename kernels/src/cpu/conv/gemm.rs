@@ -1,96 +1,29 @@
-//! 2-D convolution, NCHW (batch 1), weights `[out_c, in_c, kh, kw]`, with the bias, a
-//! residual add and ReLU fused (the folded-BatchNorm ResNet block's epilogue).
+//! The default f32 form, for every shape: a GEMM
+//! `y[out_c, oh·ow] = W[out_c, in_c·kh·kw] · col[in_c·kh·kw, oh·ow]`, with the bias, a
+//! residual add and the activation fused into the micro-kernel's epilogue.
 //!
-//! [`conv2d`] is a GEMM: `y[out_c, oh·ow] = W[out_c, in_c·kh·kw] · col[in_c·kh·kw, oh·ow]`.
-//! The weights are read as stored (the micro-kernel broadcasts them, see [`super::sgemm`]);
-//! `col` (im2col) is written straight into the micro-kernel's packed-panel layout in the
-//! caller's scratch, so nothing is allocated per call. Two halves on
-//! [`super::parallel::join`], sharing work dynamically (a shared machine descheduling one
-//! thread must not stall the other):
+//! The weights are read as stored (the micro-kernel broadcasts them, see
+//! [`crate::cpu::sgemm`]); `col` (im2col) is written straight into the micro-kernel's
+//! packed-panel layout in the caller's scratch, so nothing is allocated per call. Two halves
+//! on [`crate::cpu::parallel::join`], sharing work dynamically (a shared machine descheduling
+//! one thread must not stall the other):
 //! - many output positions: each half takes the next panel, packs it into its own scratch
 //!   slot (it stays in L1/L2) and runs every output channel over it;
 //! - few positions ([`Conv2dShape::is_narrow`], the deep layers: 4×5 at 120×160): each half
 //!   packs the small im2col matrix and the halves take chunks of output channels;
 //! - stride 1 or 2 with AVX-512 on enough positions (conv1, layer1, layer2): no im2col at
-//!   all, see `conv_direct`.
+//!   all, see `direct`.
 //!
-//! [`reference_conv2d`] is the naive loop nest the fast path is tested against.
+//! [`reference_conv2d`] is the naive loop nest this form is tested against, and what it
+//! falls back to on slices shorter than the shape.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use super::Activation;
-use super::parallel::{self, SharedMut};
-use super::sgemm::{self, Epilogue, Isa, KC, NR_MAX};
-
-/// Shape of one convolution.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Conv2dShape {
-    pub in_c: usize,
-    pub in_h: usize,
-    pub in_w: usize,
-    pub out_c: usize,
-    pub kh: usize,
-    pub kw: usize,
-    pub stride: usize,
-    pub pad: usize,
-}
-
-impl Conv2dShape {
-    /// Output rows (0 for a window that does not fit or stride 0).
-    pub const fn out_h(&self) -> usize {
-        if self.stride == 0 || self.in_h + 2 * self.pad < self.kh {
-            return 0;
-        }
-        (self.in_h + 2 * self.pad - self.kh) / self.stride + 1
-    }
-    /// Output columns (0 for a window that does not fit or stride 0).
-    pub const fn out_w(&self) -> usize {
-        if self.stride == 0 || self.in_w + 2 * self.pad < self.kw {
-            return 0;
-        }
-        (self.in_w + 2 * self.pad - self.kw) / self.stride + 1
-    }
-    pub const fn input_len(&self) -> usize {
-        self.in_c * self.in_h * self.in_w
-    }
-    pub const fn output_len(&self) -> usize {
-        self.out_c * self.out_h() * self.out_w()
-    }
-    pub const fn weight_len(&self) -> usize {
-        self.out_c * self.in_c * self.kh * self.kw
-    }
-    /// Multiply-adds of one call.
-    pub const fn macs(&self) -> usize {
-        self.output_len() * self.in_c * self.kh * self.kw
-    }
-    /// GEMM depth: `in_c · kh · kw`.
-    pub const fn depth(&self) -> usize {
-        self.in_c * self.kh * self.kw
-    }
-    /// Few output positions (the deep layers): [`conv2d`] splits output channels, not
-    /// positions, between its two threads.
-    pub const fn is_narrow(&self) -> bool {
-        (self.out_h() * self.out_w()).div_ceil(NR_MAX) < 8
-    }
-    /// Scratch elements [`conv2d`] needs: wide convs, one packed im2col panel per thread;
-    /// narrow ones, the whole im2col matrix per thread (columns rounded up to [`NR_MAX`]).
-    /// Stride-1 convs that the AVX-512 path runs without im2col also need room for two
-    /// padded copies of the input.
-    pub const fn scratch_len(&self) -> usize {
-        let cols = (self.out_h() * self.out_w()).div_ceil(NR_MAX) * NR_MAX;
-        let packed = if self.is_narrow() {
-            2 * self.depth() * cols
-        } else {
-            2 * self.depth() * NR_MAX
-        };
-        #[cfg(target_arch = "x86_64")]
-        if !self.is_narrow() && super::conv_direct::applies(self) {
-            let direct = 2 * super::conv_direct::scratch_half(self);
-            return if direct > packed { direct } else { packed };
-        }
-        packed
-    }
-}
+use super::reference::reference_conv2d;
+use super::{Conv2dShape, PARALLEL_MACS, single_threaded};
+use crate::cpu::Activation;
+use crate::cpu::parallel::{self, SharedMut};
+use crate::cpu::sgemm::{self, Epilogue, Isa, KC, NR_MAX};
 
 /// y = act(conv(x, w) + b + residual).
 ///
@@ -133,7 +66,7 @@ pub fn conv2d(
     // cache lines).
     let panels = parallel::TwoEnded::new(n_panels);
     #[cfg(target_arch = "x86_64")]
-    let direct = parallel::TwoEnded::new(super::conv_direct::items(s));
+    let direct = parallel::TwoEnded::new(super::direct::items(s));
     let col = SharedMut(scratch.as_mut_ptr());
     let out = SharedMut(y.as_mut_ptr());
     let wp = SharedMut(w.as_ptr().cast_mut());
@@ -169,13 +102,11 @@ pub fn conv2d(
             };
         };
         #[cfg(target_arch = "x86_64")]
-        if !narrow && isa == Isa::Avx512 && super::conv_direct::applies(s) {
-            let len = super::conv_direct::scratch_half(s);
+        if !narrow && isa == Isa::Avx512 && super::direct::applies(s) {
+            let len = super::direct::scratch_half(s);
             let xpad = unsafe { std::slice::from_raw_parts_mut(col.ptr().add(h * len), len) };
             // SAFETY: AVX-512 detected, the shape qualifies, slices sized by `sizes_ok`.
-            unsafe {
-                super::conv_direct::run_half(s, x, wp.ptr(), out.ptr(), &epi, xpad, h, &direct)
-            };
+            unsafe { super::direct::run_half(s, x, wp.ptr(), out.ptr(), &epi, xpad, h, &direct) };
             return;
         }
         if !narrow {
@@ -222,17 +153,6 @@ pub fn conv2d(
     } else {
         parallel::join(|| half(0), || half(1));
     }
-}
-
-/// Below this many multiply-adds a fork/join costs more than it saves.
-const PARALLEL_MACS: usize = 1 << 18;
-
-/// `MIDMOE_THREADS=1` runs the convolutions on the calling thread only (for 1-thread
-/// comparisons; the default is the two-way [`parallel::join`]).
-pub fn single_threaded() -> bool {
-    use std::sync::OnceLock;
-    static ONE: OnceLock<bool> = OnceLock::new();
-    *ONE.get_or_init(|| std::env::var("MIDMOE_THREADS").is_ok_and(|v| v.trim() == "1"))
 }
 
 /// Writes the im2col columns `[j0, j0 + nr)` (output positions, row-major) of every depth
@@ -399,57 +319,10 @@ mod x86 {
     }
 }
 
-/// The naive loop nest (bounds-checked, single-threaded): the fast path's test oracle.
-pub fn reference_conv2d(
-    s: &Conv2dShape,
-    x: &[f32],
-    w: &[f32],
-    b: Option<&[f32]>,
-    residual: Option<&[f32]>,
-    act: Activation,
-    y: &mut [f32],
-    _scratch: &mut [f32],
-) {
-    let (oh, ow) = (s.out_h(), s.out_w());
-    for oc in 0..s.out_c {
-        let bias = b.and_then(|b| b.get(oc)).copied().unwrap_or(0.0);
-        for oy in 0..oh {
-            for ox in 0..ow {
-                let mut acc = bias;
-                for ic in 0..s.in_c {
-                    for ky in 0..s.kh {
-                        let iy = (oy * s.stride + ky) as isize - s.pad as isize;
-                        if iy < 0 || iy >= s.in_h as isize {
-                            continue;
-                        }
-                        for kx in 0..s.kw {
-                            let ix = (ox * s.stride + kx) as isize - s.pad as isize;
-                            if ix < 0 || ix >= s.in_w as isize {
-                                continue;
-                            }
-                            let xi = (ic * s.in_h + iy as usize) * s.in_w + ix as usize;
-                            let wi = ((oc * s.in_c + ic) * s.kh + ky) * s.kw + kx;
-                            acc += x.get(xi).copied().unwrap_or(0.0)
-                                * w.get(wi).copied().unwrap_or(0.0);
-                        }
-                    }
-                }
-                let yi = (oc * oh + oy) * ow + ox;
-                if let Some(r) = residual.and_then(|r| r.get(yi)) {
-                    acc += r;
-                }
-                if let Some(slot) = y.get_mut(yi) {
-                    *slot = act.apply(acc);
-                }
-            }
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::conv_testing::assert_matches_reference;
+    use crate::cpu::conv::testing::assert_matches_reference;
     use proptest::prelude::*;
 
     fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {

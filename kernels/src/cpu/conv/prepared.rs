@@ -1,16 +1,16 @@
 //! A convolution whose weights were transformed at load for a faster algorithm than
-//! [`super::conv::conv2d`] on this CPU: Winograd F(2×2, 3×3) for the 3×3 stride-1 convs
+//! [`super::gemm::conv2d`] on this CPU: Winograd F(2×2, 3×3) for the 3×3 stride-1 convs
 //! (tiles in the lanes where there are ≥ 64 tiles, output channels where there are 12–24),
 //! output-channel lanes for the convs with very few positions. The executor builds one per
 //! conv op where [`PreparedConv::new`] finds one, and runs `conv2d` for the rest.
 
-use super::Activation;
-use super::conv::Conv2dShape;
+use super::Conv2dShape;
 #[cfg(target_arch = "x86_64")]
-use super::conv_narrow::NarrowConv;
+use super::narrow::NarrowConv;
 use super::winograd::WinogradConv;
 #[cfg(target_arch = "x86_64")]
 use super::winograd_lanes::WinogradLanes;
+use crate::cpu::Activation;
 
 #[derive(Debug, Clone)]
 pub enum PreparedConv {
