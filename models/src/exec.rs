@@ -5,7 +5,7 @@
 //! — on the CPU, then moved to the device with [`Policy::to_gpu`](crate::policy::Policy::to_gpu).
 
 use crate::exec_cpu::{CpuExecutor, ExecError};
-use crate::plan::{Plan, TensorId};
+use crate::plan::{InputId, Plan, TensorId};
 
 #[cfg(feature = "gpu")]
 use crate::exec_gpu::GpuExecutor;
@@ -91,6 +91,8 @@ impl Executor {
         }
     }
 
+    /// Sets the input `name` (found by name on each call; see
+    /// [`set_input_id`](Self::set_input_id) for inputs set on every run).
     pub fn set_input(&mut self, name: &str, data: &[f32]) -> Result<(), ExecError> {
         match self {
             Self::Cpu(e) => e.set_input(name, data),
@@ -99,7 +101,8 @@ impl Executor {
         }
     }
 
-    pub fn set_input_id(&mut self, id: TensorId, data: &[f32]) -> Result<(), ExecError> {
+    /// Sets input `id`, resolved once with [`Plan::find_input`].
+    pub fn set_input_id(&mut self, id: InputId, data: &[f32]) -> Result<(), ExecError> {
         match self {
             Self::Cpu(e) => e.set_input_id(id, data),
             #[cfg(feature = "gpu")]

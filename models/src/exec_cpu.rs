@@ -11,13 +11,15 @@ use kernels::cpu::conv::prepared::PreparedConv;
 use kernels::cpu::conv::{gemm, int8};
 use kernels::cpu::{attention, elementwise, layout, linear, norm, pool};
 
-use crate::plan::{Op, Plan, Storage, TensorId};
+use crate::plan::{InputId, Op, Plan, Storage, TensorId};
 
 /// Why a run could not start.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ExecError {
     #[error("no input named {0}")]
     UnknownInput(String),
+    #[error("no input {} in this plan (an id resolved on a plan with other inputs)", .0.index())]
+    NoInput(InputId),
     #[error("input {name}: {got} values, the plan needs {want}")]
     InputLength {
         name: String,
@@ -105,23 +107,21 @@ impl CpuExecutor {
         Arc::clone(&self.plan)
     }
 
-    /// Copies `data` into the input `name`.
+    /// Copies `data` into the input `name` (found by name on each call: code that sets an
+    /// input on every run resolves it once with [`Plan::find_input`] and calls
+    /// [`set_input_id`](Self::set_input_id)).
     pub fn set_input(&mut self, name: &str, data: &[f32]) -> Result<(), ExecError> {
         let id = self
             .plan
-            .input(name)
+            .find_input(name)
             .ok_or_else(|| ExecError::UnknownInput(name.to_owned()))?;
-        self.set(id, data, name)
+        self.set_input_id(id, data)
     }
 
-    /// Copies `data` into input tensor `id`.
-    pub fn set_input_id(&mut self, id: TensorId, data: &[f32]) -> Result<(), ExecError> {
-        let name = self.plan.tensor(id).name.clone();
-        self.set(id, data, &name)
-    }
-
-    fn set(&mut self, id: TensorId, data: &[f32], name: &str) -> Result<(), ExecError> {
-        let want = self.plan.tensor(id).len();
+    /// Copies `data` into input `id`.
+    pub fn set_input_id(&mut self, id: InputId, data: &[f32]) -> Result<(), ExecError> {
+        let (name, tensor) = self.plan.input_at(id).ok_or(ExecError::NoInput(id))?;
+        let want = self.plan.tensor(tensor).len();
         if data.len() != want {
             return Err(ExecError::InputLength {
                 name: name.to_owned(),
@@ -135,7 +135,7 @@ impl CpuExecutor {
                 index,
             });
         }
-        let off = self.plan.offsets[id.0 as usize];
+        let off = self.plan.offsets[tensor.0 as usize];
         self.arena[off..off + want].copy_from_slice(data);
         Ok(())
     }
@@ -351,6 +351,48 @@ mod tests {
             ex.set_input("x", &[f32::NAN; 6]),
             Err(ExecError::NonFinite { index: 0, .. })
         ));
+    }
+
+    #[test]
+    fn inputs_resolved_once_are_set_by_id() {
+        let mut b = PlanBuilder::new();
+        let x = b.input("x", &[2]);
+        let z = b.input("z", &[2]);
+        let s = b.tensor("s", &[2]);
+        b.push(Op::Add { a: x, b: z, y: s }).unwrap();
+        b.output("s", s);
+        let plan = Arc::new(b.finish());
+        assert_eq!(plan.find_input("s"), None, "an output is not an input");
+        assert_eq!(plan.find_input("nope"), None);
+        let (xi, zi) = (plan.find_input("x").unwrap(), plan.find_input("z").unwrap());
+        assert_eq!(plan.input_at(zi), Some(("z", z)));
+        assert_eq!(plan.input("x"), Some(x));
+        let mut ex = CpuExecutor::new(Arc::clone(&plan));
+        ex.set_input_id(xi, &[1., 2.]).unwrap();
+        ex.set_input_id(zi, &[10., 20.]).unwrap();
+        ex.run();
+        assert_eq!(ex.output("s").unwrap(), &[11., 22.]);
+        assert_eq!(
+            ex.set_input_id(zi, &[1.]),
+            Err(ExecError::InputLength {
+                name: "z".into(),
+                got: 1,
+                want: 2
+            })
+        );
+        assert_eq!(
+            ex.set_input("nope", &[1., 2.]),
+            Err(ExecError::UnknownInput("nope".into()))
+        );
+        // An id of a plan with more inputs is refused, not written anywhere.
+        let mut one = PlanBuilder::new();
+        let only = one.input("x", &[2]);
+        one.output("x", only);
+        let mut small = CpuExecutor::new(Arc::new(one.finish()));
+        assert_eq!(
+            small.set_input_id(zi, &[1., 2.]),
+            Err(ExecError::NoInput(zi))
+        );
     }
 
     #[test]

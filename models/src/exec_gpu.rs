@@ -17,7 +17,7 @@ use kernels::gpu::ops::{ddim, linear};
 use kernels::gpu::{GpuContext, GpuError, ShaderChecks, bytemuck, wgpu};
 
 use crate::exec_cpu::ExecError;
-use crate::plan::{Plan, Storage, TensorId};
+use crate::plan::{InputId, Plan, Storage, TensorId};
 
 mod denoise;
 mod lower;
@@ -418,33 +418,35 @@ impl GpuExecutor {
     }
 
     /// Writes `data` into the input `name` (queued; it lands before the next run's kernels).
+    /// Found by name on each call: see [`set_input_id`](Self::set_input_id).
     pub fn set_input(&mut self, name: &str, data: &[f32]) -> Result<(), ExecError> {
         let id = self
             .plan
-            .input(name)
+            .find_input(name)
             .ok_or_else(|| ExecError::UnknownInput(name.to_owned()))?;
         self.set_input_id(id, data)
     }
 
-    /// Writes `data` into input tensor `id`.
-    pub fn set_input_id(&mut self, id: TensorId, data: &[f32]) -> Result<(), ExecError> {
-        let desc = self.plan.tensor(id);
+    /// Writes `data` into input `id`, resolved once with [`Plan::find_input`].
+    pub fn set_input_id(&mut self, id: InputId, data: &[f32]) -> Result<(), ExecError> {
+        let (name, tensor) = self.plan.input_at(id).ok_or(ExecError::NoInput(id))?;
+        let desc = self.plan.tensor(tensor);
         let want = desc.len();
         if data.len() != want {
             return Err(ExecError::InputLength {
-                name: desc.name.clone(),
+                name: name.to_owned(),
                 got: data.len(),
                 want,
             });
         }
         if let Some(index) = data.iter().position(|v| !v.is_finite()) {
             return Err(ExecError::NonFinite {
-                name: desc.name.clone(),
+                name: name.to_owned(),
                 index,
             });
         }
         if want > 0 && desc.storage == Storage::Activation {
-            let word = self.arena_word + self.plan.offsets[id.0 as usize] as u64;
+            let word = self.arena_word + self.plan.offsets[tensor.0 as usize] as u64;
             self.ctx
                 .queue
                 .write_buffer(&self.mem, word * 4, bytemuck::cast_slice(data));

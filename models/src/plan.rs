@@ -11,6 +11,20 @@ use kernels::cpu::conv::int8::{ActivationQuant, QuantizedWeights};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct TensorId(pub u32);
 
+/// One of a plan's inputs, found by name once ([`Plan::find_input`]) so that setting it on
+/// every run is an index, not a search by name: its position in [`Plan::inputs`]. It
+/// addresses the same input in every plan with the same inputs (a plan moved to another
+/// backend, or int8-quantised by [`crate::quant::quantize`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct InputId(usize);
+
+impl InputId {
+    /// The position in [`Plan::inputs`].
+    pub fn index(self) -> usize {
+        self.0
+    }
+}
+
 /// Where a tensor lives.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Storage {
@@ -409,11 +423,20 @@ impl Plan {
     pub fn tensor(&self, id: TensorId) -> &TensorDesc {
         &self.tensors[id.0 as usize]
     }
+    /// The tensor of the input named `name`.
     pub fn input(&self, name: &str) -> Option<TensorId> {
+        let id = self.find_input(name)?;
+        self.input_at(id).map(|(_, tensor)| tensor)
+    }
+    /// The input named `name`, to resolve once and set by id on every run.
+    pub fn find_input(&self, name: &str) -> Option<InputId> {
+        self.inputs.iter().position(|(n, _)| n == name).map(InputId)
+    }
+    /// The name and tensor of input `id` (`None`: an id of a plan with other inputs).
+    pub fn input_at(&self, id: InputId) -> Option<(&str, TensorId)> {
         self.inputs
-            .iter()
-            .find(|(n, _)| n == name)
-            .map(|(_, id)| *id)
+            .get(id.0)
+            .map(|(name, tensor)| (name.as_str(), *tensor))
     }
     pub fn output(&self, name: &str) -> Option<TensorId> {
         self.outputs

@@ -18,7 +18,7 @@ use crate::config::ModelConfig;
 use crate::ddim::{DdimError, DdimLoop, DdimScheduler, LoopError, StepOptions};
 use crate::exec::{BackendKind, Executor, RunError};
 use crate::exec_cpu::{CpuExecutor, ExecError};
-use crate::plan::{Plan, TensorId};
+use crate::plan::{InputId, Plan, TensorId};
 use crate::transformer::{BuildError, WeightSource, ZeroWeights, timestep_sinusoid};
 use crate::weights::WeightSet;
 use plans::{Dims, io};
@@ -40,6 +40,12 @@ pub enum PolicyError {
     },
     #[error("the {0} plan lacks its {1} tensor")]
     MissingTensor(&'static str, String),
+    #[error("{what} {index}: the policy has {count}")]
+    NoSuch {
+        what: &'static str,
+        index: usize,
+        count: usize,
+    },
     #[error("camera frame {height}×{width}×3: got {bytes} bytes")]
     Frame {
         height: usize,
@@ -78,11 +84,14 @@ pub struct PolicyHead {
     obs: Executor,
     /// On wgpu: the denoise step with the whole DDIM loop in one submit.
     step: Executor,
-    /// Output ids in the observation plan and input names of the step plan, per layer.
-    kv: Vec<[(TensorId, String); 2]>,
-    camera_inputs: Vec<String>,
-    expert_inputs: Vec<String>,
-    out: TensorId,
+    /// Per layer, the K and V: output of the observation plan, input of the step plan.
+    kv: Vec<[(TensorId, InputId); 2]>,
+    /// The observation plan's inputs, resolved once at build (set on every observation).
+    camera_inputs: Vec<InputId>,
+    expert_inputs: Vec<InputId>,
+    qpos: InputId,
+    /// The step plan's inputs and output, set and read on every DDIM step.
+    step_io: StepIo,
     scheduler: DdimScheduler,
     ddim: DdimLoop,
     options: StepOptions,
@@ -115,21 +124,36 @@ impl PolicyHead {
             plans::Cameras::Features => io::camera_feature,
             plans::Cameras::Trunks { .. } => io::camera_image,
         };
+        let obs_input = |name: &str| find_input(obs.plan(), "observation", name);
+        let step_input = |name: &str| find_input(step.plan(), "denoise", name);
         let kv = (0..dims.decoder_layers)
             .map(|l| {
                 let (k, v) = io::kv(l);
-                let id = |n: &String| {
-                    obs.plan()
+                let pair = |n: &str| {
+                    let out = obs
+                        .plan()
                         .output(n)
-                        .ok_or_else(|| PolicyError::MissingTensor("observation", n.clone()))
+                        .ok_or_else(|| PolicyError::MissingTensor("observation", n.to_owned()))?;
+                    Ok::<_, PolicyError>((out, step_input(n)?))
                 };
-                Ok([(id(&k)?, k), (id(&v)?, v)])
+                Ok([pair(&k)?, pair(&v)?])
             })
             .collect::<Result<Vec<_>, PolicyError>>()?;
-        let out = step
-            .plan()
-            .output(io::MODEL_OUTPUT)
-            .ok_or_else(|| PolicyError::MissingTensor("denoise", io::MODEL_OUTPUT.into()))?;
+        let step_io = StepIo {
+            noisy: step_input(io::NOISY)?,
+            sinusoid: step_input(io::SINUSOID)?,
+            out: step
+                .plan()
+                .output(io::MODEL_OUTPUT)
+                .ok_or_else(|| PolicyError::MissingTensor("denoise", io::MODEL_OUTPUT.into()))?,
+        };
+        let camera_inputs = (0..dims.cameras)
+            .map(|i| obs_input(&camera_name(i)))
+            .collect::<Result<Vec<_>, _>>()?;
+        let expert_inputs = (0..dims.experts)
+            .map(|j| obs_input(&io::expert_embed(j)))
+            .collect::<Result<Vec<_>, _>>()?;
+        let qpos = obs_input(io::QPOS)?;
         let mut scheduler = DdimScheduler::new(cfg.diffusion.scheduler.clone())?;
         scheduler.set_timesteps(cfg.diffusion.inference_steps)?;
         kernels::cpu::parallel::join(|| {}, || {}); // start the kernel helper thread now
@@ -144,8 +168,9 @@ impl PolicyHead {
             .collect();
         Ok(Self {
             trunk_ops,
-            camera_inputs: (0..dims.cameras).map(camera_name).collect(),
-            expert_inputs: (0..dims.experts).map(io::expert_embed).collect(),
+            camera_inputs,
+            expert_inputs,
+            qpos,
             ddim: DdimLoop::new(dims.chunk * dims.action),
             sinusoid: vec![0.0; dims.d],
             options: StepOptions::default(),
@@ -153,7 +178,7 @@ impl PolicyHead {
             obs,
             step,
             kv,
-            out,
+            step_io,
             scheduler,
         })
     }
@@ -232,13 +257,13 @@ impl PolicyHead {
                 want: experts,
             });
         }
-        for (name, f) in self.camera_inputs.iter().zip(cameras) {
-            self.obs.set_input(name, f)?;
+        for (&id, f) in self.camera_inputs.iter().zip(cameras) {
+            self.obs.set_input_id(id, f)?;
         }
-        for (name, e) in self.expert_inputs.iter().zip(expert_embeds) {
-            self.obs.set_input(name, e)?;
+        for (&id, e) in self.expert_inputs.iter().zip(expert_embeds) {
+            self.obs.set_input_id(id, e)?;
         }
-        self.obs.set_input(io::QPOS, qpos)?;
+        self.obs.set_input_id(self.qpos, qpos)?;
         self.run_observation()
     }
 
@@ -250,11 +275,14 @@ impl PolicyHead {
         images: &[Vec<Vec<f32>>],
     ) -> Result<crate::quant::Calibration, PolicyError> {
         let plan = Arc::new(self.obs.plan().clone());
-        let zeros = |name: &str| {
-            let id = plan
-                .input(name)
-                .ok_or_else(|| PolicyError::MissingTensor("observation", name.into()))?;
-            Ok::<_, PolicyError>(vec![0.0; plan.tensor(id).len()])
+        // Calibration sets its inputs by name; the ids were resolved on this plan.
+        let input = |id: InputId| {
+            plan.input_at(id)
+                .ok_or(PolicyError::Exec(ExecError::NoInput(id)))
+        };
+        let zeros = |id: InputId| {
+            let (name, tensor) = input(id)?;
+            Ok::<_, PolicyError>((name.to_owned(), vec![0.0; plan.tensor(tensor).len()]))
         };
         let mut samples = Vec::with_capacity(images.len());
         for set in images {
@@ -265,16 +293,14 @@ impl PolicyHead {
                     want: self.camera_inputs.len(),
                 });
             }
-            let mut sample: Vec<(String, Vec<f32>)> = self
-                .camera_inputs
-                .iter()
-                .cloned()
-                .zip(set.iter().cloned())
-                .collect();
-            for name in &self.expert_inputs {
-                sample.push((name.clone(), zeros(name)?));
+            let mut sample = Vec::with_capacity(set.len() + self.expert_inputs.len() + 1);
+            for (&id, image) in self.camera_inputs.iter().zip(set) {
+                sample.push((input(id)?.0.to_owned(), image.clone()));
             }
-            sample.push((io::QPOS.to_owned(), zeros(io::QPOS)?));
+            for &id in &self.expert_inputs {
+                sample.push(zeros(id)?);
+            }
+            sample.push(zeros(self.qpos)?);
             samples.push(sample);
         }
         Ok(crate::quant::calibrate(&plan, &samples)?)
@@ -312,9 +338,37 @@ impl PolicyHead {
         self.obs.plan()
     }
 
-    /// Sets an observation input by name.
+    /// Sets an observation input by name (found by name on each call: a loop that sets the
+    /// inputs on every observation uses [`set_camera_input`](Self::set_camera_input),
+    /// [`set_expert_input`](Self::set_expert_input) and [`set_qpos`](Self::set_qpos)).
     pub fn set_observation_input(&mut self, name: &str, data: &[f32]) -> Result<(), PolicyError> {
         Ok(self.obs.set_input(name, data)?)
+    }
+
+    /// Sets camera `i`'s observation input: its trunk map `[C, h·w]`, or with
+    /// [`with_trunks`](Self::with_trunks) its preprocessed image `[3, H, W]`.
+    pub fn set_camera_input(&mut self, i: usize, data: &[f32]) -> Result<(), PolicyError> {
+        let id = Self::nth("camera input", &self.camera_inputs, i)?;
+        Ok(self.obs.set_input_id(id, data)?)
+    }
+
+    /// Sets expert `j`'s embedding `[d]`.
+    pub fn set_expert_input(&mut self, j: usize, data: &[f32]) -> Result<(), PolicyError> {
+        let id = Self::nth("expert embedding", &self.expert_inputs, j)?;
+        Ok(self.obs.set_input_id(id, data)?)
+    }
+
+    /// Sets the joint positions the observation is conditioned on.
+    pub fn set_qpos(&mut self, qpos: &[f32]) -> Result<(), PolicyError> {
+        Ok(self.obs.set_input_id(self.qpos, qpos)?)
+    }
+
+    fn nth(what: &'static str, ids: &[InputId], index: usize) -> Result<InputId, PolicyError> {
+        ids.get(index).copied().ok_or(PolicyError::NoSuch {
+            what,
+            index,
+            count: ids.len(),
+        })
     }
 
     /// Runs the observation plan on the inputs already set and hands the K/V over.
@@ -326,9 +380,9 @@ impl PolicyHead {
     /// The cached K/V of M into the denoiser's inputs.
     fn hand_over_kv(&mut self) -> Result<(), PolicyError> {
         for pair in &self.kv {
-            for (id, name) in pair {
-                let kv = self.obs.output_id(*id).unwrap_or(&[]);
-                self.step.set_input(name, kv)?;
+            for &(out, input) in pair {
+                let kv = self.obs.output_id(out).unwrap_or(&[]);
+                self.step.set_input_id(input, kv)?;
             }
         }
         Ok(())
@@ -346,7 +400,14 @@ impl PolicyHead {
             // The device executor runs the whole loop per submit (see `sample`).
             return Err(PolicyError::OnDevice("a single denoise step"));
         }
-        run_step(&mut self.step, &mut self.sinusoid, self.out, noisy, t, out)
+        run_step(
+            &mut self.step,
+            &mut self.sinusoid,
+            self.step_io,
+            noisy,
+            t,
+            out,
+        )
     }
 
     /// As [`run_observation`](Self::run_observation), calling `on_stage(stage)` whenever
@@ -410,11 +471,11 @@ impl PolicyHead {
             after_step(self.scheduler.timesteps().len().saturating_sub(1));
             return Ok(());
         }
-        let (step, sinusoid, out) = (&mut self.step, &mut self.sinusoid, self.out);
+        let (step, sinusoid, step_io) = (&mut self.step, &mut self.sinusoid, self.step_io);
         let mut k = 0;
         self.ddim
             .run(&self.scheduler, sample, self.options, None, |x, t, eps| {
-                let r = run_step(step, sinusoid, out, x, t, eps);
+                let r = run_step(step, sinusoid, step_io, x, t, eps);
                 after_step(k);
                 k += 1;
                 r
@@ -426,19 +487,33 @@ impl PolicyHead {
     }
 }
 
+/// The denoise-step plan's inputs and output, resolved once at build.
+#[derive(Debug, Clone, Copy)]
+struct StepIo {
+    noisy: InputId,
+    sinusoid: InputId,
+    out: TensorId,
+}
+
+/// Resolves input `name` of `plan` (the `which` plan) at build.
+fn find_input(plan: &Plan, which: &'static str, name: &str) -> Result<InputId, PolicyError> {
+    plan.find_input(name)
+        .ok_or_else(|| PolicyError::MissingTensor(which, name.to_owned()))
+}
+
 fn run_step(
     step: &mut Executor,
     sinusoid: &mut [f32],
-    out_id: TensorId,
+    io: StepIo,
     noisy: &[f32],
     t: i64,
     out: &mut [f32],
 ) -> Result<(), PolicyError> {
-    step.set_input(io::NOISY, noisy)?;
+    step.set_input_id(io.noisy, noisy)?;
     timestep_sinusoid(t as f32, sinusoid);
-    step.set_input(io::SINUSOID, sinusoid)?;
+    step.set_input_id(io.sinusoid, sinusoid)?;
     step.run()?;
-    let y = step.output_id(out_id).unwrap_or(&[]);
+    let y = step.output_id(io.out).unwrap_or(&[]);
     if out.len() != y.len() {
         return Err(PolicyError::Count {
             what: "model output values",
@@ -566,6 +641,51 @@ mod tests {
         let ws = WeightSet::deterministic(&policy_spec(&cfg).unwrap());
         // Policy::new checks that every tensor of the set was used.
         Policy::new(&cfg, &ws, &[], 1).unwrap();
+    }
+
+    #[test]
+    fn observation_inputs_set_by_role_match_observe() {
+        let cfg = ModelConfig::load("tiny").unwrap();
+        let ws = WeightSet::deterministic(&policy_spec(&cfg).unwrap());
+        let mut head = PolicyHead::new(&cfg, &ws).unwrap();
+        let dims = *head.dims();
+        let inputs = |scale: f32| {
+            let feats: Vec<Vec<f32>> = (0..dims.cameras)
+                .map(|i| vec![scale * (i + 1) as f32; dims.channels * dims.tokens_per_camera])
+                .collect();
+            let embs: Vec<Vec<f32>> = (0..dims.experts)
+                .map(|j| vec![scale * (j + 2) as f32; dims.d])
+                .collect();
+            (feats, embs, [scale; 14])
+        };
+        let observe = |head: &mut PolicyHead, scale: f32| {
+            let (feats, embs, qpos) = inputs(scale);
+            let feats: Vec<&[f32]> = feats.iter().map(Vec::as_slice).collect();
+            let embs: Vec<&[f32]> = embs.iter().map(Vec::as_slice).collect();
+            head.observe(&feats, &embs, &qpos).unwrap();
+            head.observation().output(io::M).unwrap().to_vec()
+        };
+        let want = observe(&mut head, 0.1);
+        assert_ne!(observe(&mut head, 0.3), want, "the inputs change M");
+        let (feats, embs, qpos) = inputs(0.1);
+        for (i, f) in feats.iter().enumerate() {
+            head.set_camera_input(i, f).unwrap();
+        }
+        for (j, e) in embs.iter().enumerate() {
+            head.set_expert_input(j, e).unwrap();
+        }
+        head.set_qpos(&qpos).unwrap();
+        head.run_observation().unwrap();
+        assert_eq!(head.observation().output(io::M).unwrap(), &want[..]);
+        assert!(matches!(
+            head.set_camera_input(dims.cameras, &feats[0]),
+            Err(PolicyError::NoSuch { index, count, .. })
+                if index == dims.cameras && count == dims.cameras
+        ));
+        assert!(matches!(
+            head.set_qpos(&[0.0; 3]),
+            Err(PolicyError::Exec(ExecError::InputLength { .. }))
+        ));
     }
 
     #[test]

@@ -198,6 +198,24 @@ fn running_plans_allocates_nothing() {
         }
         let after = ALLOCATIONS.load(Ordering::SeqCst);
         assert_eq!(after - before, 0, "allocations during 50 runs after load");
+        // The inputs resolved once, as the policy sets them on every observation.
+        let ids: Vec<_> = inputs
+            .iter()
+            .map(|(name, v)| (ex.plan().find_input(name).unwrap(), v))
+            .collect();
+        let before = ALLOCATIONS.load(Ordering::SeqCst);
+        for _ in 0..50 {
+            for &(id, v) in &ids {
+                ex.set_input_id(id, v).unwrap();
+            }
+            ex.run();
+        }
+        let after = ALLOCATIONS.load(Ordering::SeqCst);
+        assert_eq!(
+            after - before,
+            0,
+            "allocations during 50 runs, inputs set by id"
+        );
         assert!(ex.output("out").unwrap().iter().all(|v| v.is_finite()));
     }
 

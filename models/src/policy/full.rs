@@ -13,7 +13,7 @@ use crate::ddim::{GaussianNoise, NoiseSource};
 use crate::exec::{BackendKind, Executor, RunError};
 use crate::exec_cpu::CpuExecutor;
 use crate::expert;
-use crate::plan::TensorId;
+use crate::plan::{InputId, TensorId};
 use crate::quant;
 use crate::transformer::BuildError;
 use crate::weights::WeightSet;
@@ -34,6 +34,8 @@ pub struct ExpertRunner {
     image: Vec<f32>,
     height: usize,
     width: usize,
+    /// The plan's `image` input and its `embed` and `head` outputs, resolved at build.
+    image_input: InputId,
     embed: TensorId,
     head: TensorId,
     mean: [f32; 3],
@@ -57,7 +59,7 @@ impl ExpertRunner {
             self.std,
             &mut self.image,
         )?;
-        self.exec.set_input("image", &self.image)?;
+        self.exec.set_input_id(self.image_input, &self.image)?;
         self.exec.run()?;
         Ok(())
     }
@@ -202,8 +204,13 @@ impl Policy {
                     .ok_or_else(|| PolicyError::MissingTensor("expert", name.into()))
             };
             let (embed, head) = (output("embed")?, output("head")?);
+            let image_input = exec
+                .plan()
+                .find_input("image")
+                .ok_or_else(|| PolicyError::MissingTensor("expert", "image".into()))?;
             experts.push(ExpertRunner {
                 exec,
+                image_input,
                 camera: e.camera,
                 image,
                 height: e.height,

@@ -11,7 +11,6 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use models::config::ModelConfig;
 use models::ddim::{GaussianNoise, NoiseSource};
-use models::policy::plans::io;
 use models::policy::{Frame, ObservationStage, PolicyHead, preprocess_camera};
 use serde::Deserialize;
 
@@ -106,8 +105,6 @@ impl PolicyWorker {
         let cams = self.cfg.cameras.count;
         let hw = 3 * self.cfg.cameras.height * self.cfg.cameras.width;
         let mut images = vec![vec![0.0f32; hw]; cams];
-        let camera_names: Vec<String> = (0..cams).map(io::camera_image).collect();
-        let expert_names: Vec<String> = (0..k).map(io::expert_embed).collect();
         let zeros = vec![0.0f32; self.cfg.transformer.d_model];
         let qdim = self.cfg.action.dim;
         let mut actions = vec![0.0f32; self.cfg.action.chunk * qdim];
@@ -130,18 +127,18 @@ impl PolicyWorker {
             let obs_time = fs.time_ns;
             let began = clock.now_ns();
             let mut ok = true;
-            for ((frame, image), name) in fs.frames.iter().zip(&mut images).zip(&camera_names) {
+            for (i, (frame, image)) in fs.frames.iter().zip(&mut images).enumerate() {
                 let f = Frame {
                     data: frame,
                     height: fs.height,
                     width: fs.width,
                 };
                 ok &= preprocess_camera(&f, &self.cfg, image).is_ok()
-                    && self.head.set_observation_input(name, image).is_ok();
+                    && self.head.set_camera_input(i, image).is_ok();
             }
             // Expert outputs: fresh enough, or (after waiting, if configured) masked.
             let wait_until = began + wait_ns;
-            for (j, (reader, name)) in self.experts.iter_mut().zip(&expert_names).enumerate() {
+            for (j, reader) in self.experts.iter_mut().enumerate() {
                 loop {
                     reader.update();
                     let e = reader.output();
@@ -168,13 +165,13 @@ impl PolicyWorker {
                     } else {
                         &e.embed
                     };
-                    ok &= self.head.set_observation_input(name, embed).is_ok();
+                    ok &= self.head.set_expert_input(j, embed).is_ok();
                     break;
                 }
             }
             ok &= self
                 .head
-                .set_observation_input(io::QPOS, js.qpos.get(..qdim).unwrap_or(&[]))
+                .set_qpos(js.qpos.get(..qdim).unwrap_or(&[]))
                 .is_ok();
             if !ok {
                 stats.errors += 1;
