@@ -12,7 +12,8 @@
 //!
 //! Registers that are the same on both models are top-level constants ([`GOAL_POSITION`],
 //! [`PRESENT_CURRENT`], …). Those whose range or default differ live in [`xm430_w350`] and
-//! [`xm540_w270`], and [`ServoModel`] hands out the right one ([`ServoModel::current_limit`],
+//! [`xm540_w270`], beside each model's number and its whole table (`TABLE`), and
+//! [`ServoModel`] reads that table for everything it answers ([`ServoModel::current_limit`],
 //! [`ServoModel::goal_current`], …).
 
 use core::f64::consts::TAU;
@@ -658,15 +659,17 @@ pub const SECONDARY_ID_DISABLED: u8 = 255;
 pub mod xm430_w350 {
     use super::*;
 
-    pub const MODEL_NUMBER: Register   = MODEL_NUMBER_BASE.with_default(Some(1020));
+    /// What Model Number (0) and a Ping reply carry.
+    pub const NUMBER: u16 = 1020;
+    pub const MODEL_NUMBER: Register   = MODEL_NUMBER_BASE.with_default(Some(NUMBER as i32));
     /// Bits 0, 2 and 3 (no dual-joint mode on the X430).
     pub const DRIVE_MODE: Register     = DRIVE_MODE_BASE.with_max(0x0D).with_rule(ValueRule::Bits(0x0D));
     pub const CURRENT_LIMIT: Register  = CURRENT_LIMIT_BASE.with_max(1193).with_default(Some(1193));
     pub const VELOCITY_LIMIT: Register = VELOCITY_LIMIT_BASE.with_default(Some(200));
     pub const GOAL_CURRENT: Register   = GOAL_CURRENT_BASE.with_magnitude(1193);
 
-    /// Sorted by address, no overlaps.
-    pub static TABLE: &[Register] = &[
+    /// Sorted by address, no overlaps (checked at compile time).
+    pub const TABLE: &[Register] = &[
         MODEL_NUMBER, MODEL_INFORMATION, FIRMWARE_VERSION, ID, BAUD_RATE, RETURN_DELAY_TIME,
         DRIVE_MODE, OPERATING_MODE, SECONDARY_ID, PROTOCOL_TYPE, HOMING_OFFSET, MOVING_THRESHOLD,
         TEMPERATURE_LIMIT, MAX_VOLTAGE_LIMIT, MIN_VOLTAGE_LIMIT, PWM_LIMIT, CURRENT_LIMIT,
@@ -680,6 +683,10 @@ pub mod xm430_w350 {
         VELOCITY_TRAJECTORY, POSITION_TRAJECTORY, PRESENT_INPUT_VOLTAGE, PRESENT_TEMPERATURE,
         BACKUP_READY,
     ];
+
+    /// What [`ServoModel::Xm430W350`] reads.
+    pub(super) const MODEL: ModelTable = ModelTable { name: "XM430-W350", number: NUMBER, registers: TABLE };
+    const _: () = assert!(well_formed(TABLE));
 }
 
 /// The XM540-W270 (model 1120).
@@ -687,7 +694,9 @@ pub mod xm430_w350 {
 pub mod xm540_w270 {
     use super::*;
 
-    pub const MODEL_NUMBER: Register   = MODEL_NUMBER_BASE.with_default(Some(1120));
+    /// What Model Number (0) and a Ping reply carry.
+    pub const NUMBER: u16 = 1120;
+    pub const MODEL_NUMBER: Register   = MODEL_NUMBER_BASE.with_default(Some(NUMBER as i32));
     /// Bits 0..=3 (the X540 has the dual-joint bit).
     pub const DRIVE_MODE: Register     = DRIVE_MODE_BASE.with_max(0x0F).with_rule(ValueRule::Bits(0x0F));
     pub const CURRENT_LIMIT: Register  = CURRENT_LIMIT_BASE.with_max(2047).with_default(Some(2047));
@@ -703,8 +712,8 @@ pub mod xm540_w270 {
     pub const EXTERNAL_PORT_DATA_2: Register = common::rw("External Port Data 2", 154, 2, 0, 0xFFFF, None, Unit::Raw);
     pub const EXTERNAL_PORT_DATA_3: Register = common::rw("External Port Data 3", 156, 2, 0, 0xFFFF, None, Unit::Raw);
 
-    /// Sorted by address, no overlaps.
-    pub static TABLE: &[Register] = &[
+    /// Sorted by address, no overlaps (checked at compile time).
+    pub const TABLE: &[Register] = &[
         MODEL_NUMBER, MODEL_INFORMATION, FIRMWARE_VERSION, ID, BAUD_RATE, RETURN_DELAY_TIME,
         DRIVE_MODE, OPERATING_MODE, SECONDARY_ID, PROTOCOL_TYPE, HOMING_OFFSET, MOVING_THRESHOLD,
         TEMPERATURE_LIMIT, MAX_VOLTAGE_LIMIT, MIN_VOLTAGE_LIMIT, PWM_LIMIT, CURRENT_LIMIT,
@@ -719,6 +728,74 @@ pub mod xm540_w270 {
         VELOCITY_TRAJECTORY, POSITION_TRAJECTORY, PRESENT_INPUT_VOLTAGE, PRESENT_TEMPERATURE,
         BACKUP_READY, EXTERNAL_PORT_DATA_1, EXTERNAL_PORT_DATA_2, EXTERNAL_PORT_DATA_3,
     ];
+
+    /// What [`ServoModel::Xm540W270`] reads.
+    pub(super) const MODEL: ModelTable = ModelTable { name: "XM540-W270", number: NUMBER, registers: TABLE };
+    const _: () = assert!(well_formed(TABLE));
+}
+
+/// One model as [`ServoModel`] reads it: every query of a model reads its table, so each
+/// register's facts (and the model's name and number) are written once, in its module.
+#[derive(Debug)]
+struct ModelTable {
+    /// The ROBOTIS name.
+    name: &'static str,
+    /// What Model Number (0) and a Ping reply carry.
+    number: u16,
+    /// The control table, sorted by address.
+    registers: &'static [Register],
+}
+
+/// The registers whose range or default differ between the models: every model's table has
+/// one of each at its base's address.
+const PER_MODEL: [&Register; 5] = [
+    &MODEL_NUMBER_BASE,
+    &DRIVE_MODE_BASE,
+    &CURRENT_LIMIT_BASE,
+    &VELOCITY_LIMIT_BASE,
+    &GOAL_CURRENT_BASE,
+];
+
+/// Whether `table` is sorted by address without overlaps and holds every [`PER_MODEL`]
+/// register (by address and name). Evaluated at compile time for each model.
+const fn well_formed(table: &[Register]) -> bool {
+    let mut rest = table;
+    while let [register, tail @ ..] = rest {
+        if let [next, ..] = tail
+            && register.end() > next.address as u32
+        {
+            return false;
+        }
+        rest = tail;
+    }
+    let mut wanted: &[&Register] = &PER_MODEL;
+    while let [base, more @ ..] = wanted {
+        if !holds(table, base) {
+            return false;
+        }
+        wanted = more;
+    }
+    true
+}
+
+/// Whether `table` has a register named as `base` at its address.
+const fn holds(table: &[Register], base: &Register) -> bool {
+    let mut rest = table;
+    while let [register, tail @ ..] = rest {
+        if register.address == base.address {
+            return same_bytes(register.name.as_bytes(), base.name.as_bytes());
+        }
+        rest = tail;
+    }
+    false
+}
+
+const fn same_bytes(a: &[u8], b: &[u8]) -> bool {
+    match (a, b) {
+        ([x, a @ ..], [y, b @ ..]) => *x == *y && same_bytes(a, b),
+        ([], []) => true,
+        _ => false,
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -735,28 +812,34 @@ pub enum ServoModel {
 impl ServoModel {
     pub const ALL: [ServoModel; 2] = [ServoModel::Xm430W350, ServoModel::Xm540W270];
 
-    /// What Model Number (0) and a Ping reply carry.
-    pub const fn model_number(self) -> u16 {
+    /// This model's table: the one place that tells the models apart; every query below
+    /// reads it.
+    const fn model_table(self) -> &'static ModelTable {
         match self {
-            ServoModel::Xm430W350 => 1020,
-            ServoModel::Xm540W270 => 1120,
+            ServoModel::Xm430W350 => &xm430_w350::MODEL,
+            ServoModel::Xm540W270 => &xm540_w270::MODEL,
         }
     }
 
+    /// What Model Number (0) and a Ping reply carry.
+    pub const fn model_number(self) -> u16 {
+        self.model_table().number
+    }
+
     pub const fn from_model_number(model_number: u16) -> Option<Self> {
-        match model_number {
-            1020 => Some(ServoModel::Xm430W350),
-            1120 => Some(ServoModel::Xm540W270),
-            _ => None,
+        let mut models: &[ServoModel] = &Self::ALL;
+        while let [model, rest @ ..] = models {
+            if model.model_number() == model_number {
+                return Some(*model);
+            }
+            models = rest;
         }
+        None
     }
 
     /// The ROBOTIS name, e.g. "XM430-W350".
     pub const fn name(self) -> &'static str {
-        match self {
-            ServoModel::Xm430W350 => "XM430-W350",
-            ServoModel::Xm540W270 => "XM540-W270",
-        }
+        self.model_table().name
     }
 
     /// Parses a model name, ignoring case and separators and accepting the -T/-R (TTL/RS-485)
@@ -777,11 +860,8 @@ impl ServoModel {
     }
 
     /// The control table, sorted by address.
-    pub fn table(self) -> &'static [Register] {
-        match self {
-            ServoModel::Xm430W350 => xm430_w350::TABLE,
-            ServoModel::Xm540W270 => xm540_w270::TABLE,
-        }
+    pub const fn table(self) -> &'static [Register] {
+        self.model_table().registers
     }
 
     /// The register that starts at `address`.
@@ -820,42 +900,34 @@ impl ServoModel {
 
     /// Model Number (0), defaulting to this model's number.
     pub fn model_number_register(self) -> &'static Register {
-        match self {
-            ServoModel::Xm430W350 => &xm430_w350::MODEL_NUMBER,
-            ServoModel::Xm540W270 => &xm540_w270::MODEL_NUMBER,
-        }
+        self.per_model(&MODEL_NUMBER_BASE)
     }
 
     /// Drive Mode (10): the X540 has one more bit (dual joint).
     pub fn drive_mode(self) -> &'static Register {
-        match self {
-            ServoModel::Xm430W350 => &xm430_w350::DRIVE_MODE,
-            ServoModel::Xm540W270 => &xm540_w270::DRIVE_MODE,
-        }
+        self.per_model(&DRIVE_MODE_BASE)
     }
 
     /// Current Limit (38): 1193 on the XM430-W350, 2047 on the XM540-W270.
     pub fn current_limit(self) -> &'static Register {
-        match self {
-            ServoModel::Xm430W350 => &xm430_w350::CURRENT_LIMIT,
-            ServoModel::Xm540W270 => &xm540_w270::CURRENT_LIMIT,
-        }
+        self.per_model(&CURRENT_LIMIT_BASE)
     }
 
     /// Velocity Limit (44): same range, different default.
     pub fn velocity_limit(self) -> &'static Register {
-        match self {
-            ServoModel::Xm430W350 => &xm430_w350::VELOCITY_LIMIT,
-            ServoModel::Xm540W270 => &xm540_w270::VELOCITY_LIMIT,
-        }
+        self.per_model(&VELOCITY_LIMIT_BASE)
     }
 
     /// Goal Current (102): ± this model's largest Current Limit.
     pub fn goal_current(self) -> &'static Register {
-        match self {
-            ServoModel::Xm430W350 => &xm430_w350::GOAL_CURRENT,
-            ServoModel::Xm540W270 => &xm540_w270::GOAL_CURRENT,
-        }
+        self.per_model(&GOAL_CURRENT_BASE)
+    }
+
+    /// This model's entry for one of the [`PER_MODEL`] registers, read from its table. Every
+    /// table holds them (checked at compile time), so `base` itself is never returned: it
+    /// only keeps this free of a panic path.
+    fn per_model(self, base: &'static Register) -> &'static Register {
+        self.register_at(base.address).unwrap_or(base)
     }
 
     /// Validates a Write of `data` at `address` against the fixed table: every byte must
@@ -1363,6 +1435,29 @@ mod tests {
             xm430.register("velocity_limit"),
             Some(xm430.velocity_limit())
         );
+    }
+
+    #[test]
+    fn per_model_registers_come_from_the_table() {
+        both(|model| {
+            let answers = [
+                model.model_number_register(),
+                model.drive_mode(),
+                model.current_limit(),
+                model.velocity_limit(),
+                model.goal_current(),
+            ];
+            for (register, base) in answers.into_iter().zip(PER_MODEL) {
+                assert_eq!(model.register_at(base.address), Some(register), "{model}");
+                assert_eq!(register.name, base.name, "{model}");
+            }
+            // The model's facts, as its table holds them.
+            assert_eq!(
+                model.model_number_register().default,
+                Some(i32::from(model.model_number()))
+            );
+            assert!(well_formed(model.table()), "{model}");
+        });
     }
 
     #[test]
