@@ -14,6 +14,7 @@ pub mod rt;
 pub mod safety;
 /// The lock-free handoffs (the `midmoe-sync` crate, model-checked with loom on its own).
 pub use midmoe_sync as sync;
+pub mod success;
 pub mod system;
 pub mod telemetry;
 pub mod ticker;

@@ -51,3 +51,12 @@ pub enum GeometryError {
     #[error("bad rig config: {0}")]
     BadConfig(String),
 }
+
+impl GeometryError {
+    /// Whether this concerns one frame only — a point at or behind the camera, which other
+    /// frames need not have — rather than the input as a whole (a malformed qpos, non-finite
+    /// joints, an unknown camera). The metrics leave such a frame's arm out and go on.
+    pub fn is_frame_local(&self) -> bool {
+        matches!(self, Self::BehindCamera { .. })
+    }
+}

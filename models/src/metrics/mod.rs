@@ -1,11 +1,13 @@
 //! The seed's measurements (appendix "Sensitivity metrics" and "Self-consistency weights",
 //! restated in policy.md "Metrics"): per-representation adherence, the Sensitivity Score,
-//! the Robustness Index and the self-consistency weights for weighted imitation learning.
+//! the Robustness Index and the self-consistency weights for weighted imitation learning;
+//! on the bimanual rig ([`bimanual`]: both arms, one rule for unmeasurable frames, the
+//! per-expert tally) and over a recorded episode ([`episode`]).
 //!
 //! # Units
 //! - Image positions are **normalised** `[0, 1]` coordinates (`u = x_px / width`,
 //!   `v = y_px / height`), as the seed defines its representations; decode an expert's head
-//!   with `Representation::decode(kind, raw, 1.0, 1.0)` to get them. An adherence of 0.1 is
+//!   with [`decode_normalised`] to get them. An adherence of 0.1 is
 //!   a tenth of the image, whatever its resolution, so the seed's λ keep their scale.
 //! - Depths in **metres** along the camera's optical axis; angles in **radians**.
 //! - τ ([`crate::geometry::TracePoint`]) comes from [`crate::geometry::achieved_trace`]:
@@ -45,6 +47,8 @@
 //! Robustness Index and the performance measures, which are `f64`.
 
 mod adherence;
+pub mod bimanual;
+pub mod episode;
 mod sensitivity;
 mod weights;
 
@@ -54,6 +58,14 @@ use crate::geometry::GeometryError;
 pub use adherence::{
     GRASP_ORIENTATION_WEIGHT, SEED_LAMBDA_DEPTH, adherence, bbox2d_adherence, grasp_adherence,
     quat_distance, trace_depth_adherence, trace_pose_adherence, trace2d_adherence,
+};
+pub use bimanual::{
+    AdherenceTally, ArmTraces, ArmUnmeasurable, Unmeasurable, bimanual_adherence,
+    decode_normalised, defines_adherence,
+};
+pub use episode::{
+    EpisodeAdherence, EpisodeError, EpisodeMeasure, EpisodePass, FrameExperts, episode_weights,
+    measure_episode,
 };
 pub use sensitivity::{
     ActionErrorPerformance, Performance, SUCCESS_FLOOR, SensitivityScore, TaskSuccessPerformance,

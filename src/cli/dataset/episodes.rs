@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::UNIX_EPOCH;
 
-use models::geometry::{GeometryError, RigConfig};
+use models::geometry::RigConfig;
 use models::npy::NpyArray;
 
 use super::DatasetError;
@@ -238,12 +238,6 @@ pub fn read_json(path: &Path) -> Result<serde_json::Value, DatasetError> {
         path: path.to_path_buf(),
         source,
     })
-}
-
-/// Whether a per-frame geometry failure concerns that frame only (a point behind the
-/// camera) rather than the whole episode (a malformed qpos, an unknown camera).
-pub fn frame_local(e: &GeometryError) -> bool {
-    matches!(e, GeometryError::BehindCamera { .. })
 }
 
 #[cfg(test)]

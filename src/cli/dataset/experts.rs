@@ -20,6 +20,7 @@ use models::exec::Executor;
 use models::exec_cpu::CpuExecutor;
 use models::exec_gpu::GpuExecutor;
 use models::expert::{expert_plan, expert_spec};
+use models::metrics::decode_normalised;
 use models::plan::TensorId;
 use models::quant;
 use models::representation::{Representation, RepresentationError};
@@ -153,14 +154,6 @@ impl Experts {
         let raw = r.exec.output_id(r.head).ok_or_else(|| {
             DatasetError::Weights(format!("expert{j}: no `head` output after the run"))
         })?;
-        Ok(decode(r.kind, raw))
+        Ok(decode_normalised(r.kind, raw))
     }
-}
-
-/// A raw head in normalised coordinates (`width = height = 1`, as the metrics want).
-pub fn decode(
-    kind: RepresentationKind,
-    raw: &[f32],
-) -> Result<Representation, RepresentationError> {
-    Representation::decode(kind, raw, 1.0, 1.0)
 }

@@ -191,7 +191,7 @@ mod imp {
                     let qpos = |k: usize| episode.qpos(k);
                     match achieved_trace(rig, camera, side, qpos, len, t, horizon, &mut tau) {
                         Ok(()) => fill(&mut l, t, p, &tau),
-                        Err(e) if episodes::frame_local(&e) => l.undefined += 1,
+                        Err(e) if e.is_frame_local() => l.undefined += 1,
                         Err(source) => return Err(EpisodeError::Geometry { t, source }.into()),
                     }
                 }

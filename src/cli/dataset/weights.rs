@@ -20,14 +20,13 @@
 //! - τ is the achieved trajectory from the recorded qpos over the next `--horizon` steps
 //!   ([`models::geometry::achieved_trace`], 10 points, clamped at the episode's end) in the
 //!   expert's camera, for **both arms**; an expert's adherence is the **minimum over the two
-//!   arms**. The seed's labels name no arm (one trace, one box, one grasp per image of a
-//!   bimanual robot), so an expert adheres when it describes what either arm does: taking
-//!   one arm would penalise an expert that correctly follows the other.
+//!   arms** ([`models::metrics::bimanual`], which also holds the one rule for unmeasurable
+//!   frames; [`models::metrics::measure_episode`] runs it over an episode).
 //! - Kinds the seed defines no adherence for (bbox3d, keypoints, language) get a NaN column
 //!   and take no part in the weight (`measured: false` in experts.json). A frame where an
-//!   expert's adherence is undefined for both arms (a grasp point behind the camera, a
-//!   non-finite head) is NaN in its column, counted in summary.json, and the weight is taken
-//!   over the experts that are defined there; a frame with none is NaN.
+//!   expert is unmeasurable (no arm's adherence defined: a grasp point behind the camera, a
+//!   head that does not decode) is NaN in its column, counted in summary.json, and the
+//!   weight is taken over the experts that are defined there; a frame with none is NaN.
 //! - The weight is positive: the appendix prints a leading minus, but Algorithm 1 and its
 //!   reward-weighted-regression derivation weight samples by exp(R) > 0 (policy.md).
 //!
@@ -71,6 +70,7 @@ fn imp(args: &WeightsArgs) -> Result<(), DatasetError> {
 
 /// The test hook: `MIDMOE_TEST_STOP_AFTER_EPISODES=n` makes the process exit (status 75,
 /// no cleanup, as a kill would) half-way through the episode after the `n`-th one it
-/// computed, so tests can interrupt a run at a known point.
+/// computed, so tests can interrupt a run at a known point. The measuring pass stops when
+/// this command's per-frame callback says so; the exit is this command's.
 #[cfg_attr(not(feature = "hdf5"), allow(dead_code))]
 pub const STOP_AFTER_ENV: &str = "MIDMOE_TEST_STOP_AFTER_EPISODES";

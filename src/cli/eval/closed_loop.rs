@@ -363,7 +363,7 @@ fn score_recording(
                     width: w,
                     rep: &rep,
                     traces: &traces,
-                    adherence: outcome.as_ref().ok().copied().flatten(),
+                    adherence: outcome.as_ref().ok().copied(),
                     title: &format!(
                         "closed loop tick {k} e{} {}",
                         tally.index,
@@ -373,7 +373,7 @@ fn score_recording(
                 plots.push(file);
                 plotted += 1;
             }
-            tally.add(outcome)?;
+            tally.record(format_args!("output {i}"), &outcome);
         }
     }
     Ok(unscored)

@@ -4,7 +4,8 @@
 //!   its head is decoded in normalised image coordinates, τ is the recorded qpos over the
 //!   next 10 × `horizon_stride` steps through FK into E's camera (indices past the end
 //!   clamp to the last frame), and the adherence (smaller over the two arms) joins E's
-//!   running mean.
+//!   running mean; an unmeasurable frame (`models::metrics::bimanual`'s rule) is skipped and
+//!   counted with its reason.
 //! - **RI(σ)**: on every `stride`-th frame the whole policy runs m + 1 times on the same
 //!   observation and the same DDIM initial noise — unperturbed, then once per realisation
 //!   j with ε ~ N(0, σ²) added to every expert output (head and embedding, as `midmoe run
@@ -19,7 +20,7 @@
 use std::path::{Path, PathBuf};
 
 use models::ddim::{GaussianNoise, NoiseSource};
-use models::metrics::{ActionErrorPerformance, robustness_index};
+use models::metrics::{ActionErrorPerformance, Unmeasurable, robustness_index};
 use models::policy::plans::io;
 use models::policy::{Frame, Policy, PolicyParts, preprocess_camera};
 use runtime::observe::Episode;
@@ -243,8 +244,11 @@ impl<'s> Evaluator<'s> {
                 let tally = &mut self.tallies[j];
                 let rep = match decode(tally.kind, &self.heads[j]) {
                     Ok(rep) => rep,
-                    Err(why) => {
-                        tally.skip(format!("frame {t}: {why}"));
+                    Err(e) => {
+                        tally.record(
+                            format_args!("frame {t}"),
+                            &Err(Unmeasurable::Undecodable(e)),
+                        );
                         continue;
                     }
                 };
@@ -265,12 +269,12 @@ impl<'s> Evaluator<'s> {
                         width: w,
                         rep: &rep,
                         traces: &traces,
-                        adherence: outcome.as_ref().ok().copied().flatten(),
+                        adherence: outcome.as_ref().ok().copied(),
                         title: &format!("{stem} t{t} e{j} {}", tally.kind.name()),
                     })?;
                     self.plots.push(file);
                 }
-                tally.add(outcome)?;
+                tally.record(format_args!("frame {t}"), &outcome);
             }
             self.frames_scored += 1;
             if run_policy {

@@ -7,11 +7,12 @@
 use std::path::Path;
 
 use glam::Vec2;
+use models::metrics::ArmTraces;
 use models::representation::{Direction, Representation};
 use nalgebra::Point3;
 
 use super::EvalError;
-use super::score::{Traces, to_canvas};
+use super::score::to_canvas;
 use crate::cli::plot::{Canvas, PlotError};
 
 pub(crate) const REPRESENTATION_COLOUR: [u8; 3] = [255, 140, 0];
@@ -28,7 +29,7 @@ pub(crate) struct PlotRequest<'a> {
     pub width: usize,
     /// In normalised image coordinates.
     pub rep: &'a Representation,
-    pub traces: &'a Traces,
+    pub traces: &'a ArmTraces,
     pub adherence: Option<f32>,
     pub title: &'a str,
 }
@@ -52,7 +53,7 @@ fn draw(req: &PlotRequest<'_>) -> Result<(), PlotError> {
     let (w, h) = (c.width() as f32, c.height() as f32);
     let thick = (scale as f32 * 0.75).max(1.5);
     draw_representation(&mut c, req.rep, req.traces, thick);
-    for tau in req.traces.arms.iter().flatten() {
+    for tau in req.traces.projected() {
         let pts: Vec<(f32, f32)> = tau.iter().map(|p| to_canvas(p.uv, w, h)).collect();
         c.polyline(&pts, TAU_COLOUR, thick);
         for (i, &(x, y)) in pts.iter().enumerate() {
@@ -87,7 +88,7 @@ fn draw(req: &PlotRequest<'_>) -> Result<(), PlotError> {
     c.save_png(req.path)
 }
 
-fn draw_representation(c: &mut Canvas, rep: &Representation, traces: &Traces, thick: f32) {
+fn draw_representation(c: &mut Canvas, rep: &Representation, traces: &ArmTraces, thick: f32) {
     let (w, h) = (c.width() as f32, c.height() as f32);
     let px = |p: Vec2| to_canvas(p, w, h);
     let col = REPRESENTATION_COLOUR;

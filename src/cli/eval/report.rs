@@ -21,8 +21,11 @@ pub struct ExpertScore {
     pub defined: bool,
     /// Frames (or recorded outputs) scored.
     pub samples: u64,
-    /// Frames left out because neither arm's τ could be projected.
+    /// Frames left out as unmeasurable for a reason of the frame (no arm measurable, a head
+    /// that does not decode: `models::metrics::bimanual`) or unscorable (closed loop: no
+    /// complete joint read).
     pub skipped: u64,
+    /// Where and why the first of them was left out.
     pub first_skip: Option<String>,
 }
 

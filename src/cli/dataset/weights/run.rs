@@ -6,11 +6,13 @@ use std::time::Instant;
 
 use models::config::{ModelConfig, RepresentationKind, TRACE_POINTS};
 use models::geometry::Horizon;
-use models::metrics::{Lambdas, self_consistency_weight};
+use models::metrics::{
+    AdherenceTally, EpisodeMeasure, Lambdas, SEED_LAMBDA_DEPTH, defines_adherence, episode_weights,
+};
 use serde_json::json;
 
 use super::STOP_AFTER_ENV;
-use super::episode::{self, Context, EpisodeRecord, ExpertStats, Skip};
+use super::episode::{self, EpisodeRecord, Skip};
 use crate::cli::dataset::DatasetError;
 use crate::cli::dataset::args::{LambdaArg, WeightsArgs};
 use crate::cli::dataset::episodes::{self, EpisodeFile};
@@ -73,11 +75,11 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
     let stop_after = stop_after_from_env()?;
 
     let base_inputs = base_fingerprint(args, &cfg, &rig, backend, calibration.as_ref())?;
-    let ctx = Context {
+    let measure = EpisodeMeasure {
         rig: &rig,
-        arms: rig.bimanual(),
         horizon,
-        expert_cameras: expert_cameras.clone(),
+        lambda_depth: SEED_LAMBDA_DEPTH,
+        cameras: &expert_cameras,
     };
     let mut progress = Progress::new();
     let mut done: Vec<EpisodeRecord> = Vec::new();
@@ -96,7 +98,7 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
         let t0 = Instant::now();
         let at = (i, files.len());
         let result = episode::compute(
-            &ctx,
+            &measure,
             &mut experts,
             file,
             &args.out,
@@ -126,7 +128,7 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
     let expert_seconds = started.elapsed().as_secs_f64();
 
     // λ: for `scale`, from the dataset maxima of pass 1.
-    let mut totals = vec![ExpertStats::default(); experts.len()];
+    let mut totals = vec![AdherenceTally::default(); experts.len()];
     for r in &done {
         for (t, s) in totals.iter_mut().zip(&r.experts) {
             t.merge(s);
@@ -134,7 +136,7 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
     }
     let kinds: Vec<RepresentationKind> = (0..experts.len()).map(|j| experts.kind(j)).collect();
     // Measured: the seed defines an adherence for the kind (defined or not on a frame).
-    let measured: Vec<bool> = totals.iter().map(|s| s.unmeasured == 0).collect();
+    let measured: Vec<bool> = kinds.iter().map(|&k| defines_adherence(k)).collect();
     let lambdas = lambdas(args.lambda, &kinds, &totals, &measured)?;
 
     // Pass 2: weights, one episode at a time.
@@ -153,24 +155,13 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
                 kinds.len()
             )));
         }
-        let mut weights = Vec::with_capacity(r.frames);
-        let mut pairs = Vec::with_capacity(kinds.len());
-        for row in adh.chunks_exact(kinds.len()) {
-            pairs.clear();
-            for ((&kind, &a), &m) in kinds.iter().zip(row).zip(&measured) {
-                if m && a.is_finite() {
-                    pairs.push((kind, a));
-                }
-            }
-            let w = if pairs.is_empty() {
+        let weights = episode_weights(&adh, &kinds, &lambdas).map_err(DatasetError::Metric)?;
+        for &w in &weights {
+            if w.is_nan() {
                 no_weight += 1;
-                f32::NAN
             } else {
-                let w = self_consistency_weight(&pairs, &lambdas).map_err(DatasetError::Metric)?;
                 all_weights.push(f64::from(w));
-                w
-            };
-            weights.push(w);
+            }
         }
         episodes::write_npy(&dir.join("weights.npy"), &[r.frames], &weights)?;
     }
@@ -292,7 +283,7 @@ fn finished(out: &Path, file: &EpisodeFile, inputs: &serde_json::Value) -> Optio
 fn lambdas(
     choice: LambdaArg,
     kinds: &[RepresentationKind],
-    totals: &[ExpertStats],
+    totals: &[AdherenceTally],
     measured: &[bool],
 ) -> Result<Lambdas, DatasetError> {
     match choice {
@@ -317,7 +308,7 @@ struct SummaryParts<'a> {
     horizon: Horizon,
     done: &'a [EpisodeRecord],
     skipped: &'a [serde_json::Value],
-    totals: &'a [ExpertStats],
+    totals: &'a [AdherenceTally],
     columns: &'a [serde_json::Value],
     weights: &'a [f64],
     no_weight: usize,
@@ -335,7 +326,7 @@ fn summary_json(p: SummaryParts<'_>) -> serde_json::Value {
         .zip(p.totals)
         .map(|(col, s)| {
             let mut e = col.clone();
-            let ss = (s.defined > 0).then(|| s.sum / s.defined as f64);
+            let ss = s.sensitivity_score();
             e["sensitivity_score"] = json!(ss);
             e["mean_adherence"] = json!(ss);
             e["max_adherence"] = json!(s.max);
