@@ -4,9 +4,6 @@ mod bus_cycle;
 mod dataset;
 mod eval;
 mod model_cmds;
-// The shared drawing API: weights, eval and bench each use a part of it.
-#[allow(dead_code)]
-pub(crate) mod plot;
 mod run;
 mod scan;
 mod schedule;

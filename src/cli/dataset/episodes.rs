@@ -226,8 +226,8 @@ pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), DatasetE
         source,
     })?;
     text.push('\n');
-    crate::cli::plot::write_atomic(path, text.as_bytes()).map_err(|e| match e {
-        crate::cli::plot::PlotError::Io { path, source } => DatasetError::Io { path, source },
+    midmoe_plot::write_atomic(path, text.as_bytes()).map_err(|e| match e {
+        midmoe_plot::PlotError::Io { path, source } => DatasetError::Io { path, source },
         other => DatasetError::Plot(other),
     })
 }

@@ -69,7 +69,7 @@ pub enum DatasetError {
         source: serde_json::Error,
     },
     #[error("plot: {0}")]
-    Plot(#[source] crate::cli::plot::PlotError),
+    Plot(#[source] midmoe_plot::PlotError),
     #[error("{0}")]
     Metric(#[source] models::metrics::MetricError),
     #[error("no episode could be processed ({skipped} skipped: see the messages above)")]

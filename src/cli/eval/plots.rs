@@ -7,13 +7,13 @@
 use std::path::Path;
 
 use glam::Vec2;
+use midmoe_plot::{Canvas, PlotError};
 use models::metrics::ArmTraces;
 use models::representation::{Direction, Representation};
 use nalgebra::Point3;
 
 use super::EvalError;
 use super::score::to_canvas;
-use crate::cli::plot::{Canvas, PlotError};
 
 pub(crate) const REPRESENTATION_COLOUR: [u8; 3] = [255, 140, 0];
 pub(crate) const TAU_COLOUR: [u8; 3] = [0, 220, 255];

@@ -5,8 +5,9 @@
 
 use std::path::Path;
 
+use midmoe_plot::{Canvas, write_atomic};
+
 use crate::cli::CliError;
-use crate::cli::plot::{Canvas, write_atomic};
 
 /// One timed component, in ms.
 #[derive(Debug, Clone, PartialEq, Default)]

@@ -198,7 +198,7 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
     episodes::write_json(&args.out.join("summary.json"), &summary)?;
     if !all_weights.is_empty() {
         let title = format!("self-consistency weights ({} lambda)", args.lambda.name());
-        crate::cli::plot::histogram_png(
+        midmoe_plot::histogram_png(
             &args.out.join("weights_hist.png"),
             &all_weights,
             args.bins,

@@ -6,7 +6,7 @@ use super::{Canvas, PlotError};
 
 /// Counts of `values` in `bins` equal-width bins over `[lo, hi]`; the last bin is closed so
 /// `hi` itself is counted.
-pub fn bin_counts(values: &[f64], bins: usize, lo: f64, hi: f64) -> Vec<u64> {
+pub(crate) fn bin_counts(values: &[f64], bins: usize, lo: f64, hi: f64) -> Vec<u64> {
     let mut counts = vec![0u64; bins];
     let width = (hi - lo) / bins as f64;
     for &v in values {
@@ -21,7 +21,7 @@ pub fn bin_counts(values: &[f64], bins: usize, lo: f64, hi: f64) -> Vec<u64> {
 }
 
 /// A short label for an axis tick: fixed point for ordinary magnitudes, scientific otherwise.
-pub fn tick_label(v: f64) -> String {
+pub(crate) fn tick_label(v: f64) -> String {
     let a = v.abs();
     if a == 0.0 {
         "0".to_owned()
