@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 
 use firmware_bridge::control_table::{self as ct, ServoModel};
 use firmware_bridge::protocol::{
-    BROADCAST_ID, Command, HardwareErrorStatus, ParseError, Parser, decode, encode_sync_write,
-    fast_blocks, wire_time_ns,
+    BROADCAST_ID, Command, HardwareErrorStatus, Instruction, ParseError, Parser, decode,
+    encode_sync_write, fast_blocks, wire_time_ns,
 };
 use firmware_bridge::sim::faults::{FaultInjector, ReplyFate};
 use firmware_bridge::sim::{
@@ -612,6 +612,57 @@ fn silent_bus_answers_nothing() {
         0,
         "nothing executed while silent"
     );
+}
+
+/// With recording on, every intact request is kept as it arrived — a Sync Write's
+/// parameters decode back to what was sent — and a silent bus's ignored requests too;
+/// before recording starts and after it stops, nothing is kept.
+#[test]
+fn recorded_requests_are_what_reached_the_bus() {
+    let (server, mut client) = start(&fast_config(xm430(&[1, 2])));
+    assert!(client.transact(1, Command::Ping).is_some());
+    server.control().record_requests(true);
+    let mut out = [0u8; 64];
+    let goals = [(1u8, le(1000)), (2, le(3000))];
+    let len = encode_sync_write(
+        &mut out,
+        ct::GOAL_POSITION.address,
+        4,
+        goals.iter().map(|(id, v)| (*id, &v[..])),
+    )
+    .expect("encodable");
+    client.transport.write_all(&out[..len]).expect("write");
+    // The server has served the write once the read behind it is answered.
+    assert_eq!(client.read_value(2, &ct::GOAL_POSITION), 3000);
+    server.control().set_silent(true);
+    assert!(client.silent_after(1, Command::Ping));
+    server.control().set_silent(false);
+    // Answered: the server is done with everything before it.
+    assert!(client.transact(2, Command::Ping).is_some());
+    server.control().record_requests(false);
+    assert!(client.transact(1, Command::Ping).is_some());
+
+    let requests = server.control().take_requests();
+    let kinds: Vec<(u8, u8)> = requests.iter().map(|r| (r.id, r.instruction)).collect();
+    let (sync_write, read, ping) = (
+        Instruction::SyncWrite as u8,
+        Instruction::Read as u8,
+        Instruction::Ping as u8,
+    );
+    assert_eq!(
+        kinds,
+        [(BROADCAST_ID, sync_write), (2, read), (1, ping), (2, ping)],
+        "sync write, read, the ping a silent bus ignored, the last ping: {requests:?}"
+    );
+    let Ok(Command::SyncWrite { address, data }) =
+        Command::decode(requests[0].instruction, &requests[0].params)
+    else {
+        panic!("not a sync write: {:?}", requests[0]);
+    };
+    assert_eq!(address, ct::GOAL_POSITION.address);
+    let sent: Vec<(u8, Vec<u8>)> = data.iter().map(|(id, d)| (id, d.to_vec())).collect();
+    assert_eq!(sent, [(1, le(1000).to_vec()), (2, le(3000).to_vec())]);
+    assert!(server.control().take_requests().is_empty(), "taken once");
 }
 
 #[test]

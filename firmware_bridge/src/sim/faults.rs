@@ -1,6 +1,7 @@
 //! Fault injection for the simulated bus: wire faults drawn from a seeded RNG (dropped,
 //! corrupted and late replies), a "silent bus" switch, and per-servo hardware errors, all
-//! reachable at run time through one cloneable [`SimControl`] handle.
+//! reachable at run time through one cloneable [`SimControl`] handle — which also records,
+//! on request, what reached the bus ([`SimControl::record_requests`]).
 //!
 //! Determinism: the [`FaultInjector`] draws exactly two numbers per reply (its fate, then a
 //! byte index), whatever the fate, so a given seed and request sequence always give the same
@@ -12,7 +13,7 @@ use std::time::Duration;
 
 use super::bus::ServoBus;
 use super::servo::Servo;
-use crate::protocol::HardwareErrorStatus;
+use crate::protocol::{HardwareErrorStatus, Packet};
 
 /// SplitMix64: a tiny, fast, well-distributed 64-bit generator; plenty for fault dice.
 #[derive(Debug, Clone)]
@@ -204,6 +205,24 @@ struct ControlShared {
     silent: AtomicBool,
     rates: Mutex<FaultRates>,
     bus: Mutex<ServoBus>,
+    /// Whether the server copies each request into `requests`.
+    recording: AtomicBool,
+    requests: Mutex<Vec<Request>>,
+}
+
+/// An instruction packet as the simulated bus received it, intact (its CRC checked): what
+/// the host put on the wire, seen from the servos' side. See
+/// [`SimControl::record_requests`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Request {
+    /// The packet's ID ([`BROADCAST_ID`](crate::protocol::BROADCAST_ID) for the Sync and
+    /// Bulk instructions).
+    pub id: u8,
+    /// The instruction byte (decode the packet with
+    /// [`Command::decode`](crate::protocol::Command::decode)).
+    pub instruction: u8,
+    /// The parameters, byte stuffing removed.
+    pub params: Vec<u8>,
 }
 
 /// Takes over a poisoned lock: every operation on the guarded values leaves them consistent,
@@ -221,8 +240,35 @@ impl SimControl {
                 silent: AtomicBool::new(false),
                 rates: Mutex::new(rates),
                 bus: Mutex::new(bus),
+                recording: AtomicBool::new(false),
+                requests: Mutex::new(Vec::new()),
             }),
         })
+    }
+
+    /// Starts (`true`) or stops keeping a copy of every instruction packet the server
+    /// receives intact — the ones [`SimStats::requests`](super::SimStats::requests)
+    /// counts, those a silent bus ignores included — so that a test can check what reached
+    /// the wire, e.g. every goal a separate process wrote. Off by default: while on, the
+    /// copies pile up until [`take_requests`](Self::take_requests) takes them.
+    pub fn record_requests(&self, on: bool) {
+        self.shared.recording.store(on, Ordering::SeqCst);
+    }
+
+    /// The requests recorded since the last call, oldest first.
+    pub fn take_requests(&self) -> Vec<Request> {
+        std::mem::take(&mut *lock(&self.shared.requests))
+    }
+
+    /// Called by the server for each intact request, before it is served.
+    pub(crate) fn record(&self, packet: &Packet<'_>) {
+        if self.shared.recording.load(Ordering::SeqCst) {
+            lock(&self.shared.requests).push(Request {
+                id: packet.id,
+                instruction: packet.instruction,
+                params: packet.params.to_vec(),
+            });
+        }
     }
 
     /// A silent bus answers nothing and executes nothing, like an unplugged cable.

@@ -4,7 +4,8 @@
 //! - [`servo`]: one servo — control table, instruction semantics, motion and thermal model.
 //! - [`bus`]: many servos — who executes and who answers a packet, and when.
 //! - [`faults`]: seeded wire faults, a silent-bus switch and hardware error injection, all
-//!   behind the [`SimControl`] handle.
+//!   behind the [`SimControl`] handle (which can also record every request the bus
+//!   receives, for tests that check the wire).
 //! - [`server`]: serves a bus on any [`Transport`] with wire-time emulation.
 //! - [`pty`]: the pseudo-terminal the SDK opens as if it were a U2D2.
 //!
@@ -42,7 +43,9 @@ use crate::control_table::{self as ct, OperatingMode, ServoModel};
 use crate::transport::Transport;
 
 pub use bus::{BusError, Reply, ServoBus};
-pub use faults::{FaultRates, FaultRatesError, HardwareFault, SimControl, SimControlError};
+pub use faults::{
+    FaultRates, FaultRatesError, HardwareFault, Request, SimControl, SimControlError,
+};
 pub use pty::{PtyError, PtyPair};
 pub use server::{ServerError, SimServer, SimStats};
 pub use servo::{Servo, ServoError};

@@ -390,6 +390,7 @@ impl<T: Transport> Server<T> {
             return;
         }
         Counters::bump(&self.counters.requests);
+        self.control.record(&packet);
         let baud = self.control.with_bus(|bus| bus.baud());
         let seen = self.packet_seen_at.take().unwrap_or_else(Instant::now);
         let request_end = later(
