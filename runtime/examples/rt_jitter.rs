@@ -24,7 +24,13 @@ fn main() {
     let handle = std::thread::spawn(move || {
         let outcome = apply_to_current_thread(&req);
         let mut rec = LatencyRecorder::with_capacity(ticks as usize);
-        bare_sleep_loop(&MonotonicClock, rate_hz, ticks, &mut rec);
+        bare_sleep_loop(
+            &MonotonicClock,
+            rate_hz,
+            ticks,
+            &std::sync::atomic::AtomicBool::new(false),
+            &mut rec,
+        );
         (outcome, rec.summary(1e-3))
     });
     let Ok((outcome, s)) = handle.join() else {

@@ -442,7 +442,7 @@ pub fn run_system_recorded(
                 let _ = apply_to_current_thread(rt_request);
                 clock.sleep_until(clock.now_ns() + period_ns / 2);
                 let mut r = LatencyRecorder::with_capacity(capacity);
-                bare_sleep_loop(clock, cfg.rate_hz, ticks, &mut r);
+                bare_sleep_loop(clock, cfg.rate_hz, ticks, stop, &mut r);
                 r
             })
             .map_err(spawn_failed)?;
