@@ -82,6 +82,47 @@ fn run_drives_the_simulated_arm() {
     assert!(text.contains("bus cycle (write+read)"), "{text}");
 }
 
+/// Real arms (`serial:`, `can:`) without `--weights` are refused at start, before any
+/// device is opened, unless untrained weights are allowed (flag or config file).
+#[test]
+fn run_refuses_untrained_weights_on_real_arms() {
+    let missing = "/dev/midmoe-no-such-device";
+    for bus in [
+        format!("serial:{missing}"),
+        "can:midmoe-no-such-can".to_owned(),
+    ] {
+        let out = midmoe(&["run", "--model", "tiny", "--bus", "sim", "--bus", &bus]);
+        assert_clean_failure(&out, "--allow-untrained");
+        let err = stderr(&out);
+        assert!(err.contains("--weights"), "{err}");
+        // Refused before opening: the device is not reported missing.
+        assert!(!err.contains("midmoe-no-such"), "{err}");
+    }
+    let serial = format!("serial:{missing}");
+    let allowing = temp_file("allow_untrained.toml", "allow_untrained = true\n");
+    let weights = golden("weights.safetensors");
+    for allowed in [
+        &["--allow-untrained"][..],
+        &["--config", allowing.to_str().unwrap()][..],
+        &["--weights", weights.to_str().unwrap()][..],
+    ] {
+        let mut args = vec![
+            "run",
+            "--model",
+            "tiny",
+            "--camera-size",
+            "48x64",
+            "--bus",
+            &serial,
+            "--bus",
+            &serial,
+        ];
+        args.extend_from_slice(allowed);
+        // Allowed: the run goes on to open the device, and names it missing.
+        assert_clean_failure(&midmoe(&args), missing);
+    }
+}
+
 #[test]
 fn schedule_json_matches_diffusers_for_tiny() {
     let out = midmoe(&["schedule", "--model", "tiny", "--json"]);

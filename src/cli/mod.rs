@@ -174,6 +174,11 @@ pub enum CliError {
     Gpu(#[source] models::policy::PolicyError),
     #[error(transparent)]
     Dataset(dataset::DatasetError),
+    /// `midmoe run` on a real bus without `--weights`.
+    #[error(
+        "refusing to drive real arms (--bus serial:… or can:…) without --weights: the policy would run on seeded random weights and move the arms at random; give --weights FILE, or --allow-untrained (allow_untrained = true in --config) to run it anyway"
+    )]
+    UntrainedOnHardware,
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {

@@ -87,6 +87,10 @@ pub struct RunArgs {
     /// Leave torque on when the run ends.
     #[arg(long)]
     keep_torque: bool,
+    /// Drive real arms (`--bus serial:…` or `can:…`) without `--weights`, on the seeded
+    /// random weights (refused otherwise).
+    #[arg(long)]
+    allow_untrained: bool,
     /// Fault injection: expert J stops after S seconds, `J@S`.
     #[arg(long, value_name = "J@S")]
     stall_expert: Option<String>,
@@ -117,6 +121,7 @@ struct RunFile {
     report: Option<PathBuf>,
     replay: Option<PathBuf>,
     camera_size: Option<String>,
+    allow_untrained: Option<bool>,
     #[serde(default)]
     run: Option<SystemConfig>,
 }
@@ -293,6 +298,14 @@ pub(super) fn run_report(args: RunArgs) -> Result<FinishedRun, CliError> {
         ([], None) => vec![BusSpec::Sim, BusSpec::Sim],
         (b, _) => b.iter().map(|s| parse_bus(s)).collect::<Result<_, _>>()?,
     };
+    // Seeded random weights would move real arms at random: refused before any device opens.
+    let real_arms = buses.iter().any(|b| !matches!(b, BusSpec::Sim));
+    if real_arms
+        && weights.is_none()
+        && !(args.allow_untrained || file.allow_untrained == Some(true))
+    {
+        return Err(CliError::UntrainedOnHardware);
+    }
     let arm = match args.arm.as_ref().or(file.arm.as_ref()) {
         Some(p) => ArmDescription::from_path(p).map_err(CliError::Arm)?,
         None => ArmDescription::aloha_follower(),
