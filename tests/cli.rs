@@ -1,10 +1,19 @@
 //! The `midmoe` binary on bad input: a clear error naming what is wrong, a failure exit
-//! code, never a panic.
+//! code, never a panic. And `midmoe run` checked at the wire, against simulated arms this
+//! test process serves on pseudo-terminals: the goals that reach them, and torque at the
+//! end of a run stopped by Ctrl-C.
 
 use std::process::Command;
 
+use firmware_bridge::arm::ArmDescription;
+use firmware_bridge::driver::{Driver, DriverConfig};
+use firmware_bridge::sim::{PtySim, SimConfig, serve_pty};
+use firmware_bridge::transport::serial::SerialTransport;
+
 mod support;
 use support::{assert_clean_failure, midmoe, stderr};
+#[path = "support/wire.rs"]
+mod wire;
 
 fn temp_file(name: &str, contents: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("midmoe-cli-{}", std::process::id()));
@@ -74,12 +83,232 @@ fn servo_sim_prints_its_device_and_stops() {
 }
 
 #[test]
-fn run_drives_the_simulated_arm() {
+fn bus_cycle_drives_the_simulated_arm() {
     let out = midmoe(&["bus-cycle", "--seconds", "1"]);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}{}", stderr(&out));
     assert!(text.contains("cycles: 50"), "{text}");
     assert!(text.contains("bus cycle (write+read)"), "{text}");
+}
+
+/// Two simulated ALOHA follower arms served on pseudo-terminals by this test process, for
+/// a `midmoe run --bus serial:…` in another: what reaches them is recorded, so the test
+/// sees the wire from the servos' side.
+struct ServedArms {
+    arm: ArmDescription,
+    sims: Vec<PtySim>,
+    /// Per arm: the Goal Position sync writes recorded so far, and what was wrong with them.
+    goal_writes: Vec<u64>,
+    violations: Vec<String>,
+}
+
+impl ServedArms {
+    fn new() -> Self {
+        let arm = ArmDescription::aloha_follower();
+        let sims = (0..2)
+            .map(|_| {
+                let mut config = SimConfig::from_arm(&arm);
+                config.return_delay = Some(0);
+                let sim = serve_pty(config, None).expect("a simulated arm on a pty");
+                // As `midmoe run` does for its own: the stand-in for hardware answers on
+                // time where permitted (the run copes with late replies where not).
+                let _ = sim.set_realtime(78);
+                sim.control().record_requests(true);
+                sim
+            })
+            .collect();
+        Self {
+            arm,
+            sims,
+            goal_writes: vec![0; 2],
+            violations: Vec::new(),
+        }
+    }
+
+    /// `midmoe run` on these arms, untrained weights allowed, for `duration` seconds.
+    fn run_command(&self, duration: &str, extra: &[&str]) -> Command {
+        let mut command = Command::new(env!("CARGO_BIN_EXE_midmoe"));
+        command.args([
+            "run",
+            "--model",
+            "tiny",
+            "--camera-size",
+            "48x64",
+            "--duration",
+            duration,
+            "--allow-untrained",
+        ]);
+        for sim in &self.sims {
+            command
+                .arg("--bus")
+                .arg(format!("serial:{}", sim.client_path().display()));
+        }
+        command.args(extra);
+        command
+    }
+
+    /// Takes what reached the arms since the last call: counts the goal writes and checks
+    /// every goal against the joint limits.
+    fn drain(&mut self) {
+        for (a, sim) in self.sims.iter().enumerate() {
+            for request in sim.control().take_requests() {
+                let violations = &mut self.violations;
+                let goal_write =
+                    wire::each_goal(request.instruction, &request.params, |id, pulses| {
+                        if let Some(v) = wire::limit_violation(&self.arm, id, pulses) {
+                            violations.push(format!("arm {a}: {v}"));
+                        }
+                    });
+                if goal_write {
+                    self.goal_writes[a] += 1;
+                }
+            }
+        }
+    }
+
+    /// Waits until each simulator has served everything the run sent it: a ping of our
+    /// own is answered only after every request before it (a simulator serves in order).
+    fn settle(&self) {
+        for sim in &self.sims {
+            let transport = SerialTransport::open(sim.client_path(), self.arm.baud_rate())
+                .expect("the pty opens after the run");
+            let mut driver = Driver::new(transport, DriverConfig::default()).expect("driver");
+            // Replies to the run's last requests may still arrive first and fail a ping.
+            let answered = (0..50).any(|_| driver.ping(1).is_ok());
+            assert!(answered, "the simulated arm stopped answering");
+        }
+    }
+
+    /// Torque Enable of every servo of every arm, as the simulators hold it.
+    fn torque(&self) -> Vec<Vec<(u8, bool)>> {
+        self.sims
+            .iter()
+            .map(|sim| {
+                sim.control().with_bus(|bus| {
+                    bus.servos()
+                        .iter()
+                        .map(|s| (s.id(), s.torque_enabled()))
+                        .collect()
+                })
+            })
+            .collect()
+    }
+}
+
+/// A child process that is killed if the test fails before it ends.
+struct Running(Option<std::process::Child>);
+
+impl Running {
+    /// Its output once it has exited; fails the test if it is still running after
+    /// `bound` (a hang, not a slow machine: `bound` is minutes).
+    fn wait(mut self, bound: std::time::Duration, what: &str) -> std::process::Output {
+        let deadline = std::time::Instant::now() + bound;
+        let child = self.0.as_mut().unwrap();
+        while child.try_wait().unwrap().is_none() {
+            assert!(std::time::Instant::now() < deadline, "{what}");
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        self.0.take().unwrap().wait_with_output().unwrap()
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        if let Some(child) = &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// `midmoe run` on real serial ports (ptys the test serves): goals reach both arms and
+/// every one is within the joint limits, checked at the wire.
+#[test]
+fn run_drives_the_simulated_arm() {
+    let mut arms = ServedArms::new();
+    let report = std::env::temp_dir().join(format!("midmoe-run-wire-{}.json", std::process::id()));
+    let out = arms
+        .run_command("8", &["--report", report.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", stderr(&out));
+    assert!(text.contains("2 arms"), "{text}");
+    arms.settle();
+    arms.drain();
+    let r = report_of(&report);
+    assert_eq!(r["ticks"], 400, "{r}");
+    for (a, writes) in arms.goal_writes.iter().enumerate() {
+        // The first is bring-up's (the arm's own position, before torque on): more means
+        // the control loop commanded the arm.
+        assert!(
+            *writes >= 2,
+            "arm {a}: {writes} goal writes reached it; {r}"
+        );
+    }
+    assert!(arms.violations.is_empty(), "{:?}", arms.violations);
+}
+
+/// Ctrl-C with the arms moving: Torque Enable 0 reaches every servo of both arms (shadows
+/// included) and the run exits successfully; with `--keep-torque` torque stays on.
+fn sigint_while_moving(keep_torque: bool) {
+    let mut arms = ServedArms::new();
+    let extra: &[&str] = if keep_torque { &["--keep-torque"] } else { &[] };
+    let child = arms
+        .run_command("600", extra)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = child.id();
+    let running = Running(Some(child));
+    // Moving: the control loop's goals reach both arms and every servo holds torque. The
+    // deadline only bounds a broken run; a healthy one gets there in seconds.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+    loop {
+        arms.drain();
+        let torque_on = arms.torque().iter().flatten().all(|(_, on)| *on);
+        if torque_on && arms.goal_writes.iter().all(|w| *w >= 2) {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the run never moved the arms: {:?} goal writes, torque {:?}",
+            arms.goal_writes,
+            arms.torque()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    // SAFETY: signalling our own child by its pid.
+    unsafe { libc::kill(pid as libc::pid_t, libc::SIGINT) };
+    // The run is 10 min long: still running 5 min after Ctrl-C, it ignored it.
+    let out = running.wait(
+        std::time::Duration::from_secs(300),
+        "midmoe run still running 5 min after Ctrl-C",
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    arms.settle();
+    arms.drain();
+    assert!(arms.violations.is_empty(), "{:?}", arms.violations);
+    let torque = arms.torque();
+    assert_eq!(torque.len(), 2);
+    for (a, servos) in torque.iter().enumerate() {
+        assert_eq!(servos.len(), 9, "arm {a}: {servos:?}");
+        assert!(
+            servos.iter().all(|(_, on)| *on == keep_torque),
+            "arm {a}: torque after Ctrl-C (keep_torque {keep_torque}): {servos:?}"
+        );
+    }
+}
+
+#[test]
+fn sigint_turns_torque_off_on_every_servo() {
+    sigint_while_moving(false);
+}
+
+#[test]
+fn sigint_with_keep_torque_leaves_torque_on() {
+    sigint_while_moving(true);
 }
 
 /// Real arms (`serial:`, `can:`) without `--weights` are refused at start, before any

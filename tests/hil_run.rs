@@ -3,8 +3,8 @@
 //! arm — against two simulated ALOHA follower arms over pseudo-terminals, for 10 s each.
 //!
 //! Every byte the host writes to a bus passes through [`WireCheck`], which decodes the
-//! Goal Position sync writes itself and checks them against the joint limits and the
-//! per-tick bound: an independent check of the safety layer at the wire.
+//! Goal Position sync writes itself (`support/wire.rs`) and checks them against the joint
+//! limits and the per-tick bound: an independent check of the safety layer at the wire.
 
 use std::collections::HashMap;
 use std::sync::atomic::AtomicBool;
@@ -12,9 +12,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use firmware_bridge::arm::ArmDescription;
-use firmware_bridge::control_table::GOAL_POSITION;
 use firmware_bridge::driver::{Driver, DriverConfig, SyncReadMode};
-use firmware_bridge::protocol::{Command, Instruction, decode};
+use firmware_bridge::protocol::decode;
 use firmware_bridge::sim::{FaultRates, PtySim, SimConfig, SimControl, serve_pty};
 use firmware_bridge::transport::serial::SerialTransport;
 use firmware_bridge::transport::{Transport, TransportError};
@@ -27,6 +26,9 @@ use runtime::observe::synthetic::aloha_synthetic_cameras;
 use runtime::system::bus::ArmBus;
 use runtime::system::{ReadyArm, RunLabels, SystemConfig, run_system};
 use runtime::telemetry::RunReport;
+
+#[path = "support/wire.rs"]
+mod wire;
 
 // Counts the run's own threads only (see runtime::alloc_count): libtest and the
 // simulators in this process do not count.
@@ -60,58 +62,47 @@ impl WireCheck {
         let Ok((packet, _)) = decode(bytes, &mut scratch) else {
             return;
         };
-        if packet.instruction != Instruction::SyncWrite as u8 {
-            return;
+        let mut log = self.log.lock().unwrap();
+        let goal_write = wire::each_goal(packet.instruction, packet.params, |id, pulses| {
+            self.check_goal(&mut log, id, pulses);
+        });
+        if goal_write {
+            log.writes += 1;
+            if log.silent_since.is_some() {
+                log.writes_while_silent += 1;
+            }
         }
-        let Ok(Command::SyncWrite { address, data }) =
-            Command::decode(packet.instruction, packet.params)
-        else {
+    }
+
+    fn check_goal(&self, log: &mut WireLog, id: u8, pulses: i32) {
+        if let Some(violation) = wire::limit_violation(&self.arm, id, pulses) {
+            log.violations.push(violation);
+        }
+        let Some(joint) = self.arm.joints().iter().find(|j| j.id == id) else {
             return;
         };
-        if address != GOAL_POSITION.address {
-            return;
-        }
-        let mut log = self.log.lock().unwrap();
-        log.writes += 1;
-        if log.silent_since.is_some() {
-            log.writes_while_silent += 1;
-        }
-        for (id, value) in data.iter() {
-            let pulses = i32::from_le_bytes(value.try_into().unwrap());
-            let Some(joint) = self.arm.joints().iter().find(|j| j.id == id) else {
-                log.violations.push(format!("goal for unknown servo {id}"));
-                continue;
-            };
-            let (lo, hi) = joint.goal_pulse_range().unwrap();
-            if !(lo..=hi).contains(&pulses) {
+        // The per-tick bound in pulses (+1 for rounding).
+        let bound = match &joint.gripper {
+            Some(_) => {
+                let full = (joint.gripper_goal_pulses(1.0).unwrap()
+                    - joint.gripper_goal_pulses(0.0).unwrap())
+                .abs() as f64;
+                full * self.gripper_max_step + 1.0
+            }
+            None => self.max_step_rad * 4096.0 / std::f64::consts::TAU + 1.0,
+        };
+        let now = Instant::now();
+        if let Some((prev, at)) = log.last.insert(id, (pulses, now)) {
+            let step = f64::from((pulses - prev).abs());
+            // After a stop (reads failed `max_failed_reads` times, so no write for
+            // longer than that many ticks) the safety layer resumes from the measured
+            // position, not from the last goal: only then may a step be larger.
+            let resumed = now.duration_since(at) > self.resume_gap;
+            if step > bound && !resumed {
                 log.violations.push(format!(
-                    "{}: goal {pulses} outside [{lo}, {hi}]",
+                    "{}: step {prev} → {pulses} exceeds {bound:.1} pulses",
                     joint.name
                 ));
-            }
-            // The per-tick bound in pulses (+1 for rounding).
-            let bound = match &joint.gripper {
-                Some(_) => {
-                    let full = (joint.gripper_goal_pulses(1.0).unwrap()
-                        - joint.gripper_goal_pulses(0.0).unwrap())
-                    .abs() as f64;
-                    full * self.gripper_max_step + 1.0
-                }
-                None => self.max_step_rad * 4096.0 / std::f64::consts::TAU + 1.0,
-            };
-            let now = Instant::now();
-            if let Some((prev, at)) = log.last.insert(id, (pulses, now)) {
-                let step = f64::from((pulses - prev).abs());
-                // After a stop (reads failed `max_failed_reads` times, so no write for
-                // longer than that many ticks) the safety layer resumes from the measured
-                // position, not from the last goal: only then may a step be larger.
-                let resumed = now.duration_since(at) > self.resume_gap;
-                if step > bound && !resumed {
-                    log.violations.push(format!(
-                        "{}: step {prev} → {pulses} exceeds {bound:.1} pulses",
-                        joint.name
-                    ));
-                }
             }
         }
     }
