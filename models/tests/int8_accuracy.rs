@@ -1,6 +1,9 @@
 //! int8 experts against f32 on held-out images: the compact expert (ResNet-18, 120×160) with
 //! deterministic weights, calibrated on 4 images, compared on 3 others — the embedding's
 //! cosine (goal ≥ 0.999) and the decoded box / trace points in pixels at 640×480 (goal ≤ 1 px).
+//! Asserted tighter, with margin over what is measured (the same on AVX-512, AVX2 and the
+//! portable kernels): embedding cosine ≥ 0.9999 (worst 0.999988), points ≤ 0.5 px (worst
+//! 0.16–0.20 px), camera tokens and M ≥ 0.9995 (worst 0.99989).
 
 use std::sync::Arc;
 
@@ -103,8 +106,8 @@ fn int8_expert_tracks_f32_on_held_out_images() {
     eprintln!(
         "int8 vs f32 on held-out images: worst embedding cosine {worst_cos:.6}, worst point error {worst_px:.3} px"
     );
-    assert!(worst_cos >= 0.999, "embedding cosine {worst_cos}");
-    assert!(worst_px <= 1.0, "point error {worst_px} px");
+    assert!(worst_cos >= 0.9999, "embedding cosine {worst_cos}");
+    assert!(worst_px <= 0.5, "point error {worst_px} px");
 }
 
 /// int8 camera trunks (`int8_trunks`) against f32: the same policy, calibrated on 4 frame
@@ -157,5 +160,5 @@ fn int8_camera_trunks_track_f32_on_held_out_frames() {
         }
     }
     println!("int8 camera trunks vs f32 on held-out frames: worst cosine {worst:.6}");
-    assert!(worst >= 0.999, "cosine {worst}");
+    assert!(worst >= 0.9995, "cosine {worst}");
 }
