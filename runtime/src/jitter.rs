@@ -11,8 +11,11 @@ use crate::ticker::{OverrunPolicy, Ticker};
 /// Sleeps `ticks` times to deadlines `start + k·period` (period = 1/`rate_hz`, rounded to
 /// ns, at least 1 ns) and records each wake-up's lateness in ns. It uses the control loop's
 /// own [`Ticker`] (skipping missed periods, phase kept), so the two differ only by the work
-/// done between ticks, until `ticks` have passed or `stop` is set. Allocates nothing: the
-/// recorder's capacity was fixed when it was made.
+/// done between ticks. Allocates nothing: the recorder's capacity was fixed when it was made.
+///
+/// It ends early, before its next sleep, once `stop` is set: the run it measures beside
+/// has ended (its duration, or Ctrl-C), and waiting out the remaining ticks would keep
+/// that run from returning.
 ///
 /// A rate that is not finite and positive, or so low that the last deadline would not fit
 /// in a `u64` of ns, records nothing (the recorder's count shows it) rather than sleeping
@@ -39,7 +42,7 @@ pub fn bare_sleep_loop<C: Clock + ?Sized>(
     }
     let mut ticker = Ticker::new(start_ns, period_ns, OverrunPolicy::SkipMissed);
     for _ in 0..ticks {
-        if stop.load(Ordering::Relaxed) {
+        if stop.load(Ordering::Acquire) {
             return;
         }
         recorder.record(ticker.wait(clock).late_ns);
@@ -95,6 +98,40 @@ mod tests {
         assert_eq!((s.count, s.p50, s.max), (10, 1_234.0, 1_234.0));
         // Lateness does not drift the deadlines: the last one is still start + 10 periods.
         assert_eq!(clock.now_ns(), 10 * 1_000_000 + 1_234);
+    }
+
+    /// Sets `stop` on its `after`th sleep, as the run's end would.
+    struct StoppingClock {
+        inner: SimClock,
+        sleeps: AtomicU64,
+        after: u64,
+        stop: AtomicBool,
+    }
+
+    impl Clock for StoppingClock {
+        fn now_ns(&self) -> u64 {
+            self.inner.now_ns()
+        }
+        fn sleep_until(&self, deadline_ns: u64) {
+            self.inner.sleep_until(deadline_ns);
+            if self.sleeps.fetch_add(1, Ordering::SeqCst) + 1 == self.after {
+                self.stop.store(true, Ordering::SeqCst);
+            }
+        }
+    }
+
+    #[test]
+    fn stops_when_the_run_stops() {
+        let clock = StoppingClock {
+            inner: SimClock::new(0),
+            sleeps: AtomicU64::new(0),
+            after: 3,
+            stop: AtomicBool::new(false),
+        };
+        let mut rec = LatencyRecorder::with_capacity(100);
+        bare_sleep_loop(&clock, 50.0, 100, &clock.stop, &mut rec);
+        assert_eq!(rec.count(), 3, "the wake-up that saw the stop is the last");
+        assert_eq!(clock.now_ns(), 3 * 20_000_000);
     }
 
     #[test]

@@ -86,8 +86,8 @@ pub struct RunArgs {
     /// Leave torque on when the run ends.
     #[arg(long)]
     keep_torque: bool,
-    /// Let seeded (untrained) weights drive a serial or CAN bus. Without it such a run is
-    /// refused at start: random weights make random motions.
+    /// Drive real arms (`--bus serial:…` or `can:…`) without `--weights`, on the seeded
+    /// random weights (refused otherwise).
     #[arg(long)]
     allow_untrained: bool,
     /// Fault injection: expert J stops after S seconds, `J@S`.

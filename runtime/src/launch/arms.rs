@@ -34,6 +34,15 @@ pub enum BusSpec {
 }
 
 impl BusSpec {
+    /// What kind of bus: `sim`, `serial` or `CAN`.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            BusSpec::Sim => "sim",
+            BusSpec::Serial(_) => "serial",
+            BusSpec::Can { .. } => "CAN",
+        }
+    }
+
     /// Whether real servos may be behind this bus.
     pub fn is_hardware(&self) -> bool {
         !matches!(self, BusSpec::Sim)

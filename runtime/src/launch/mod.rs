@@ -97,7 +97,8 @@ pub struct FinishedRun {
 pub enum LaunchError {
     /// Seeded weights on a hardware bus without `--allow-untrained`.
     #[error(
-        "refusing to drive {0:?} with untrained (seeded) weights: give a trained checkpoint with --weights, or --allow-untrained if you mean it"
+        "refusing to drive real arms (a {} bus) without trained weights: the policy would run on seeded random weights and move the arms at random; give --weights FILE, or --allow-untrained (allow_untrained = true in --config) to run it anyway",
+        .0.kind()
     )]
     Untrained(BusSpec),
     /// A simulated bus could not be served.
