@@ -2,6 +2,12 @@
 //! code, never a panic. And `midmoe run` checked at the wire, against simulated arms this
 //! test process serves on pseudo-terminals: the goals that reach them, and torque at the
 //! end of a run stopped by Ctrl-C.
+//!
+//! The runs here go side by side (libtest's threads) and say `--no-realtime`: one run's
+//! SCHED_FIFO control, bus and simulator threads starve another's lavapipe workers. Four
+//! `midmoe run --backend wgpu` side by side on 2 cores made 0, 0, 7, 190 chunks in 8 s with
+//! SCHED_FIFO (experts 0–41 runs) and 53–81 chunks without (experts 39–40 runs, their full
+//! 5 Hz), so the wgpu run below once made no chunk in CI.
 
 use std::process::Command;
 
@@ -130,6 +136,7 @@ impl ServedArms {
         let mut command = Command::new(env!("CARGO_BIN_EXE_midmoe"));
         command.args([
             "run",
+            "--no-realtime",
             "--model",
             "tiny",
             "--camera-size",
@@ -592,6 +599,7 @@ fn quantize_calibrates_int8_experts_and_reports_accuracy() {
     let report = std::env::temp_dir().join(format!("midmoe-quant-run-{}.json", std::process::id()));
     let out = midmoe(&[
         "run",
+        "--no-realtime",
         "--model",
         cfg.to_str().unwrap(),
         "--calibration",
@@ -643,7 +651,14 @@ fn run_writes_the_report_from_a_config_file() {
             report.display()
         ),
     );
-    let out = midmoe(&["run", "--config", cfg.to_str().unwrap(), "--duration", "2"]);
+    let out = midmoe(&[
+        "run",
+        "--no-realtime",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--duration",
+        "2",
+    ]);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}{}", stderr(&out));
     assert!(text.contains("tick jitter"), "{text}");
@@ -710,6 +725,7 @@ fn run_stops_cleanly_on_sigint() {
     let child = Command::new(env!("CARGO_BIN_EXE_midmoe"))
         .args([
             "run",
+            "--no-realtime",
             "--model",
             "tiny",
             "--camera-size",
@@ -740,6 +756,7 @@ fn run_replays_an_aloha_episode() {
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("runtime/tests/data/aloha_tiny.hdf5");
     let out = midmoe(&[
         "run",
+        "--no-realtime",
         "--model",
         "tiny",
         "--duration",
@@ -940,35 +957,23 @@ fn run_on_wgpu_drives_the_arms() {
         return;
     }
     let report = std::env::temp_dir().join(format!("midmoe-run-wgpu-{}.json", std::process::id()));
-    // How many chunks an 8 s run makes depends on lavapipe beside the other tests' `midmoe
-    // run` processes: alone the first chunk reaches the arms after 4–7 ticks and a run makes
-    // 11–124 chunks, but with two other runs beside it (their real-time bus and simulator
-    // threads preempting lavapipe's workers) a run once made none. So up to three runs;
-    // the assertions below hold for the last one, which must have made a chunk.
-    let mut attempts = 0;
-    let (text, r) = loop {
-        attempts += 1;
-        let out = midmoe(&[
-            "run",
-            "--model",
-            "tiny",
-            "--backend",
-            "wgpu",
-            "--camera-size",
-            "48x64",
-            "--duration",
-            "8",
-            "--report",
-            report.to_str().unwrap(),
-        ]);
-        let text = String::from_utf8_lossy(&out.stdout).into_owned();
-        assert!(out.status.success(), "{text}{}", stderr(&out));
-        let r = report_of(&report);
-        if r["chunks"].as_u64().unwrap() >= 1 || attempts == 3 {
-            break (text, r);
-        }
-        eprintln!("run_on_wgpu_drives_the_arms: attempt {attempts} made no chunk, retrying");
-    };
+    let out = midmoe(&[
+        "run",
+        "--no-realtime",
+        "--model",
+        "tiny",
+        "--backend",
+        "wgpu",
+        "--camera-size",
+        "48x64",
+        "--duration",
+        "8",
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{text}{}", stderr(&out));
+    let r = report_of(&report);
     assert!(text.contains("backend wgpu (on "), "{text}");
     assert_eq!(r["backend"], "wgpu");
     assert_eq!(r["ticks"], 400, "{r}");
@@ -980,6 +985,7 @@ fn run_on_wgpu_drives_the_arms() {
 
     let out = midmoe(&[
         "run",
+        "--no-realtime",
         "--model",
         "tiny",
         "--camera-size",

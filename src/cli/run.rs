@@ -86,6 +86,10 @@ pub struct RunArgs {
     /// Leave torque on when the run ends.
     #[arg(long)]
     keep_torque: bool,
+    /// No real-time scheduling: SCHED_OTHER instead of SCHED_FIFO for the control, bus and
+    /// simulator threads, no mlockall (shared machines, tests running side by side).
+    #[arg(long)]
+    no_realtime: bool,
     /// Drive real arms (`--bus serial:…` or `can:…`) without `--weights`, on the seeded
     /// random weights (refused otherwise).
     #[arg(long)]
@@ -205,6 +209,10 @@ fn system_config(args: &RunArgs, file: Option<SystemConfig>) -> Result<SystemCon
     }
     if args.keep_torque {
         sys.torque_off_at_exit = false;
+    }
+    if args.no_realtime {
+        sys.fifo_priority = None;
+        sys.mlockall = false;
     }
     if let Some(s) = &args.stall_expert {
         let (j, t) = s
