@@ -7,8 +7,11 @@
 /// op that reads it (`last`), inclusive.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Lifetime {
+    /// Elements (not bytes).
     pub len: usize,
+    /// Index of the op that writes the tensor.
     pub first: usize,
+    /// Index of the last op that reads the tensor (inclusive).
     pub last: usize,
 }
 
@@ -21,7 +24,9 @@ impl Lifetime {
 /// Offsets for every lifetime (same order) and the arena length they need.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ArenaLayout {
+    /// Element offset of each lifetime in the arena, in input order, each a multiple of [`ALIGN`].
     pub offsets: Vec<usize>,
+    /// Elements the arena needs: the end of the tensor that ends last.
     pub len: usize,
 }
 

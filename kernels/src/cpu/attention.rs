@@ -2,8 +2,8 @@
 //! `q [lq, d]`, `k, v [lk, d]`, `heads` heads of `d / heads`; output `[lq, d]` (before the
 //! output projection). No masks.
 //!
-//! The fast path is flash-attention style: for a block of [`QB`] queries of one head it
-//! walks the keys in blocks of [`KB`], keeps a running max and sum per query (online
+//! The fast path is flash-attention style: for a block of `QB` queries of one head it
+//! walks the keys in blocks of `KB`, keeps a running max and sum per query (online
 //! softmax) and accumulates `P·V` straight into the output rows — no `[lq × lk]` score
 //! matrix, so it needs no scratch at all. Blocks of (head, queries) are split in two
 //! (`parallel::join`).

@@ -4,9 +4,13 @@
 /// Shape of one preprocessing call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ResizeShape {
+    /// Frame rows.
     pub src_h: usize,
+    /// Frame columns.
     pub src_w: usize,
+    /// Output rows.
     pub dst_h: usize,
+    /// Output columns.
     pub dst_w: usize,
 }
 
@@ -19,6 +23,10 @@ fn source(dst: usize, dst_len: usize, src_len: usize) -> (usize, usize, f32) {
     (i0, i1, s - i0 as f32)
 }
 
+/// Preprocesses one frame: `src` is uint8 HWC RGB `[src_h, src_w, 3]`, `y` f32 CHW `[3, dst_h,
+/// dst_w]`, each value `(v / 255 − mean[c]) / std[c]` after the bilinear resize. An empty source
+/// leaves `y` untouched; missing source bytes read as 0 and output beyond `y.len()` is dropped (no
+/// panic).
 pub fn resize_normalize(s: &ResizeShape, src: &[u8], mean: [f32; 3], std: [f32; 3], y: &mut [f32]) {
     if s.src_h == 0 || s.src_w == 0 {
         return;

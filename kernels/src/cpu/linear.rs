@@ -5,7 +5,7 @@
 //! over `i` and reduces them once at the end. It reads the weights exactly as PyTorch stores
 //! them — no packing, hence no scratch and no allocation (the `gemm` crate allocates 1–4
 //! buffers per call, measured with a counting allocator, and is slower at 10 rows).
-//! Depth is blocked by [`KC`] and outputs by [`NB`] so one weight panel stays in L2 while
+//! Depth is blocked by `KC` and outputs by `NB` so one weight panel stays in L2 while
 //! the rows stream past it; large calls split the outputs (or rows) over the kernel helper thread
 //! (`parallel::join`: the caller takes one half, the helper the other).
 

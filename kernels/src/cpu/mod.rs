@@ -17,14 +17,17 @@ pub mod vmath;
 /// An activation fused into the op that produces its input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Activation {
+    /// Identity.
     #[default]
     None,
+    /// `max(x, 0)`.
     Relu,
     /// Exact GELU (erf), PyTorch's default.
     Gelu,
 }
 
 impl Activation {
+    /// The activation of one value.
     #[inline]
     pub fn apply(self, x: f32) -> f32 {
         match self {

@@ -28,6 +28,9 @@ pub fn reference_layer_norm(
     }
 }
 
+/// LayerNorm of each row of `x [rows, d]` into `y [rows, d]`: `(x − mean) / √(var + eps) · gamma +
+/// beta`, `gamma, beta [d]`. AVX2+FMA when the CPU has it and every slice is long enough,
+/// [`reference_layer_norm`] otherwise (which tolerates short slices).
 pub fn layer_norm(
     rows: usize,
     d: usize,

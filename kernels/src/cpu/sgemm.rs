@@ -23,8 +23,11 @@ const MR_MAX: usize = 8;
 /// Which micro-kernel runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Isa {
+    /// AVX-512F: 8×32 (and 8×16) micro-kernels.
     Avx512,
+    /// AVX2 + FMA: 6×16 micro-kernel.
     Avx2,
+    /// Plain Rust, 4×16, any CPU.
     Portable,
 }
 
@@ -83,6 +86,7 @@ impl Isa {
     pub const fn panels(self, n: usize) -> usize {
         n.div_ceil(self.nr())
     }
+    /// Width of panel `p` of `n` columns: `nr()`, or `tail_nr(n)` for the last.
     pub const fn panel_nr(self, n: usize, p: usize) -> usize {
         if p + 1 == self.panels(n) {
             self.tail_nr(n)
@@ -96,9 +100,11 @@ impl Isa {
 /// residual[row, col])`.
 #[derive(Clone, Copy)]
 pub struct Epilogue<'a> {
+    /// Per row of C (`[m]`).
     pub bias: Option<&'a [f32]>,
     /// Same layout as C (row stride `ldc`).
     pub residual: Option<&'a [f32]>,
+    /// Applied last, after bias and residual.
     pub act: Activation,
 }
 

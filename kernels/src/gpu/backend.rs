@@ -10,6 +10,7 @@ pub enum BackendPref {
     /// wgpu on a real GPU (discrete or integrated), the CPU kernels otherwise.
     #[default]
     Auto,
+    /// The CPU kernels, whatever adapter there is.
     Cpu,
     /// wgpu on any adapter, CPU adapters (lavapipe) included.
     Wgpu,
@@ -36,6 +37,7 @@ pub enum CpuReason {
 pub enum Choice {
     /// Shared: several executors (experts, policy) run on one device.
     Wgpu(Arc<GpuContext>),
+    /// The CPU kernels, and why.
     Cpu(CpuReason),
 }
 

@@ -61,8 +61,11 @@ impl DeviceHealth {
 
 /// One wgpu device and queue, with what the adapter offers.
 pub struct GpuContext {
+    /// The device every pipeline and buffer is made on.
     pub device: wgpu::Device,
+    /// The queue submissions go to.
     pub queue: wgpu::Queue,
+    /// Name, vendor, device type and graphics API of the adapter.
     pub info: wgpu::AdapterInfo,
     /// Features enabled on `device` (a subset of the adapter's).
     pub features: wgpu::Features,

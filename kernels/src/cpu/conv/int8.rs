@@ -26,8 +26,11 @@ pub struct QuantizedWeights {
     pub scales: Vec<f32>,
     /// Per output channel: Σₖ data (for the activation zero-point correction).
     pub row_sums: Vec<i32>,
+    /// Output channels (rows of `data`).
     pub out_c: usize,
+    /// Depth of one row before padding (for a conv, `in_c · kh · kw`).
     pub k: usize,
+    /// Row length of `data`: `k` rounded up to a multiple of [`K_BLOCK`], zero-filled.
     pub k_padded: usize,
 }
 
@@ -66,7 +69,9 @@ impl QuantizedWeights {
 /// Per-tensor activation quantisation: q = clamp(round(x / scale) + zero_point, 0, 127).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ActivationQuant {
+    /// Real value of one quantisation step.
     pub scale: f32,
+    /// The quantised value of 0.0.
     pub zero_point: u8,
 }
 
@@ -80,6 +85,7 @@ impl ActivationQuant {
         Self { scale, zero_point }
     }
 
+    /// `x` quantised: `clamp(round(x / scale) + zero_point, 0, 127)`.
     #[inline]
     pub fn quantize(&self, x: f32) -> u8 {
         ((x / self.scale).round() + f32::from(self.zero_point)).clamp(0.0, 127.0) as u8
@@ -350,7 +356,7 @@ unsafe fn dot_4x2_avx2(a: &[u8], w: &[i8], kp: usize, acc: &mut [i32; 8]) {
     }
 }
 
-/// Σ a[i]·b[i] for u8 `a` (0..=127) and i8 `b`, lengths a multiple of [`K_BLOCK`].
+/// `Σ a[i]·b[i]` for u8 `a` (0..=127) and i8 `b`, lengths a multiple of [`K_BLOCK`].
 #[inline]
 pub fn dot_u8_i8(a: &[u8], b: &[i8]) -> i32 {
     #[cfg(target_arch = "x86_64")]

@@ -196,6 +196,7 @@ impl PackedInt8Conv {
         })
     }
 
+    /// The convolution these weights were packed for.
     pub fn shape(&self) -> &Conv2dShape {
         &self.shape
     }

@@ -39,13 +39,21 @@ use crate::cpu::sgemm::NR_MAX;
 /// Shape of one convolution.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Conv2dShape {
+    /// Input channels.
     pub in_c: usize,
+    /// Input rows.
     pub in_h: usize,
+    /// Input columns.
     pub in_w: usize,
+    /// Output channels.
     pub out_c: usize,
+    /// Kernel rows.
     pub kh: usize,
+    /// Kernel columns.
     pub kw: usize,
+    /// Step between windows, on both axes.
     pub stride: usize,
+    /// Zero cells added on every side, on both axes.
     pub pad: usize,
 }
 
@@ -64,12 +72,15 @@ impl Conv2dShape {
         }
         (self.in_w + 2 * self.pad - self.kw) / self.stride + 1
     }
+    /// Elements of the NCHW input `[in_c, in_h, in_w]` (batch 1).
     pub const fn input_len(&self) -> usize {
         self.in_c * self.in_h * self.in_w
     }
+    /// Elements of the output `[out_c, out_h, out_w]`.
     pub const fn output_len(&self) -> usize {
         self.out_c * self.out_h() * self.out_w()
     }
+    /// Elements of the weights `[out_c, in_c, kh, kw]`.
     pub const fn weight_len(&self) -> usize {
         self.out_c * self.in_c * self.kh * self.kw
     }

@@ -87,6 +87,7 @@ impl NarrowConv {
         Some(Self { shape: *s, packed })
     }
 
+    /// The convolution these weights were packed for.
     pub fn shape(&self) -> &Conv2dShape {
         &self.shape
     }

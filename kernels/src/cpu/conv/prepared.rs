@@ -12,11 +12,18 @@ use super::winograd::WinogradConv;
 use super::winograd_lanes::WinogradLanes;
 use crate::cpu::Activation;
 
+/// One convolution's weights, transformed at load for the fastest algorithm this CPU has for its
+/// shape.
 #[derive(Debug, Clone)]
 pub enum PreparedConv {
+    /// Winograd F(2×2, 3×3), portable.
     Winograd(WinogradConv),
+    /// Winograd F(2×2, 3×3) with output channels in the SIMD lanes, for 12–24 tiles (x86-64,
+    /// AVX-512).
     #[cfg(target_arch = "x86_64")]
     WinogradLanes(WinogradLanes),
+    /// Output channels in the SIMD lanes, for convs with very few output positions (x86-64,
+    /// AVX-512).
     #[cfg(target_arch = "x86_64")]
     Narrow(NarrowConv),
 }
@@ -39,6 +46,7 @@ impl PreparedConv {
         None
     }
 
+    /// The convolution the weights were prepared for.
     pub fn shape(&self) -> &Conv2dShape {
         match self {
             Self::Winograd(c) => c.shape(),

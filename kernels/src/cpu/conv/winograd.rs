@@ -109,7 +109,7 @@ impl Grid {
 }
 
 impl WinogradConv {
-    /// Whether the shape is one this runs (3×3, stride 1, pad 1, at least [`MIN_TILES`]
+    /// Whether the shape is one this runs (3×3, stride 1, pad 1, at least `MIN_TILES`
     /// tiles), whatever the CPU.
     pub const fn applies(s: &Conv2dShape) -> bool {
         s.kh == 3
@@ -141,6 +141,7 @@ impl WinogradConv {
         })
     }
 
+    /// The convolution these weights were transformed for.
     pub fn shape(&self) -> &Conv2dShape {
         &self.shape
     }

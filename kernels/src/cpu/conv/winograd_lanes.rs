@@ -86,6 +86,7 @@ impl WinogradLanes {
         Some(Self { shape: *s, packed })
     }
 
+    /// The convolution these weights were transformed for.
     pub fn shape(&self) -> &Conv2dShape {
         &self.shape
     }

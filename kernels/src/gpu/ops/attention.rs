@@ -12,6 +12,7 @@
 
 /// The shader (entry point `main`).
 pub const WGSL: &str = include_str!("../../wgsl/attention.wgsl");
+/// Entry point of [`WGSL`].
 pub const ENTRY: &str = "main";
 /// Workgroup size (`WG`).
 pub const WORKGROUP: u32 = 64;
@@ -20,16 +21,25 @@ pub const WORKGROUP: u32 = 64;
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct AttentionParams {
+    /// Query rows.
     pub lq: u32,
+    /// Key and value rows.
     pub lk: u32,
+    /// Model width: columns of q, k, v and y (all heads).
     pub d: u32,
+    /// Heads; each attends over `d / heads` columns.
     pub heads: u32,
+    /// Word offset of `q [lq, d]`.
     pub q_off: u32,
+    /// Word offset of `k [lk, d]`.
     pub k_off: u32,
+    /// Word offset of `v [lk, d]`.
     pub v_off: u32,
+    /// Word offset of `y [lq, d]`.
     pub y_off: u32,
     /// `1 / √dh`, computed as the CPU kernel does.
     pub scale: f32,
+    /// Pads the uniform to 16-byte multiples; zero.
     pub _pad: [u32; 3],
 }
 

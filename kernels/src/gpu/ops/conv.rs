@@ -23,8 +23,9 @@ pub const WGSL: &str = include_str!("../../wgsl/conv2d.wgsl");
 
 /// Invocations per workgroup of the conv and image shaders (`WORKGROUP` in the .wgsl files).
 pub const WORKGROUP: u32 = 64;
-/// Output channels × output pixels one conv invocation computes.
+/// Output channels of one conv invocation (a 4 × [`PX_TILE`] register tile).
 pub const OC_TILE: usize = 4;
+/// Output pixels of one conv invocation (see [`OC_TILE`]).
 pub const PX_TILE: usize = 4;
 
 pub(crate) const HAS_BIAS: u32 = 1;
@@ -52,11 +53,15 @@ pub enum ParamsError {
 /// Word offsets of a convolution's operands in the plan's buffer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ConvOperands {
+    /// Word offset of the input `[in_c, in_h, in_w]`.
     pub x: usize,
     /// f32 weights ([`Conv2dParams`]) or the packed int8 block ([`int8::pack_int8_weights`]).
     pub w: usize,
+    /// Word offset of the bias `[out_c]`, if any.
     pub bias: Option<usize>,
+    /// Word offset of the residual `[out_c, out_h, out_w]` added before the activation, if any.
     pub residual: Option<usize>,
+    /// Word offset of the output `[out_c, out_h, out_w]`.
     pub y: usize,
 }
 
@@ -105,25 +110,41 @@ pub(crate) fn tiles(s: &Conv2dShape) -> u64 {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Conv2dParams {
+    /// Word offset of the input `[in_c, in_h, in_w]`.
     pub x_off: u32,
+    /// Word offset of the weights `[out_c, in_c, kh, kw]`.
     pub w_off: u32,
+    /// Word offset of the bias `[out_c]` (unused without `flags` bit 0).
     pub b_off: u32,
+    /// Word offset of the residual (unused without `flags` bit 1).
     pub res_off: u32,
+    /// Word offset of the output `[out_c, out_h, out_w]`.
     pub y_off: u32,
+    /// Input channels.
     pub in_c: u32,
+    /// Input rows.
     pub in_h: u32,
+    /// Input columns.
     pub in_w: u32,
+    /// Output channels.
     pub out_c: u32,
+    /// Output rows.
     pub out_h: u32,
+    /// Output columns.
     pub out_w: u32,
+    /// Kernel rows.
     pub kh: u32,
+    /// Kernel columns.
     pub kw: u32,
+    /// Step between windows, both axes.
     pub stride: u32,
+    /// Zero padding on every side, both axes.
     pub pad: u32,
     /// Bit 0: bias present; bit 1: residual present.
     pub flags: u32,
     /// 0 none, 1 ReLU, 2 GELU.
     pub act: u32,
+    /// Pads the uniform to 16-byte multiples; zero.
     pub _pad: [u32; 3],
 }
 

@@ -6,44 +6,63 @@
 
 use super::groups_1d;
 
+/// The shader (entry points `ENTRY_*`).
 pub const WGSL: &str = include_str!("../../wgsl/data.wgsl");
 /// Lanes per workgroup (`WG` in the WGSL).
 pub const WG: u32 = 256;
 
+/// Entry point of [`AddParams`].
 pub const ENTRY_ADD: &str = "add";
+/// Entry point of [`AddRowParams`].
 pub const ENTRY_ADD_ROW: &str = "add_row";
+/// Entry point of [`CopyParams`].
 pub const ENTRY_COPY: &str = "copy";
+/// Entry point of [`TransposeParams`].
 pub const ENTRY_TRANSPOSE: &str = "transpose";
 
 /// y = a + b over `n` elements.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct AddParams {
+    /// Elements.
     pub n: u32,
+    /// Word offset of `a`.
     pub a_off: u32,
+    /// Word offset of `b`.
     pub b_off: u32,
+    /// Word offset of `y` (may equal `a_off` or `b_off`).
     pub y_off: u32,
 }
 
-/// y[r, j] = x[r, j] + row[j]; `n` = rows · d.
+/// `y[r, j] = x[r, j] + row[j]`; `n` = rows · d.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct AddRowParams {
+    /// Elements of `x` and `y`: rows · d.
     pub n: u32,
+    /// Row length (elements of `row`).
     pub d: u32,
+    /// Word offset of `x [rows, d]`.
     pub x_off: u32,
+    /// Word offset of `row [d]`.
     pub row_off: u32,
+    /// Word offset of `y [rows, d]`.
     pub y_off: u32,
+    /// Pads the uniform to 16-byte multiples; zero.
     pub _pad: [u32; 3],
 }
 
-/// y[i] = x[i] for `n` words.
+/// `y[i] = x[i]` for `n` words.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct CopyParams {
+    /// Words to copy.
     pub n: u32,
+    /// Word offset of the source.
     pub x_off: u32,
+    /// Word offset of the destination.
     pub y_off: u32,
+    /// Pads the uniform to 16 bytes; zero.
     pub _pad: u32,
 }
 
@@ -51,21 +70,29 @@ pub struct CopyParams {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct TransposeParams {
+    /// Rows of `x`.
     pub rows: u32,
+    /// Columns of `x`.
     pub cols: u32,
+    /// Word offset of `x [rows, cols]`.
     pub x_off: u32,
+    /// Word offset of `y [cols, rows]`.
     pub y_off: u32,
 }
 
+/// Workgroups of [`ENTRY_ADD`]: one invocation per element.
 pub fn dispatch_add(p: &AddParams) -> [u32; 3] {
     groups_1d(p.n, WG)
 }
+/// Workgroups of [`ENTRY_ADD_ROW`]: one invocation per element.
 pub fn dispatch_add_row(p: &AddRowParams) -> [u32; 3] {
     groups_1d(p.n, WG)
 }
+/// Workgroups of [`ENTRY_COPY`]: one invocation per word.
 pub fn dispatch_copy(p: &CopyParams) -> [u32; 3] {
     groups_1d(p.n, WG)
 }
+/// Workgroups of [`ENTRY_TRANSPOSE`]: one invocation per element.
 pub fn dispatch_transpose(p: &TransposeParams) -> [u32; 3] {
     groups_1d(p.rows.saturating_mul(p.cols), WG)
 }

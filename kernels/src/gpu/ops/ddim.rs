@@ -11,7 +11,9 @@
 
 /// The shader (both entry points).
 pub const WGSL: &str = include_str!("../../wgsl/ddim.wgsl");
+/// Entry point of the timestep embedding ([`EmbeddingParams`]).
 pub const ENTRY_EMBEDDING: &str = "timestep_embedding";
+/// Entry point of the DDIM step ([`DdimStepParams`]).
 pub const ENTRY_STEP: &str = "ddim_step";
 /// Workgroup size of both entry points (`WG`).
 pub const WORKGROUP: u32 = 64;
@@ -34,7 +36,9 @@ pub struct EmbeddingParams {
     pub half: u32,
     /// `half` f32 from [`timestep_frequencies`].
     pub freq_off: u32,
+    /// Word offset of the embedding `[2·half]`: sines, then cosines.
     pub out_off: u32,
+    /// The timestep.
     pub t: f32,
 }
 
@@ -64,22 +68,28 @@ pub fn dispatch_embedding(p: &EmbeddingParams) -> [u32; 3] {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]
 pub enum DdimPrediction {
+    /// The noise ε (`"epsilon"`).
     Epsilon = 0,
+    /// The clean sample x₀ (`"sample"`).
     Sample = 1,
+    /// The velocity v (`"v_prediction"`).
     VPrediction = 2,
 }
 
 /// One step's inputs as the scheduler knows them.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DdimStep {
+    /// ᾱ_t: the cumulative product of the alphas at the current timestep.
     pub alpha_prod_t: f32,
     /// `final_alpha_cumprod` when the previous timestep is negative.
     pub alpha_prod_t_prev: f32,
     /// 0 is deterministic DDIM; > 0 needs a noise operand.
     pub eta: f32,
+    /// What the model output is.
     pub prediction: DdimPrediction,
     /// `Some(range)` when the config clips x₀ to ±range.
     pub clip_range: Option<f32>,
+    /// Recompute ε from the clipped x₀ (diffusers' `use_clipped_model_output`).
     pub use_clipped_model_output: bool,
 }
 
@@ -87,23 +97,37 @@ pub struct DdimStep {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct DdimStepParams {
+    /// Elements of the sample.
     pub n: u32,
+    /// Word offset of the current sample x_t.
     pub sample_off: u32,
+    /// Word offset of the model output.
     pub model_off: u32,
     /// May equal `sample_off` (in place).
     pub out_off: u32,
+    /// Word offset of the variance noise (unused when `has_noise` is 0).
     pub noise_off: u32,
     /// [`DdimPrediction`] as u32.
     pub prediction: u32,
+    /// 1: clip x₀ to ±`clip_range`.
     pub clip: u32,
+    /// 1: recompute ε from the clipped x₀.
     pub use_clipped_model_output: u32,
+    /// 1: add `std_dev_t` · noise.
     pub has_noise: u32,
+    /// Clip bound (used when `clip` is 1).
     pub clip_range: f32,
+    /// √ᾱ_t.
     pub sqrt_a: f32,
+    /// √(1 − ᾱ_t).
     pub sqrt_b: f32,
+    /// √ᾱ_prev.
     pub sqrt_a_prev: f32,
+    /// √(1 − ᾱ_prev − σ_t²): the coefficient of ε in the direction to x_t.
     pub dir_coeff: f32,
+    /// σ_t = η · √variance.
     pub std_dev_t: f32,
+    /// Pads the uniform to 16-byte multiples; zero.
     pub _pad: u32,
 }
 

@@ -16,16 +16,27 @@ pub const WGSL: &str = include_str!("../../wgsl/image.wgsl");
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct ResizeParams {
+    /// Word offset of the packed frame ([`pack_frame`]).
     pub src_off: u32,
+    /// Word offset of the f32 output `[3, dst_h, dst_w]`.
     pub y_off: u32,
+    /// Frame rows.
     pub src_h: u32,
+    /// Frame columns.
     pub src_w: u32,
+    /// Output rows.
     pub dst_h: u32,
+    /// Output columns.
     pub dst_w: u32,
+    /// `src_h / dst_h` in f32, as the CPU computes it.
     pub scale_y: f32,
+    /// `src_w / dst_w` in f32, as the CPU computes it.
     pub scale_x: f32,
+    /// Per-channel mean (RGB), subtracted after /255.
     pub mean: [f32; 3],
+    /// Per-channel standard deviation (RGB), divided by last.
     pub std: [f32; 3],
+    /// Pads the uniform to 16-byte multiples; zero.
     pub _pad: [u32; 2],
 }
 

@@ -14,8 +14,11 @@ use crate::cpu::Activation;
 
 /// The shader (all three entry points).
 pub const WGSL: &str = include_str!("../../wgsl/linear.wgsl");
+/// Entry point of the barrier-free variant ([`LinearVariant::Registers`]).
 pub const ENTRY_REGS: &str = "linear_regs";
+/// Entry point of the workgroup-tiled variant ([`LinearVariant::Tiled`]).
 pub const ENTRY_TILED: &str = "linear_tiled";
+/// Entry point of elementwise GELU ([`GeluParams`]).
 pub const ENTRY_GELU: &str = "gelu";
 
 /// Workgroup size of the 1-D entry points (`WG` in the shader).
@@ -32,17 +35,25 @@ pub const TILED_BLOCK: u32 = 64;
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct LinearParams {
+    /// Rows of `x` and `y`.
     pub rows: u32,
+    /// Input features: columns of `x` and `w`.
     pub inp: u32,
+    /// Output features: rows of `w`, columns of `y`.
     pub out: u32,
+    /// Word offset of `x [rows, inp]`.
     pub x_off: u32,
+    /// Word offset of `w [out, inp]`.
     pub w_off: u32,
+    /// Word offset of `b [out]`.
     pub b_off: u32,
+    /// Word offset of `y [rows, out]`.
     pub y_off: u32,
     /// 0: no bias (`b_off` unused).
     pub has_bias: u32,
     /// [`activation_code`].
     pub act: u32,
+    /// Pads the uniform to 16-byte multiples; zero.
     pub _pad: [u32; 3],
 }
 
@@ -106,6 +117,7 @@ impl LinearVariant {
         }
     }
 
+    /// The shader entry point of this variant.
     pub fn entry(self) -> &'static str {
         match self {
             Self::Registers => ENTRY_REGS,
@@ -113,6 +125,7 @@ impl LinearVariant {
         }
     }
 
+    /// Workgroups of this variant for `p`.
     pub fn dispatch(self, p: &LinearParams) -> [u32; 3] {
         match self {
             Self::Registers => dispatch_regs(p),
@@ -139,10 +152,13 @@ pub fn dispatch_tiled(p: &LinearParams) -> [u32; 3] {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct GeluParams {
+    /// Elements.
     pub n: u32,
+    /// Word offset of `x`.
     pub x_off: u32,
     /// May equal `x_off`.
     pub y_off: u32,
+    /// Pads the uniform to 16 bytes; zero.
     pub _pad: u32,
 }
 
@@ -152,6 +168,7 @@ impl GeluParams {
         bytemuck::bytes_of(self)
     }
 
+    /// GELU of `n` elements at word `x_off` into word `y_off`.
     pub fn new(n: u32, x_off: u32, y_off: u32) -> Self {
         Self {
             n,
@@ -162,6 +179,7 @@ impl GeluParams {
     }
 }
 
+/// Workgroups of [`ENTRY_GELU`]: one invocation per element.
 pub fn dispatch_gelu(p: &GeluParams) -> [u32; 3] {
     dispatch_elementwise(p.n)
 }

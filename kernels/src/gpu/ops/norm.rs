@@ -9,7 +9,9 @@
 
 /// The shader (both entry points).
 pub const WGSL: &str = include_str!("../../wgsl/norm.wgsl");
+/// Entry point of LayerNorm ([`LayerNormParams`]).
 pub const ENTRY_LAYER_NORM: &str = "layer_norm";
+/// Entry point of row softmax ([`SoftmaxParams`]).
 pub const ENTRY_SOFTMAX: &str = "softmax";
 /// Workgroup size of both entry points (`WG`).
 pub const WORKGROUP: u32 = 64;
@@ -18,13 +20,21 @@ pub const WORKGROUP: u32 = 64;
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct LayerNormParams {
+    /// Rows of `x` and `y`.
     pub rows: u32,
+    /// Row length, the normalised dimension.
     pub d: u32,
+    /// Added to the variance before the square root.
     pub eps: f32,
+    /// Word offset of `x [rows, d]`.
     pub x_off: u32,
+    /// Word offset of `gamma [d]`.
     pub gamma_off: u32,
+    /// Word offset of `beta [d]`.
     pub beta_off: u32,
+    /// Word offset of `y [rows, d]` (must not overlap `x`).
     pub y_off: u32,
+    /// Pads the uniform to 16-byte multiples; zero.
     pub _pad: u32,
 }
 
@@ -34,6 +44,8 @@ impl LayerNormParams {
         bytemuck::bytes_of(self)
     }
 
+    /// LayerNorm of `rows` rows of `d` values with `eps`; offsets in u32 words of the plan's
+    /// buffer.
     pub fn new(
         rows: u32,
         d: u32,
@@ -60,9 +72,13 @@ impl LayerNormParams {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct SoftmaxParams {
+    /// Rows.
     pub rows: u32,
+    /// Row length.
     pub n: u32,
+    /// Word offset of `x [rows, n]`.
     pub x_off: u32,
+    /// Word offset of `y [rows, n]` (may equal `x_off`).
     pub y_off: u32,
 }
 
@@ -72,6 +88,7 @@ impl SoftmaxParams {
         bytemuck::bytes_of(self)
     }
 
+    /// Softmax of `rows` rows of `n` values; offsets in u32 words of the plan's buffer.
     pub fn new(rows: u32, n: u32, x_off: u32, y_off: u32) -> Self {
         Self {
             rows,

@@ -6,27 +6,41 @@
 
 use super::groups_1d;
 
+/// The shader (entry points `ENTRY_*`).
 pub const WGSL: &str = include_str!("../../wgsl/pool.wgsl");
 /// Lanes per workgroup (`WG` in the WGSL).
 pub const WG: u32 = 64;
 
+/// Entry point of [`MaxPoolParams`].
 pub const ENTRY_MAX_POOL2D: &str = "max_pool2d";
+/// Entry point of [`AvgPoolParams`].
 pub const ENTRY_GLOBAL_AVG_POOL: &str = "global_avg_pool";
 
+/// Uniform params of [`ENTRY_MAX_POOL2D`]: `x [c, h, w]` → `y [c, oh, ow]`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct MaxPoolParams {
+    /// Channels.
     pub c: u32,
+    /// Input rows.
     pub h: u32,
+    /// Input columns.
     pub w: u32,
+    /// Window side.
     pub k: u32,
+    /// Step between windows, both axes.
     pub stride: u32,
+    /// Padding on every side, both axes (< `k`).
     pub pad: u32,
     /// Output height and width (see the module doc).
     pub oh: u32,
+    /// Output columns.
     pub ow: u32,
+    /// Word offset of `x [c, h, w]`.
     pub x_off: u32,
+    /// Word offset of `y [c, oh, ow]`.
     pub y_off: u32,
+    /// Pads the uniform to 16-byte multiples; zero.
     pub _pad: [u32; 2],
 }
 
@@ -64,15 +78,21 @@ impl MaxPoolParams {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct AvgPoolParams {
+    /// Channels.
     pub c: u32,
+    /// Values per channel: h · w.
     pub hw: u32,
+    /// Word offset of `x [c, hw]`.
     pub x_off: u32,
+    /// Word offset of `y [c]`.
     pub y_off: u32,
 }
 
+/// Workgroups of [`ENTRY_MAX_POOL2D`]: one invocation per output element.
 pub fn dispatch_max_pool2d(p: &MaxPoolParams) -> [u32; 3] {
     groups_1d(p.c * p.oh * p.ow, WG)
 }
+/// Workgroups of [`ENTRY_GLOBAL_AVG_POOL`]: one invocation per channel.
 pub fn dispatch_global_avg_pool(p: &AvgPoolParams) -> [u32; 3] {
     groups_1d(p.c, WG)
 }

@@ -23,13 +23,16 @@ pub const WGSL: &str = include_str!("../../../wgsl/conv2d_int8.wgsl");
 pub struct Int8Block {
     /// Words per output channel: `k_padded / 4`.
     pub k_words: usize,
+    /// Word where the `out_c` f32 scales start.
     pub scales_at: usize,
+    /// Word where the `out_c` i32 row sums start.
     pub row_sums_at: usize,
     /// Words of the whole block.
     pub len: usize,
 }
 
 impl Int8Block {
+    /// The layout of `w`'s block.
     pub const fn of(w: &QuantizedWeights) -> Self {
         let k_words = w.k_padded.div_ceil(4);
         let scales_at = w.out_c * k_words;
@@ -74,23 +77,41 @@ pub fn pack_int8_weights(w: &QuantizedWeights) -> Vec<u32> {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Conv2dInt8Params {
+    /// Word offset of the f32 input `[in_c, in_h, in_w]` (quantised in the shader).
     pub x_off: u32,
+    /// Word offset of the packed weights (the start of the [`Int8Block`]).
     pub w_off: u32,
+    /// Word offset of the per-channel weight scales.
     pub scales_off: u32,
+    /// Word offset of the per-channel weight row sums.
     pub row_sums_off: u32,
+    /// Word offset of the bias `[out_c]` (unused without `flags` bit 0).
     pub b_off: u32,
+    /// Word offset of the residual (unused without `flags` bit 1).
     pub res_off: u32,
+    /// Word offset of the f32 output `[out_c, out_h, out_w]`.
     pub y_off: u32,
+    /// Input channels.
     pub in_c: u32,
+    /// Input rows.
     pub in_h: u32,
+    /// Input columns.
     pub in_w: u32,
+    /// Output channels.
     pub out_c: u32,
+    /// Output rows.
     pub out_h: u32,
+    /// Output columns.
     pub out_w: u32,
+    /// Kernel rows.
     pub kh: u32,
+    /// Kernel columns.
     pub kw: u32,
+    /// Step between windows, both axes.
     pub stride: u32,
+    /// Zero padding on every side, both axes.
     pub pad: u32,
+    /// Words per weight row ([`Int8Block::k_words`]).
     pub k_words: u32,
     /// Bit 0: bias present; bit 1: residual present.
     pub flags: u32,
@@ -98,7 +119,9 @@ pub struct Conv2dInt8Params {
     pub act: u32,
     /// `1 / aq.scale` in f32, as the CPU's `quantize_input` computes it.
     pub x_inv_scale: f32,
+    /// Real value of one input quantisation step ([`ActivationQuant::scale`]).
     pub x_scale: f32,
+    /// The input's zero point ([`ActivationQuant::zero_point`]).
     pub zero_point: u32,
     /// Always 1.0 (see the shader: keeps `x · inv_scale` from being contracted into an FMA).
     pub unit: f32,
