@@ -81,26 +81,37 @@ pub enum CalibrationFileError {
 /// One convolution's measured input range.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct OpRange {
+    /// Index of the convolution in the plan's op list.
     pub op: usize,
+    /// Smallest input value seen over the calibration frames.
     pub min: f32,
+    /// Largest input value seen over the calibration frames.
     pub max: f32,
 }
 
 /// The ranges of one plan's quantised convolutions.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlanCalibration {
+    /// The plan's entry name: [`TRUNKS`] or [`expert_entry`]`(j)`.
     pub name: String,
+    /// Number of ops of the plan the ranges were measured on (a guard against another config).
     pub ops: usize,
+    /// FNV-1a of the quantised convolutions' f32 weight bits, lowercase hex.
     pub weights_fingerprint: String,
+    /// One range per quantised convolution, in op order.
     pub ranges: Vec<OpRange>,
 }
 
 /// A whole policy's calibration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CalibrationFile {
+    /// Format tag; must be [`FORMAT`].
     pub format: String,
+    /// Name of the model configuration the ranges belong to.
     pub model: String,
+    /// How many frames the ranges were measured over.
     pub calibration_frames: usize,
+    /// One entry per quantised plan.
     pub plans: Vec<PlanCalibration>,
 }
 
@@ -222,6 +233,7 @@ impl PlanCalibration {
 }
 
 impl CalibrationFile {
+    /// An empty file (no entries) for `model`, measured over `calibration_frames` frames.
     pub fn new(model: &str, calibration_frames: usize) -> Self {
         Self {
             format: FORMAT.to_owned(),
@@ -249,6 +261,10 @@ impl CalibrationFile {
         Ok(file)
     }
 
+    /// Reads `path` and checks it as [`CalibrationFile::parse`] does.
+    ///
+    /// # Errors
+    /// Io when the file cannot be read; otherwise as `parse`.
     pub fn load(path: &Path, model: &str) -> Result<Self, CalibrationFileError> {
         let text = std::fs::read_to_string(path).map_err(|source| CalibrationFileError::Io {
             path: path.to_owned(),
@@ -274,6 +290,10 @@ impl CalibrationFile {
         std::fs::rename(&tmp, path).map_err(io)
     }
 
+    /// The entry named `name`.
+    ///
+    /// # Errors
+    /// MissingPlan when the file has no such entry.
     pub fn plan(&self, name: &str) -> Result<&PlanCalibration, CalibrationFileError> {
         self.plans
             .iter()

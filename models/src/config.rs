@@ -18,6 +18,7 @@ pub enum BlockKind {
 }
 
 impl BlockKind {
+    /// Output channels of a block per channel of its 3×3 conv: 1 (basic) or 4 (bottleneck).
     pub const fn expansion(self) -> usize {
         match self {
             Self::Basic => 1,
@@ -30,8 +31,11 @@ impl BlockKind {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrunkConfig {
+    /// Basic (ResNet-18/34) or bottleneck (ResNet-50) blocks.
     pub block: BlockKind,
+    /// Blocks in layer1..layer4 (`[2, 2, 2, 2]` = ResNet-18, `[3, 4, 6, 3]` = ResNet-34/50).
     pub layers: [usize; 4],
+    /// Channels of layer1's 3×3 convs; each later layer doubles it.
     pub base_width: usize,
 }
 
@@ -58,13 +62,21 @@ impl TrunkConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RepresentationKind {
+    /// Axis-aligned 2-D box, 4 values.
     Bbox2d,
+    /// 3-D box: center, size (m), yaw (rad), 7 values.
     Bbox3d,
+    /// Grasp: centroid, approach offset (m), orientation quaternion, 10 values.
     Grasp,
+    /// [`KEYPOINTS`] image points.
     Keypoints,
+    /// 2-D trajectory trace of [`TRACE_POINTS`] image points.
     Trace2d,
+    /// Trace with the end effector's orientation at each point.
     TracePose,
+    /// Trace with the depth (m) of each point.
     TraceDepth,
+    /// Direction logits (left, right, up, down).
     Language,
 }
 
@@ -74,6 +86,7 @@ pub const TRACE_POINTS: usize = 10;
 pub const KEYPOINTS: usize = 8;
 
 impl RepresentationKind {
+    /// Every kind, in the order of ARCHITECTURE.md's table.
     pub const ALL: [Self; 8] = [
         Self::Bbox2d,
         Self::Bbox3d,
@@ -99,6 +112,7 @@ impl RepresentationKind {
         }
     }
 
+    /// The snake_case name used in configs, weights and reports (`"trace_pose"`).
     pub const fn name(self) -> &'static str {
         match self {
             Self::Bbox2d => "bbox2d",
@@ -128,9 +142,12 @@ pub struct CameraConfig {
     pub count: usize,
     /// Frames of any size are resized to this.
     pub height: usize,
+    /// Width the frames are resized to, pixels.
     pub width: usize,
+    /// Per-channel (R, G, B) mean subtracted after scaling to [0, 1] (ImageNet by default).
     #[serde(default = "default_mean")]
     pub mean: [f32; 3],
+    /// Per-channel (R, G, B) standard deviation divided by after the mean (ImageNet by default).
     #[serde(default = "default_std")]
     pub std: [f32; 3],
     /// Run the camera trunks with int8 weights and activations, calibrated like the
@@ -143,24 +160,34 @@ pub struct CameraConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ExpertConfig {
+    /// The representation its head predicts.
     pub kind: RepresentationKind,
     /// Index of the camera it looks at.
     pub camera: usize,
+    /// Input height the camera frame is resized to, pixels.
     pub height: usize,
+    /// Input width the camera frame is resized to, pixels.
     pub width: usize,
+    /// Its own trunk (not the camera trunks').
     pub trunk: TrunkConfig,
     /// Run the trunk with int8 weights and activations.
     #[serde(default)]
     pub int8: bool,
 }
 
+/// The observation encoder and the denoising decoder.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TransformerConfig {
+    /// Token width d.
     pub d_model: usize,
+    /// Attention heads; must divide `d_model`.
     pub heads: usize,
+    /// Hidden width of every feed-forward block.
     pub ffn: usize,
+    /// Pre-LN encoder layers.
     pub encoder_layers: usize,
+    /// Pre-LN decoder (denoiser) layers.
     pub decoder_layers: usize,
 }
 
@@ -170,10 +197,13 @@ pub struct TransformerConfig {
 pub enum Fusion {
     /// The seed's attention-based mid-level gating.
     Moe,
+    /// M = [memory; expert tokens].
     Concat,
+    /// Expert tokens appended to the encoder input; M = memory.
     Early,
 }
 
+/// The action chunk the policy predicts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActionConfig {
@@ -187,11 +217,14 @@ pub struct ActionConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DiffusionConfig {
+    /// DDIM steps per action chunk.
     pub inference_steps: usize,
+    /// The noise schedule and the step rule.
     pub scheduler: DdimConfig,
 }
 
 impl DiffusionConfig {
+    /// Timesteps the schedule was trained with (`num_train_timesteps`).
     pub fn train_steps(&self) -> usize {
         self.scheduler.num_train_timesteps
     }
@@ -201,13 +234,21 @@ impl DiffusionConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
+    /// Config name, e.g. `tiny`; calibration and weight files record it.
     pub name: String,
+    /// How expert embeddings reach the decoder.
     pub fusion: Fusion,
+    /// The cameras and their preprocessing.
     pub cameras: CameraConfig,
+    /// The trunk every camera runs.
     pub trunk: TrunkConfig,
+    /// The mid-level experts, in embedding order.
     pub experts: Vec<ExpertConfig>,
+    /// Encoder and decoder sizes.
     pub transformer: TransformerConfig,
+    /// Action dimension and chunk length.
     pub action: ActionConfig,
+    /// The denoising schedule.
     pub diffusion: DiffusionConfig,
 }
 
@@ -244,6 +285,10 @@ impl ModelConfig {
         }
     }
 
+    /// Reads and validates a TOML file.
+    ///
+    /// # Errors
+    /// Io when the file cannot be read, Toml when it does not parse, Invalid as [`ModelConfig::validate`].
     pub fn from_path(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
             path: path.display().to_string(),
@@ -252,6 +297,10 @@ impl ModelConfig {
         Self::from_toml_str(&text)
     }
 
+    /// Parses and validates TOML text.
+    ///
+    /// # Errors
+    /// Toml when it does not parse, Invalid as [`ModelConfig::validate`].
     pub fn from_toml_str(text: &str) -> Result<Self, ConfigError> {
         let config: Self = toml::from_str(text)?;
         config.validate()?;
@@ -264,6 +313,11 @@ impl ModelConfig {
         h * w
     }
 
+    /// Checks the sizes fit together (heads divide d_model, d_model even, positive sizes, every
+    /// expert's camera exists, inputs large enough for the trunks…).
+    ///
+    /// # Errors
+    /// Invalid, naming the first bad field.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |field, reason: String| Err(ConfigError::Invalid { field, reason });
         let t = &self.transformer;

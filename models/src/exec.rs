@@ -21,11 +21,14 @@ pub enum RunError {
 /// Which backend an executor runs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BackendKind {
+    /// The CPU kernels ([`CpuExecutor`]).
     Cpu,
+    /// WGSL compute shaders through wgpu.
     Wgpu,
 }
 
 impl BackendKind {
+    /// Lowercase name for reports and flags: `"cpu"` or `"wgpu"`.
     pub fn name(self) -> &'static str {
         match self {
             Self::Cpu => "cpu",
@@ -37,7 +40,9 @@ impl BackendKind {
 /// A plan bound to its arena on one backend.
 #[derive(Debug)]
 pub enum Executor {
+    /// On the CPU kernels.
     Cpu(CpuExecutor),
+    /// On a wgpu device.
     #[cfg(feature = "gpu")]
     Gpu(Box<GpuExecutor>),
 }
@@ -49,6 +54,7 @@ impl From<CpuExecutor> for Executor {
 }
 
 impl Executor {
+    /// The backend it runs on.
     pub fn backend(&self) -> BackendKind {
         match self {
             Self::Cpu(_) => BackendKind::Cpu,
@@ -57,6 +63,7 @@ impl Executor {
         }
     }
 
+    /// The plan it runs.
     pub fn plan(&self) -> &Plan {
         match self {
             Self::Cpu(e) => e.plan(),
@@ -83,6 +90,7 @@ impl Executor {
         }
     }
 
+    /// The CPU executor, mutably, when this is one.
     pub fn as_cpu_mut(&mut self) -> Option<&mut CpuExecutor> {
         match self {
             Self::Cpu(e) => Some(e),

@@ -47,6 +47,8 @@ pub struct CpuExecutor {
 }
 
 impl CpuExecutor {
+    /// Allocates the arena and prepares the weights for this CPU's kernels (int8 packing,
+    /// Winograd transforms); no allocation happens on later runs.
     pub fn new(plan: Arc<Plan>) -> Self {
         let arena = vec![0.0; plan.arena_len];
         let prepared: Vec<Option<PreparedConv>> = plan
@@ -98,6 +100,7 @@ impl CpuExecutor {
         }
     }
 
+    /// The plan it runs.
     pub fn plan(&self) -> &Plan {
         &self.plan
     }
@@ -153,6 +156,7 @@ impl CpuExecutor {
         }
     }
 
+    /// The output `name`'s values after a run, in the plan's layout; `None` for an unknown name.
     pub fn output(&self, name: &str) -> Option<&[f32]> {
         self.plan.output(name).map(|id| self.tensor(id))
     }

@@ -389,14 +389,17 @@ impl GpuExecutor {
         })
     }
 
+    /// The plan it runs.
     pub fn plan(&self) -> &Plan {
         &self.plan
     }
 
+    /// The plan, shared (moving it to another backend copies no weights).
     pub fn shared_plan(&self) -> Arc<Plan> {
         Arc::clone(&self.plan)
     }
 
+    /// The wgpu device and queue it runs on.
     pub fn context(&self) -> &Arc<GpuContext> {
         &self.ctx
     }

@@ -39,58 +39,76 @@ pub enum RepresentationError {
 /// An axis-aligned 2-D box in pixels.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BoundingBox2D {
+    /// Top-left corner (u_min·width, v_min·height).
     pub min: Vec2,
+    /// Bottom-right corner (u_max·width, v_max·height).
     pub max: Vec2,
 }
 
 /// A 3-D box: center and size in metres, yaw in radians.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BoundingBox3D {
+    /// Center x, y, z, m.
     pub center: Vec3,
+    /// Edge lengths x, y, z (softplus, so positive), m.
     pub size: Vec3,
+    /// Rotation about z, rad.
     pub yaw: f32,
 }
 
 /// A grasp: centroid and approach offset in metres, gripper orientation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GraspPlan {
+    /// Grasp point x, y, z, m.
     pub centroid: Vec3,
+    /// Approach offset from the centroid x, y, z, m.
     pub offset: Vec3,
+    /// Gripper orientation (normalised).
     pub rotation: Quat,
 }
 
 /// Keypoints in pixels.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Keypoints {
+    /// (x, y) pixels, in head order.
     pub points: [Vec2; KEYPOINTS],
 }
 
 /// A 2-D trajectory trace in pixels (one point every 10 timesteps).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrajectoryTrace2D {
+    /// (x, y) pixels, in time order.
     pub points: [Vec2; TRACE_POINTS],
 }
 
 /// A trace with the end effector's orientation at each point.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TracePoseAware {
+    /// (x, y) pixels, in time order.
     pub points: [Vec2; TRACE_POINTS],
+    /// Orientation at each point (normalised).
     pub rotations: [Quat; TRACE_POINTS],
 }
 
 /// A trace with the depth (metres) of each point.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TraceDepthAware {
+    /// (x, y) pixels, in time order.
     pub points: [Vec2; TRACE_POINTS],
+    /// Depth of each point, m.
     pub depth: [f32; TRACE_POINTS],
 }
 
 /// A language direction.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Direction {
+    /// Left; the head's logit 0.
     Left,
+    /// Right; logit 1.
     Right,
+    /// Up; logit 2.
     Up,
+    /// Down; logit 3.
     Down,
 }
 
@@ -102,6 +120,7 @@ impl Direction {
 /// The language head: logits and the arg-max direction.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LanguageDirection {
+    /// The direction with the largest logit.
     pub direction: Direction,
     /// Logits in [`Direction::ALL`] order.
     pub logits: [f32; 4],
@@ -124,16 +143,25 @@ impl LanguageDirection {
 /// Any decoded representation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Representation {
+    /// From a `bbox2d` head.
     BoundingBox2D(BoundingBox2D),
+    /// From a `bbox3d` head.
     BoundingBox3D(BoundingBox3D),
+    /// From a `grasp` head.
     Grasp(GraspPlan),
+    /// From a `keypoints` head.
     Keypoints(Keypoints),
+    /// From a `trace2d` head.
     Trace2D(TrajectoryTrace2D),
+    /// From a `trace_pose` head.
     TracePose(TracePoseAware),
+    /// From a `trace_depth` head.
     TraceDepth(TraceDepthAware),
+    /// From a `language` head.
     Language(LanguageDirection),
 }
 
+/// The logistic function 1 / (1 + e^−x), as the heads' decoding applies it.
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }

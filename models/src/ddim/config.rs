@@ -54,9 +54,13 @@ pub enum PredictionType {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct DdimConfig {
+    /// T, the number of diffusion steps the model was trained with.
     pub num_train_timesteps: usize,
+    /// β at the first train timestep.
     pub beta_start: f64,
+    /// β at the last train timestep.
     pub beta_end: f64,
+    /// How betas go from `beta_start` to `beta_end`.
     pub beta_schedule: BetaSchedule,
     /// Betas given directly; overrides `beta_schedule` (cast to f32 as torch does).
     pub trained_betas: Option<Vec<f64>>,
@@ -66,14 +70,17 @@ pub struct DdimConfig {
     pub set_alpha_to_one: bool,
     /// Added to "leading" timesteps only (diffusers ignores it for the other spacings).
     pub steps_offset: usize,
+    /// What the denoiser outputs: ε, x₀ or v.
     pub prediction_type: PredictionType,
     /// Dynamic thresholding: not supported, `true` is rejected.
     pub thresholding: bool,
     /// Only used by thresholding; kept so a diffusers config round-trips.
     pub dynamic_thresholding_ratio: f64,
+    /// Bound of `clip_sample`'s clamp.
     pub clip_sample_range: f64,
     /// Only used by thresholding; kept so a diffusers config round-trips.
     pub sample_max_value: f64,
+    /// How the K inference timesteps are picked from the T train timesteps.
     pub timestep_spacing: TimestepSpacing,
     /// Zero-terminal-SNR rescaling: not supported, `true` is rejected.
     pub rescale_betas_zero_snr: bool,

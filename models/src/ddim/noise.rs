@@ -29,6 +29,7 @@ pub struct GaussianNoise {
 }
 
 impl GaussianNoise {
+    /// A stream seeded with `seed`; the same seed gives the same values.
     pub fn new(seed: u64) -> Self {
         Self {
             state: seed,

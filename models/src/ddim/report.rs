@@ -8,14 +8,21 @@ use super::{DdimConfig, DdimError, DdimScheduler};
 /// will use (`t - T // K`, negative meaning `final_alpha_cumprod`), and both ᾱ values.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ScheduleReport {
+    /// The scheduler config the report is for.
     pub config: DdimConfig,
+    /// K, the number of inference steps.
     pub num_inference_steps: usize,
     /// `T // K`, the stride of the prev-timestep rule.
     pub step_ratio: usize,
+    /// ᾱ used when the previous timestep is negative.
     pub final_alpha_cumprod: f32,
+    /// Each step's timestep, descending.
     pub timesteps: Vec<i64>,
+    /// Each step's previous timestep (`t - step_ratio`); negative at the last step.
     pub prev_timesteps: Vec<i64>,
+    /// ᾱ at each step's timestep.
     pub alphas_cumprod: Vec<f32>,
+    /// ᾱ at each step's previous timestep (`final_alpha_cumprod` where it is negative).
     pub alphas_cumprod_prev: Vec<f32>,
 }
 

@@ -37,10 +37,12 @@ impl DdimLoop {
         }
     }
 
+    /// Values per sample the buffers hold.
     pub fn len(&self) -> usize {
         self.next.len()
     }
 
+    /// Whether the buffers hold no values.
     pub fn is_empty(&self) -> bool {
         self.next.is_empty()
     }

@@ -16,9 +16,11 @@ pub struct StepOptions {
 /// The scalars one step used; handy for logging and tests. Costs nothing to return.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepInfo {
+    /// The timestep t the step denoised from.
     pub timestep: i64,
     /// `timestep - T // K` (diffusers' rule, not the next entry of `timesteps`).
     pub prev_timestep: i64,
+    /// ᾱ at `timestep`.
     pub alpha_prod_t: f32,
     /// `final_alpha_cumprod` when `prev_timestep < 0`.
     pub alpha_prod_t_prev: f32,
@@ -65,10 +67,12 @@ impl DdimScheduler {
         })
     }
 
+    /// The config the scheduler was built from.
     pub fn config(&self) -> &DdimConfig {
         &self.config
     }
 
+    /// β for every train timestep, f32 as diffusers holds it.
     pub fn betas(&self) -> &[f32] {
         &self.betas
     }
@@ -89,6 +93,7 @@ impl DdimScheduler {
         &self.timesteps
     }
 
+    /// K, once [`set_timesteps`](Self::set_timesteps) has run; `None` before.
     pub fn num_inference_steps(&self) -> Option<usize> {
         self.num_inference_steps
     }

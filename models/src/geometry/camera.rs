@@ -8,14 +8,19 @@ use super::GeometryError;
 /// A calibrated camera posed in the world.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PinholeCamera {
+    /// Camera name as the rig config gives it (e.g. `cam_high`).
     pub name: String,
-    /// Image size in pixels.
+    /// Image width in pixels.
     pub width: u32,
+    /// Image height in pixels.
     pub height: u32,
-    /// Focal lengths and principal point in pixels.
+    /// Horizontal focal length, pixels.
     pub fx: f64,
+    /// Vertical focal length, pixels.
     pub fy: f64,
+    /// Principal point x, pixels.
     pub cx: f64,
+    /// Principal point y, pixels.
     pub cy: f64,
     /// Camera pose in the world; camera looks along +z, x right, y down (OpenCV convention).
     pub world_from_camera: Isometry3<f64>,

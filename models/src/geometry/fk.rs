@@ -12,11 +12,14 @@ pub const QPOS_LEN: usize = 14;
 /// prismatic joint), `v = −ω × q` for a point `q` on the axis.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ScrewAxis {
+    /// Unit rotation axis in the space frame (zero for a prismatic joint).
     pub omega: Vector3<f64>,
+    /// Linear part `−ω × q`, metres per radian of joint motion.
     pub v: Vector3<f64>,
 }
 
 impl ScrewAxis {
+    /// An axis from `ω` and `v` as arrays.
     pub const fn new(omega: [f64; 3], v: [f64; 3]) -> Self {
         Self {
             omega: Vector3::new(omega[0], omega[1], omega[2]),
@@ -104,11 +107,14 @@ fn isometry_from_matrix(t: &Matrix4<f64>) -> Isometry3<f64> {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ArmSide {
+    /// The arm whose joints come first in the qpos.
     Left,
+    /// The arm whose joints start at qpos index 7.
     Right,
 }
 
 impl ArmSide {
+    /// Both arms, left first (qpos order).
     pub const BOTH: [Self; 2] = [Self::Left, Self::Right];
 
     /// Index of this arm's first joint in the 14-value qpos.
@@ -125,6 +131,7 @@ impl ArmSide {
 /// qpos layout (ALOHA, 14): `[left waist..wrist_rotate (6), left gripper, right 6, right gripper]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Bimanual {
+    /// The kinematics both arms share, in each base's frame.
     pub arm: PoeArm,
     /// `world_from_base` of the left arm.
     pub left_base: Isometry3<f64>,

@@ -28,6 +28,7 @@ pub struct BasePose {
 }
 
 impl BasePose {
+    /// The base frame in the world: translation `position`, rotation `yaw_deg` about z.
     pub fn world_from_base(&self) -> Isometry3<f64> {
         let [x, y, z] = self.position;
         Isometry3::from_parts(
@@ -53,13 +54,21 @@ pub enum CameraMount {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CameraConfig {
+    /// Name the rig reports and the metrics look cameras up by (e.g. `cam_high`).
     pub name: String,
+    /// Image width, pixels.
     pub width: u32,
+    /// Image height, pixels.
     pub height: u32,
+    /// Horizontal focal length, pixels.
     pub fx: f64,
+    /// Vertical focal length, pixels.
     pub fy: f64,
+    /// Principal point x, pixels.
     pub cx: f64,
+    /// Principal point y, pixels.
     pub cy: f64,
+    /// The frame the pose below is given in.
     pub mount: CameraMount,
     /// Camera centre, metres, in the mount's frame.
     pub position: [f64; 3],
@@ -117,7 +126,9 @@ impl CameraConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RigConfig {
+    /// Left arm base.
     pub left_base: BasePose,
+    /// Right arm base.
     pub right_base: BasePose,
     /// In `runtime::observe::ALOHA_CAMERA_NAMES` order for the defaults.
     pub cameras: Vec<CameraConfig>,

@@ -9,7 +9,9 @@ use super::{ArmSide, GeometryError, RigConfig};
 /// Trace horizon: `points` future poses, one every `stride` timesteps.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Horizon {
+    /// Future poses in the trace.
     pub points: usize,
+    /// Timesteps between consecutive poses (the first is `stride` steps ahead).
     pub stride: usize,
 }
 
