@@ -17,6 +17,7 @@ use crate::weights::{TensorSpec, WeightSet};
 /// Tensors of one expert inside a plan.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ExpertTensors {
+    /// The trunk's layer4 feature map.
     pub trunk: TrunkOutput,
     /// `[C]`: the global average pool of the feature map.
     pub pooled: TensorId,

@@ -7,8 +7,11 @@ use std::path::Path;
 /// Element types supported.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Dtype {
+    /// `<f4`: 32-bit float.
     F32,
+    /// `|u1`: byte (images).
     U8,
+    /// `<i8`: 64-bit signed integer (timesteps).
     I64,
 }
 
@@ -32,7 +35,9 @@ impl Dtype {
 /// An array read from a `.npy` file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NpyArray {
+    /// Element type.
     pub dtype: Dtype,
+    /// Dimensions, outermost first.
     pub shape: Vec<usize>,
     /// Raw little-endian element bytes, C order.
     pub bytes: Vec<u8>,
@@ -72,13 +77,16 @@ pub enum NpyError {
 const MAGIC: &[u8] = b"\x93NUMPY";
 
 impl NpyArray {
+    /// Elements (the product of the shape).
     pub fn len(&self) -> usize {
         self.shape.iter().product()
     }
+    /// Whether the array has no elements.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
 
+    /// An f32 array of `shape` from `data` in C order, one value per element (not checked).
     pub fn from_f32(shape: &[usize], data: &[f32]) -> Self {
         Self {
             dtype: Dtype::F32,
@@ -102,6 +110,7 @@ impl NpyArray {
             .collect())
     }
 
+    /// The bytes as u8 values (errors unless the dtype is u8).
     pub fn to_u8(&self) -> Result<&[u8], NpyError> {
         if self.dtype != Dtype::U8 {
             return Err(NpyError::WrongDtype {
@@ -112,6 +121,7 @@ impl NpyArray {
         Ok(&self.bytes)
     }
 
+    /// The values as i64 (errors unless the dtype is i64).
     pub fn to_i64(&self) -> Result<Vec<i64>, NpyError> {
         if self.dtype != Dtype::I64 {
             return Err(NpyError::WrongDtype {
@@ -126,6 +136,10 @@ impl NpyArray {
             .collect())
     }
 
+    /// Reads and parses a file.
+    ///
+    /// # Errors
+    /// Io when it cannot be read; otherwise as [`NpyArray::parse`].
     pub fn read(path: &Path) -> Result<Self, NpyError> {
         let bytes = std::fs::read(path).map_err(|source| NpyError::Io {
             path: path.display().to_string(),
@@ -134,6 +148,11 @@ impl NpyArray {
         Self::parse(&bytes)
     }
 
+    /// Parses a whole `.npy` file's bytes.
+    ///
+    /// # Errors
+    /// BadMagic, Version, Truncated, Header, Dtype, FortranOrder or DataLength when the
+    /// file is not a C-order f32/u8/i64 array whose data matches its shape.
     pub fn parse(file: &[u8]) -> Result<Self, NpyError> {
         let rest = file.strip_prefix(MAGIC).ok_or(NpyError::BadMagic)?;
         let (&major, rest) = rest.split_first().ok_or(NpyError::Truncated("version"))?;

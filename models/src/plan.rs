@@ -29,22 +29,31 @@ impl InputId {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Storage {
     /// Read-only, uploaded once (`Plan::weights`).
-    Weight { offset: usize },
+    Weight {
+        /// Index of its first element in `Plan::weights`.
+        offset: usize,
+    },
     /// In the arena, at an offset chosen by the planner.
     Activation,
 }
 
+/// A tensor's name, shape and storage.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TensorDesc {
+    /// Name for errors, reports and lookups (weights keep their checkpoint names).
     pub name: String,
+    /// Dimensions, outermost first; the data is row-major f32.
     pub shape: Vec<usize>,
+    /// Weight or arena activation.
     pub storage: Storage,
 }
 
 impl TensorDesc {
+    /// Elements (the product of the shape).
     pub fn len(&self) -> usize {
         self.shape.iter().product()
     }
+    /// Whether it has no elements.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -55,100 +64,171 @@ impl TensorDesc {
 pub enum Op {
     /// y = act(conv(x, w) + b + residual); NCHW, weights `[out_c, in_c, kh, kw]`.
     Conv2d {
+        /// Input `[in_c, h, w]`.
         x: TensorId,
+        /// Weights `[out_c, in_c, kh, kw]`.
         w: TensorId,
+        /// Bias `[out_c]`.
         b: Option<TensorId>,
+        /// Added before the activation (a ResNet shortcut), shaped like the output.
         residual: Option<TensorId>,
+        /// Output `[out_c, oh, ow]`.
         y: TensorId,
+        /// Input size, channels, kernel, stride and padding.
         shape: Conv2dShape,
+        /// Activation applied last.
         act: Activation,
     },
+    /// Max pooling over square windows, per channel (`[c, h, w]` → `[c, oh, ow]`).
     MaxPool2d {
+        /// Input `[c, h, w]`.
         x: TensorId,
+        /// Output `[c, oh, ow]`, PyTorch floor rounding.
         y: TensorId,
+        /// Channels.
         c: usize,
+        /// Input height.
         h: usize,
+        /// Input width.
         w: usize,
+        /// Square window side.
         k: usize,
+        /// Window step in both directions.
         stride: usize,
+        /// Padding on every side (padded cells never win).
         pad: usize,
     },
     /// `[c, hw]` → `[c]`.
     GlobalAvgPool {
+        /// Input `[c, hw]`.
         x: TensorId,
+        /// Output `[c]`: each channel's mean.
         y: TensorId,
+        /// Channels.
         c: usize,
+        /// Positions per channel (h·w).
         hw: usize,
     },
     /// y = act(x Wᵀ + b), x `[rows, inp]`, w `[out, inp]`.
     Linear {
+        /// Input `[rows, inp]`.
         x: TensorId,
+        /// Weights `[out, inp]` (PyTorch layout).
         w: TensorId,
+        /// Bias `[out]`.
         b: Option<TensorId>,
+        /// Output `[rows, out]`.
         y: TensorId,
+        /// Rows (tokens) of the input.
         rows: usize,
+        /// Input features.
         inp: usize,
+        /// Output features.
         out: usize,
+        /// Activation applied last.
         act: Activation,
     },
+    /// y = (x − mean) / √(var + eps) · gamma + beta, per row of `[rows, d]`.
     LayerNorm {
+        /// Input `[rows, d]`, normalised per row.
         x: TensorId,
+        /// Scale `[d]`.
         gamma: TensorId,
+        /// Shift `[d]`.
         beta: TensorId,
+        /// Output `[rows, d]`.
         y: TensorId,
+        /// Rows (tokens).
         rows: usize,
+        /// Features per row.
         d: usize,
+        /// Added to the variance (PyTorch: 1e-5).
         eps: f32,
     },
     /// Multi-head attention core on projected q `[lq, d]`, k and v `[lk, d]`.
     Attention {
+        /// Queries `[lq, d]`.
         q: TensorId,
+        /// Keys `[lk, d]`.
         k: TensorId,
+        /// Values `[lk, d]`.
         v: TensorId,
+        /// Output `[lq, d]`, heads concatenated (before the output projection).
         y: TensorId,
+        /// Query tokens.
         lq: usize,
+        /// Key/value tokens.
         lk: usize,
+        /// Features, all heads together.
         d: usize,
+        /// Heads; each gets `d / heads` features.
         heads: usize,
     },
     /// y = a + b (same length).
     Add {
+        /// First operand.
         a: TensorId,
+        /// Second operand, same length.
         b: TensorId,
+        /// Sum, same length.
         y: TensorId,
     },
     /// y[r, :] = x[r, :] + row, x `[rows, d]`, row `[d]`.
     AddRow {
+        /// Input `[rows, d]`.
         x: TensorId,
+        /// Row `[d]` added to every row.
         row: TensorId,
+        /// Output `[rows, d]`.
         y: TensorId,
+        /// Row length.
         d: usize,
     },
     /// y = the parts one after another (row concatenation of `[rows_i, d]` tensors).
-    Concat { parts: Vec<TensorId>, y: TensorId },
+    Concat {
+        /// The tensors joined, in order; all with rows of the same length.
+        parts: Vec<TensorId>,
+        /// Output: every part's elements one after another.
+        y: TensorId,
+    },
     /// y = x[start .. start + y.len()] (e.g. one token row, a slice of an embedding table).
     Slice {
+        /// Input.
         x: TensorId,
+        /// Output; its length is the slice's.
         y: TensorId,
+        /// First element taken.
         start: usize,
     },
     /// y `[cols, rows]` = xᵀ, x `[rows, cols]` (a `[C, h·w]` feature map → `[h·w, C]` tokens).
     Transpose {
+        /// Input `[rows, cols]`.
         x: TensorId,
+        /// Output `[cols, rows]`.
         y: TensorId,
+        /// Rows of the input.
         rows: usize,
+        /// Columns of the input.
         cols: usize,
     },
     /// [`Op::Conv2d`] with int8 weights (`Plan::quantized[weights]`) and the input quantised
     /// to 7 bits with `input_quant` (made by [`crate::quant`]).
     Conv2dInt8 {
+        /// f32 input `[in_c, h, w]`, quantised on the fly.
         x: TensorId,
+        /// Index into `Plan::quantized`.
         weights: usize,
+        /// Scale and zero point of the input's 7-bit quantisation.
         input_quant: ActivationQuant,
+        /// f32 bias `[out_c]`.
         b: Option<TensorId>,
+        /// Added before the activation (a ResNet shortcut), shaped like the output.
         residual: Option<TensorId>,
+        /// f32 output `[out_c, oh, ow]`.
         y: TensorId,
+        /// Input size, channels, kernel, stride and padding.
         shape: Conv2dShape,
+        /// Activation applied last.
         act: Activation,
     },
 }
@@ -402,10 +482,15 @@ pub enum PlanError {
 /// A compiled plan: tensors, ops, the read-only weights and the arena layout.
 #[derive(Debug, Clone)]
 pub struct Plan {
+    /// Every tensor, indexed by [`TensorId`].
     pub tensors: Vec<TensorDesc>,
+    /// The ops, in execution order.
     pub ops: Vec<Op>,
+    /// Named inputs, set before each run.
     pub inputs: Vec<(String, TensorId)>,
+    /// Named outputs, read after a run.
     pub outputs: Vec<(String, TensorId)>,
+    /// All f32 weights back to back ([`Storage::Weight`] offsets index it).
     pub weights: Vec<f32>,
     /// Arena offset of each tensor (weights: unused, 0).
     pub offsets: Vec<usize>,
@@ -420,6 +505,10 @@ pub struct Plan {
 }
 
 impl Plan {
+    /// The description of tensor `id`.
+    ///
+    /// # Panics
+    /// When `id` is out of range (an id of another plan).
     pub fn tensor(&self, id: TensorId) -> &TensorDesc {
         &self.tensors[id.0 as usize]
     }
@@ -438,6 +527,7 @@ impl Plan {
             .get(id.0)
             .map(|(name, tensor)| (name.as_str(), *tensor))
     }
+    /// The tensor of the output named `name`.
     pub fn output(&self, name: &str) -> Option<TensorId> {
         self.outputs
             .iter()
@@ -471,6 +561,7 @@ impl Plan {
             .sum();
         self.weights.len() * 4 - replaced + int8
     }
+    /// Multiply-adds of one run (FLOPs = 2 × MACs).
     pub fn macs(&self) -> usize {
         self.ops.iter().map(Op::macs).sum()
     }
@@ -488,6 +579,7 @@ pub struct PlanBuilder {
 }
 
 impl PlanBuilder {
+    /// An empty plan.
     pub fn new() -> Self {
         Self::default()
     }
@@ -536,6 +628,7 @@ impl PlanBuilder {
         self.add(name, shape, Storage::Activation)
     }
 
+    /// The shape of tensor `id`.
     pub fn shape(&self, id: TensorId) -> &[usize] {
         &self.tensors[id.0 as usize].shape
     }

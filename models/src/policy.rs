@@ -75,6 +75,7 @@ pub enum ObservationStage {
     Trunks,
     /// Token projections, the encoder, the expert fusion, the K/V of M.
     Encoder,
+    /// The whole plan has run.
     Done,
 }
 
@@ -185,6 +186,7 @@ impl PolicyHead {
         })
     }
 
+    /// The sizes the plans were built with.
     pub fn dims(&self) -> &Dims {
         &self.dims
     }
@@ -230,6 +232,7 @@ impl PolicyHead {
         })
     }
 
+    /// The DDIM scheduler, timesteps set to the config's inference steps.
     pub fn scheduler(&self) -> &DdimScheduler {
         &self.scheduler
     }

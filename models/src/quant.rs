@@ -13,7 +13,9 @@ use crate::plan::{Op, Plan, TensorDesc};
 /// Observed input range of each op (`None` for ops that are not convolutions).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Calibration {
+    /// Per op: the (min, max) of its input over the samples.
     pub ranges: Vec<Option<(f32, f32)>>,
+    /// Samples the ranges were measured over.
     pub samples: usize,
 }
 

@@ -32,9 +32,13 @@ pub enum BuildError {
 /// The trunk's output: the layer4 feature map `[channels, h, w]`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TrunkOutput {
+    /// The feature map tensor, `[channels, h, w]`.
     pub feature: TensorId,
+    /// Channels (8·base_width, or 32·base_width for bottleneck blocks).
     pub channels: usize,
+    /// Height, input height / 32 rounded up.
     pub h: usize,
+    /// Width, input width / 32 rounded up.
     pub w: usize,
 }
 

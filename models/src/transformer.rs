@@ -60,6 +60,7 @@ impl WeightSource for WeightSet {
 pub struct Recorder(RefCell<Vec<TensorSpec>>);
 
 impl Recorder {
+    /// Every weight asked for so far, in order, with its shape.
     pub fn into_spec(self) -> Vec<TensorSpec> {
         self.0.into_inner()
     }
@@ -84,11 +85,13 @@ impl WeightSource for ZeroWeights {
 
 /// A plan under construction plus the weights it draws from.
 pub struct Net<'w> {
+    /// The plan so far; finish it with [`PlanBuilder::finish`] (or add inputs and outputs to it).
     pub b: PlanBuilder,
     w: &'w dyn WeightSource,
 }
 
 impl<'w> Net<'w> {
+    /// An empty plan whose weights come from `w`.
     pub fn new(w: &'w dyn WeightSource) -> Self {
         Self {
             b: PlanBuilder::new(),
@@ -172,11 +175,13 @@ impl<'w> Net<'w> {
         })
     }
 
+    /// `a + b` elementwise (same length), named `name`, shaped like `a`.
     pub fn add(&mut self, name: &str, a: TensorId, b: TensorId) -> Result<TensorId, BuildError> {
         let shape = self.b.shape(a).to_vec();
         self.op(name, &shape, |y| Op::Add { a, b, y })
     }
 
+    /// `x + row` with `row [d]` added to every row of `x [rows, d]`.
     pub fn add_row(
         &mut self,
         name: &str,
@@ -205,6 +210,7 @@ impl<'w> Net<'w> {
         })
     }
 
+    /// `x [rows, cols]` transposed to `[cols, rows]`.
     pub fn transpose(
         &mut self,
         name: &str,

@@ -73,11 +73,14 @@ fn list(names: &[String]) -> String {
 /// A tensor a model needs: its state-dict name and shape.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TensorSpec {
+    /// State-dict name, e.g. `experts.0.head.weight`.
     pub name: String,
+    /// Dimensions, outermost first (PyTorch order).
     pub shape: Vec<usize>,
 }
 
 impl TensorSpec {
+    /// A spec from a name and shape.
     pub fn new(name: impl Into<String>, shape: &[usize]) -> Self {
         Self {
             name: name.into(),
@@ -107,6 +110,7 @@ fn is_counter(name: &str) -> bool {
 }
 
 impl WeightSet {
+    /// An empty set.
     pub fn new() -> Self {
         Self::default()
     }
@@ -236,6 +240,7 @@ impl WeightSet {
         Ok(&entry.data)
     }
 
+    /// Whether an f32 tensor named `name` is in the set.
     pub fn contains(&self, name: &str) -> bool {
         self.tensors.contains_key(name)
     }
@@ -245,6 +250,7 @@ impl WeightSet {
         self.tensors.keys().map(String::as_str)
     }
 
+    /// The shape of f32 tensor `name`, if present.
     pub fn shape(&self, name: &str) -> Option<&[usize]> {
         self.tensors.get(name).map(|e| &e.shape[..])
     }
@@ -406,7 +412,9 @@ pub struct Manifest {
 }
 
 impl Manifest {
+    /// The manifest's `format` tag.
     pub const FORMAT: &'static str = "midmoe-weights";
+    /// The manifest version this build reads and writes.
     pub const VERSION: u32 = 1;
 
     /// `weights.safetensors` → `weights.manifest.json`.
@@ -414,6 +422,10 @@ impl Manifest {
         weights.with_extension("manifest.json")
     }
 
+    /// Reads a manifest and checks its format and version.
+    ///
+    /// # Errors
+    /// Manifest when the file cannot be read, does not parse, or has another format or version.
     pub fn read(path: &Path) -> Result<Self, WeightError> {
         let err = |reason: String| WeightError::Manifest {
             path: path.display().to_string(),
@@ -438,6 +450,10 @@ impl Manifest {
         Ok(m)
     }
 
+    /// Writes the manifest as pretty JSON.
+    ///
+    /// # Errors
+    /// Manifest when it cannot be serialised, Io when the file cannot be written.
     pub fn write(&self, path: &Path) -> Result<(), WeightError> {
         let text = serde_json::to_string_pretty(self).map_err(|e| WeightError::Manifest {
             path: path.display().to_string(),
@@ -464,6 +480,7 @@ pub fn fnv1a64(bytes: &[u8]) -> u64 {
 pub struct SplitMix64(pub u64);
 
 impl SplitMix64 {
+    /// The next 64-bit output.
     pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.0;
@@ -484,13 +501,21 @@ pub enum ParamKind {
     Weight,
     /// Conv / linear bias: 0.1·s.
     Bias,
+    /// BatchNorm weight (γ): 0.5 + u.
     BnWeight,
+    /// BatchNorm bias (β): 0.1·s.
     BnBias,
+    /// BatchNorm running mean: 0.1·s.
     RunningMean,
+    /// BatchNorm running variance: 0.5 + u.
     RunningVar,
+    /// BatchNorm `num_batches_tracked`: 0 (int64).
     NumBatchesTracked,
+    /// Embedding table (`*_embed`): 0.02·s.
     Embed,
+    /// LayerNorm weight: 1 + 0.1·s.
     LnWeight,
+    /// LayerNorm bias: 0.1·s.
     LnBias,
     /// Plain data (test inputs): s.
     Data,

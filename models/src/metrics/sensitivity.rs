@@ -38,6 +38,7 @@ pub struct SensitivityScore {
 }
 
 impl SensitivityScore {
+    /// An empty score for the expert predicting `kind`.
     pub fn new(kind: RepresentationKind) -> Self {
         Self {
             kind,
@@ -45,6 +46,7 @@ impl SensitivityScore {
         }
     }
 
+    /// The expert's representation.
     pub fn kind(&self) -> RepresentationKind {
         self.kind
     }
@@ -69,6 +71,7 @@ impl SensitivityScore {
         self.mean.value()
     }
 
+    /// States added so far.
     pub fn count(&self) -> u64 {
         self.mean.count
     }
@@ -112,6 +115,7 @@ pub fn robustness_index(p0: f64, perturbed: &[f64]) -> Result<f64, MetricError> 
 /// A performance measure P for the Robustness Index: higher is better, and positive once
 /// any sample is in, so the ratio P_j / P_0 is defined.
 pub trait Performance {
+    /// Short name for reports (e.g. `"action_error"`).
     fn name(&self) -> &'static str;
     /// P over the samples added so far; `NoSamples` before any.
     fn value(&self) -> Result<f64, MetricError>;
@@ -129,6 +133,7 @@ pub struct ActionErrorPerformance {
 }
 
 impl ActionErrorPerformance {
+    /// No predictions yet.
     pub fn new() -> Self {
         Self::default()
     }
@@ -156,6 +161,10 @@ impl ActionErrorPerformance {
         self.squared_error.value()
     }
 
+    /// P = `1 / (1 + MSE)` ∈ (0, 1].
+    ///
+    /// # Errors
+    /// NoSamples before the first [`Self::add`].
     pub fn value(&self) -> Result<f64, MetricError> {
         Ok(1.0 / (1.0 + self.squared_error.value()?))
     }
@@ -185,6 +194,7 @@ pub struct TaskSuccessPerformance {
 }
 
 impl TaskSuccessPerformance {
+    /// No episodes yet.
     pub fn new() -> Self {
         Self::default()
     }
@@ -223,14 +233,20 @@ impl TaskSuccessPerformance {
         Ok(success)
     }
 
+    /// Episodes recorded so far.
     pub fn episodes(&self) -> u64 {
         self.episodes
     }
 
+    /// Episodes recorded as successes.
     pub fn successes(&self) -> u64 {
         self.successes
     }
 
+    /// P = successes / episodes, at least [`SUCCESS_FLOOR`].
+    ///
+    /// # Errors
+    /// NoSamples before the first episode.
     pub fn value(&self) -> Result<f64, MetricError> {
         if self.episodes == 0 {
             return Err(MetricError::NoSamples);

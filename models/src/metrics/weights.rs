@@ -18,6 +18,7 @@ pub enum LambdaChoice {
 }
 
 impl LambdaChoice {
+    /// The lowercase name `FromStr` parses (`"paper"`, `"uniform"`, `"scale"`).
     pub const fn name(self) -> &'static str {
         match self {
             Self::Paper => "paper",
@@ -121,6 +122,7 @@ impl Lambdas {
         }
     }
 
+    /// λ for the expert predicting `kind`.
     pub fn get(&self, kind: RepresentationKind) -> f32 {
         self.values[index(kind)]
     }

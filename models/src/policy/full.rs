@@ -21,8 +21,11 @@ use crate::weights::WeightSet;
 /// One camera frame: `height × width × 3` RGB bytes, row-major (HWC).
 #[derive(Debug, Clone, Copy)]
 pub struct Frame<'a> {
+    /// `height · width · 3` bytes, R, G, B per pixel.
     pub data: &'a [u8],
+    /// Rows, pixels.
     pub height: usize,
+    /// Columns, pixels.
     pub width: usize,
 }
 
@@ -74,6 +77,7 @@ impl ExpertRunner {
         self.exec.output_id(self.head).unwrap_or(&[])
     }
 
+    /// The executor running the expert's plan (its backend, plan and per-op outputs).
     pub fn executor(&self) -> &Executor {
         &self.exec
     }
@@ -94,8 +98,11 @@ impl ExpertRunner {
 /// A [`Policy`] taken apart for the run time: each expert runs on its own thread, the
 /// head (trunks, encoder, DDIM) on the policy thread.
 pub struct PolicyParts {
+    /// The config the policy was built from.
     pub cfg: ModelConfig,
+    /// Trunks, encoder, fusion and the DDIM denoiser.
     pub head: PolicyHead,
+    /// One runner per expert, in config order.
     pub experts: Vec<ExpertRunner>,
 }
 
@@ -281,6 +288,7 @@ impl Policy {
         &self.calibration
     }
 
+    /// The config the policy was built from.
     pub fn config(&self) -> &ModelConfig {
         &self.cfg
     }

@@ -25,7 +25,9 @@ pub enum Cameras<'a> {
     /// Inputs `camera{i}.image [3, H, W]` (preprocessed) through the trunks
     /// `cameras.{i}.trunk.*` of `ws`, built into the same plan.
     Trunks {
+        /// The config whose camera and trunk sizes the trunks are built with.
         cfg: &'a ModelConfig,
+        /// The weights holding the camera trunks.
         ws: &'a WeightSet,
     },
 }
@@ -33,25 +35,36 @@ pub enum Cameras<'a> {
 /// The shapes every plan of one config agrees on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Dims {
+    /// Token width (`d_model`).
     pub d: usize,
+    /// Attention heads.
     pub heads: usize,
+    /// Feed-forward hidden width.
     pub ffn: usize,
+    /// Encoder layers.
     pub encoder_layers: usize,
+    /// Decoder layers.
     pub decoder_layers: usize,
+    /// Cameras.
     pub cameras: usize,
     /// Channels of a camera trunk's feature map.
     pub channels: usize,
     /// Tokens (feature-map positions) per camera.
     pub tokens_per_camera: usize,
+    /// Experts (one token each).
     pub experts: usize,
     /// qpos values (= the action dimension for ALOHA).
     pub qpos: usize,
+    /// Values per action.
     pub action: usize,
+    /// Actions per chunk.
     pub chunk: usize,
+    /// How the expert tokens reach the decoder.
     pub fusion: Fusion,
 }
 
 impl Dims {
+    /// The dims of `cfg`.
     pub fn of(cfg: &ModelConfig) -> Self {
         let t = &cfg.transformer;
         Self {
@@ -93,21 +106,32 @@ impl Dims {
 
 /// Names of the plans' inputs and outputs.
 pub mod io {
+    /// Input `[qpos]`: the joint positions.
     pub const QPOS: &str = "qpos";
+    /// Denoise-step input `[chunk, action]`: the current noisy sample.
     pub const NOISY: &str = "noisy_actions";
+    /// Denoise-step input `[d]`: the timestep's sinusoidal embedding
+    /// ([`timestep_sinusoid`](crate::transformer::timestep_sinusoid)).
     pub const SINUSOID: &str = "timestep_sinusoid";
+    /// Denoise-step output `[chunk, action]`: ε, x₀ or v per the config's prediction type.
     pub const MODEL_OUTPUT: &str = "model_output";
+    /// Observation output `[encoder tokens, d]`: the encoder's output.
     pub const MEMORY: &str = "memory";
+    /// Observation output `[memory tokens, d]`: the decoder's cross-attention memory after fusion.
     pub const M: &str = "M";
+    /// Observation input `[C, h·w]`: camera `i`'s trunk feature map.
     pub fn camera_feature(i: usize) -> String {
         format!("camera{i}.feature")
     }
+    /// Observation input `[3, H, W]`: camera `i`'s preprocessed image (trunks in the plan).
     pub fn camera_image(i: usize) -> String {
         format!("camera{i}.image")
     }
+    /// Observation input `[d]`: expert `j`'s embedding.
     pub fn expert_embed(j: usize) -> String {
         format!("expert{j}.embed")
     }
+    /// Observation outputs `[memory tokens, d]`: decoder layer `l`'s cross-attention K and V of M.
     pub fn kv(l: usize) -> (String, String) {
         (format!("kv.{l}.k"), format!("kv.{l}.v"))
     }
