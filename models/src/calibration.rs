@@ -96,7 +96,7 @@ pub struct PlanCalibration {
     pub name: String,
     /// Number of ops of the plan the ranges were measured on (a guard against another config).
     pub ops: usize,
-    /// FNV-1a of the quantised convolutions' f32 weight bits, lowercase hex.
+    /// FNV-1a of the quantised convolutions' f32 weight bits, 16 lowercase hex digits.
     pub weights_fingerprint: String,
     /// One range per quantised convolution, in op order.
     pub ranges: Vec<OpRange>,

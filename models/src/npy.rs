@@ -9,9 +9,9 @@ use std::path::Path;
 pub enum Dtype {
     /// `<f4`: 32-bit float.
     F32,
-    /// `|u1`: byte (images).
+    /// `|u1`: unsigned byte.
     U8,
-    /// `<i8`: 64-bit signed integer (timesteps).
+    /// `<i8`: 64-bit signed integer.
     I64,
 }
 

@@ -95,7 +95,7 @@ pub enum Op {
         k: usize,
         /// Window step in both directions.
         stride: usize,
-        /// Padding on every side (padded cells never win).
+        /// Padding on every side.
         pad: usize,
     },
     /// `[c, hw]` → `[c]`.
@@ -186,7 +186,7 @@ pub enum Op {
     },
     /// y = the parts one after another (row concatenation of `[rows_i, d]` tensors).
     Concat {
-        /// The tensors joined, in order; all with rows of the same length.
+        /// The tensors joined, in order.
         parts: Vec<TensorId>,
         /// Output: every part's elements one after another.
         y: TensorId,

@@ -56,9 +56,9 @@ pub enum PredictionType {
 pub struct DdimConfig {
     /// T, the number of diffusion steps the model was trained with.
     pub num_train_timesteps: usize,
-    /// β at the first train timestep.
+    /// β at the first train timestep (linear schedules; unused by the cosine one).
     pub beta_start: f64,
-    /// β at the last train timestep.
+    /// β at the last train timestep (linear schedules; unused by the cosine one).
     pub beta_end: f64,
     /// How betas go from `beta_start` to `beta_end`.
     pub beta_schedule: BetaSchedule,

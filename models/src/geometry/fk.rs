@@ -14,7 +14,7 @@ pub const QPOS_LEN: usize = 14;
 pub struct ScrewAxis {
     /// Unit rotation axis in the space frame (zero for a prismatic joint).
     pub omega: Vector3<f64>,
-    /// Linear part `−ω × q`, metres per radian of joint motion.
+    /// Linear part `−ω × q` (metres for a revolute joint's unit `ω`).
     pub v: Vector3<f64>,
 }
 

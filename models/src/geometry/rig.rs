@@ -54,7 +54,7 @@ pub enum CameraMount {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CameraConfig {
-    /// Name the rig reports and the metrics look cameras up by (e.g. `cam_high`).
+    /// Camera name (e.g. `cam_high`).
     pub name: String,
     /// Image width, pixels.
     pub width: u32,
