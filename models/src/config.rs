@@ -288,7 +288,8 @@ impl ModelConfig {
     /// Reads and validates a TOML file.
     ///
     /// # Errors
-    /// Io when the file cannot be read, Toml when it does not parse, Invalid as [`ModelConfig::validate`].
+    /// Io when the file cannot be read, Toml when it does not parse, Invalid as
+    /// [`ModelConfig::validate`].
     pub fn from_path(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
             path: path.display().to_string(),

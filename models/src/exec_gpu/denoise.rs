@@ -13,7 +13,8 @@ use crate::ddim::{DdimError, DdimScheduler, PredictionType, StepOptions};
 /// step options, and the plan's tensor names for the loop's three hooks.
 #[derive(Debug, Clone, Copy)]
 pub struct DenoiseLoop<'a> {
-    /// The scheduler, with [`set_timesteps`](DdimScheduler::set_timesteps) already run; the loop takes its timesteps.
+    /// The scheduler, with [`set_timesteps`](DdimScheduler::set_timesteps) already run; the
+    /// loop takes its timesteps.
     pub scheduler: &'a DdimScheduler,
     /// The step rule (eta must be 0; thresholding is refused).
     pub options: StepOptions,

@@ -133,7 +133,7 @@ pub struct ActionErrorPerformance {
 }
 
 impl ActionErrorPerformance {
-    /// No predictions yet.
+    /// An empty measure (no predictions yet).
     pub fn new() -> Self {
         Self::default()
     }
@@ -194,7 +194,7 @@ pub struct TaskSuccessPerformance {
 }
 
 impl TaskSuccessPerformance {
-    /// No episodes yet.
+    /// An empty measure (no episodes yet).
     pub fn new() -> Self {
         Self::default()
     }
