@@ -13,7 +13,7 @@ use super::{Policy, PolicyError};
 pub struct Placement {
     /// `cpu` or `wgpu`.
     pub backend: &'static str,
-    /// Why: "as asked", "auto: no GPU (…)", "on <adapter> (<type>)", …
+    /// Why: `as asked`, `auto: no GPU (…)`, `on ADAPTER (TYPE)`, …
     pub why: String,
 }
 
