@@ -163,7 +163,7 @@ pub enum CliError {
     #[error("bus cycle: {0}")]
     BusCycle(#[source] runtime::bus_cycle::BusCycleError),
     #[error("eval: {0}")]
-    Eval(#[source] eval::EvalError),
+    Eval(#[from] midmoe_eval::EvalError),
     #[error("{0}")]
     Calibration(#[source] models::calibration::CalibrationFileError),
     #[error(transparent)]

@@ -1,20 +1,5 @@
-//! `midmoe eval`: the seed's sensitivity table for a model — the Sensitivity Score of every
-//! expert (mean adherence of its representation to the achieved trajectory τ, lower =
-//! followed more closely) and the Robustness Index RI(σ) (mean over `m` seeded noise
-//! realisations of P_perturbed / P_0, with ε ~ N(0, σ²) added to every expert output).
-//!
-//! Two modes:
-//! - offline (`--dataset DIR`, ALOHA HDF5 episodes; feature `hdf5`): see [`offline`];
-//! - closed loop (default): the runtime on the simulated bus; see [`closed_loop`].
-//!
-//! Printed like the seed's table (one row per `--model`, one column per representation's
-//! SS, then RI), written as JSON with `--json FILE` (`{"rows": [EvalReport, …]}`) and as PNG
-//! plots of each expert's representation against τ on the camera image with `--plots DIR`.
-//! `--backend` places the experts and the policy as `midmoe run` does (default: the CPU).
-//!
-//! Units: SS is in the metrics' units — normalised image coordinates (plus 0.1 × radians
-//! for the grasp plan and λ × metres for the depth trace), so it does not depend on the
-//! image size; see `models::metrics`.
+#![doc = include_str!("../README.md")]
+#![warn(missing_docs)]
 
 mod closed_loop;
 #[cfg(feature = "hdf5")]
@@ -28,155 +13,181 @@ mod success;
 
 use std::path::PathBuf;
 
-use clap::Args;
+use kernels::gpu::BackendPref;
 use models::config::ModelConfig;
 use models::geometry::{GeometryError, RigConfig};
-use models::metrics::{MetricError, SEED_LAMBDA_DEPTH};
+use models::metrics::MetricError;
 use models::policy::placement::PlacementError;
 use models::policy::{PolicyError, policy_spec};
 use models::weights::WeightSet;
 
-use super::CliError;
-use super::model_cmds::Backend;
-pub use report::{EvalReport, EvalTable};
+pub use report::{EvalReport, EvalTable, ExpertScore, Robustness, RunOutcome, write_json};
+pub use runtime::success::DEFAULT_SUCCESS_RADIUS_M;
 
-#[derive(Debug, Args)]
-pub struct EvalArgs {
-    /// Built-in model (tiny, compact, paper) or a config TOML; repeat for one table row per
-    /// model (e.g. the three fusion variants).
-    #[arg(long, default_value = "compact")]
-    model: Vec<String>,
-    /// A safetensors checkpoint of the whole policy, one per --model in order (default:
-    /// deterministic seeded weights).
-    #[arg(long, value_name = "FILE")]
-    weights: Vec<PathBuf>,
-    /// Which backend runs the experts and the policy: cpu, wgpu (any adapter, lavapipe
-    /// included) or auto (wgpu on a real GPU, else the CPU).
-    #[arg(long, value_enum, default_value_t = Backend::Cpu)]
-    backend: Backend,
+/// What to evaluate and how: one table row per entry of `models`. The error messages name
+/// the `midmoe eval` flags these options come from.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// Built-in model names (tiny, compact, paper) or config TOML paths, one row each.
+    pub models: Vec<String>,
+    /// A safetensors checkpoint of the whole policy per model, in order; empty: the
+    /// deterministic seeded weights.
+    pub weights: Vec<PathBuf>,
+    /// Where the experts and the policy run.
+    pub backend: BackendPref,
     /// Offline over recorded episodes: a directory of ALOHA-layout HDF5 files (or one
-    /// file). Without it: closed loop on the simulated bus.
-    #[arg(long, value_name = "DIR")]
-    dataset: Option<PathBuf>,
-    /// σ of the Robustness Index's Gaussian noise on every expert output (the seed: 0.1).
-    #[arg(long, default_value_t = 0.1)]
-    sigma: f64,
+    /// file). `None`: closed loop on the simulated bus.
+    pub dataset: Option<PathBuf>,
+    /// σ of the Robustness Index's Gaussian noise on every expert output.
+    pub sigma: f64,
     /// Noise realisations m of the Robustness Index.
-    #[arg(long, default_value_t = 3)]
-    realisations: usize,
+    pub realisations: usize,
     /// Seed of the noise (and of the DDIM initial noise and the simulated cameras).
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub seed: u64,
     /// Offline: run the policy for RI on every Nth frame (SS uses every frame).
-    #[arg(long, default_value_t = 1)]
-    stride: usize,
-    /// Timesteps between the points of τ (10 points; the seed: one every 10).
-    #[arg(long, default_value_t = 10)]
-    horizon_stride: usize,
+    pub stride: usize,
+    /// Timesteps between the points of τ.
+    pub horizon_stride: usize,
     /// λ of the depth-aware trace's adherence (metres of depth error to normalised image
-    /// distance; models::metrics::SEED_LAMBDA_DEPTH).
-    #[arg(long, default_value_t = SEED_LAMBDA_DEPTH)]
-    lambda_depth: f32,
-    /// The rig (arm bases, cameras) as TOML (default: ALOHA at 640×480).
-    #[arg(long, value_name = "FILE")]
-    rig: Option<PathBuf>,
+    /// distance).
+    pub lambda_depth: f32,
+    /// The rig (arm bases, cameras) as a TOML file; `None`: ALOHA at 640×480.
+    pub rig: Option<PathBuf>,
     /// Closed loop: seconds per run (one unperturbed, then one per realisation).
-    #[arg(long, default_value_t = 10.0)]
-    duration: f64,
-    /// Closed loop: synthetic camera size, HEIGHTxWIDTH.
-    #[arg(long, value_name = "HxW", default_value = "480x640")]
-    camera_size: String,
+    pub duration_s: f64,
+    /// Closed loop: synthetic camera size, (height, width).
+    pub camera_size: (usize, usize),
     /// Closed loop: expert rate, Hz (0: every camera frame).
-    #[arg(long, default_value_t = 5.0)]
-    expert_hz: f64,
-    /// Closed loop: a run succeeds only if both end effectors end within this many metres of
-    /// their start pose (and no protective safety action, joints within limits).
-    #[arg(long, default_value_t = success::DEFAULT_SUCCESS_RADIUS_M)]
-    success_radius: f64,
-    /// Write the results as JSON here.
-    #[arg(long, value_name = "FILE")]
-    json: Option<PathBuf>,
-    /// Write PNG plots of representations against τ into this directory.
-    #[arg(long, value_name = "DIR")]
-    plots: Option<PathBuf>,
+    pub expert_hz: f64,
+    /// Closed loop: a run succeeds only if both end effectors end within this many metres
+    /// of their start pose (and no protective safety action, joints within limits).
+    pub success_radius_m: f64,
+    /// Where the caller will write the JSON: its directory is checked before any run.
+    pub json: Option<PathBuf>,
+    /// Write PNG plots of representations against τ into this directory (a subdirectory
+    /// per label when several models share the table).
+    pub plots: Option<PathBuf>,
     /// How many frames to plot (each expert gets one plot per frame).
-    #[arg(long, default_value_t = 3)]
-    plot_frames: usize,
-    /// The table's row labels, one per --model [default: the model's name].
-    #[arg(long)]
-    label: Vec<String>,
+    pub plot_frames: usize,
+    /// The table's row labels, one per model; empty: the models' names.
+    pub labels: Vec<String>,
 }
 
 /// Why an evaluation could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
+    /// σ is negative or not finite.
     #[error("--sigma must be a finite number ≥ 0, got {0}")]
     Sigma(f64),
+    /// No noise realisation asked for.
     #[error("--realisations must be at least 1")]
     NoRealisations,
+    /// A count (named by its flag) that must be at least 1 is 0.
     #[error("--{0} must be at least 1")]
     ZeroCount(&'static str),
+    /// The closed-loop run length is not a positive number of seconds.
     #[error("--duration must be a positive number of seconds, got {0}")]
     Duration(f64),
+    /// The success radius is not a positive number of metres.
     #[error("--success-radius must be a positive number of metres, got {0}")]
     Radius(f64),
+    /// λ is negative or not finite.
     #[error("--lambda-depth must be finite and ≥ 0, got {0}")]
     LambdaDepth(f32),
+    /// The dataset is missing or holds no usable episode.
     #[error("--dataset {path}: {why}")]
-    Dataset { path: PathBuf, why: String },
+    Dataset {
+        /// The dataset given.
+        path: PathBuf,
+        /// What is wrong with it.
+        why: String,
+    },
+    /// The rig file cannot be read or parsed.
     #[error("--rig {path}: {why}")]
-    Rig { path: PathBuf, why: String },
+    Rig {
+        /// The rig file given.
+        path: PathBuf,
+        /// What is wrong with it.
+        why: String,
+    },
+    /// An expert looks at a camera the rig does not have.
     #[error(
         "the model's expert {expert} looks at camera {camera}; the rig names cameras 0..{cameras}"
     )]
     ExpertCamera {
+        /// The expert's index.
         expert: usize,
+        /// The camera it looks at.
         camera: usize,
+        /// How many cameras the rig names.
         cameras: usize,
     },
+    /// The model, its weights or its inputs do not fit.
     #[error("{0}")]
     Model(String),
+    /// The policy could not be placed on the backend.
     #[error("policy")]
     Placement(#[from] PlacementError<PolicyError>),
+    /// A per-model option is given neither zero times nor once per model.
     #[error("--{what}: {got} given for {models} --model(s); give none or one per model")]
     PerModel {
+        /// The option, by its flag.
         what: &'static str,
+        /// How many were given.
         got: usize,
+        /// How many models there are.
         models: usize,
     },
-    #[error("geometry: {0}")]
+    /// Projecting τ into a camera failed.
+    #[error("geometry")]
     Geometry(#[from] GeometryError),
-    #[error("metric: {0}")]
+    /// A metric (P, RI) could not be computed.
+    #[error("metric")]
     Metric(#[from] MetricError),
-    #[cfg_attr(not(feature = "hdf5"), allow(dead_code))]
+    /// A recorded episode could not be read.
     #[error("episode {path}: {why}")]
-    Episode { path: PathBuf, why: String },
+    Episode {
+        /// The episode file.
+        path: PathBuf,
+        /// What went wrong.
+        why: String,
+    },
+    /// Closed-loop run `run` (0: unperturbed, j: realisation j) failed.
     #[error("run {run}")]
     Run {
+        /// Which run.
         run: usize,
+        /// Why it failed.
         #[source]
         source: Box<EvalError>,
     },
+    /// The runtime could not be launched.
     #[error(transparent)]
     Launch(#[from] runtime::launch::LaunchError),
+    /// A closed-loop run was interrupted.
     #[error("interrupted (Ctrl-C)")]
     Interrupted,
+    /// A closed-loop run returned no record to score.
     #[error("the run returned no record")]
     NoRecord,
+    /// An output (`--json`, `--plots`, a plot) could not be written.
     #[error("{what} {path}: {why}")]
     Output {
+        /// Which output, by its flag.
         what: &'static str,
+        /// Where it was to go.
         path: PathBuf,
+        /// What went wrong.
         why: String,
     },
-    #[cfg_attr(feature = "hdf5", allow(dead_code))]
+    /// Offline evaluation was asked of a build without the `hdf5` feature.
     #[error(
         "--dataset: this midmoe was built without HDF5 support (build with --features hdf5; needs libhdf5-dev)"
     )]
     NoHdf5,
 }
 
-/// The validated options both modes share.
+/// The validated options of one model, both modes share.
 pub(crate) struct EvalSetup {
     pub cfg: ModelConfig,
     pub weights: WeightSet,
@@ -191,46 +202,29 @@ pub(crate) struct EvalSetup {
     pub label: String,
     pub plots: Option<PathBuf>,
     pub plot_frames: usize,
-    pub backend: Backend,
+    pub backend: BackendPref,
 }
 
-pub fn run(args: EvalArgs) -> Result<(), CliError> {
-    let table = evaluate(&args).map_err(CliError::Eval)?;
-    print!("{}", table.table());
-    let mut notes: Vec<&String> = table.rows.iter().flat_map(|r| &r.notes).collect();
-    notes.dedup();
-    for note in notes {
-        println!("note: {note}");
+/// Evaluates every model of `opts` in order (all options checked, all configs loaded,
+/// before the first run): one row of the table each.
+pub fn evaluate(opts: &EvalOptions) -> Result<EvalTable, EvalError> {
+    if !(opts.sigma.is_finite() && opts.sigma >= 0.0) {
+        return Err(EvalError::Sigma(opts.sigma));
     }
-    if let Some(path) = &args.json {
-        report::write_json(path, &table).map_err(CliError::Eval)?;
-        println!("json: {}", path.display());
-    }
-    if let Some(dir) = &args.plots {
-        let n: usize = table.rows.iter().map(|r| r.plots.len()).sum();
-        println!("plots: {n} in {}", dir.display());
-    }
-    Ok(())
-}
-
-fn evaluate(args: &EvalArgs) -> Result<EvalTable, EvalError> {
-    if !(args.sigma.is_finite() && args.sigma >= 0.0) {
-        return Err(EvalError::Sigma(args.sigma));
-    }
-    if args.realisations == 0 {
+    if opts.realisations == 0 {
         return Err(EvalError::NoRealisations);
     }
-    if args.stride == 0 {
+    if opts.stride == 0 {
         return Err(EvalError::ZeroCount("stride"));
     }
-    if args.horizon_stride == 0 {
+    if opts.horizon_stride == 0 {
         return Err(EvalError::ZeroCount("horizon-stride"));
     }
-    let lambda_depth = args.lambda_depth;
+    let lambda_depth = opts.lambda_depth;
     if !(lambda_depth.is_finite() && lambda_depth >= 0.0) {
         return Err(EvalError::LambdaDepth(lambda_depth));
     }
-    if let Some(path) = &args.dataset
+    if let Some(path) = &opts.dataset
         && !path.exists()
     {
         return Err(EvalError::Dataset {
@@ -238,7 +232,7 @@ fn evaluate(args: &EvalArgs) -> Result<EvalTable, EvalError> {
             why: "no such file or directory".into(),
         });
     }
-    if let Some(path) = &args.json
+    if let Some(path) = &opts.json
         && let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty())
         && !dir.is_dir()
     {
@@ -248,19 +242,22 @@ fn evaluate(args: &EvalArgs) -> Result<EvalTable, EvalError> {
             why: format!("directory {} does not exist", dir.display()),
         });
     }
-    let models = args.model.len();
-    for (what, got) in [("weights", args.weights.len()), ("label", args.label.len())] {
+    let models = opts.models.len();
+    for (what, got) in [
+        ("weights", opts.weights.len()),
+        ("label", opts.labels.len()),
+    ] {
         if got != 0 && got != models {
             return Err(EvalError::PerModel { what, got, models });
         }
     }
-    // Every config before any run, so a typo in the last --model fails at once.
-    let cfgs = args
-        .model
+    // Every config before any run, so a typo in the last model fails at once.
+    let cfgs = opts
+        .models
         .iter()
         .map(|m| ModelConfig::load(m).map_err(|e| EvalError::Model(e.to_string())))
         .collect::<Result<Vec<_>, _>>()?;
-    let rig = match &args.rig {
+    let rig = match &opts.rig {
         Some(path) => {
             let text = std::fs::read_to_string(path).map_err(|e| EvalError::Rig {
                 path: path.clone(),
@@ -273,32 +270,30 @@ fn evaluate(args: &EvalArgs) -> Result<EvalTable, EvalError> {
         }
         None => RigConfig::aloha(),
     };
-    if args.dataset.is_none() {
-        if !(args.duration.is_finite() && args.duration > 0.0) {
-            return Err(EvalError::Duration(args.duration));
+    if opts.dataset.is_none() {
+        if !(opts.duration_s.is_finite() && opts.duration_s > 0.0) {
+            return Err(EvalError::Duration(opts.duration_s));
         }
-        if !(args.success_radius.is_finite() && args.success_radius > 0.0) {
-            return Err(EvalError::Radius(args.success_radius));
+        if !(opts.success_radius_m.is_finite() && opts.success_radius_m > 0.0) {
+            return Err(EvalError::Radius(opts.success_radius_m));
         }
     }
-    let camera_size = runtime::observe::parse_camera_size(&args.camera_size)
-        .map_err(|e| EvalError::Model(e.to_string()))?;
     let mut rows = Vec::with_capacity(models);
     for (i, cfg) in cfgs.into_iter().enumerate() {
-        let label = args
-            .label
+        let label = opts
+            .labels
             .get(i)
             .cloned()
             .unwrap_or_else(|| cfg.name.clone());
-        let setup = model_setup(args, cfg, i, label, &rig, lambda_depth)?;
-        rows.push(match &args.dataset {
-            Some(path) => offline_mode(&setup, path, args.stride)?,
+        let setup = model_setup(opts, cfg, i, label, &rig, lambda_depth)?;
+        rows.push(match &opts.dataset {
+            Some(path) => offline_mode(&setup, path, opts.stride)?,
             None => {
                 let options = closed_loop::ClosedLoopOptions {
-                    duration_s: args.duration,
-                    camera_size,
-                    expert_hz: args.expert_hz,
-                    success_radius_m: args.success_radius,
+                    duration_s: opts.duration_s,
+                    camera_size: opts.camera_size,
+                    expert_hz: opts.expert_hz,
+                    success_radius_m: opts.success_radius_m,
                 };
                 closed_loop::evaluate(&setup, &options)?
             }
@@ -307,10 +302,10 @@ fn evaluate(args: &EvalArgs) -> Result<EvalTable, EvalError> {
     Ok(EvalTable { rows })
 }
 
-/// The setup of model `i`: its weights, its plot directory (`--plots DIR`, or `DIR/LABEL`
+/// The setup of model `i`: its weights, its plot directory (`plots`, or `plots/LABEL`
 /// when several models share the table).
 fn model_setup(
-    args: &EvalArgs,
+    opts: &EvalOptions,
     cfg: ModelConfig,
     i: usize,
     label: String,
@@ -330,19 +325,19 @@ fn model_setup(
             cameras,
         });
     }
-    let weights = match args.weights.get(i) {
+    let weights = match opts.weights.get(i) {
         Some(path) => WeightSet::load(path).map_err(|e| EvalError::Model(e.to_string()))?,
         None => {
             let spec = policy_spec(&cfg).map_err(|e| EvalError::Model(e.to_string()))?;
             WeightSet::deterministic(&spec)
         }
     };
-    let weights_origin = match args.weights.get(i) {
+    let weights_origin = match opts.weights.get(i) {
         Some(path) => runtime::launch::WeightsOrigin::Checkpoint(path.clone()),
         None => runtime::launch::WeightsOrigin::Seeded,
     };
-    let plots = args.plots.as_ref().map(|dir| {
-        if args.model.len() > 1 {
+    let plots = opts.plots.as_ref().map(|dir| {
+        if opts.models.len() > 1 {
             dir.join(sanitise(&label))
         } else {
             dir.clone()
@@ -361,14 +356,14 @@ fn model_setup(
         weights,
         weights_origin,
         rig: rig.clone(),
-        sigma: args.sigma as f32,
-        realisations: args.realisations,
-        seed: args.seed,
-        horizon_stride: args.horizon_stride,
+        sigma: opts.sigma as f32,
+        realisations: opts.realisations,
+        seed: opts.seed,
+        horizon_stride: opts.horizon_stride,
         lambda_depth,
         plots,
-        plot_frames: args.plot_frames,
-        backend: args.backend,
+        plot_frames: opts.plot_frames,
+        backend: opts.backend,
     })
 }
 

@@ -10,7 +10,6 @@
 
 use firmware_bridge::arm::ArmDescription;
 use runtime::safety::{ALOHA_GRIPPER_MAX_STEP, ALOHA_MAX_STEP_RAD, aloha_limits};
-pub(crate) use runtime::success::DEFAULT_SUCCESS_RADIUS_M;
 use runtime::success::SuccessCriteria;
 use runtime::system::record::Recording;
 use runtime::telemetry::RunReport;

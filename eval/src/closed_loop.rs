@@ -160,7 +160,7 @@ fn one_run(
         Calibration::Cameras { start_ns: start },
         &mut cameras,
         seed,
-        setup.backend.pref(),
+        setup.backend,
     )?;
     let placed = PlacedPolicy::new(policy, &placement, setup.weights_origin.clone());
     let done = launch(&launch_cfg, placed, cameras, clock)?;

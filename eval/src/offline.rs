@@ -153,7 +153,7 @@ impl<'s> Evaluator<'s> {
                     .collect()
             })
             .collect();
-        let (policy, placement) = place_policy(setup.backend.pref(), || {
+        let (policy, placement) = place_policy(setup.backend, || {
             Policy::new(cfg, &setup.weights, &views, setup.seed)
         })?;
         let backend = placement.to_string();

@@ -1,4 +1,4 @@
-//! What `midmoe eval` prints and writes: the seed's sensitivity table and its JSON.
+//! What an evaluation prints and writes: the seed's sensitivity table and its JSON.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -10,6 +10,7 @@ use super::EvalError;
 /// One expert's Sensitivity Score.
 #[derive(Debug, Clone, Serialize)]
 pub struct ExpertScore {
+    /// The expert's index in the model's config.
     pub index: usize,
     /// Its representation (`bbox2d`, `grasp`, `trace2d`, `trace_depth`, …).
     pub kind: &'static str,
@@ -32,7 +33,9 @@ pub struct ExpertScore {
 /// The Robustness Index and the performances behind it.
 #[derive(Debug, Clone, Serialize)]
 pub struct Robustness {
+    /// σ of the noise on every expert output.
     pub sigma: f32,
+    /// How many noise realisations m.
     pub realisations: usize,
     /// The performance measure P (higher is better).
     pub performance: &'static str,
@@ -44,20 +47,28 @@ pub struct Robustness {
     pub ri: f64,
 }
 
+/// One model's row: its Sensitivity Scores, its Robustness Index and how they were made.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
     /// `offline` or `closed_loop`.
     pub mode: &'static str,
+    /// The model config's name.
     pub model: String,
     /// Which backend ran the experts and the policy (and why, for `auto`).
     pub backend: String,
     /// The table's row label.
     pub label: String,
+    /// The seed of the noise, the DDIM initial noise and the simulated cameras.
     pub seed: u64,
+    /// Points of τ.
     pub horizon_points: usize,
+    /// Timesteps between the points of τ.
     pub horizon_stride: usize,
+    /// λ of the depth-aware trace's adherence.
     pub lambda_depth: f32,
+    /// Each expert's Sensitivity Score, in the config's order.
     pub experts: Vec<ExpertScore>,
+    /// RI(σ) and the performances behind it.
     pub robustness: Robustness,
     /// Offline: frames scored (all episodes); closed loop: control ticks recorded.
     pub frames: u64,
@@ -67,7 +78,9 @@ pub struct EvalReport {
     pub skipped_episodes: Vec<String>,
     /// Closed loop: per run, whether the task-success predicate held and why not.
     pub runs: Vec<RunOutcome>,
+    /// The PNG plots written.
     pub plots: Vec<PathBuf>,
+    /// What to read the numbers with (how P was measured, what was left out).
     pub notes: Vec<String>,
 }
 
@@ -76,14 +89,19 @@ pub struct EvalReport {
 pub struct RunOutcome {
     /// 0: unperturbed; j ≥ 1: realisation j.
     pub run: usize,
+    /// The run's seed (cameras, DDIM noise, probe noise).
     pub seed: u64,
+    /// σ of the run's probe noise (0 unperturbed).
     pub sigma: f32,
+    /// Whether the task-success predicate held.
     pub success: bool,
     /// Why the predicate failed (empty on success).
     pub failures: Vec<String>,
+    /// Control ticks recorded.
     pub ticks: usize,
     /// Final end-effector distance from its start, per arm, metres.
     pub end_effector_drift_m: Vec<f64>,
+    /// Protective safety actions the run took.
     pub safety_interventions: u64,
 }
 
@@ -106,7 +124,7 @@ fn column_rank(key: &str) -> (usize, usize) {
 }
 
 /// The seed's column names.
-pub fn column_name(kind: &str) -> String {
+fn column_name(kind: &str) -> String {
     match kind {
         "bbox2d" => "Bounding Box".into(),
         "bbox3d" => "Bounding Box 3D".into(),
@@ -123,6 +141,7 @@ pub fn column_name(kind: &str) -> String {
 /// What `--json` holds: one row per evaluated model, in the order given.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalTable {
+    /// One row per model.
     pub rows: Vec<EvalReport>,
 }
 
