@@ -167,7 +167,7 @@ pub enum CliError {
     #[error("{0}")]
     Calibration(#[source] models::calibration::CalibrationFileError),
     #[error(transparent)]
-    Dataset(dataset::DatasetError),
+    Dataset(midmoe_dataset::DatasetError),
     #[error("policy")]
     Placement(#[from] models::policy::placement::PlacementError<models::policy::PolicyError>),
     #[error(transparent)]
@@ -187,8 +187,8 @@ pub fn dispatch(cli: Cli) -> Result<(), CliError> {
         Command::Forward(args) => model_cmds::forward(args),
         Command::Bench(args) => model_cmds::bench(args),
         Command::Quantize(args) => model_cmds::quantize(args),
-        Command::Relabel(args) => dataset::relabel::run(args),
-        Command::Weights(args) => dataset::weights::run(args),
+        Command::Relabel(args) => dataset::relabel(args),
+        Command::Weights(args) => dataset::weights(args),
         Command::Eval(args) => eval::run(*args),
     }
 }

@@ -36,13 +36,12 @@ pub enum LambdaArg {
     Scale,
 }
 
-impl LambdaArg {
-    #[cfg_attr(not(feature = "hdf5"), allow(dead_code))]
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Paper => "paper",
-            Self::Uniform => "uniform",
-            Self::Scale => "scale",
+impl From<LambdaArg> for midmoe_dataset::Lambda {
+    fn from(arg: LambdaArg) -> Self {
+        match arg {
+            LambdaArg::Paper => Self::Paper,
+            LambdaArg::Uniform => Self::Uniform,
+            LambdaArg::Scale => Self::Scale,
         }
     }
 }
@@ -58,13 +57,12 @@ pub enum WeightsBackend {
     Wgpu,
 }
 
-impl WeightsBackend {
-    #[cfg_attr(not(feature = "hdf5"), allow(dead_code))]
-    pub fn pref(self) -> kernels::gpu::BackendPref {
-        match self {
-            Self::Cpu => kernels::gpu::BackendPref::Cpu,
-            Self::Auto => kernels::gpu::BackendPref::Auto,
-            Self::Wgpu => kernels::gpu::BackendPref::Wgpu,
+impl From<WeightsBackend> for kernels::gpu::BackendPref {
+    fn from(arg: WeightsBackend) -> Self {
+        match arg {
+            WeightsBackend::Cpu => Self::Cpu,
+            WeightsBackend::Auto => Self::Auto,
+            WeightsBackend::Wgpu => Self::Wgpu,
         }
     }
 }

@@ -1,77 +1,66 @@
-//! `midmoe relabel` and `midmoe weights`: offline passes over a directory of ALOHA-layout
-//! HDF5 episodes (one `*.hdf5` / `*.h5` file per episode), one episode in memory at a time.
-//!
-//! Both need the root crate's `hdf5` feature (the system libhdf5); without it the commands
-//! exist but say how to get them. Outputs go to one directory per episode, named after the
-//! episode file's stem, written under a temporary name and renamed into place whole, so an
-//! interrupted run never leaves a half-written episode behind. An episode that cannot be
-//! read is reported on stderr and in `summary.json` and skipped; it is never dropped
-//! silently.
+//! `midmoe relabel` and `midmoe weights`: the arguments, turned into `midmoe_dataset`'s
+//! options; the passes themselves are that crate's. Both need the root crate's `hdf5`
+//! feature (the system libhdf5); without it the commands exist but say how to get them.
 
 mod args;
-#[cfg(feature = "hdf5")]
-mod episodes;
-#[cfg(feature = "hdf5")]
-mod experts;
-#[cfg(feature = "hdf5")]
 mod progress;
-pub(crate) mod relabel;
-pub(crate) mod weights;
 
-use std::path::PathBuf;
+use midmoe_dataset::{Progress as _, WeightsOutcome};
 
 pub(crate) use args::{RelabelArgs, WeightsArgs};
+use progress::Progress;
 
-/// Everything `relabel` and `weights` can fail with as a whole (an unreadable episode is
-/// not an error of the run: it is skipped and listed).
-#[derive(Debug, thiserror::Error)]
-// Without `hdf5` only `NeedsHdf5` is ever built.
-#[cfg_attr(not(feature = "hdf5"), allow(dead_code))]
-pub enum DatasetError {
-    #[error(
-        "midmoe {command} reads HDF5 episodes: rebuild with `cargo build --features hdf5` \
-         (it links the system libhdf5, e.g. Debian's libhdf5-dev)"
-    )]
-    #[cfg_attr(feature = "hdf5", allow(dead_code))]
-    NeedsHdf5 { command: &'static str },
-    #[error("--dataset {}: not a directory", path.display())]
-    NotADirectory { path: PathBuf },
-    #[error("--dataset {}: no episode files (*.hdf5, *.h5) in it", path.display())]
-    NoEpisodes { path: PathBuf },
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{}: {source}", path.display())]
-    Rig {
-        path: PathBuf,
-        #[source]
-        source: models::geometry::GeometryError,
-    },
-    #[error("{0}")]
-    Argument(String),
-    #[error("model: {0}")]
-    Model(#[source] models::config::ConfigError),
-    #[error("weights: {0}")]
-    Weights(String),
-    #[error("{}: {source}", path.display())]
-    Npy {
-        path: PathBuf,
-        #[source]
-        source: models::npy::NpyError,
-    },
-    #[error("{}: {source}", path.display())]
-    Json {
-        path: PathBuf,
-        #[source]
-        source: serde_json::Error,
-    },
-    #[error("plot: {0}")]
-    Plot(#[source] midmoe_plot::PlotError),
-    #[error("{0}")]
-    Metric(#[source] models::metrics::MetricError),
-    #[error("no episode could be processed ({skipped} skipped: see the messages above)")]
-    AllSkipped { skipped: usize },
+use crate::cli::CliError;
+
+/// The test hook: `MIDMOE_TEST_STOP_AFTER_EPISODES=n` makes `weights` stop half-way
+/// through the episode after the `n`-th one it computed and the process exit (status 75,
+/// no cleanup, as a kill would), so tests can interrupt a run at a known point.
+pub const STOP_AFTER_ENV: &str = "MIDMOE_TEST_STOP_AFTER_EPISODES";
+
+/// The exit status of a run the test hook stopped.
+const STOPPED_EXIT: i32 = 75;
+
+/// Runs `midmoe relabel`.
+pub fn relabel(args: RelabelArgs) -> Result<(), CliError> {
+    let options = midmoe_dataset::RelabelOptions {
+        dataset: args.dataset,
+        out: args.out,
+        rig: args.rig,
+        horizon_points: args.horizon_points,
+        horizon_stride: args.horizon_stride,
+    };
+    midmoe_dataset::relabel(&options, &mut Progress::new()).map_err(CliError::Dataset)
+}
+
+/// Runs `midmoe weights`.
+pub fn weights(args: WeightsArgs) -> Result<(), CliError> {
+    let stop_after_episodes = match std::env::var(STOP_AFTER_ENV) {
+        Ok(v) => Some(v.parse().map_err(|_| {
+            CliError::Argument(format!("{STOP_AFTER_ENV}={v:?}: not a number of episodes"))
+        })?),
+        Err(_) => None,
+    };
+    let options = midmoe_dataset::WeightsOptions {
+        dataset: args.dataset,
+        model: args.model,
+        weights: args.weights,
+        calibration: args.calibration,
+        lambda: args.lambda.into(),
+        horizon: args.horizon,
+        rig: args.rig,
+        backend: args.backend.into(),
+        bins: args.bins,
+        out: args.out,
+        stop_after_episodes,
+    };
+    let mut progress = Progress::new();
+    match midmoe_dataset::weights(&options, &mut progress).map_err(CliError::Dataset)? {
+        WeightsOutcome::Finished => Ok(()),
+        WeightsOutcome::Stopped { episode, frame } => {
+            progress.note(&format!(
+                "{episode}: stopping at frame {frame} ({STOP_AFTER_ENV} set)"
+            ));
+            std::process::exit(STOPPED_EXIT);
+        }
+    }
 }

@@ -1,5 +1,5 @@
-//! Progress on stderr: an indicatif bar per episode on a terminal, one plain line per
-//! episode otherwise (logs, CI), and messages that never tear the bar.
+//! The dataset passes' progress on stderr: an indicatif bar per episode on a terminal, one
+//! plain line per episode otherwise (logs, CI), and messages that never tear the bar.
 
 use std::io::IsTerminal;
 
@@ -18,8 +18,16 @@ impl Progress {
         }
     }
 
+    fn finish(&mut self) {
+        if let Some(bar) = self.bar.take() {
+            bar.finish_and_clear();
+        }
+    }
+}
+
+impl midmoe_dataset::Progress for Progress {
     /// A bar for episode `index` of `total` (`frames` long).
-    pub fn start(&mut self, index: usize, total: usize, name: &str, frames: usize) {
+    fn start(&mut self, index: usize, total: usize, name: &str, frames: usize) {
         self.finish();
         if !self.terminal {
             return;
@@ -35,14 +43,14 @@ impl Progress {
         self.bar = Some(bar);
     }
 
-    pub fn set_frame(&self, done: usize) {
+    fn set_step(&mut self, done: usize) {
         if let Some(bar) = &self.bar {
             bar.set_position(done as u64);
         }
     }
 
     /// A line on stderr, above the bar when there is one.
-    pub fn note(&self, line: &str) {
+    fn note(&mut self, line: &str) {
         match &self.bar {
             Some(bar) => bar.suspend(|| eprintln!("{line}")),
             None => eprintln!("{line}"),
@@ -50,14 +58,8 @@ impl Progress {
     }
 
     /// Ends the current bar; `line` is printed in its place (always, bar or not).
-    pub fn done(&mut self, line: &str) {
+    fn done(&mut self, line: &str) {
         self.finish();
         eprintln!("{line}");
-    }
-
-    fn finish(&mut self) {
-        if let Some(bar) = self.bar.take() {
-            bar.finish_and_clear();
-        }
     }
 }

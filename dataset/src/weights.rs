@@ -45,32 +45,106 @@
 //! one frame per camera, the episode's `[T, n_experts]` adherence, and 8 bytes per frame of
 //! the whole dataset (every weight, for the histogram and the quantiles).
 
-use super::{DatasetError, WeightsArgs};
-use crate::cli::CliError;
+use std::path::PathBuf;
+
+use kernels::gpu::BackendPref;
+
+use crate::{DatasetError, Progress};
 
 #[cfg(feature = "hdf5")]
 mod episode;
 #[cfg(feature = "hdf5")]
 mod run;
 
-/// Runs `midmoe weights`.
-pub fn run(args: WeightsArgs) -> Result<(), CliError> {
-    imp(&args).map_err(CliError::Dataset)
+/// The λ_E of the self-consistency weight.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lambda {
+    /// The seed's table: bbox 4.0, grasp 1.0, trace 2D 2.0, trace depth 2.0.
+    Paper,
+    /// Every λ_E = 1.
+    Uniform,
+    /// λ_E = 1 / (max adherence of expert E over the dataset): two passes.
+    Scale,
+}
+
+impl Lambda {
+    /// The name `summary.json` and the histogram's title give it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Paper => "paper",
+            Self::Uniform => "uniform",
+            Self::Scale => "scale",
+        }
+    }
+}
+
+/// What `weights` reads, how it measures, and where it writes.
+#[derive(Debug, Clone)]
+pub struct WeightsOptions {
+    /// Directory of ALOHA-layout HDF5 episodes (*.hdf5, *.h5).
+    pub dataset: PathBuf,
+    /// Built-in model (tiny, compact, paper) or a config TOML.
+    pub model: String,
+    /// A safetensors checkpoint holding the experts (`experts.{j}.*`); `None`: the
+    /// deterministic seeded weights.
+    pub weights: Option<PathBuf>,
+    /// int8 input ranges (`midmoe quantize --out FILE`): the experts the config marks int8
+    /// then run in int8; `None`: every expert in f32.
+    pub calibration: Option<PathBuf>,
+    /// λ_E per expert.
+    pub lambda: Lambda,
+    /// Timesteps the achieved trajectory τ spans: a positive multiple of the experts' 10
+    /// trace points.
+    pub horizon: usize,
+    /// Rig TOML (arm bases, cameras); `None`: the built-in ALOHA layout.
+    pub rig: Option<PathBuf>,
+    /// Where the experts run.
+    pub backend: BackendPref,
+    /// Bins of the weights histogram (at least 1).
+    pub bins: usize,
+    /// Where to write: one directory per episode, summary.json, weights_hist.png.
+    pub out: PathBuf,
+    /// The tests' interruption point: after computing this many episodes, stop half-way
+    /// through the next one, leaving the outputs as a kill would (see
+    /// [`WeightsOutcome::Stopped`]). `None`: run to the end.
+    pub stop_after_episodes: Option<usize>,
+}
+
+/// How a `weights` run ended (its failures are the `Err` of [`weights`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum WeightsOutcome {
+    /// Every episode was computed, reused or skipped, and the dataset's files are written.
+    Finished,
+    /// [`WeightsOptions::stop_after_episodes`] stopped the run half-way through an episode;
+    /// that episode and the dataset's files are not written.
+    Stopped {
+        /// The episode's stem.
+        episode: String,
+        /// The frame it stopped before.
+        frame: usize,
+    },
+}
+
+/// Runs the experts over every episode of `options.dataset` and writes their adherence
+/// and the weights into `options.out` (see the module), reporting to `progress`. Fails
+/// with [`DatasetError::AllSkipped`] (after writing `summary.json`) when no episode could
+/// be read.
+pub fn weights(
+    options: &WeightsOptions,
+    progress: &mut dyn Progress,
+) -> Result<WeightsOutcome, DatasetError> {
+    imp(options, progress)
 }
 
 #[cfg(not(feature = "hdf5"))]
-fn imp(_: &WeightsArgs) -> Result<(), DatasetError> {
+fn imp(_: &WeightsOptions, _: &mut dyn Progress) -> Result<WeightsOutcome, DatasetError> {
     Err(DatasetError::NeedsHdf5 { command: "weights" })
 }
 
 #[cfg(feature = "hdf5")]
-fn imp(args: &WeightsArgs) -> Result<(), DatasetError> {
-    run::run(args)
+fn imp(
+    options: &WeightsOptions,
+    progress: &mut dyn Progress,
+) -> Result<WeightsOutcome, DatasetError> {
+    run::run(options, progress)
 }
-
-/// The test hook: `MIDMOE_TEST_STOP_AFTER_EPISODES=n` makes the process exit (status 75,
-/// no cleanup, as a kill would) half-way through the episode after the `n`-th one it
-/// computed, so tests can interrupt a run at a known point. The measuring pass stops when
-/// this command's per-frame callback says so; the exit is this command's.
-#[cfg_attr(not(feature = "hdf5"), allow(dead_code))]
-pub const STOP_AFTER_ENV: &str = "MIDMOE_TEST_STOP_AFTER_EPISODES";

@@ -7,15 +7,18 @@ use std::time::UNIX_EPOCH;
 use models::geometry::RigConfig;
 use models::npy::NpyArray;
 
-use super::DatasetError;
+use crate::DatasetError;
 
 /// One episode file of the dataset.
 #[derive(Debug, Clone)]
 pub struct EpisodeFile {
+    /// The file.
     pub path: PathBuf,
     /// The file name without its extension: names the episode's output directory.
     pub stem: String,
+    /// The file name with its extension.
     pub file_name: String,
+    /// Size in bytes.
     pub size: u64,
     /// Modification time, nanoseconds since the Unix epoch (0 where the OS has none).
     pub mtime_ns: u128,
@@ -153,6 +156,7 @@ pub struct StagedDir {
 }
 
 impl StagedDir {
+    /// Stages `out/NAME`, removing a killed run's leftover staging directory first.
     pub fn create(out: &Path, name: &str) -> Result<Self, DatasetError> {
         let tmp = out.join(format!(".{name}.partial"));
         if tmp.exists() {
@@ -166,6 +170,7 @@ impl StagedDir {
         })
     }
 
+    /// The staging directory, where the episode's files go.
     pub fn path(&self) -> &Path {
         &self.tmp
     }
@@ -209,6 +214,7 @@ pub fn write_npy(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), Datas
         })
 }
 
+/// Reads an .npy array as f32: its shape and its data.
 pub fn read_npy_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), DatasetError> {
     let err = |source| DatasetError::Npy {
         path: path.to_path_buf(),
@@ -232,6 +238,7 @@ pub fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), DatasetE
     })
 }
 
+/// Reads and parses a JSON file.
 pub fn read_json(path: &Path) -> Result<serde_json::Value, DatasetError> {
     let text = std::fs::read_to_string(path).map_err(io_err(path))?;
     serde_json::from_str(&text).map_err(|source| DatasetError::Json {

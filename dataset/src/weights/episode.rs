@@ -11,15 +11,14 @@ use models::representation::{Representation, RepresentationError};
 use runtime::observe::replay::{Episode, ReplayError};
 use serde::{Deserialize, Serialize};
 
-use crate::cli::dataset::DatasetError;
-use crate::cli::dataset::episodes::{self, EpisodeFile, StagedDir};
-use crate::cli::dataset::experts::Experts;
-use crate::cli::dataset::progress::Progress;
+use crate::episodes::{self, EpisodeFile, StagedDir};
+use crate::experts::Experts;
+use crate::{DatasetError, Progress};
 
 /// `OUT/<episode>/episode.json`: written last into the staged directory, so its presence
 /// with matching inputs means the episode is complete.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpisodeRecord {
+pub(crate) struct EpisodeRecord {
     pub inputs: serde_json::Value,
     pub episode: String,
     pub file: String,
@@ -29,7 +28,7 @@ pub struct EpisodeRecord {
 
 /// Why one episode was skipped (its input is unreadable or malformed).
 #[derive(Debug, thiserror::Error)]
-pub enum EpisodeError {
+pub(crate) enum EpisodeError {
     #[error(transparent)]
     Replay(#[from] ReplayError),
     #[error("frame {t}: {source}")]
@@ -42,8 +41,13 @@ pub enum EpisodeError {
     QposWidth { got: usize },
 }
 
-pub enum Skip {
+/// Why an episode has no record.
+pub(crate) enum Skip {
+    /// Its input is unreadable or malformed: skip it.
     Episode(EpisodeError),
+    /// The test hook stopped the run before this frame (nothing of the episode written).
+    Stopped { frame: usize },
+    /// The run cannot go on (the output cannot be written).
     Run(DatasetError),
 }
 
@@ -93,15 +97,15 @@ impl FrameExperts for EpisodeFrames<'_> {
 
 /// Runs the experts over `file` and commits `out/<stem>/` with adherence.npy and
 /// episode.json. `progress` comes with this episode's (index, total); `stop_midway` is the
-/// test hook: the process exits half-way through the episode (status 75, no cleanup, as a
-/// kill would).
-pub fn compute(
+/// test hook: the pass stops half-way through the episode ([`Skip::Stopped`]), before
+/// anything of it is written, as a kill would leave it.
+pub(crate) fn compute(
     measure: &EpisodeMeasure<'_>,
     experts: &mut Experts,
     file: &EpisodeFile,
     out: &Path,
     inputs: serde_json::Value,
-    (progress, (index, total)): (&mut Progress, (usize, usize)),
+    (progress, (index, total)): (&mut dyn Progress, (usize, usize)),
     stop_midway: bool,
 ) -> Result<EpisodeRecord, Skip> {
     // The cameras this model looks through, each opened once.
@@ -136,7 +140,7 @@ pub fn compute(
         if stop_at_frame == Some(t) {
             return ControlFlow::Break(());
         }
-        progress.set_frame(t);
+        progress.set_step(t);
         ControlFlow::Continue(())
     };
     let pass =
@@ -149,14 +153,7 @@ pub fn compute(
             })?;
     let measured = match pass {
         EpisodePass::Complete(measured) => measured,
-        EpisodePass::Stopped { frame } => {
-            progress.note(&format!(
-                "{}: stopping at frame {frame} ({} set)",
-                file.stem,
-                super::STOP_AFTER_ENV
-            ));
-            std::process::exit(75);
-        }
+        EpisodePass::Stopped { frame } => return Err(Skip::Stopped { frame }),
     };
     let record = EpisodeRecord {
         inputs,

@@ -26,7 +26,7 @@ use models::quant;
 use models::representation::{Representation, RepresentationError};
 use models::weights::WeightSet;
 
-use super::DatasetError;
+use crate::DatasetError;
 
 struct Runner {
     kind: RepresentationKind,
@@ -111,10 +111,17 @@ impl Experts {
         })
     }
 
+    /// How many experts the model has.
     pub fn len(&self) -> usize {
         self.runners.len()
     }
 
+    /// Whether the model has no expert.
+    pub fn is_empty(&self) -> bool {
+        self.runners.is_empty()
+    }
+
+    /// What expert `j` predicts.
     pub fn kind(&self, j: usize) -> RepresentationKind {
         self.runners[j].kind
     }

@@ -11,15 +11,16 @@ use models::metrics::{
 };
 use serde_json::json;
 
-use super::STOP_AFTER_ENV;
 use super::episode::{self, EpisodeRecord, Skip};
-use crate::cli::dataset::DatasetError;
-use crate::cli::dataset::args::{LambdaArg, WeightsArgs};
-use crate::cli::dataset::episodes::{self, EpisodeFile};
-use crate::cli::dataset::experts::Experts;
-use crate::cli::dataset::progress::Progress;
+use super::{Lambda, WeightsOptions, WeightsOutcome};
+use crate::episodes::{self, EpisodeFile};
+use crate::experts::Experts;
+use crate::{DatasetError, Progress};
 
-pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
+pub(crate) fn run(
+    args: &WeightsOptions,
+    progress: &mut dyn Progress,
+) -> Result<WeightsOutcome, DatasetError> {
     if args.horizon == 0 || !args.horizon.is_multiple_of(TRACE_POINTS) {
         return Err(DatasetError::Argument(format!(
             "--horizon {}: τ has the experts' {TRACE_POINTS} trace points, so the horizon must \
@@ -55,14 +56,14 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
         .collect::<Result<Vec<_>, _>>()?;
     let files = episodes::list(&args.dataset)?;
     episodes::ensure_dir(&args.out)?;
-    let choice = kernels::gpu::choose(args.backend.pref())
+    let choice = kernels::gpu::choose(args.backend)
         .map_err(|e| DatasetError::Argument(format!("--backend: wgpu: {e}")))?;
     let backend = match &choice {
         kernels::gpu::Choice::Cpu(_) => "cpu",
         kernels::gpu::Choice::Wgpu(_) => "wgpu",
     };
-    if args.backend != crate::cli::dataset::args::WeightsBackend::Cpu {
-        eprintln!("backend: {choice}");
+    if args.backend != kernels::gpu::BackendPref::Cpu {
+        progress.note(&format!("backend: {choice}"));
     }
     let calibration = match &args.calibration {
         Some(path) => Some(
@@ -72,7 +73,7 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
         None => None,
     };
     let mut experts = Experts::load(&cfg, args.weights.as_deref(), &choice, calibration.as_ref())?;
-    let stop_after = stop_after_from_env()?;
+    let stop_after = args.stop_after_episodes;
 
     let base_inputs = base_fingerprint(args, &cfg, &rig, backend, calibration.as_ref())?;
     let measure = EpisodeMeasure {
@@ -81,7 +82,6 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
         lambda_depth: SEED_LAMBDA_DEPTH,
         cameras: &expert_cameras,
     };
-    let mut progress = Progress::new();
     let mut done: Vec<EpisodeRecord> = Vec::new();
     let mut skipped = Vec::new();
     let (mut computed, mut computed_frames) = (0usize, 0usize);
@@ -103,7 +103,7 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
             file,
             &args.out,
             inputs,
-            (&mut progress, at),
+            (&mut *progress, at),
             stop_midway,
         );
         match result {
@@ -121,6 +121,12 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
                 progress.done(&format!("{}: skipped: {e}", file.file_name));
                 episodes::remove_stale(&args.out, &file.stem)?;
                 skipped.push(json!({"file": file.file_name, "reason": e.to_string()}));
+            }
+            Err(Skip::Stopped { frame }) => {
+                return Ok(WeightsOutcome::Stopped {
+                    episode: file.stem.clone(),
+                    frame,
+                });
             }
             Err(Skip::Run(e)) => return Err(e),
         }
@@ -207,34 +213,25 @@ pub fn run(args: &WeightsArgs) -> Result<(), DatasetError> {
         )
         .map_err(DatasetError::Plot)?;
     }
-    eprintln!(
+    progress.note(&format!(
         "{} episodes ({} computed, {} reused), {} skipped; summary: {}",
         done.len(),
         computed,
         done.len() - computed,
         skipped.len(),
         args.out.join("summary.json").display()
-    );
+    ));
     if done.is_empty() {
         return Err(DatasetError::AllSkipped {
             skipped: skipped.len(),
         });
     }
-    Ok(())
-}
-
-fn stop_after_from_env() -> Result<Option<usize>, DatasetError> {
-    match std::env::var(STOP_AFTER_ENV) {
-        Ok(v) => v.parse().map(Some).map_err(|_| {
-            DatasetError::Argument(format!("{STOP_AFTER_ENV}={v:?}: not a number of episodes"))
-        }),
-        Err(_) => Ok(None),
-    }
+    Ok(WeightsOutcome::Finished)
 }
 
 /// The inputs every episode's outputs depend on (the episode file is added per episode).
 fn base_fingerprint(
-    args: &WeightsArgs,
+    args: &WeightsOptions,
     cfg: &ModelConfig,
     rig: &models::geometry::RigConfig,
     backend: &str,
@@ -281,15 +278,15 @@ fn finished(out: &Path, file: &EpisodeFile, inputs: &serde_json::Value) -> Optio
 }
 
 fn lambdas(
-    choice: LambdaArg,
+    choice: Lambda,
     kinds: &[RepresentationKind],
     totals: &[AdherenceTally],
     measured: &[bool],
 ) -> Result<Lambdas, DatasetError> {
     match choice {
-        LambdaArg::Paper => Ok(Lambdas::paper()),
-        LambdaArg::Uniform => Ok(Lambdas::uniform()),
-        LambdaArg::Scale => {
+        Lambda::Paper => Ok(Lambdas::paper()),
+        Lambda::Uniform => Ok(Lambdas::uniform()),
+        Lambda::Scale => {
             let maxima: Vec<(RepresentationKind, f32)> = kinds
                 .iter()
                 .zip(totals)
@@ -303,7 +300,7 @@ fn lambdas(
 }
 
 struct SummaryParts<'a> {
-    args: &'a WeightsArgs,
+    args: &'a WeightsOptions,
     cfg: &'a ModelConfig,
     horizon: Horizon,
     done: &'a [EpisodeRecord],

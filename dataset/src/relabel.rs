@@ -19,19 +19,37 @@
 //! where any τ point is at or behind the camera (the other arm seen from a wrist camera,
 //! say) has no trace in that camera: its row is NaN and `labels.json` counts it.
 
-use super::{DatasetError, RelabelArgs};
-use crate::cli::CliError;
+use std::path::PathBuf;
 
-/// Runs `midmoe relabel`.
-pub fn run(args: RelabelArgs) -> Result<(), CliError> {
-    imp::run(&args).map_err(CliError::Dataset)
+use crate::{DatasetError, Progress};
+
+/// What `relabel` reads and writes.
+#[derive(Debug, Clone)]
+pub struct RelabelOptions {
+    /// Directory of ALOHA-layout HDF5 episodes (*.hdf5, *.h5).
+    pub dataset: PathBuf,
+    /// Where to write the labels: one directory per episode.
+    pub out: PathBuf,
+    /// Rig TOML (arm bases, cameras); `None`: the built-in ALOHA layout at 640×480.
+    pub rig: Option<PathBuf>,
+    /// Points per trace (at least 1).
+    pub horizon_points: usize,
+    /// Timesteps between trace points (at least 1).
+    pub horizon_stride: usize,
+}
+
+/// Relabels every episode of `options.dataset` into `options.out` (see the module), one
+/// episode at a time, reporting to `progress`. Fails with [`DatasetError::AllSkipped`]
+/// (after writing `summary.json`) when no episode could be read.
+pub fn relabel(options: &RelabelOptions, progress: &mut dyn Progress) -> Result<(), DatasetError> {
+    imp::run(options, progress)
 }
 
 #[cfg(not(feature = "hdf5"))]
 mod imp {
     use super::*;
 
-    pub fn run(_: &RelabelArgs) -> Result<(), DatasetError> {
+    pub fn run(_: &RelabelOptions, _: &mut dyn Progress) -> Result<(), DatasetError> {
         Err(DatasetError::NeedsHdf5 { command: "relabel" })
     }
 }
@@ -45,8 +63,7 @@ mod imp {
     use serde_json::json;
 
     use super::*;
-    use crate::cli::dataset::episodes::{self, EpisodeFile, StagedDir};
-    use crate::cli::dataset::progress::Progress;
+    use crate::episodes::{self, EpisodeFile, StagedDir};
 
     /// Why one episode was skipped.
     #[derive(Debug, thiserror::Error)]
@@ -74,7 +91,7 @@ mod imp {
         undefined: usize,
     }
 
-    pub fn run(args: &RelabelArgs) -> Result<(), DatasetError> {
+    pub fn run(args: &RelabelOptions, progress: &mut dyn Progress) -> Result<(), DatasetError> {
         if args.horizon_points == 0 || args.horizon_stride == 0 {
             return Err(DatasetError::Argument(format!(
                 "--horizon-points and --horizon-stride must be at least 1, got {} and {}",
@@ -88,18 +105,9 @@ mod imp {
         let rig = episodes::load_rig(args.rig.as_deref())?;
         let files = episodes::list(&args.dataset)?;
         episodes::ensure_dir(&args.out)?;
-        let mut progress = Progress::new();
         let (mut done, mut skipped) = (Vec::new(), Vec::new());
         for (i, file) in files.iter().enumerate() {
-            match relabel_episode(
-                &rig,
-                horizon,
-                file,
-                &args.out,
-                &mut progress,
-                i,
-                files.len(),
-            ) {
+            match relabel_episode(&rig, horizon, file, &args.out, progress, i, files.len()) {
                 Ok(summary) => {
                     progress.done(&format!("{}: relabelled", file.stem));
                     done.push(summary);
@@ -160,7 +168,7 @@ mod imp {
         horizon: Horizon,
         file: &EpisodeFile,
         out: &Path,
-        progress: &mut Progress,
+        progress: &mut dyn Progress,
         index: usize,
         total: usize,
     ) -> Result<serde_json::Value, Skip> {
@@ -195,7 +203,7 @@ mod imp {
                         Err(source) => return Err(EpisodeError::Geometry { t, source }.into()),
                     }
                 }
-                progress.set_frame((sets.len() + 1) * len);
+                progress.set_step((sets.len() + 1) * len);
                 sets.push(l);
             }
         }
@@ -249,7 +257,7 @@ mod imp {
         }
     }
 
-    pub fn side_name(side: ArmSide) -> &'static str {
+    fn side_name(side: ArmSide) -> &'static str {
         match side {
             ArmSide::Left => "left",
             ArmSide::Right => "right",
