@@ -1,5 +1,7 @@
 #![doc = include_str!("../README.md")]
 
+#[cfg(feature = "gpu")]
+pub mod bench;
 pub mod calibration;
 pub mod config;
 pub mod ddim;
@@ -9,7 +11,9 @@ pub mod exec_cpu;
 pub mod exec_gpu;
 pub mod expert;
 pub mod geometry;
+pub mod inspect;
 pub mod metrics;
+pub mod modules;
 pub mod npy;
 pub mod plan;
 pub mod policy;

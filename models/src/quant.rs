@@ -7,8 +7,14 @@ use std::sync::Arc;
 
 use kernels::cpu::conv::int8::{self, ActivationQuant, QuantizedWeights};
 
+use crate::config::ModelConfig;
 use crate::exec_cpu::{CpuExecutor, ExecError};
+use crate::expert::expert_plan;
+use crate::modules::expert_image;
 use crate::plan::{Op, Plan, TensorDesc};
+use crate::policy::Frame;
+use crate::representation::Representation;
+use crate::weights::WeightSet;
 
 /// Observed input range of each op (`None` for ops that are not convolutions).
 #[derive(Debug, Clone, PartialEq)]
@@ -113,6 +119,109 @@ pub fn quantize(
         };
     }
     Ok(out)
+}
+
+/// How an int8 expert compares with its f32 plan (`midmoe quantize`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Int8Accuracy {
+    /// The int8 convolutions of the quantised plan.
+    pub convs: usize,
+    /// Weight bytes of the f32 plan.
+    pub f32_weight_bytes: usize,
+    /// Weight bytes of the int8 plan.
+    pub int8_weight_bytes: usize,
+    /// The smallest cosine similarity of the two `embed` outputs over the held-out frames.
+    pub worst_cosine: f32,
+    /// The largest error over every decoded field of the head: pixels for image points (u, v
+    /// at the frame size), metres or radians for the rest.
+    pub worst_error: f32,
+}
+
+/// Why an int8 expert could not be measured.
+#[derive(Debug, thiserror::Error)]
+pub enum Int8MeasureError {
+    /// No expert `j`.
+    #[error("the model has no expert {0}")]
+    NoSuchExpert(usize),
+    /// Its f32 plan could not be built.
+    #[error("building the expert's plan")]
+    Plan(#[source] crate::resnet::BuildError),
+    /// Calibrating or running a plan failed.
+    #[error("running the expert")]
+    Exec(#[source] ExecError),
+    /// The plan could not be quantised.
+    #[error("quantising the expert")]
+    Quant(#[source] QuantError),
+}
+
+/// Expert `j` calibrated to int8 on `calibration` and measured against its f32 plan on
+/// `held_out` (each an observation: one frame per camera).
+pub fn measure_int8_expert(
+    cfg: &ModelConfig,
+    ws: &WeightSet,
+    j: usize,
+    calibration: &[Vec<Frame<'_>>],
+    held_out: &[Vec<Frame<'_>>],
+) -> Result<Int8Accuracy, Int8MeasureError> {
+    let e = cfg
+        .experts
+        .get(j)
+        .ok_or(Int8MeasureError::NoSuchExpert(j))?;
+    let plan = expert_plan(e, cfg.transformer.d_model, ws, &format!("experts.{j}."))
+        .map_err(Int8MeasureError::Plan)?;
+    let prep = |frames: &Vec<Frame<'_>>| vec![("image".to_owned(), expert_image(cfg, e, frames))];
+    let samples: Vec<_> = calibration.iter().map(prep).collect();
+    let cal = calibrate(&plan, &samples).map_err(Int8MeasureError::Exec)?;
+    let q = Arc::new(quantize(&plan, &cal, |_| true).map_err(Int8MeasureError::Quant)?);
+    let (mut fe, mut qe) = (
+        CpuExecutor::new(Arc::clone(&plan)),
+        CpuExecutor::new(Arc::clone(&q)),
+    );
+    let (mut worst_cosine, mut worst_error) = (1f32, 0f32);
+    for frames in held_out {
+        let input = prep(frames);
+        for ex in [&mut fe, &mut qe] {
+            ex.set_input("image", &input[0].1)
+                .map_err(Int8MeasureError::Exec)?;
+            ex.run();
+        }
+        let (a, b) = (
+            fe.output("embed").unwrap_or(&[]),
+            qe.output("embed").unwrap_or(&[]),
+        );
+        let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+        let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        worst_cosine = worst_cosine.min(dot / (norm(a) * norm(b)).max(1e-12));
+        let frame = &frames[e.camera];
+        let decode = |ex: &CpuExecutor| {
+            Representation::decode(
+                e.kind,
+                ex.output("head").unwrap_or(&[]),
+                frame.width as f32,
+                frame.height as f32,
+            )
+        };
+        if let (Ok(rf), Ok(rq)) = (decode(&fe), decode(&qe)) {
+            let mut vf = [0f32; 64];
+            let mut vq = [0f32; 64];
+            let (nf, nq) = (rf.write_values(&mut vf), rq.write_values(&mut vq));
+            for (x, y) in vf[..nf.min(nq)].iter().zip(&vq[..nf.min(nq)]) {
+                worst_error = worst_error.max((x - y).abs());
+            }
+        }
+    }
+    let convs = q
+        .ops
+        .iter()
+        .filter(|op| matches!(op, Op::Conv2dInt8 { .. }))
+        .count();
+    Ok(Int8Accuracy {
+        convs,
+        f32_weight_bytes: plan.weight_bytes(),
+        int8_weight_bytes: q.weight_bytes(),
+        worst_cosine,
+        worst_error,
+    })
 }
 
 #[cfg(test)]

@@ -222,7 +222,58 @@ pub fn us(r: &LatencyRecorder) -> Summary {
     r.summary(1e-3)
 }
 
+/// One component of a run in ms, as `midmoe bench --system` reports it.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Component {
+    /// Its name: `expert.<name>`, `trunks`, … (the keys of [`RunReport::samples_ms`]).
+    pub name: String,
+    /// Median, ms.
+    pub p50_ms: f64,
+    /// 99th percentile, ms.
+    pub p99_ms: f64,
+    /// Largest, ms.
+    pub max_ms: f64,
+    /// Every kept sample, ms (empty when the report kept none for it).
+    pub samples_ms: Vec<f64>,
+}
+
 impl RunReport {
+    /// The run's components in table order (experts, trunks, encoder, DDIM step, policy,
+    /// control tick wall and CPU, each arm's bus cycle, chunk age), µs figures turned into ms.
+    pub fn components(&self) -> Vec<Component> {
+        let samples = |name: &str| self.samples_ms.get(name).cloned().unwrap_or_default();
+        let from_ms = |name: String, p: &P3| Component {
+            samples_ms: samples(&name),
+            name,
+            p50_ms: p.p50,
+            p99_ms: p.p99,
+            max_ms: p.max,
+        };
+        let from_us = |name: &str, p: &P3| Component {
+            name: name.to_owned(),
+            p50_ms: p.p50 * 1e-3,
+            p99_ms: p.p99 * 1e-3,
+            max_ms: p.max * 1e-3,
+            samples_ms: samples(name),
+        };
+        let mut out: Vec<Component> = self
+            .experts
+            .iter()
+            .map(|(name, e)| from_ms(format!("expert.{name}"), &e.ms))
+            .collect();
+        out.push(from_ms("trunks".into(), &self.trunks_ms));
+        out.push(from_ms("encoder_fusion_kv".into(), &self.encoder_ms));
+        out.push(from_ms("ddim_step".into(), &self.ddim_step_ms));
+        out.push(from_ms("policy".into(), &self.policy_ms));
+        out.push(from_us("control_tick_wall", &self.control_tick_us));
+        out.push(from_us("control_tick_cpu", &self.control_tick_cpu_us));
+        for a in &self.arms {
+            out.push(from_ms(format!("bus_cycle.{}", a.name), &a.bus_cycle_ms));
+        }
+        out.push(from_ms("chunk_age".into(), &self.chunk_age_ms));
+        out
+    }
+
     /// The table printed at the end of a run.
     pub fn table(&self) -> String {
         let mut s = String::new();
@@ -295,5 +346,67 @@ impl RunReport {
             let _ = writeln!(s, "  real time: {w}");
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every component of the report, µs figures turned into ms.
+    #[test]
+    fn components_cover_the_report_in_ms() {
+        let p = |a: f64| P3 {
+            p50: a,
+            p99: 2.0 * a,
+            max: 3.0 * a,
+        };
+        let mut r = RunReport {
+            control_tick_us: p(100.0),
+            control_tick_cpu_us: p(50.0),
+            policy_ms: p(10.0),
+            trunks_ms: p(1.0),
+            encoder_ms: p(2.0),
+            ddim_step_ms: p(0.5),
+            chunk_age_ms: p(20.0),
+            ..RunReport::default()
+        };
+        r.experts.insert(
+            "bbox".into(),
+            ExpertReport {
+                ms: p(4.0),
+                ..ExpertReport::default()
+            },
+        );
+        for name in ["left", "right"] {
+            r.arms.push(ArmReport {
+                name: name.into(),
+                bus_cycle_ms: p(2.5),
+                ..ArmReport::default()
+            });
+        }
+        r.samples_ms.insert("policy".into(), vec![9.0, 10.0, 31.0]);
+        let c = r.components();
+        assert_eq!(c[4].samples_ms, [9.0, 10.0, 31.0], "the policy's samples");
+        assert!(c[0].samples_ms.is_empty());
+        let names: Vec<&str> = c.iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "expert.bbox",
+                "trunks",
+                "encoder_fusion_kv",
+                "ddim_step",
+                "policy",
+                "control_tick_wall",
+                "control_tick_cpu",
+                "bus_cycle.left",
+                "bus_cycle.right",
+                "chunk_age"
+            ]
+        );
+        let wall = &c[5];
+        assert_eq!((wall.p50_ms, wall.p99_ms, wall.max_ms), (0.1, 0.2, 0.3));
+        assert_eq!(c[0].max_ms, 12.0);
     }
 }

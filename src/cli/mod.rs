@@ -4,6 +4,7 @@ mod bus_cycle;
 mod dataset;
 mod eval;
 mod model_cmds;
+mod output;
 mod run;
 mod scan;
 mod schedule;
@@ -174,6 +175,19 @@ pub enum CliError {
     Launch(#[from] runtime::launch::LaunchError),
     #[error("--bus")]
     Bus(#[source] runtime::launch::arms::BadBusSpec),
+    #[error(transparent)]
+    Module(models::modules::ModulePlanError),
+    #[error("int8 expert")]
+    Int8(#[source] models::quant::Int8MeasureError),
+    #[error("bench")]
+    Bench(#[source] models::bench::BenchError),
+    #[error("{flag} {}", path.display())]
+    Write {
+        flag: &'static str,
+        path: PathBuf,
+        #[source]
+        source: output::WriteError,
+    },
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {

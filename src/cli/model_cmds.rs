@@ -1,31 +1,27 @@
 //! `midmoe inspect`, `midmoe forward`, `midmoe bench`, `midmoe quantize`: the models' modules
 //! on the CPU kernels or (forward, bench) the WGSL backend.
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
 use clap::{Args, ValueEnum};
-use kernels::cpu::image::{ResizeShape, resize_normalize};
 use kernels::gpu::{BackendPref, Choice};
 use models::calibration::CalibrationFile;
 use models::config::ModelConfig;
 use models::exec_cpu::CpuExecutor;
 use models::exec_gpu::GpuExecutor;
-use models::expert::expert_plan;
+use models::inspect::{parameters_per_module, plan_costs};
+use models::modules::module_plan;
 use models::npy::NpyArray;
-use models::plan::Plan;
 use models::policy::placement::place_policy;
-use models::policy::plans::{self, Cameras, Dims};
 use models::policy::{Frame, Policy, policy_spec};
-use models::quant;
+use models::quant::measure_int8_expert;
 use models::weights::WeightSet;
 
 use super::CliError;
 
 mod bench;
 mod bench_system;
-mod latency_chart;
 pub use bench::{BenchArgs, bench};
 
 /// Which backend runs the models.
@@ -84,36 +80,6 @@ fn build_err(e: impl std::fmt::Display) -> CliError {
     CliError::Weights(e.to_string())
 }
 
-/// A named module's plan: `expert{j}`, `observation` (trunks → encoder → fusion → K/V) or
-/// `denoise_step`.
-fn module_plan(cfg: &ModelConfig, ws: &WeightSet, module: &str) -> Result<Arc<Plan>, CliError> {
-    let dims = Dims::of(cfg);
-    if let Some(j) = module
-        .strip_prefix("expert")
-        .and_then(|j| j.parse::<usize>().ok())
-    {
-        let e = cfg.experts.get(j).ok_or_else(|| {
-            CliError::Argument(format!(
-                "{module}: the model has {} experts",
-                cfg.experts.len()
-            ))
-        })?;
-        return expert_plan(e, cfg.transformer.d_model, ws, &format!("experts.{j}."))
-            .map_err(build_err);
-    }
-    match module {
-        "observation" => plans::observation(&dims, ws, Cameras::Trunks { cfg, ws })
-            .map(Arc::new)
-            .map_err(build_err),
-        "denoise_step" => plans::denoise(&dims, ws, true)
-            .map(Arc::new)
-            .map_err(build_err),
-        other => Err(CliError::Argument(format!(
-            "unknown module {other:?} (expert0.., observation, denoise_step, policy)"
-        ))),
-    }
-}
-
 #[derive(Debug, Args)]
 pub struct InspectArgs {
     #[command(flatten)]
@@ -124,19 +90,7 @@ pub struct InspectArgs {
 pub fn inspect(args: InspectArgs) -> Result<(), CliError> {
     let (cfg, ws) = args.model.load()?;
     let spec = policy_spec(&cfg).map_err(build_err)?;
-    let mut params: BTreeMap<String, usize> = BTreeMap::new();
-    for t in &spec {
-        let n: usize = t.shape.iter().product();
-        let parts: Vec<&str> = t.name.split('.').collect();
-        let module = match parts.as_slice() {
-            ["cameras", i, "trunk", ..] => format!("cameras.{i}.trunk"),
-            ["experts", j, ..] => format!("experts.{j}"),
-            [first, ..] if first.ends_with("_embed") => "embeddings".to_owned(),
-            [first, ..] => (*first).to_owned(),
-            [] => continue,
-        };
-        *params.entry(module).or_default() += n;
-    }
+    let params = parameters_per_module(&spec);
     println!(
         "model {} ({:?} fusion, {} DDIM steps)",
         cfg.name, cfg.fusion, cfg.diffusion.inference_steps
@@ -147,40 +101,23 @@ pub fn inspect(args: InspectArgs) -> Result<(), CliError> {
     }
     println!("{:<20} {:>14}", "total", params.values().sum::<usize>());
 
-    let k = cfg.diffusion.inference_steps;
-    let mut rows = Vec::new();
-    for j in 0..cfg.experts.len() {
-        rows.push((
-            format!("expert{j}"),
-            1,
-            module_plan(&cfg, &ws, &format!("expert{j}"))?,
-        ));
-    }
-    rows.push((
-        "observation".to_owned(),
-        1,
-        module_plan(&cfg, &ws, "observation")?,
-    ));
-    rows.push((
-        "denoise_step".to_owned(),
-        k,
-        module_plan(&cfg, &ws, "denoise_step")?,
-    ));
+    let costs = plan_costs(&cfg, &ws).map_err(CliError::Module)?;
     println!();
     println!(
         "{:<14} {:>6} {:>14} {:>14} {:>14}",
         "plan", "runs", "GFLOP/run", "arena bytes", "weight bytes"
     );
     let (mut flops, mut arena) = (0f64, 0usize);
-    for (name, runs, plan) in &rows {
-        let f = 2.0 * plan.macs() as f64;
-        flops += f * *runs as f64;
-        arena += plan.arena_bytes();
+    for c in &costs {
+        flops += c.flops * c.runs as f64;
+        arena += c.arena_bytes;
         println!(
-            "{name:<14} {runs:>6} {:>14.3} {:>14} {:>14}",
-            f * 1e-9,
-            plan.arena_bytes(),
-            plan.weight_bytes()
+            "{:<14} {:>6} {:>14.3} {:>14} {:>14}",
+            c.name,
+            c.runs,
+            c.flops * 1e-9,
+            c.arena_bytes,
+            c.weight_bytes
         );
     }
     println!(
@@ -224,7 +161,7 @@ pub fn forward(args: ForwardArgs) -> Result<(), CliError> {
     if args.module == "policy" {
         return forward_policy(&cfg, &ws, &args);
     }
-    let plan = module_plan(&cfg, &ws, &args.module)?;
+    let plan = module_plan(&cfg, &ws, &args.module).map_err(CliError::Module)?;
     if args.inputs.len() != plan.inputs.len() {
         let names: Vec<String> = plan
             .inputs
@@ -461,7 +398,8 @@ pub fn quantize(args: QuantizeArgs) -> Result<(), CliError> {
     let cameras = cfg.cameras.count;
     let calib = frames_or_synthetic(&args.calibration, 0..4, cameras)?;
     let held = frames_or_synthetic(&args.held_out, 100..102, cameras)?;
-    let d = cfg.transformer.d_model;
+    let calib_views: Vec<Vec<Frame<'_>>> = calib.iter().map(frame_views).collect();
+    let held_views: Vec<Vec<Frame<'_>>> = held.iter().map(frame_views).collect();
     println!(
         "{:<10} {:>6} {:>14} {:>14} {:>10} {:>10}",
         "expert", "convs", "f32 bytes", "int8 bytes", "cosine", "max err"
@@ -470,76 +408,22 @@ pub fn quantize(args: QuantizeArgs) -> Result<(), CliError> {
         if !e.int8 {
             continue;
         }
-        let plan = expert_plan(e, d, &ws, &format!("experts.{j}.")).map_err(build_err)?;
-        let prep = |set: &FrameSet| {
-            let (data, h, w) = &set[e.camera];
-            let mut x = vec![0f32; 3 * e.height * e.width];
-            let shape = ResizeShape {
-                src_h: *h,
-                src_w: *w,
-                dst_h: e.height,
-                dst_w: e.width,
-            };
-            resize_normalize(&shape, data, cfg.cameras.mean, cfg.cameras.std, &mut x);
-            vec![("image".to_owned(), x)]
-        };
-        let samples: Vec<_> = calib.iter().map(prep).collect();
-        let cal = quant::calibrate(&plan, &samples).map_err(build_err)?;
-        let q = Arc::new(quant::quantize(&plan, &cal, |_| true).map_err(build_err)?);
-        let (mut fe, mut qe) = (
-            CpuExecutor::new(Arc::clone(&plan)),
-            CpuExecutor::new(Arc::clone(&q)),
-        );
-        let (mut worst_cos, mut worst_px) = (1f32, 0f32);
-        for frame in &held {
-            let input = prep(frame);
-            for ex in [&mut fe, &mut qe] {
-                ex.set_input("image", &input[0].1).map_err(build_err)?;
-                ex.run();
-            }
-            let (a, b) = (
-                fe.output("embed").unwrap_or(&[]),
-                qe.output("embed").unwrap_or(&[]),
-            );
-            let dot: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
-            let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
-            worst_cos = worst_cos.min(dot / (norm(a) * norm(b)).max(1e-12));
-            let decode = |ex: &CpuExecutor| {
-                models::representation::Representation::decode(
-                    e.kind,
-                    ex.output("head").unwrap_or(&[]),
-                    frame[e.camera].2 as f32,
-                    frame[e.camera].1 as f32,
-                )
-            };
-            if let (Ok(rf), Ok(rq)) = (decode(&fe), decode(&qe)) {
-                let mut vf = [0f32; 64];
-                let mut vq = [0f32; 64];
-                let (nf, nq) = (rf.write_values(&mut vf), rq.write_values(&mut vq));
-                // Largest error over every decoded field: pixels for image points (u, v at
-                // the frame size), metres or radians for the rest.
-                for (x, y) in vf[..nf.min(nq)].iter().zip(&vq[..nf.min(nq)]) {
-                    worst_px = worst_px.max((x - y).abs());
-                }
-            }
-        }
-        let convs = q
-            .ops
-            .iter()
-            .filter(|op| matches!(op, models::plan::Op::Conv2dInt8 { .. }))
-            .count();
+        let m =
+            measure_int8_expert(&cfg, &ws, j, &calib_views, &held_views).map_err(CliError::Int8)?;
         println!(
-            "{:<10} {convs:>6} {:>14} {:>14} {worst_cos:>10.6} {worst_px:>10.3}",
+            "{:<10} {:>6} {:>14} {:>14} {:>10.6} {:>10.3}",
             format!("expert{j}"),
-            plan.weight_bytes(),
-            q.weight_bytes()
+            m.convs,
+            m.f32_weight_bytes,
+            m.int8_weight_bytes,
+            m.worst_cosine,
+            m.worst_error
         );
     }
     if let Some(path) = &args.out {
         // The whole policy's calibration (experts and, where the config says so, the camera
         // trunks), as `midmoe run --calibration` reads it.
-        let views: Vec<Vec<Frame<'_>>> = calib.iter().map(frame_views).collect();
-        let policy = Policy::new(&cfg, &ws, &views, 0).map_err(build_err)?;
+        let policy = Policy::new(&cfg, &ws, &calib_views, 0).map_err(build_err)?;
         policy
             .calibration()
             .save(path)

@@ -27,6 +27,7 @@ use runtime::system::policy_thread::OnStale;
 use serde::Deserialize;
 
 use super::model_cmds::Backend;
+use super::output::write_json;
 use super::{CliError, FaultArgs};
 
 #[derive(Debug, Args)]
@@ -147,7 +148,7 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
         println!("{}", sim_summary(stats));
     }
     if let Some(path) = report_path {
-        write_report(&path, &done.report)?;
+        write_json("--report", &path, &done.report)?;
         println!("report: {}", path.display());
     }
     Ok(())
@@ -334,15 +335,6 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
     let placed = PlacedPolicy::new(policy, &placement, origin);
     let done = launch(&launch_cfg, placed, cameras, clock)?;
     Ok((done, report_path))
-}
-
-/// Writes the report whole or not at all: a temporary file renamed over the target.
-fn write_report(path: &Path, report: &runtime::telemetry::RunReport) -> Result<(), CliError> {
-    let json = serde_json::to_string_pretty(report).map_err(arg_err)?;
-    let tmp = path.with_extension("json.partial");
-    std::fs::write(&tmp, json)
-        .and_then(|()| std::fs::rename(&tmp, path))
-        .map_err(|e| CliError::Argument(format!("--report {}: {e}", path.display())))
 }
 
 fn open_cameras(

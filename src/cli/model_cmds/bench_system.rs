@@ -12,11 +12,12 @@ use std::ffi::OsString;
 use std::path::Path;
 
 use clap::Parser;
-use runtime::telemetry::{P3, RunReport};
+use midmoe_plot::{LatencyRow, latency_chart_png};
+use runtime::telemetry::Component;
 
 use super::Backend;
-use super::latency_chart::{Component, write_json_atomically, write_latency_chart};
 use crate::cli::CliError;
+use crate::cli::output::{png_result, write_json};
 use crate::cli::run::{RunArgs, run_report};
 
 /// The default length of a system run, seconds.
@@ -79,39 +80,9 @@ fn backend_word(b: Backend) -> &'static str {
     }
 }
 
-/// The run's components, in the order the table prints them (all in ms).
-pub fn components(r: &RunReport) -> Vec<Component> {
-    let samples = |name: &str| r.samples_ms.get(name).cloned().unwrap_or_default();
-    let from_ms = |name: String, p: &P3| Component {
-        samples_ms: samples(&name),
-        name,
-        p50_ms: p.p50,
-        p99_ms: p.p99,
-        max_ms: p.max,
-    };
-    let from_us = |name: &str, p: &P3| Component {
-        name: name.to_owned(),
-        p50_ms: p.p50 * 1e-3,
-        p99_ms: p.p99 * 1e-3,
-        max_ms: p.max * 1e-3,
-        samples_ms: samples(name),
-    };
-    let mut out: Vec<Component> = r
-        .experts
-        .iter()
-        .map(|(name, e)| from_ms(format!("expert.{name}"), &e.ms))
-        .collect();
-    out.push(from_ms("trunks".into(), &r.trunks_ms));
-    out.push(from_ms("encoder_fusion_kv".into(), &r.encoder_ms));
-    out.push(from_ms("ddim_step".into(), &r.ddim_step_ms));
-    out.push(from_ms("policy".into(), &r.policy_ms));
-    out.push(from_us("control_tick_wall", &r.control_tick_us));
-    out.push(from_us("control_tick_cpu", &r.control_tick_cpu_us));
-    for a in &r.arms {
-        out.push(from_ms(format!("bus_cycle.{}", a.name), &a.bus_cycle_ms));
-    }
-    out.push(from_ms("chunk_age".into(), &r.chunk_age_ms));
-    out
+/// The JSON figures of one component in `midmoe bench --json`.
+fn component_json(c: &Component) -> serde_json::Value {
+    serde_json::json!({"p50_ms": c.p50_ms, "p99_ms": c.p99_ms, "max_ms": c.max_ms})
 }
 
 /// Runs the system and reports it.
@@ -140,7 +111,7 @@ pub fn bench_system(b: &SystemBench<'_>) -> Result<(), CliError> {
         .map_err(|e| CliError::Argument(format!("bench --system: {e}")))?
         .run;
     let report = run_report(run)?.0.report;
-    let rows = components(&report);
+    let rows = report.components();
     println!(
         "system bench: model {}, backend {}, {} CPU threads, {:.1} s at {} Hz: {} ticks ({} missed), {} chunks",
         report.model,
@@ -163,8 +134,10 @@ pub fn bench_system(b: &SystemBench<'_>) -> Result<(), CliError> {
         );
     }
     if let Some(path) = b.json {
-        let modules: serde_json::Map<String, serde_json::Value> =
-            rows.iter().map(|c| (c.name.clone(), c.json())).collect();
+        let modules: serde_json::Map<String, serde_json::Value> = rows
+            .iter()
+            .map(|c| (c.name.clone(), component_json(c)))
+            .collect();
         let doc = serde_json::json!({
             "modules": modules,
             "backend": report.backend,
@@ -179,7 +152,7 @@ pub fn bench_system(b: &SystemBench<'_>) -> Result<(), CliError> {
                 "chunks_starved": report.chunks_starved,
             },
         });
-        write_json_atomically("--json", path, &doc)?;
+        write_json("--json", path, &doc)?;
         println!("json: {}", path.display());
     }
     if let Some(path) = b.png {
@@ -187,7 +160,17 @@ pub fn bench_system(b: &SystemBench<'_>) -> Result<(), CliError> {
             "midmoe system {} {} {:.0} s",
             report.model, report.backend, report.duration_s
         );
-        write_latency_chart(path, &title, &rows)?;
+        let chart: Vec<LatencyRow<'_>> = rows
+            .iter()
+            .map(|c| LatencyRow {
+                name: &c.name,
+                p50_ms: c.p50_ms,
+                p99_ms: c.p99_ms,
+                max_ms: c.max_ms,
+                samples_ms: &c.samples_ms,
+            })
+            .collect();
+        png_result("--png", path, latency_chart_png(path, &title, &chart))?;
         println!(
             "png: {} (p50/p99/max bars over each component's latency histogram)",
             path.display()
@@ -199,7 +182,6 @@ pub fn bench_system(b: &SystemBench<'_>) -> Result<(), CliError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use runtime::telemetry::{ArmReport, ExpertReport};
     use std::path::PathBuf;
 
     fn missing_dir_file() -> PathBuf {
@@ -223,62 +205,5 @@ mod tests {
         let e = check_output("--png", &std::env::temp_dir()).unwrap_err();
         assert!(e.to_string().contains("is a directory"), "{e}");
         assert!(check_output("--json", Path::new("relative.json")).is_ok());
-    }
-
-    /// Every component of the report, µs figures turned into ms.
-    #[test]
-    fn components_cover_the_report_in_ms() {
-        let p = |a: f64| P3 {
-            p50: a,
-            p99: 2.0 * a,
-            max: 3.0 * a,
-        };
-        let mut r = RunReport {
-            control_tick_us: p(100.0),
-            control_tick_cpu_us: p(50.0),
-            policy_ms: p(10.0),
-            trunks_ms: p(1.0),
-            encoder_ms: p(2.0),
-            ddim_step_ms: p(0.5),
-            chunk_age_ms: p(20.0),
-            ..RunReport::default()
-        };
-        r.experts.insert(
-            "bbox".into(),
-            ExpertReport {
-                ms: p(4.0),
-                ..ExpertReport::default()
-            },
-        );
-        for name in ["left", "right"] {
-            r.arms.push(ArmReport {
-                name: name.into(),
-                bus_cycle_ms: p(2.5),
-                ..ArmReport::default()
-            });
-        }
-        r.samples_ms.insert("policy".into(), vec![9.0, 10.0, 31.0]);
-        let c = components(&r);
-        assert_eq!(c[4].samples_ms, [9.0, 10.0, 31.0], "the policy's samples");
-        assert!(c[0].samples_ms.is_empty());
-        let names: Vec<&str> = c.iter().map(|c| c.name.as_str()).collect();
-        assert_eq!(
-            names,
-            [
-                "expert.bbox",
-                "trunks",
-                "encoder_fusion_kv",
-                "ddim_step",
-                "policy",
-                "control_tick_wall",
-                "control_tick_cpu",
-                "bus_cycle.left",
-                "bus_cycle.right",
-                "chunk_age"
-            ]
-        );
-        let wall = &c[5];
-        assert_eq!((wall.p50_ms, wall.p99_ms, wall.max_ms), (0.1, 0.2, 0.3));
-        assert_eq!(c[0].max_ms, 12.0);
     }
 }

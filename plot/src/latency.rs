@@ -1,49 +1,31 @@
-//! What `midmoe bench` and `midmoe bench --system` both write: latency rows as JSON and as
-//! a PNG chart on a log-scale ms axis (the components span microseconds to hundreds of
-//! milliseconds): per component a bar each for p50 / p99 / max and, where the samples were
-//! kept (`bench --system`), the component's latency histogram behind them.
+//! The latency chart of `midmoe bench`: one row per timed component on a log-scale ms axis
+//! (components span microseconds to hundreds of milliseconds), a bar each for p50 / p99 / max
+//! and, where the samples were kept, the component's latency histogram behind them.
 
 use std::path::Path;
 
-use midmoe_plot::{Canvas, write_atomic};
+use super::{Canvas, PlotError};
 
-use crate::cli::CliError;
-
-/// One timed component, in ms.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct Component {
-    pub name: String,
+/// One timed component of a [`latency_chart_png`], in ms.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LatencyRow<'a> {
+    /// The row's label.
+    pub name: &'a str,
+    /// Median latency.
     pub p50_ms: f64,
+    /// 99th percentile.
     pub p99_ms: f64,
+    /// Largest latency.
     pub max_ms: f64,
-    /// Every sample, when the source kept them: drawn as the row's histogram.
-    pub samples_ms: Vec<f64>,
-}
-
-impl Component {
-    /// The JSON figures of `midmoe bench --json`.
-    pub fn json(&self) -> serde_json::Value {
-        serde_json::json!({"p50_ms": self.p50_ms, "p99_ms": self.p99_ms, "max_ms": self.max_ms})
-    }
-}
-
-/// Writes `doc` whole or not at all (a temporary sibling renamed over `path`).
-pub fn write_json_atomically(
-    flag: &str,
-    path: &Path,
-    doc: &serde_json::Value,
-) -> Result<(), CliError> {
-    let err =
-        |e: &dyn std::fmt::Display| CliError::Argument(format!("{flag} {}: {e}", path.display()));
-    let text = serde_json::to_string_pretty(doc).map_err(|e| err(&e))?;
-    write_atomic(path, text.as_bytes()).map_err(|e| err(&e))
+    /// Every sample, when the source kept them: drawn as the row's histogram (empty: none).
+    pub samples_ms: &'a [f64],
 }
 
 const BACKGROUND: [u8; 3] = [255, 255, 255];
 const INK: [u8; 3] = [30, 30, 30];
 const GRID: [u8; 3] = [210, 210, 210];
 /// The histogram columns behind a row's bars.
-pub const HISTOGRAM: [u8; 3] = [150, 190, 150];
+const HISTOGRAM: [u8; 3] = [150, 190, 150];
 /// Histogram bins over the plot's width (log-spaced, like the axis).
 const HISTOGRAM_BINS: usize = 80;
 /// p50, p99, max.
@@ -60,7 +42,7 @@ const TOP: f32 = 70.0;
 
 /// The decades the axis spans: from the one at or below the smallest positive figure to the
 /// one at or above the largest (one decade when every figure is equal).
-fn decades(rows: &[Component]) -> Option<(i32, i32)> {
+fn decades(rows: &[LatencyRow<'_>]) -> Option<(i32, i32)> {
     let values = rows
         .iter()
         .flat_map(|c| [c.p50_ms, c.p99_ms, c.max_ms])
@@ -103,15 +85,19 @@ fn log_histogram(samples: &[f64], axis: (i32, i32)) -> Vec<u64> {
     counts
 }
 
-/// A horizontal chart: one row per component, a bar each for p50, p99 and max, over the
-/// component's latency histogram when it has samples.
-pub fn write_latency_chart(path: &Path, title: &str, rows: &[Component]) -> Result<(), CliError> {
-    let err =
-        |e: &dyn std::fmt::Display| CliError::Argument(format!("--png {}: {e}", path.display()));
-    let axis = decades(rows).ok_or_else(|| err(&"no positive latency to draw"))?;
+/// A titled horizontal chart written to `path` as a PNG ([`Canvas::save_png`]): one row per
+/// component, a bar each for p50 (blue), p99 (orange) and max (red) on a log-scale ms axis
+/// spanning whole decades, over the component's latency histogram (green, log-spaced bins)
+/// when it has samples. Figures that are not positive and finite are not drawn.
+pub fn latency_chart_png(
+    path: &Path,
+    title: &str,
+    rows: &[LatencyRow<'_>],
+) -> Result<(), PlotError> {
+    let axis = decades(rows).ok_or(PlotError::Empty("no positive latency to draw"))?;
     let longest = rows
         .iter()
-        .map(|c| Canvas::text_width(&c.name, 2))
+        .map(|c| Canvas::text_width(c.name, 2))
         .max()
         .unwrap_or(0) as f32;
     let left = 16.0 + longest + 16.0;
@@ -154,8 +140,8 @@ pub fn write_latency_chart(path: &Path, title: &str, rows: &[Component]) -> Resu
     );
     for (i, row) in rows.iter().enumerate() {
         let y = TOP + row_h * i as f32;
-        c.text(16.0, y + 8.0, &row.name, INK, 2);
-        let counts = log_histogram(&row.samples_ms, axis);
+        c.text(16.0, y + 8.0, row.name, INK, 2);
+        let counts = log_histogram(row.samples_ms, axis);
         let most = counts.iter().copied().max().unwrap_or(0);
         if most > 0 {
             let bin_w = PLOT_W / HISTOGRAM_BINS as f32;
@@ -182,20 +168,20 @@ pub fn write_latency_chart(path: &Path, title: &str, rows: &[Component]) -> Resu
     }
     c.line(left, TOP - 4.0, left, bottom, INK, 1.0);
     c.line(left, bottom, left + PLOT_W, bottom, INK, 1.0);
-    c.save_png(path).map_err(|e| err(&e))
+    c.save_png(path)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn row(p50: f64, p99: f64, max: f64) -> Component {
-        Component {
-            name: "x".into(),
+    fn row(p50: f64, p99: f64, max: f64) -> LatencyRow<'static> {
+        LatencyRow {
+            name: "x",
             p50_ms: p50,
             p99_ms: p99,
             max_ms: max,
-            samples_ms: Vec::new(),
+            samples_ms: &[],
         }
     }
 
@@ -244,18 +230,31 @@ mod tests {
     }
 
     #[test]
-    fn json_is_written_whole_or_not_at_all() {
-        let dir = std::env::temp_dir().join(format!("midmoe-chart-{}", std::process::id()));
+    fn the_chart_draws_its_bars_and_refuses_nothing_to_draw() {
+        let dir = std::env::temp_dir().join(format!("midmoe-plot-latency-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("a.json");
-        write_json_atomically("--json", &path, &serde_json::json!({"a": 1})).unwrap();
-        let back: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        assert_eq!(back["a"], 1);
-        let missing = dir.join("no").join("b.json");
-        let e = write_json_atomically("--json", &missing, &serde_json::json!({})).unwrap_err();
-        assert!(e.to_string().contains("b.json"), "{e}");
-        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1, "only a.json");
+        let path = dir.join("chart.png");
+        let samples = [0.9, 1.0, 1.1, 5.0];
+        let rows = [
+            row(0.5, 1.0, 2.0),
+            LatencyRow {
+                name: "with samples",
+                samples_ms: &samples,
+                ..row(1.0, 4.0, 5.0)
+            },
+        ];
+        latency_chart_png(&path, "title", &rows).unwrap();
+        let (w, h, rgb) = crate::tests::decode(&path);
+        assert!(w > PLOT_W as u32 && h > TOP as u32, "{w}x{h}");
+        for colour in BAR_COLOURS.into_iter().chain([HISTOGRAM]) {
+            assert!(
+                rgb.chunks_exact(3).filter(|p| *p == colour).count() > 10,
+                "{colour:?}"
+            );
+        }
+        let e = latency_chart_png(&dir.join("none.png"), "t", &[row(0.0, f64::NAN, -1.0)]);
+        assert!(matches!(e, Err(PlotError::Empty(_))), "{e:?}");
+        assert!(!dir.join("none.png").exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
