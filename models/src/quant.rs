@@ -326,4 +326,39 @@ mod tests {
                 * i.iter().map(|a| a * a).sum::<f32>().sqrt());
         assert!(cos > 0.999, "cosine {cos}");
     }
+
+    /// The tiny model's first expert in int8 stays close to f32 on frames it was not
+    /// calibrated on, with fewer weight bytes.
+    #[test]
+    fn an_int8_expert_is_measured_against_f32() {
+        let cfg = ModelConfig::load("tiny").unwrap();
+        let ws = WeightSet::deterministic(&crate::policy::policy_spec(&cfg).unwrap());
+        let data: Vec<Vec<u8>> = (0..3)
+            .map(|i| crate::weights::deterministic_u8(&format!("frame.{i}"), 48 * 64 * 3))
+            .collect();
+        fn set(data: &[u8], cameras: usize) -> Vec<Frame<'_>> {
+            (0..cameras)
+                .map(|_| Frame {
+                    data,
+                    height: 48,
+                    width: 64,
+                })
+                .collect()
+        }
+        let n = cfg.cameras.count;
+        let calibration = vec![set(&data[0], n), set(&data[1], n)];
+        let held_out = vec![set(&data[2], n)];
+        let m = measure_int8_expert(&cfg, &ws, 0, &calibration, &held_out).unwrap();
+        assert!(m.convs > 0, "{m:?}");
+        assert!(m.int8_weight_bytes < m.f32_weight_bytes, "{m:?}");
+        assert!(
+            m.worst_cosine > 0.99 && m.worst_cosine <= 1.0 + 1e-6,
+            "{m:?}"
+        );
+        assert!(m.worst_error.is_finite(), "{m:?}");
+        assert!(matches!(
+            measure_int8_expert(&cfg, &ws, 9, &calibration, &held_out),
+            Err(Int8MeasureError::NoSuchExpert(9))
+        ));
+    }
 }
