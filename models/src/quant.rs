@@ -19,7 +19,9 @@ use crate::weights::WeightSet;
 /// Observed input range of each op (`None` for ops that are not convolutions).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Calibration {
+    /// Per op of the plan, the (min, max) of its input over every sample.
     pub ranges: Vec<Option<(f32, f32)>>,
+    /// The samples it was observed on.
     pub samples: usize,
 }
 
@@ -57,8 +59,15 @@ pub fn calibrate(
 /// Why a plan could not be quantised.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum QuantError {
+    /// The calibration is of another plan.
     #[error("calibration has {got} ops, the plan {want}")]
-    Mismatch { got: usize, want: usize },
+    Mismatch {
+        /// Ops the calibration has.
+        got: usize,
+        /// Ops the plan has.
+        want: usize,
+    },
+    /// The calibration saw no samples.
     #[error("no calibration samples")]
     NoSamples,
 }
