@@ -598,7 +598,7 @@ fn validate_joint(joint: &Joint) -> Result<(), ArmError> {
 #[derive(Debug, thiserror::Error)]
 pub enum ArmError {
     /// The description file cannot be read.
-    #[error("cannot read arm description {path}: {source}", path = path.display())]
+    #[error("cannot read arm description {path}", path = path.display())]
     Io {
         /// The file.
         path: PathBuf,
@@ -618,7 +618,7 @@ pub enum ArmError {
         message: String,
     },
     /// The description cannot be written as TOML.
-    #[error("cannot write the arm description as TOML: {0}")]
+    #[error("cannot write the arm description as TOML")]
     Serialize(#[from] toml::ser::Error),
     /// A servo names a model this crate does not know.
     #[error("{servo}: unknown servo model {model:?} (known: XM430-W350, XM540-W270)")]

@@ -18,7 +18,7 @@ pub enum DriverError {
     /// Bytes arrived where the servo's reply was expected but did not make a packet (bad
     /// CRC, truncated at the deadline, bad LEN). `id` is the servo whose reply was expected:
     /// a corrupted packet's own ID byte cannot be trusted.
-    #[error("servo {id}: unreadable reply: {error}")]
+    #[error("servo {id}: unreadable reply")]
     Parse {
         /// The servo whose reply was expected.
         id: u8,
@@ -70,7 +70,7 @@ pub enum DriverError {
         id: u8,
     },
     /// The link failed.
-    #[error("transport: {0}")]
+    #[error("the transport failed")]
     Transport(#[from] TransportError),
     /// The request cannot be sent as asked; nothing went on the wire.
     #[error("invalid argument: {reason}")]

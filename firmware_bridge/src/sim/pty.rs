@@ -30,7 +30,7 @@ use crate::transport::{Transport, TransportError};
 #[derive(Debug, thiserror::Error)]
 pub enum PtyError {
     /// Creating the pseudo-terminal failed.
-    #[error("cannot create a pseudo-terminal: {what}: {source}")]
+    #[error("cannot create a pseudo-terminal: {what}")]
     Create {
         /// The step that failed.
         what: &'static str,
@@ -39,7 +39,7 @@ pub enum PtyError {
         source: io::Error,
     },
     /// Raw mode could not be set on the client side.
-    #[error("cannot set raw mode on {path}: {source}")]
+    #[error("cannot set raw mode on {path}")]
     RawMode {
         /// The client side's device path.
         path: PathBuf,
@@ -48,7 +48,7 @@ pub enum PtyError {
         source: io::Error,
     },
     /// The symlink could not be created (or a stale one removed).
-    #[error("cannot link {link} to {target}: {source}")]
+    #[error("cannot link {link} to {target}")]
     Link {
         /// The symlink path.
         link: PathBuf,
@@ -65,7 +65,7 @@ pub enum PtyError {
         link: PathBuf,
     },
     /// The server side could not be handed out.
-    #[error("cannot open the server side of the pty: {source}")]
+    #[error("cannot open the server side of the pty")]
     Server {
         /// The OS error.
         #[source]

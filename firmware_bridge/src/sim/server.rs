@@ -101,7 +101,7 @@ impl Counters {
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
     /// The OS refused to start the thread.
-    #[error("cannot start the simulator thread: {0}")]
+    #[error("cannot start the simulator thread")]
     Spawn(#[source] std::io::Error),
     /// The server thread panicked; its stats are lost.
     #[error("the simulator thread panicked")]

@@ -48,7 +48,7 @@ impl<T: Transport + ?Sized> Transport for Box<T> {
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
     /// The device path does not exist or cannot be opened.
-    #[error("cannot open {path}: {source}")]
+    #[error("cannot open {path}")]
     Open {
         /// The device path.
         path: String,
@@ -57,7 +57,7 @@ pub enum TransportError {
         source: std::io::Error,
     },
     /// The device cannot be configured (raw mode, baud rate, latency).
-    #[error("cannot configure {path}: {what}: {source}")]
+    #[error("cannot configure {path}: {what}")]
     Configure {
         /// The device path.
         path: String,
@@ -88,9 +88,9 @@ pub enum TransportError {
         total: usize,
     },
     /// Any other I/O failure while reading or writing.
-    #[error("I/O error: {0}")]
+    #[error("I/O error on the link")]
     Io(#[from] std::io::Error),
     /// The CAN bridge framing rejected a frame.
-    #[error("CAN bridge: {0}")]
+    #[error("the CAN bridge framing rejected a frame")]
     Can(#[from] crate::can::CanFramingError),
 }
