@@ -34,48 +34,100 @@ pub fn expert_entry(j: usize) -> String {
 /// Why a calibration file cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrationFileError {
-    #[error("calibration file {path}: {source}")]
+    /// Reading or writing the file failed.
+    #[error("calibration file {path}: I/O failed")]
     Io {
+        /// The file (or its temporary sibling).
         path: PathBuf,
+        /// The I/O error.
         source: std::io::Error,
     },
+    /// The file is not JSON of the calibration format.
     #[error("calibration file {path}: not valid JSON of the calibration format: {message}")]
-    Parse { path: PathBuf, message: String },
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// The JSON parser's message.
+        message: String,
+    },
+    /// The file's format tag is not the one this build reads.
     #[error("calibration file: format {got:?}, this build reads {FORMAT:?}")]
-    Format { got: String },
+    Format {
+        /// The format tag in the file.
+        got: String,
+    },
+    /// The file was made for another model.
     #[error("calibration file is for model {file:?}, the model is {want:?}")]
-    Model { file: String, want: String },
+    Model {
+        /// The model the file names.
+        file: String,
+        /// The model being calibrated.
+        want: String,
+    },
+    /// The file has no entry for a plan the model runs in int8.
     #[error("calibration file has no entry {0:?} (it was made for another configuration)")]
     MissingPlan(String),
+    /// The file has ranges for a plan this model runs in f32.
     #[error("calibration file has ranges for {0}, which this model runs in f32 (another config?)")]
     Unused(String),
+    /// A plan's entry covers another number of ops than the plan has.
     #[error("calibration {plan}: {got} ops, the plan has {want} (another model or config)")]
     OpCount {
+        /// The plan.
         plan: String,
+        /// Ops in the entry.
         got: usize,
+        /// Ops in the plan.
         want: usize,
     },
+    /// A plan's entry was measured with other weights.
     #[error(
         "calibration {plan}: made with other weights (fingerprint {got}, these weights {want})"
     )]
     Weights {
+        /// The plan.
         plan: String,
+        /// The weights fingerprint in the file.
         got: String,
+        /// The fingerprint of the weights loaded.
         want: String,
     },
+    /// A range names an op that is not a quantised convolution.
     #[error("calibration {plan}: op {op} is not a quantised convolution of the plan")]
-    NotAConv { plan: String, op: usize },
+    NotAConv {
+        /// The plan.
+        plan: String,
+        /// The op index.
+        op: usize,
+    },
+    /// A quantised convolution has no range.
     #[error("calibration {plan}: no range for convolution op {op}")]
-    MissingRange { plan: String, op: usize },
+    MissingRange {
+        /// The plan.
+        plan: String,
+        /// The op index.
+        op: usize,
+    },
+    /// A range is not finite or has min above max.
     #[error("calibration {plan}: op {op} has range [{min}, {max}] (must be finite, min <= max)")]
     BadRange {
+        /// The plan.
         plan: String,
+        /// The op index.
         op: usize,
+        /// The range's lower end.
         min: f32,
+        /// The range's upper end.
         max: f32,
     },
+    /// An op has two ranges.
     #[error("calibration {plan}: op {op} listed twice")]
-    Duplicate { plan: String, op: usize },
+    Duplicate {
+        /// The plan.
+        plan: String,
+        /// The op index.
+        op: usize,
+    },
 }
 
 /// One convolution's measured input range.

@@ -214,18 +214,29 @@ pub struct ModelConfig {
 /// Why a config was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
+    /// No built-in model has this name.
     #[error("unknown built-in model {0:?} (built in: tiny, compact, paper)")]
     UnknownModel(String),
-    #[error("cannot read {path}: {source}")]
+    /// The config file cannot be read.
+    #[error("cannot read {path}")]
     Io {
+        /// The file.
         path: String,
+        /// The I/O error.
         #[source]
         source: std::io::Error,
     },
-    #[error("malformed config: {0}")]
+    /// The TOML does not parse or does not have the config's shape.
+    #[error("malformed config")]
     Toml(#[from] toml::de::Error),
+    /// A value is out of range or inconsistent with another.
     #[error("invalid config: {field}: {reason}")]
-    Invalid { field: &'static str, reason: String },
+    Invalid {
+        /// The field, e.g. `transformer.heads`.
+        field: &'static str,
+        /// What is wrong with it.
+        reason: String,
+    },
 }
 
 const TINY: &str = include_str!("../configs/tiny.toml");
@@ -356,6 +367,18 @@ fn check_trunk(field: &'static str, t: &TrunkConfig) -> Result<(), ConfigError> 
 mod tests {
     use super::*;
 
+    /// The error and every `source()` under it, as the binary prints them.
+    fn with_sources(e: &dyn std::error::Error) -> String {
+        let mut text = e.to_string();
+        let mut cause = e.source();
+        while let Some(c) = cause {
+            text.push_str(": ");
+            text.push_str(&c.to_string());
+            cause = c.source();
+        }
+        text
+    }
+
     #[test]
     fn builtins_load_and_match_the_issue() {
         let tiny = ModelConfig::load("tiny").unwrap();
@@ -402,7 +425,8 @@ mod tests {
         let err =
             ModelConfig::from_toml_str(&tiny.replace("kind = \"bbox2d\"", "kind = \"bbox9\""))
                 .unwrap_err();
-        assert!(err.to_string().contains("bbox9"), "{err}");
+        let text = with_sources(&err);
+        assert!(text.contains("bbox9"), "{text}");
         assert!(matches!(
             ModelConfig::load("huge"),
             Err(ConfigError::UnknownModel(_))

@@ -13,8 +13,9 @@ use crate::exec_gpu::GpuExecutor;
 /// Why a run failed: only a device run can.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RunError {
+    /// The device run failed.
     #[cfg(feature = "gpu")]
-    #[error("wgpu: {0}")]
+    #[error("the wgpu run failed")]
     Gpu(#[from] kernels::gpu::GpuError),
 }
 

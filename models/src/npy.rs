@@ -41,32 +41,51 @@ pub struct NpyArray {
 /// Why a `.npy` file was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum NpyError {
-    #[error("cannot read {path}: {source}")]
+    /// The file cannot be read.
+    #[error("cannot read {path}")]
     Io {
+        /// The file.
         path: String,
+        /// The I/O error.
         #[source]
         source: std::io::Error,
     },
+    /// The file does not start with the `.npy` magic bytes.
     #[error("not a .npy file (bad magic)")]
     BadMagic,
+    /// The format's major version is not one this reader knows.
     #[error("unsupported .npy version {0}")]
     Version(u8),
+    /// The file ends early; the field says where.
     #[error("truncated .npy file: {0}")]
     Truncated(&'static str),
+    /// The header dictionary does not parse.
     #[error("malformed .npy header: {0}")]
     Header(String),
+    /// The element type is not one this reader supports.
     #[error("unsupported dtype {0} (f32, u8 and i64 little-endian are supported)")]
     Dtype(String),
+    /// The array is stored in Fortran (column-major) order.
     #[error("Fortran-order arrays are not supported")]
     FortranOrder,
+    /// The data section's length does not match the shape.
     #[error("data holds {got} bytes, shape {shape:?} needs {want}")]
     DataLength {
+        /// The shape the header gives.
         shape: Vec<usize>,
+        /// Bytes the data section holds.
         got: usize,
+        /// Bytes the shape needs.
         want: usize,
     },
+    /// The array has another element type than the caller asked for.
     #[error("expected a {want:?} array, the file holds {got:?}")]
-    WrongDtype { want: Dtype, got: Dtype },
+    WrongDtype {
+        /// The element type asked for.
+        want: Dtype,
+        /// The element type in the file.
+        got: Dtype,
+    },
 }
 
 const MAGIC: &[u8] = b"\x93NUMPY";

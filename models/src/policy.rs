@@ -28,41 +28,62 @@ use plans::{Dims, io};
 /// Why the policy could not be built or run.
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {
+    /// Building the model's plans failed.
     #[error(transparent)]
     Build(#[from] BuildError),
+    /// A CPU run failed.
     #[error(transparent)]
     Exec(#[from] ExecError),
+    /// The DDIM schedule or loop refused its input.
     #[error(transparent)]
     Ddim(#[from] DdimError),
+    /// Another number of inputs than the policy takes.
     #[error("{what}: {got} given, the policy takes {want}")]
     Count {
+        /// What was counted, e.g. `camera inputs`.
         what: &'static str,
+        /// How many were given.
         got: usize,
+        /// How many the policy takes.
         want: usize,
     },
+    /// A plan lacks a tensor the policy needs (plan name, tensor name).
     #[error("the {0} plan lacks its {1} tensor")]
     MissingTensor(&'static str, String),
+    /// An index past what the policy has.
     #[error("{what} {index}: the policy has {count}")]
     NoSuch {
+        /// What was indexed, e.g. `camera`.
         what: &'static str,
+        /// The index asked for.
         index: usize,
+        /// How many the policy has.
         count: usize,
     },
+    /// A camera frame of the wrong size.
     #[error("camera frame {height}×{width}×3: got {bytes} bytes")]
     Frame {
+        /// The frame height the policy takes.
         height: usize,
+        /// The frame width the policy takes.
         width: usize,
+        /// Bytes given.
         bytes: usize,
     },
+    /// Quantising the experts to int8 failed.
     #[error("int8 experts: {0}")]
     Quant(crate::quant::QuantError),
+    /// The calibration file cannot be used.
     #[error(transparent)]
     CalibrationFile(#[from] crate::calibration::CalibrationFileError),
+    /// A device run failed.
     #[error(transparent)]
     Run(#[from] RunError),
+    /// The DDIM loop on the device failed.
     #[cfg(feature = "gpu")]
-    #[error("the DDIM loop on wgpu: {0}")]
+    #[error("the DDIM loop on wgpu")]
     DeviceLoop(#[from] crate::exec_gpu::DenoiseLoopError),
+    /// The operation needs the policy on the CPU (the field names it).
     #[error("{0} needs the policy on the CPU (do it before moving the policy to the device)")]
     OnDevice(&'static str),
 }

@@ -22,38 +22,73 @@ use serde::{Deserialize, Serialize};
 /// Why weights could not be loaded or used.
 #[derive(Debug, thiserror::Error)]
 pub enum WeightError {
-    #[error("cannot read {path}: {source}")]
+    /// A weights file cannot be read.
+    #[error("cannot read {path}")]
     Io {
+        /// The file.
         path: String,
+        /// The I/O error.
         #[source]
         source: std::io::Error,
     },
+    /// The bytes are not a valid safetensors file.
     #[error("{source_name} is not a valid safetensors file (truncated or corrupt): {reason}")]
-    Corrupt { source_name: String, reason: String },
+    Corrupt {
+        /// Where the bytes came from (usually the file name).
+        source_name: String,
+        /// The safetensors crate's message.
+        reason: String,
+    },
+    /// A tensor has another element type than the model needs.
     #[error("tensor {name}: dtype {dtype}, expected {expected}")]
     Dtype {
+        /// The tensor's state-dict name.
         name: String,
+        /// Its element type in the file.
         dtype: String,
+        /// The element type the model needs.
         expected: &'static str,
     },
+    /// A tensor has another shape than the model needs.
     #[error("tensor {name}: shape {found:?} in the file, the model needs {expected:?}")]
     Shape {
+        /// The tensor's state-dict name.
         name: String,
+        /// The shape the model needs.
         expected: Vec<usize>,
+        /// The shape in the file.
         found: Vec<usize>,
     },
+    /// Tensors the model needs are absent.
     #[error("{} missing tensor(s): {}", names.len(), list(names))]
-    Missing { names: Vec<String> },
+    Missing {
+        /// Their state-dict names.
+        names: Vec<String>,
+    },
+    /// The file holds tensors the model does not use.
     #[error("{} extra tensor(s) the model does not use: {}", names.len(), list(names))]
-    Extra { names: Vec<String> },
+    Extra {
+        /// Their state-dict names.
+        names: Vec<String>,
+    },
+    /// A tensor holds a NaN or an infinity.
     #[error("tensor {name}: non-finite value {value} at element {index}")]
     NonFinite {
+        /// The tensor's state-dict name.
         name: String,
+        /// The first non-finite element's flat index.
         index: usize,
+        /// Its value.
         value: f32,
     },
+    /// The weights manifest is malformed or does not match the files.
     #[error("manifest {path}: {reason}")]
-    Manifest { path: String, reason: String },
+    Manifest {
+        /// The manifest file.
+        path: String,
+        /// What is wrong with it.
+        reason: String,
+    },
 }
 
 fn list(names: &[String]) -> String {
