@@ -50,7 +50,7 @@ pub enum CameraError {
     #[error("the camera has no more frames")]
     Ended,
     /// Reading the source failed.
-    #[error("camera I/O: {0}")]
+    #[error("camera I/O")]
     Io(#[from] std::io::Error),
     /// Reading a recorded episode failed.
     #[cfg(feature = "hdf5")]

@@ -35,7 +35,7 @@ const ACTION: &str = "action";
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
     /// The file is not a readable HDF5 file.
-    #[error("{path}: not a readable HDF5 file (not HDF5, truncated or unreadable): {source}")]
+    #[error("{path}: not a readable HDF5 file (not HDF5, truncated or unreadable)")]
     Open {
         /// The file.
         path: PathBuf,
@@ -97,7 +97,7 @@ pub enum ReplayError {
     #[error("no cameras asked for")]
     NoCameras,
     /// Reading a dataset failed.
-    #[error("reading /{dataset}: {source}")]
+    #[error("cannot read /{dataset}")]
     Read {
         /// The dataset (HDF5 path without the leading `/`).
         dataset: String,

@@ -102,37 +102,60 @@ impl Default for SystemConfig {
 /// Why the system could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum SystemError {
+    /// The run's configuration is inconsistent; the text says how.
     #[error("{0}")]
     Config(String),
-    #[error("arm {arm}: {source}")]
+    /// An arm's safety limits refused its configuration.
+    #[error("arm {arm}")]
     Safety {
+        /// The arm.
         arm: String,
+        /// What the safety layer refused.
         #[source]
         source: crate::safety::SafetyError,
     },
+    /// The action chunker refused its configuration.
     #[error(transparent)]
     Chunk(#[from] crate::chunk::ChunkError),
+    /// The arms' joints and the model's action width disagree.
     #[error(
         "the arms have {joints} joints in all; the model's actions have {dim} values (at most 32 are driven)"
     )]
-    ActionWidth { joints: usize, dim: usize },
+    ActionWidth {
+        /// Joints of all arms together.
+        joints: usize,
+        /// Values in one model action.
+        dim: usize,
+    },
+    /// Another number of inputs than the model takes.
     #[error("{what}: {got} given, the model takes {want}")]
     Count {
+        /// What was counted.
         what: &'static str,
+        /// How many were given.
         got: usize,
+        /// How many the model takes.
         want: usize,
     },
+    /// A camera's frame size differs from the others'.
     #[error("camera {name}: {height}×{width}, all cameras must share one size")]
     CameraSize {
+        /// The camera.
         name: String,
+        /// Its frame height.
         height: usize,
+        /// Its frame width.
         width: usize,
     },
+    /// A thread of the run panicked (the field names which).
     #[error("a {0} thread panicked")]
     ThreadPanicked(&'static str),
+    /// The OS refused to start a thread.
     #[error("cannot start the {thread} thread")]
     Spawn {
+        /// The thread's name.
         thread: String,
+        /// The OS error.
         #[source]
         source: std::io::Error,
     },
