@@ -46,6 +46,7 @@ impl Default for BusCycleConfig {
 /// What a run measured.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BusCycleReport {
+    /// Cycles run.
     pub cycles: u64,
     /// Cycles where every servo's state was read.
     pub complete_reads: u64,

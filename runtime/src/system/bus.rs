@@ -93,9 +93,14 @@ impl BusSetupError {
 /// What the bus thread measured, handed back when it stops.
 #[derive(Debug)]
 pub struct BusStats {
+    /// Per cycle: write + read time, ns.
     pub cycle_ns: LatencyRecorder,
+    /// Cycles commanded to write goals ([`ArmCommandKind::Write`]).
     pub writes: u64,
+    /// Cycles whose read was not [`ReadStatus::Ok`].
     pub failed_reads: u64,
+    /// Every fault the bus showed, retried away or not: servo errors and refused or failed
+    /// writes, plus the driver's timed-out and unparseable transaction attempts.
     pub bus_errors: u64,
     /// Transaction attempts the driver repeated.
     pub retries: u64,
@@ -189,6 +194,7 @@ impl<T: Transport> ArmBus<T> {
         Ok((bus, first))
     }
 
+    /// The arm's description.
     pub fn arm(&self) -> &ArmDescription {
         &self.arm
     }
@@ -348,7 +354,9 @@ fn retry(mut f: impl FnMut() -> Result<(), DriverError>) -> Result<(), DriverErr
 pub struct BusSchedule {
     /// The control loop's first tick.
     pub epoch_ns: u64,
+    /// The control period, ns.
     pub period_ns: u64,
+    /// How long after each control tick the bus thread first looks, ns.
     pub offset_ns: u64,
 }
 

@@ -23,15 +23,23 @@ use crate::ticker::{OverrunPolicy, Ticker};
 
 /// One arm as the control thread sees it.
 pub struct ArmPort {
+    /// What the report calls it (ALOHA: left, right).
     pub name: String,
     /// Index of this arm's first value in an action (ALOHA: 0 and 7).
     pub offset: usize,
+    /// The arm's joints: values of the action from `offset` on.
     pub joints: usize,
+    /// The arm's latest state, from its bus thread.
     pub state: Reader<ArmStateMsg>,
+    /// The arm's commands, to its bus thread.
     pub command: Writer<ArmCommandMsg>,
+    /// The arm's safety layer: every target passes through it before it is commanded.
     pub safety: ArmSafety,
     seq: u64,
+    /// Ticks that commanded new goals ([`ArmCommandKind::Write`]).
     pub writes: u64,
+    /// Ticks whose state was not a fresh, complete read (failed, alert, or older than the
+    /// staleness bound).
     pub failed_reads: u64,
     /// Ticks skipped for this arm because its bus thread had not yet taken the last command
     /// (a slow bus cycle): replacing a command not yet written would skip a goal on the wire
@@ -40,10 +48,14 @@ pub struct ArmPort {
     /// Ticks before the first chunk (the arm held its start pose).
     pub warmup_ticks: u64,
     writes_while_failing: u64,
+    /// The most goals written while the arm's reads kept failing (counted from the last
+    /// good read): how long the safety layer kept moving a blind arm.
     pub max_writes_while_failing: u64,
 }
 
 impl ArmPort {
+    /// The arm at `offset` in the action with `joints` joints, wired to its bus thread's
+    /// buffers; every count at zero.
     pub fn new(
         name: String,
         offset: usize,
@@ -73,12 +85,19 @@ impl ArmPort {
 /// What the control loop counted.
 #[derive(Debug)]
 pub struct ControlStats {
+    /// Chunks the player took.
     pub chunks: u64,
+    /// Ticks after the first chunk with nothing left to play (the safety layer got no
+    /// target).
     pub starved: u64,
+    /// Per played tick: age of the played chunk's observation, ns.
     pub chunk_age_ns: LatencyRecorder,
 }
 
+/// The control thread's state between ticks: the arms, the chunk player and the buffers to
+/// and from the policy. Everything is allocated by [`ControlLoop::new`].
 pub struct ControlLoop {
+    /// The arms, in action order.
     pub arms: Vec<ArmPort>,
     chunks: Reader<ChunkMsg>,
     last_chunk_seq: u64,
@@ -89,14 +108,16 @@ pub struct ControlLoop {
     last_fresh_ns: Option<u64>,
     /// A state older than this is treated as a failed read (its bus thread is stuck).
     stale_state_ns: u64,
+    /// What the loop counted so far.
     pub stats: ControlStats,
     /// Optional per-tick record of the measured joints (`midmoe eval`); None: off.
     recorder: Option<TickRecorder>,
 }
 
 impl ControlLoop {
-    /// `dim`: values per action (the arms' joints, in arm order). `capacity`: samples kept
-    /// by the chunk-age recorder.
+    /// `dim`: values per action (the arms' joints, in arm order). `stale_state_ns`: an arm
+    /// state older than this counts as a failed read. `capacity`: samples kept by the
+    /// chunk-age recorder.
     pub fn new(
         arms: Vec<ArmPort>,
         chunks: Reader<ChunkMsg>,
@@ -248,10 +269,15 @@ impl ControlLoop {
 /// What the control thread's timing was.
 #[derive(Debug)]
 pub struct ControlTiming {
+    /// Ticks run.
     pub ticks: u64,
+    /// Deadlines skipped because a tick overran.
     pub missed_ticks: u64,
+    /// Per tick: wake-up lateness against the absolute deadline, ns.
     pub jitter_ns: LatencyRecorder,
+    /// Per tick: wall time of [`ControlLoop::tick`], ns.
     pub tick_ns: LatencyRecorder,
+    /// Per tick: the control thread's CPU time in [`ControlLoop::tick`], ns.
     pub tick_cpu_ns: LatencyRecorder,
 }
 

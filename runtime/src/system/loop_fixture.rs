@@ -14,9 +14,13 @@ pub type FakeBus = (Reader<ArmCommandMsg>, Writer<ArmStateMsg>, ArmStateMsg);
 
 /// The loop and both ends of everything it talks to.
 pub struct TwoArmLoop {
+    /// The loop under test.
     pub ctl: ControlLoop,
+    /// Each arm's fake bus, in arm order.
     pub buses: Vec<FakeBus>,
+    /// Where a test publishes chunks, as the policy thread would.
     pub chunks: Writer<ChunkMsg>,
+    /// The joint state the loop publishes for the policy.
     pub joints: Reader<JointStateMsg>,
     /// One arm's limits (both arms are the same ALOHA follower).
     pub limits: Vec<JointLimit>,
@@ -24,6 +28,7 @@ pub struct TwoArmLoop {
     pub n: usize,
     /// Joints of both arms.
     pub dim: usize,
+    /// Actions per chunk.
     pub chunk_len: usize,
 }
 

@@ -47,13 +47,17 @@ use record::Recording;
 pub struct SystemConfig {
     /// Control rate, Hz (ALOHA: 50).
     pub rate_hz: f64,
+    /// How long the control loop runs, seconds (rounded to whole ticks, at least one).
     pub duration_s: f64,
+    /// How successive chunks are blended when played back.
     pub blend: Blend,
+    /// Each arm's safety layer: watchdog, faults, hold and torque-off policy.
     pub safety: SafetyConfig,
     /// Per-tick bound on each joint's command change, degrees (LeRobot ALOHA: 5).
     pub max_step_deg: f32,
     /// Per-tick bound on the gripper command change (normalised units).
     pub gripper_max_step: f32,
+    /// When the policy treats an expert output as too old, and what it does then.
     pub staleness: StalenessConfig,
     /// Expert rate, Hz (0: as fast as frames come).
     pub expert_hz: f64,
@@ -61,11 +65,13 @@ pub struct SystemConfig {
     pub camera_hz: f64,
     /// Robustness probe: σ of the noise added to every expert output (0 = off).
     pub perturb_sigma: f32,
+    /// Seed of the policy's DDIM noise and (one stream per expert) the robustness probe's.
     pub seed: u64,
     /// SCHED_FIFO priority of the control and bus threads (None: leave SCHED_OTHER).
     pub fifo_priority: Option<u8>,
     /// CPU the control thread is pinned to (None: the last CPU).
     pub control_cpu: Option<usize>,
+    /// Lock the process's memory (`mlockall`) so the control thread never page-faults.
     pub mlockall: bool,
     /// Turn torque off when the run ends (or on Ctrl-C).
     pub torque_off_at_exit: bool,
@@ -102,37 +108,60 @@ impl Default for SystemConfig {
 /// Why the system could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum SystemError {
+    /// An option of [`SystemConfig`] is out of range; the message names it.
     #[error("{0}")]
     Config(String),
+    /// An arm's safety layer could not be built from its description and the options.
     #[error("arm {arm}: {source}")]
     Safety {
+        /// The arm's name.
         arm: String,
+        /// Why.
         #[source]
         source: crate::safety::SafetyError,
     },
+    /// The chunk player refused its configuration.
     #[error(transparent)]
     Chunk(#[from] crate::chunk::ChunkError),
+    /// The arms' joints do not add up to the model's action width.
     #[error(
         "the arms have {joints} joints in all; the model's actions have {dim} values (at most 32 are driven)"
     )]
-    ActionWidth { joints: usize, dim: usize },
+    ActionWidth {
+        /// Joints of all arms together.
+        joints: usize,
+        /// Values per action in the model.
+        dim: usize,
+    },
+    /// Not as many cameras as the model takes.
     #[error("{what}: {got} given, the model takes {want}")]
     Count {
+        /// What was counted.
         what: &'static str,
+        /// How many were given.
         got: usize,
+        /// How many the model takes.
         want: usize,
     },
+    /// A camera's frame size differs from the first camera's.
     #[error("camera {name}: {height}×{width}, all cameras must share one size")]
     CameraSize {
+        /// The camera.
         name: String,
+        /// Its frame height, pixels.
         height: usize,
+        /// Its frame width, pixels.
         width: usize,
     },
+    /// A thread panicked; the name says which kind.
     #[error("a {0} thread panicked")]
     ThreadPanicked(&'static str),
+    /// The OS refused to start a thread.
     #[error("cannot start the {thread} thread")]
     Spawn {
+        /// Which thread.
         thread: String,
+        /// The OS's error.
         #[source]
         source: std::io::Error,
     },
@@ -142,13 +171,17 @@ pub enum SystemError {
 pub struct ReadyArm {
     /// What the report calls it (ALOHA: left, right).
     pub name: String,
+    /// The arm on its bus, brought up (torque on, holding where it was).
     pub bus: ArmBus<Box<dyn Transport>>,
+    /// The state read at bring-up: the bus thread publishes it first.
     pub initial: ArmStateMsg,
 }
 
 /// Names and numbers the report carries that the system cannot know itself.
 pub struct RunLabels {
+    /// The model's name, as the report shows it.
     pub model: String,
+    /// The compute backend the model runs on, as the report shows it.
     pub backend: String,
 }
 

@@ -29,11 +29,16 @@ pub enum OnStale {
     Wait,
 }
 
+/// When an expert output is too old for the policy (`[run.staleness]`).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StalenessConfig {
+    /// The largest age used as is, ms: the policy's observation time minus the capture time
+    /// of the expert output's frame.
     pub max_age_ms: f64,
+    /// What to do with an older one.
     pub on_stale: OnStale,
+    /// With [`OnStale::Wait`], how long to wait for a fresher one per observation, ms.
     pub wait_timeout_ms: f64,
 }
 
@@ -51,35 +56,59 @@ impl Default for StalenessConfig {
 /// the policy publishes carries a NaN.
 #[derive(Debug, Clone, Copy)]
 pub struct NanAfter {
+    /// Time after the run's start, ns on the injected clock.
     pub after_ns: u64,
 }
 
+/// The policy on its own thread: everything it reads and writes, wired before the start.
 pub struct PolicyWorker {
+    /// The model's configuration (camera size, action width and chunk length).
     pub cfg: ModelConfig,
+    /// The policy model: observation stage and DDIM sampler.
     pub head: PolicyHead,
+    /// All cameras' frames, from the camera thread.
     pub frames: Reader<FrameSet>,
+    /// The joint state to condition on, from the control thread.
     pub joints: Reader<JointStateMsg>,
+    /// Each expert's output, in the model's expert order.
     pub experts: Vec<Reader<ExpertOutput>>,
+    /// Where the chunks go, to the control thread.
     pub chunks: Writer<ChunkMsg>,
+    /// How old an expert output may be.
     pub staleness: StalenessConfig,
+    /// Seed of the DDIM starting noise.
     pub seed: u64,
+    /// Fault injection: NaN chunks from a time on; None: off.
     pub nan_after: Option<NanAfter>,
 }
 
+/// What the policy thread measured, handed back when it stops.
 #[derive(Debug)]
 pub struct PolicyStats {
+    /// Chunks published.
     pub inferences: u64,
+    /// Observations that published no chunk: an input refused or a model (device) error.
     pub errors: u64,
+    /// Per published chunk: from taking the inputs to publishing, ns.
     pub policy_ns: LatencyRecorder,
+    /// Per observation: time in the camera trunks, ns.
     pub trunks_ns: LatencyRecorder,
+    /// Per observation: time in the encoder, fusion and K/V projection, ns.
     pub encoder_ns: LatencyRecorder,
+    /// Per DDIM step on the cached K/V, ns.
     pub ddim_step_ns: LatencyRecorder,
     /// Per expert: staleness (ns) at each use, and masked uses.
     pub staleness_ns: Vec<LatencyRecorder>,
+    /// Per expert: uses where its output was too old (or missing) and its embedding was
+    /// replaced by zeros.
     pub masked: Vec<u64>,
 }
 
 impl PolicyWorker {
+    /// Runs one observation and one DDIM sampling per new frame set (once a complete
+    /// joint state has arrived) until `stop` is set. `start_ns` is the run's start (for
+    /// [`NanAfter`]); `published` is set to the chunks published so far; `capacity` sizes
+    /// the latency recorders.
     pub fn run(
         mut self,
         clock: &dyn Clock,

@@ -51,6 +51,7 @@ impl TickRecorder {
         self.time_ns.len()
     }
 
+    /// Whether no tick was recorded.
     pub fn is_empty(&self) -> bool {
         self.time_ns.is_empty()
     }
@@ -130,10 +131,12 @@ impl ExpertRecorder {
         self.obs_time_ns.len()
     }
 
+    /// Whether no output was recorded.
     pub fn is_empty(&self) -> bool {
         self.obs_time_ns.is_empty()
     }
 
+    /// Values per head output.
     pub fn head_len(&self) -> usize {
         self.head_len
     }
@@ -173,8 +176,11 @@ impl ExpertRecorder {
 /// expert order.
 #[derive(Debug, Clone)]
 pub struct Recording {
+    /// The control period, ns.
     pub period_ns: u64,
+    /// Every control tick's measured joints.
     pub ticks: TickRecorder,
+    /// Every expert's published outputs.
     pub experts: Vec<ExpertRecorder>,
 }
 

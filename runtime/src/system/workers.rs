@@ -18,21 +18,30 @@ use crate::ticker::{OverrunPolicy, Ticker};
 /// Captures every camera at a fixed rate and publishes the set to the policy and each
 /// expert's camera to that expert.
 pub struct CameraWorker {
+    /// The cameras, in the model's camera order.
     pub cameras: Vec<Box<dyn Camera>>,
+    /// All frames, to the policy thread.
     pub to_policy: Writer<FrameSet>,
     /// (camera index, the expert's frame buffer).
     pub to_experts: Vec<(usize, Writer<CameraFrame>)>,
+    /// Capture period, ns on the injected clock.
     pub period_ns: u64,
 }
 
+/// What the camera thread measured, handed back when it stops.
 #[derive(Debug)]
 pub struct CameraStats {
+    /// Frame sets published (every camera captured).
     pub sets: u64,
+    /// Ticks where a camera's capture failed: nothing published.
     pub errors: u64,
+    /// Per published set: capture and copy time, ns.
     pub capture_ns: LatencyRecorder,
 }
 
 impl CameraWorker {
+    /// Captures every camera at each tick until `stop` is set (late ticks are skipped, not
+    /// caught up); `capacity` sizes the latency recorder.
     pub fn run(mut self, clock: &dyn Clock, stop: &AtomicBool, capacity: usize) -> CameraStats {
         let mut stats = CameraStats {
             sets: 0,
@@ -81,36 +90,51 @@ impl CameraWorker {
 /// the run's clock, relative to start) the expert stops publishing.
 #[derive(Debug, Clone, Copy)]
 pub struct StallAfter {
+    /// Time after the run's start, ns.
     pub after_ns: u64,
 }
 
 /// One expert on its own thread.
 pub struct ExpertWorker {
+    /// What the report calls it: `index:kind`.
     pub name: String,
+    /// The expert model.
     pub runner: ExpertRunner,
+    /// Its camera's frames, from the camera thread.
     pub frames: Reader<CameraFrame>,
+    /// Its outputs, to the policy thread.
     pub out: Writer<ExpertOutput>,
     /// Minimum time between runs (0: as fast as frames come).
     pub period_ns: u64,
     /// Robustness probe: σ of N(0, σ²) added to the head and embedding (0: off).
     pub perturb_sigma: f32,
+    /// Seed of the robustness probe's noise (one stream per expert).
     pub seed: u64,
+    /// Fault injection: stop publishing from a time on; None: off.
     pub stall: Option<StallAfter>,
     /// Optional record of every published output (`midmoe eval`); None: off.
     pub record: Option<ExpertRecorder>,
 }
 
+/// What an expert thread measured, handed back when it stops.
 #[derive(Debug)]
 pub struct ExpertStats {
+    /// The expert's name (from [`ExpertWorker::name`]).
     pub name: String,
+    /// Outputs published.
     pub runs: u64,
+    /// Frames the model failed on: nothing published.
     pub errors: u64,
+    /// Per published output: model run, perturbation and publish, ns.
     pub run_ns: LatencyRecorder,
     /// The record of published outputs, if one was attached.
     pub record: Option<ExpertRecorder>,
 }
 
 impl ExpertWorker {
+    /// Runs the expert on each new frame, at most once per `period_ns`, until `stop` is
+    /// set. `start_ns` is the run's start (for [`StallAfter`]); `runs` is set to the outputs
+    /// published so far; `capacity` sizes the latency recorder.
     pub fn run(
         mut self,
         clock: &dyn Clock,
