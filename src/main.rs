@@ -16,16 +16,11 @@ fn main() -> ExitCode {
     match cli::dispatch(args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            let mut shown = e.to_string();
-            eprintln!("error: {shown}");
+            // Every error says what failed; its causes follow, one per line.
+            eprintln!("error: {e}");
             let mut source = std::error::Error::source(&e);
             while let Some(s) = source {
-                // Most errors print their cause in their own message: say each thing once.
-                let text = s.to_string();
-                if !shown.contains(&text) {
-                    eprintln!("  caused by: {text}");
-                }
-                shown = text;
+                eprintln!("  caused by: {s}");
                 source = s.source();
             }
             ExitCode::FAILURE

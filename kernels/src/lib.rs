@@ -1,4 +1,5 @@
 #![doc = include_str!("../README.md")]
+#![warn(missing_docs)]
 // Kernels take shapes, inputs, outputs and scratch as separate arguments on purpose: no
 // per-call structs to build on the hot path.
 #![allow(clippy::too_many_arguments)]

@@ -16,18 +16,30 @@ use crate::plan::{InputId, Op, Plan, Storage, TensorId};
 /// Why a run could not start.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ExecError {
+    /// The plan has no input of this name.
     #[error("no input named {0}")]
     UnknownInput(String),
+    /// The input id is not one of this plan's (it was resolved on another plan).
     #[error("no input {} in this plan (an id resolved on a plan with other inputs)", .0.index())]
     NoInput(InputId),
+    /// An input has the wrong number of values.
     #[error("input {name}: {got} values, the plan needs {want}")]
     InputLength {
+        /// The input's name.
         name: String,
+        /// The values given.
         got: usize,
+        /// The values the plan needs.
         want: usize,
     },
+    /// An input holds a NaN or infinity.
     #[error("input {name} holds a non-finite value at {index}")]
-    NonFinite { name: String, index: usize },
+    NonFinite {
+        /// The input's name.
+        name: String,
+        /// The index of the first non-finite value.
+        index: usize,
+    },
 }
 
 /// A plan bound to its arena.

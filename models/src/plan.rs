@@ -457,24 +457,51 @@ impl Op {
 /// Why a plan could not be built.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum PlanError {
+    /// An op's operand shapes do not fit it.
     #[error("op {index} ({op}): {reason}")]
     Shape {
+        /// The op's index in the plan.
         index: usize,
+        /// The op.
         op: String,
+        /// What does not fit.
         reason: String,
     },
+    /// An op writes a weight or an input.
     #[error("op {index} writes {name}, which is a weight or an input")]
-    WritesReadOnly { index: usize, name: String },
+    WritesReadOnly {
+        /// The op's index in the plan.
+        index: usize,
+        /// The tensor written.
+        name: String,
+    },
+    /// An op writes a tensor it also reads (ops are not in place).
     #[error("op {index} writes {name}, which it also reads")]
-    InPlace { index: usize, name: String },
+    InPlace {
+        /// The op's index in the plan.
+        index: usize,
+        /// The tensor both read and written.
+        name: String,
+    },
+    /// An op reads a tensor no earlier op writes.
     #[error("op {index} reads {name} before anything writes it")]
-    ReadBeforeWrite { index: usize, name: String },
+    ReadBeforeWrite {
+        /// The op's index in the plan.
+        index: usize,
+        /// The tensor read.
+        name: String,
+    },
+    /// A weight's value count does not match its shape.
     #[error("weight {name}: {got} values for shape {shape:?}")]
     WeightLength {
+        /// The weight's name.
         name: String,
+        /// Its declared shape.
         shape: Vec<usize>,
+        /// The values given.
         got: usize,
     },
+    /// No tensor of this name.
     #[error("no tensor named {0}")]
     Unknown(String),
 }

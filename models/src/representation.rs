@@ -26,14 +26,24 @@ use crate::config::{KEYPOINTS, RepresentationKind, TRACE_POINTS};
 /// Why a head tensor could not be decoded.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum RepresentationError {
+    /// A head tensor has the wrong number of values.
     #[error("{kind} head: {got} values, expected {want}")]
     Length {
+        /// The head's kind.
         kind: &'static str,
+        /// Its length.
         got: usize,
+        /// The length its kind needs.
         want: usize,
     },
+    /// A head tensor holds a NaN or infinity.
     #[error("{kind} head: non-finite value at {index}")]
-    NonFinite { kind: &'static str, index: usize },
+    NonFinite {
+        /// The head's kind.
+        kind: &'static str,
+        /// The index of the first non-finite value.
+        index: usize,
+    },
 }
 
 /// An axis-aligned 2-D box in pixels.

@@ -21,10 +21,13 @@ pub const BN_EPS: f64 = 1e-5;
 /// Why a model could not be built.
 #[derive(Debug, thiserror::Error)]
 pub enum BuildError {
+    /// A weight could not be loaded.
     #[error(transparent)]
     Weights(#[from] WeightError),
+    /// The plan could not be built.
     #[error(transparent)]
     Plan(#[from] PlanError),
+    /// The model description is invalid; holds why.
     #[error("invalid model: {0}")]
     Invalid(String),
 }

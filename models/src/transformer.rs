@@ -26,15 +26,19 @@ pub trait WeightSource {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("weight {name}: {reason}")]
 pub struct WeightError {
+    /// The weight's name.
     pub name: String,
+    /// Why it could not be given.
     pub reason: String,
 }
 
 /// Why a plan could not be built.
 #[derive(Debug, thiserror::Error)]
 pub enum BuildError {
+    /// A weight could not be given.
     #[error(transparent)]
     Weight(#[from] WeightError),
+    /// The plan could not be built.
     #[error(transparent)]
     Plan(#[from] PlanError),
     /// A trunk or expert (the ResNet builders' error, weights included).

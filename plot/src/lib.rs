@@ -14,6 +14,7 @@
 //! bitmap backend, encoder and histogram builds in 95 s (34 s CPU) into 1.49 MB, pulls in
 //! `image` 0.24 and a second `png`, and draws text only from a TTF we would have to ship (no
 //! system fonts: 343 kB of DejaVu Sans Mono embedded). The 5×7 font here needs neither.
+#![warn(missing_docs)]
 
 mod font;
 mod histogram;

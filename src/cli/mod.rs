@@ -144,50 +144,95 @@ fn return_delay_units(us: u32) -> Result<u8, CliError> {
     Ok((us / 2) as u8)
 }
 
-/// Everything a subcommand can fail with.
+/// Everything a subcommand can fail with. Each variant says what failed; its cause is the
+/// error's `source()`, which `main` prints as `caused by:` lines.
 #[derive(Debug, thiserror::Error)]
 pub enum CliError {
+    /// A bad argument or option; the text names it.
     #[error("{0}")]
     Argument(String),
-    #[error("arm description: {0}")]
-    Arm(#[source] ArmError),
-    #[error("simulator: {0}")]
-    Sim(#[source] SimError),
-    #[error("bus: {0}")]
-    Transport(#[source] TransportError),
-    #[error("driver: {0}")]
-    Driver(#[source] DriverError),
-    #[error("weights: {0}")]
-    Weights(String),
-    #[error("model: {0}")]
-    Model(#[source] models::config::ConfigError),
-    #[error("bus cycle: {0}")]
-    BusCycle(#[source] runtime::bus_cycle::BusCycleError),
-    #[error("eval: {0}")]
+    /// The arm description.
+    #[error("arm description")]
+    Arm(#[from] ArmError),
+    /// The simulated servo bus.
+    #[error("simulator")]
+    Sim(#[from] SimError),
+    /// A bus device.
+    #[error("bus")]
+    Transport(#[from] TransportError),
+    /// The servo driver.
+    #[error("driver")]
+    Driver(#[from] DriverError),
+    /// A checkpoint.
+    #[error("weights")]
+    Weights(#[from] models::weights::WeightError),
+    /// The model's parameter list.
+    #[error("model parameters")]
+    Spec(#[from] models::transformer::BuildError),
+    /// The model's config.
+    #[error("model")]
+    Model(#[from] models::config::ConfigError),
+    /// Building or running the policy.
+    #[error("policy")]
+    Policy(#[from] models::policy::PolicyError),
+    /// `midmoe bus-cycle`.
+    #[error("bus cycle")]
+    BusCycle(#[from] runtime::bus_cycle::BusCycleError),
+    /// `midmoe eval`.
+    #[error("eval")]
     Eval(#[from] midmoe_eval::EvalError),
-    #[error("{0}")]
-    Calibration(#[source] models::calibration::CalibrationFileError),
+    /// An int8 calibration file.
+    #[error("calibration file")]
+    Calibration(#[from] models::calibration::CalibrationFileError),
+    /// `midmoe relabel` / `midmoe weights`.
     #[error(transparent)]
-    Dataset(midmoe_dataset::DatasetError),
+    Dataset(#[from] midmoe_dataset::DatasetError),
+    /// Placing the policy on its backend.
     #[error("policy")]
     Placement(#[from] models::policy::placement::PlacementError<models::policy::PolicyError>),
+    /// A run of the whole system.
     #[error(transparent)]
     Launch(#[from] runtime::launch::LaunchError),
+    /// A `--bus` spec.
     #[error("--bus")]
     Bus(#[source] runtime::launch::arms::BadBusSpec),
+    /// A named module of the model.
     #[error(transparent)]
-    Module(models::modules::ModulePlanError),
+    Module(#[from] models::modules::ModulePlanError),
+    /// Measuring an int8 expert.
     #[error("int8 expert")]
-    Int8(#[source] models::quant::Int8MeasureError),
+    Int8(#[from] models::quant::Int8MeasureError),
+    /// Opening the wgpu device.
+    #[error("wgpu")]
+    Gpu(#[from] kernels::gpu::GpuError),
+    /// `midmoe bench`.
     #[error("bench")]
-    Bench(#[source] models::bench::BenchError),
+    Bench(#[from] models::bench::BenchError),
+    /// Writing an output file.
     #[error("{flag} {}", path.display())]
     Write {
+        /// The flag that named the file.
         flag: &'static str,
+        /// The file.
         path: PathBuf,
+        /// Why.
         #[source]
         source: output::WriteError,
     },
+}
+
+/// A built-in model or config TOML, with the checkpoint at `weights` or, without one, the
+/// deterministic seeded weights.
+fn load_model(
+    model: &str,
+    weights: Option<&std::path::Path>,
+) -> Result<(models::config::ModelConfig, models::weights::WeightSet), CliError> {
+    let cfg = models::config::ModelConfig::load(model)?;
+    let ws = match weights {
+        Some(path) => models::weights::WeightSet::load(path)?,
+        None => models::weights::WeightSet::deterministic(&models::policy::policy_spec(&cfg)?),
+    };
+    Ok((cfg, ws))
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {

@@ -47,7 +47,7 @@ impl Backend {
     /// Opens the device when wgpu may be used: `Auto` falls back to the CPU (the choice
     /// says why), `Wgpu` without an adapter is an error.
     fn choose(self) -> Result<Choice, CliError> {
-        kernels::gpu::choose(self.pref()).map_err(|e| CliError::Argument(format!("wgpu: {e}")))
+        Ok(kernels::gpu::choose(self.pref())?)
     }
 }
 
@@ -64,20 +64,8 @@ pub struct ModelArgs {
 
 impl ModelArgs {
     fn load(&self) -> Result<(ModelConfig, WeightSet), CliError> {
-        let cfg = ModelConfig::load(&self.model).map_err(CliError::Model)?;
-        let ws = match &self.weights {
-            Some(path) => WeightSet::load(path).map_err(|e| CliError::Weights(e.to_string()))?,
-            None => {
-                let spec = policy_spec(&cfg).map_err(|e| CliError::Weights(e.to_string()))?;
-                WeightSet::deterministic(&spec)
-            }
-        };
-        Ok((cfg, ws))
+        super::load_model(&self.model, self.weights.as_deref())
     }
-}
-
-fn build_err(e: impl std::fmt::Display) -> CliError {
-    CliError::Weights(e.to_string())
 }
 
 #[derive(Debug, Args)]
@@ -89,7 +77,7 @@ pub struct InspectArgs {
 /// Parameters per module, FLOPs per inference and arena bytes.
 pub fn inspect(args: InspectArgs) -> Result<(), CliError> {
     let (cfg, ws) = args.model.load()?;
-    let spec = policy_spec(&cfg).map_err(build_err)?;
+    let spec = policy_spec(&cfg)?;
     let params = parameters_per_module(&spec);
     println!(
         "model {} ({:?} fusion, {} DDIM steps)",
@@ -298,12 +286,10 @@ fn forward_policy(cfg: &ModelConfig, ws: &WeightSet, args: &ForwardArgs) -> Resu
                 )));
             }
             actions.copy_from_slice(&noise);
-            policy.observe(&frames, &qpos).map_err(build_err)?;
-            policy.sample(&mut actions).map_err(build_err)?;
+            policy.observe(&frames, &qpos)?;
+            policy.sample(&mut actions)?;
         }
-        None => policy
-            .infer(&frames, &qpos, &mut actions)
-            .map_err(build_err)?,
+        None => policy.infer(&frames, &qpos, &mut actions)?,
     }
     if let Some(path) = args.outputs.first() {
         NpyArray::from_f32(&[cfg.action.chunk, cfg.action.dim], &actions)
@@ -423,7 +409,7 @@ pub fn quantize(args: QuantizeArgs) -> Result<(), CliError> {
     if let Some(path) = &args.out {
         // The whole policy's calibration (experts and, where the config says so, the camera
         // trunks), as `midmoe run --calibration` reads it.
-        let policy = Policy::new(&cfg, &ws, &calib_views, 0).map_err(build_err)?;
+        let policy = Policy::new(&cfg, &ws, &calib_views, 0)?;
         policy
             .calibration()
             .save(path)

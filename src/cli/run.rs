@@ -298,14 +298,7 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
     // Before anything is loaded or opened.
     launch_cfg.check_weights(&origin)?;
 
-    let cfg = ModelConfig::load(&model).map_err(CliError::Model)?;
-    let ws = match &weights {
-        Some(path) => WeightSet::load(path).map_err(|e| CliError::Weights(e.to_string()))?,
-        None => {
-            let spec = policy_spec(&cfg).map_err(|e| CliError::Weights(e.to_string()))?;
-            WeightSet::deterministic(&spec)
-        }
-    };
+    let (cfg, ws) = super::load_model(&model, weights.as_deref())?;
     let sys = &launch_cfg.system;
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
     let start = clock.now_ns();

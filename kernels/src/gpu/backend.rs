@@ -19,15 +19,24 @@ pub enum BackendPref {
 /// Why the CPU backend was chosen.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum CpuReason {
+    /// The CPU backend was asked for explicitly.
     #[error("the CPU backend was requested")]
     Requested,
+    /// The adapter wgpu opened is a CPU (software) adapter.
     #[error("adapter is {name} (a CPU adapter)")]
-    CpuAdapter { name: String },
+    CpuAdapter {
+        /// The adapter's name.
+        name: String,
+    },
+    /// The adapter wgpu opened is of another non-GPU type (virtual or other).
     #[error("adapter is {name} (a {kind:?} adapter, not a real GPU)")]
     NotAGpu {
+        /// The adapter's name.
         name: String,
+        /// Its device type.
         kind: wgpu::DeviceType,
     },
+    /// No GPU device could be opened; holds why.
     #[error("no adapter: {0}")]
     NoGpu(GpuError),
 }
@@ -98,6 +107,7 @@ impl std::str::FromStr for BackendPref {
     }
 }
 
+/// A backend name other than `auto`, `cpu` or `wgpu`; holds the name given.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("unknown backend {0:?} (expected auto, cpu or wgpu)")]
 pub struct UnknownBackend(pub String);

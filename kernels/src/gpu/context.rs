@@ -6,28 +6,61 @@ use std::sync::{Arc, Mutex, PoisonError};
 /// Why the GPU backend cannot do what was asked.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum GpuError {
+    /// wgpu found no Vulkan, Metal or DX12 adapter.
     #[error("wgpu found no Vulkan, Metal or DX12 adapter")]
     NoAdapter,
+    /// The adapter refused the device request; holds wgpu's message.
     #[error("requesting the device failed: {0}")]
     RequestDevice(String),
+    /// A WGSL shader failed to compile.
     #[error("shader {name} failed to compile: {message}")]
-    Shader { name: String, message: String },
+    Shader {
+        /// The shader's name.
+        name: String,
+        /// The compiler's message.
+        message: String,
+    },
+    /// wgpu reported a validation error.
     #[error("wgpu rejected {what}: {message}")]
-    Validation { what: String, message: String },
+    Validation {
+        /// What wgpu rejected.
+        what: String,
+        /// wgpu's message.
+        message: String,
+    },
+    /// The device ran out of memory.
     #[error("the device is out of memory")]
     OutOfMemory,
+    /// The device was lost; holds wgpu's reason.
     #[error("the device was lost: {0}")]
     DeviceLost(String),
+    /// Mapping the readback buffer failed; holds wgpu's message.
     #[error("mapping the readback buffer failed: {0}")]
     Map(String),
+    /// A buffer is larger than the device allows.
     #[error("a buffer of {bytes} bytes exceeds the device's limit of {limit} bytes")]
-    TooLarge { bytes: u64, limit: u64 },
+    TooLarge {
+        /// The buffer's size, in bytes.
+        bytes: u64,
+        /// The device's limit, in bytes.
+        limit: u64,
+    },
+    /// The GPU backend has no lowering for an op yet.
     #[error("the GPU backend does not lower op {op} yet")]
-    Unsupported { op: String },
+    Unsupported {
+        /// The op's name.
+        op: String,
+    },
+    /// A kernel's params could not be built.
     #[error(transparent)]
     Params(#[from] super::ops::conv::ParamsError),
+    /// The device did not finish its work in time.
     #[error("the device did not finish within {seconds} s")]
-    Timeout { seconds: u64 },
+    Timeout {
+        /// How long was waited, in seconds.
+        seconds: u64,
+    },
+    /// Per-kernel timing was asked for, but the adapter has no timestamp queries.
     #[error("the adapter has no timestamp queries, so per-kernel timing is unavailable")]
     NoTimestamps,
 }

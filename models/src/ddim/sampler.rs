@@ -8,11 +8,15 @@ use super::{DdimError, DdimScheduler, NoiseSource, StepOptions};
 /// A failed loop: the scheduler rejected something, or the model closure failed.
 #[derive(Debug, Error)]
 pub enum LoopError<E> {
+    /// The scheduler rejected a config, buffer or step.
     #[error(transparent)]
     Ddim(#[from] DdimError),
+    /// The model closure failed.
     #[error("the denoiser failed at timestep {timestep}")]
     Model {
+        /// The timestep being denoised.
         timestep: i64,
+        /// The closure's error.
         #[source]
         source: E,
     },

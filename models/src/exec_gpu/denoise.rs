@@ -29,20 +29,34 @@ pub struct DenoiseLoop<'a> {
 /// Why a denoise loop cannot be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DenoiseLoopError {
+    /// The GPU backend failed.
     #[error(transparent)]
     Gpu(#[from] GpuError),
+    /// The scheduler rejected its config or timesteps.
     #[error(transparent)]
     Ddim(#[from] DdimError),
+    /// A tensor the loop needs is not in the plan.
     #[error("the plan has no {what} tensor named {name}")]
-    Missing { what: &'static str, name: String },
+    Missing {
+        /// Its role (input or output).
+        what: &'static str,
+        /// The name looked up.
+        name: String,
+    },
+    /// A tensor or buffer has the wrong number of values.
     #[error("{what} has {got} values, the loop needs {want}")]
     Length {
+        /// Which one.
         what: &'static str,
+        /// Its length.
         got: usize,
+        /// The length the loop needs.
         want: usize,
     },
+    /// `eta > 0` was asked for; holds that eta.
     #[error("the device loop supports deterministic DDIM (eta = 0) only, got eta = {0}")]
     Stochastic(f32),
+    /// Dynamic thresholding was asked for.
     #[error("the device loop does not implement dynamic thresholding")]
     Thresholding,
 }

@@ -33,21 +33,46 @@ pub use trace::{Horizon, TracePoint, achieved_trace};
 /// Why a geometric quantity could not be computed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum GeometryError {
+    /// A joint-position vector has the wrong length.
     #[error("qpos has {got} values, expected {want} (ALOHA layout)")]
-    QposLength { got: usize, want: usize },
+    QposLength {
+        /// Its length.
+        got: usize,
+        /// The ALOHA layout's length.
+        want: usize,
+    },
+    /// An input holds a NaN or infinity.
     #[error("non-finite value in {what}")]
-    NonFinite { what: &'static str },
+    NonFinite {
+        /// Which input.
+        what: &'static str,
+    },
+    /// A point does not project: it is at or behind the camera's image plane.
     #[error("point is at or behind camera {camera} (depth {depth} m along its optical axis)")]
-    BehindCamera { camera: String, depth: f64 },
+    BehindCamera {
+        /// The camera's name.
+        camera: String,
+        /// The point's depth along the optical axis, in metres.
+        depth: f64,
+    },
     /// An episode with no frames, or a horizon with no points.
     #[error("empty trajectory (an episode without frames or a horizon without points)")]
     EmptyTrajectory,
+    /// A trace stride of 0 was asked for.
     #[error("trace stride must be at least 1 timestep")]
     ZeroStride,
+    /// A frame index is past the episode's end.
     #[error("frame {t} is past the episode's end ({len} frames)")]
-    FrameOutOfRange { t: usize, len: usize },
+    FrameOutOfRange {
+        /// The frame index asked for.
+        t: usize,
+        /// The episode's length, in frames.
+        len: usize,
+    },
+    /// The rig has no camera of this name.
     #[error("unknown camera {0:?}")]
     UnknownCamera(String),
+    /// The rig config is invalid; holds why.
     #[error("bad rig config: {0}")]
     BadConfig(String),
 }

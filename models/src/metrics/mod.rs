@@ -81,11 +81,26 @@ pub enum MetricError {
     EmptyTrajectory,
     /// A trace's points and τ's must correspond one to one.
     #[error("expert trace has {expert} points, achieved trajectory {achieved}")]
-    LengthMismatch { expert: usize, achieved: usize },
+    LengthMismatch {
+        /// The expert trace's points.
+        expert: usize,
+        /// The achieved trajectory's points.
+        achieved: usize,
+    },
+    /// An input holds a NaN or infinity.
     #[error("non-finite value in {what}")]
-    NonFinite { what: &'static str },
+    NonFinite {
+        /// Which input.
+        what: &'static str,
+    },
+    /// A quantity that must not be negative is.
     #[error("negative {what}: {value}")]
-    Negative { what: &'static str, value: f64 },
+    Negative {
+        /// Which quantity.
+        what: &'static str,
+        /// Its value.
+        value: f64,
+    },
     /// No adherence is defined for this kind (where one is required).
     #[error("no adherence is defined for {0:?}")]
     Unsupported(RepresentationKind),
@@ -94,13 +109,23 @@ pub enum MetricError {
     NonPositiveBaseline(f64),
     /// λ_E ∝ 1 / max adherence needs a positive, finite maximum.
     #[error("scale λ for {kind:?}: max adherence {max} must be positive and finite")]
-    NonPositiveMax { kind: RepresentationKind, max: f32 },
+    NonPositiveMax {
+        /// The representation kind.
+        kind: RepresentationKind,
+        /// Its max adherence.
+        max: f32,
+    },
     /// A mean over nothing.
     #[error("no samples")]
     NoSamples,
     /// Predicted and recorded actions differ in length.
     #[error("predicted action has {predicted} values, recorded {recorded}")]
-    ActionLength { predicted: usize, recorded: usize },
+    ActionLength {
+        /// The predicted action's length.
+        predicted: usize,
+        /// The recorded action's length.
+        recorded: usize,
+    },
     /// Projecting a representation's 3-D point failed.
     #[error(transparent)]
     Geometry(#[from] GeometryError),

@@ -102,17 +102,24 @@ impl Int8Kernel {
 /// Why weights could not be packed for a convolution.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum Int8PackError {
+    /// The weights were quantised for another shape.
     #[error(
         "weights for {got_out_c} channels × depth {got_k}, the conv needs {want_out_c} × {want_k}"
     )]
     Shape {
+        /// Output channels of the weights given.
         got_out_c: usize,
+        /// Reduction depth of the weights given.
         got_k: usize,
+        /// Output channels the conv needs.
         want_out_c: usize,
+        /// Reduction depth the conv needs.
         want_k: usize,
     },
+    /// The conv's window does not fit its input, or its stride is 0: no output.
     #[error("the conv's window does not fit its input (or stride 0)")]
     Empty,
+    /// The conv's padded input is too large for 32-bit offsets.
     #[error("the conv's padded input is too large for 32-bit offsets")]
     TooLarge,
 }

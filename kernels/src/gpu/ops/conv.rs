@@ -36,16 +36,26 @@ pub(crate) const HAS_RESIDUAL: u32 = 2;
 pub enum ParamsError {
     /// A tensor ends past what a u32 word index reaches.
     #[error("{what} ends at word {end}, past the 32-bit word index range")]
-    TooLarge { what: &'static str, end: u64 },
+    TooLarge {
+        /// Which tensor.
+        what: &'static str,
+        /// The word just past its end.
+        end: u64,
+    },
     /// The int8 weights were quantised for another shape.
     #[error(
         "int8 weights are {out_c}×{k} (k padded to {k_padded}), the conv needs {want_out_c}×{want_k}"
     )]
     WeightsMismatch {
+        /// Output channels the weights were quantised for.
         out_c: usize,
+        /// Reduction depth the weights were quantised for.
         k: usize,
+        /// That depth after padding.
         k_padded: usize,
+        /// Output channels the conv needs.
         want_out_c: usize,
+        /// Reduction depth the conv needs.
         want_k: usize,
     },
 }
