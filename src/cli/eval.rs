@@ -12,8 +12,7 @@ use clap::Args;
 use midmoe_eval::{DEFAULT_SUCCESS_RADIUS_M, EvalOptions};
 use models::metrics::SEED_LAMBDA_DEPTH;
 
-use super::CliError;
-use super::model_cmds::Backend;
+use super::{Backend, CliError};
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {

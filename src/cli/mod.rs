@@ -59,6 +59,40 @@ enum Command {
     Eval(Box<eval::EvalArgs>),
 }
 
+/// Which backend runs the models (`--backend`, and `backend` in `run --config`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Backend {
+    /// wgpu on a real GPU (discrete or integrated), the CPU otherwise.
+    Auto,
+    /// The CPU kernels.
+    Cpu,
+    /// wgpu on any adapter, CPU adapters (lavapipe) included.
+    Wgpu,
+}
+
+impl Backend {
+    /// The kernels' backend preference.
+    pub(crate) fn pref(self) -> kernels::gpu::BackendPref {
+        match self {
+            Backend::Auto => kernels::gpu::BackendPref::Auto,
+            Backend::Cpu => kernels::gpu::BackendPref::Cpu,
+            Backend::Wgpu => kernels::gpu::BackendPref::Wgpu,
+        }
+    }
+
+    /// The word `--backend` takes for it.
+    pub(crate) fn word(self) -> String {
+        self.to_possible_value()
+            .map_or_else(String::new, |v| v.get_name().to_owned())
+    }
+
+    /// The backend a word names, as `--backend` parses it.
+    pub(crate) fn from_word(s: &str) -> Result<Self, CliError> {
+        <Self as ValueEnum>::from_str(s, false)
+            .map_err(|_| CliError::Argument(format!("backend {s:?}: expected auto, cpu or wgpu")))
+    }
+}
+
 /// Which arm layout, shared by the subcommands.
 #[derive(Debug, Clone, Args)]
 struct ArmArgs {

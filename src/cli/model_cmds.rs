@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use clap::{Args, ValueEnum};
-use kernels::gpu::{BackendPref, Choice};
+use clap::Args;
+use kernels::gpu::Choice;
 use models::calibration::CalibrationFile;
 use models::config::ModelConfig;
 use models::exec_cpu::CpuExecutor;
@@ -18,32 +18,13 @@ use models::policy::{Frame, Policy, policy_spec};
 use models::quant::measure_int8_expert;
 use models::weights::WeightSet;
 
-use super::CliError;
+use super::{Backend, CliError};
 
 mod bench;
 mod bench_system;
 pub use bench::{BenchArgs, bench};
 
-/// Which backend runs the models.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum Backend {
-    /// wgpu on a real GPU (discrete or integrated), the CPU otherwise.
-    Auto,
-    Cpu,
-    /// wgpu on any adapter, CPU adapters (lavapipe) included.
-    Wgpu,
-}
-
 impl Backend {
-    /// The kernels' backend preference.
-    pub(crate) fn pref(self) -> BackendPref {
-        match self {
-            Backend::Auto => BackendPref::Auto,
-            Backend::Cpu => BackendPref::Cpu,
-            Backend::Wgpu => BackendPref::Wgpu,
-        }
-    }
-
     /// Opens the device when wgpu may be used: `Auto` falls back to the CPU (the choice
     /// says why), `Wgpu` without an adapter is an error.
     fn choose(self) -> Result<Choice, CliError> {

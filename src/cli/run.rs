@@ -11,9 +11,6 @@ use clap::Args;
 use firmware_bridge::arm::ArmDescription;
 use firmware_bridge::sim::SimStats;
 use models::calibration::CalibrationFile;
-use models::config::ModelConfig;
-use models::policy::policy_spec;
-use models::weights::WeightSet;
 use runtime::chunk::Blend;
 use runtime::clock::{Clock, MonotonicClock};
 use runtime::launch::policy::{Calibration, build_policy};
@@ -26,9 +23,8 @@ use runtime::system::SystemConfig;
 use runtime::system::policy_thread::OnStale;
 use serde::Deserialize;
 
-use super::model_cmds::Backend;
 use super::output::write_json;
-use super::{CliError, FaultArgs};
+use super::{Backend, CliError, FaultArgs};
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -134,17 +130,6 @@ fn arg_err(e: impl std::fmt::Display) -> CliError {
     CliError::Argument(e.to_string())
 }
 
-fn backend_of(s: &str) -> Result<Backend, CliError> {
-    match s {
-        "auto" => Ok(Backend::Auto),
-        "cpu" => Ok(Backend::Cpu),
-        "wgpu" => Ok(Backend::Wgpu),
-        _ => Err(CliError::Argument(format!(
-            "backend {s:?}: expected auto, cpu or wgpu"
-        ))),
-    }
-}
-
 pub fn run(args: RunArgs) -> Result<(), CliError> {
     let (done, report_path) = run_report(args)?;
     print!("{}", done.report.table());
@@ -247,7 +232,7 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
     let calibration_file = args.calibration.clone().or(file.calibration);
     let backend = match (args.backend, &file.backend) {
         (Some(b), _) => b,
-        (None, Some(s)) => backend_of(s)?,
+        (None, Some(s)) => Backend::from_word(s)?,
         (None, None) => Backend::Auto,
     };
     let report_path = args.report.clone().or(file.report);

@@ -15,7 +15,7 @@ use clap::Parser;
 use midmoe_plot::{LatencyRow, latency_chart_png};
 use runtime::telemetry::Component;
 
-use super::Backend;
+use crate::cli::Backend;
 use crate::cli::CliError;
 use crate::cli::output::{png_result, write_json};
 use crate::cli::run::{RunArgs, run_report};
@@ -72,14 +72,6 @@ pub fn check_output(flag: &str, path: &Path) -> Result<(), CliError> {
     }
 }
 
-fn backend_word(b: Backend) -> &'static str {
-    match b {
-        Backend::Auto => "auto",
-        Backend::Cpu => "cpu",
-        Backend::Wgpu => "wgpu",
-    }
-}
-
 /// The JSON figures of one component in `midmoe bench --json`.
 fn component_json(c: &Component) -> serde_json::Value {
     serde_json::json!({"p50_ms": c.p50_ms, "p99_ms": c.p99_ms, "max_ms": c.max_ms})
@@ -101,7 +93,7 @@ pub fn bench_system(b: &SystemBench<'_>) -> Result<(), CliError> {
         "--duration".into(),
         b.duration_s.to_string().into(),
         "--backend".into(),
-        backend_word(b.backend).into(),
+        b.backend.word().into(),
     ];
     if let Some(w) = b.weights {
         words.push("--weights".into());
