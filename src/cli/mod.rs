@@ -64,7 +64,7 @@ enum Command {
 pub enum Backend {
     /// wgpu on a real GPU (discrete or integrated), the CPU otherwise.
     Auto,
-    /// The CPU kernels.
+    // No doc comment: clap would print it in every --help (pinned by tests/cli_surface.rs).
     Cpu,
     /// wgpu on any adapter, CPU adapters (lavapipe) included.
     Wgpu,
