@@ -123,7 +123,9 @@ pub fn arm_name(i: usize, n: usize) -> String {
 }
 
 /// Brings up one arm per spec. `fifo_priority`: the simulators' SCHED_FIFO priority (they
-/// stand in for servos, which never wait for the host's CPU).
+/// stand in for servos, which never wait for the host's CPU). If an arm does not come up,
+/// the arms already up have their torque turned off (when `torque_off_at_exit`) before the
+/// error returns, as a run's end would.
 pub fn bring_up_arms(
     specs: &[BusSpec],
     arm: &ArmDescription,
@@ -137,47 +139,70 @@ pub fn bring_up_arms(
     };
     for (i, spec) in specs.iter().enumerate() {
         let name = arm_name(i, specs.len());
-        let mut last = None;
-        for _ in 0..BRING_UP_ATTEMPTS {
-            // A device that cannot be opened does not open on a second try.
-            let (transport, pty, host_latency) = open(spec, arm, sim, i, fifo_priority)?;
-            let config = DriverConfig {
-                return_delay_us: 0,
-                host_latency,
-                ..DriverConfig::default()
-            };
-            let driver = Driver::new(transport, config).map_err(|source| LaunchError::Driver {
-                arm: name.clone(),
-                source,
-            })?;
-            match ArmBus::bring_up(driver, arm.clone(), SyncReadMode::Fast, torque_off_at_exit) {
-                Ok((bus, initial)) => {
-                    arms.ready.push(ReadyArm {
-                        name: name.clone(),
-                        bus,
-                        initial,
-                    });
-                    arms.sims.extend(pty);
-                    last = None;
-                    break;
-                }
-                Err(e) => {
-                    if let Some(pty) = pty {
-                        let _ = pty.stop();
-                    }
-                    let retry = e.is_retryable();
-                    last = Some(e);
-                    if !retry {
-                        break;
-                    }
-                }
+        match bring_up_one(spec, arm, sim, i, &name, torque_off_at_exit, fifo_priority) {
+            Ok((ready, pty)) => {
+                arms.ready.push(ready);
+                arms.sims.extend(pty);
             }
-        }
-        if let Some(source) = last {
-            return Err(LaunchError::BringUp { arm: name, source });
+            Err(e) => {
+                if torque_off_at_exit {
+                    for ready in &mut arms.ready {
+                        let _ = ready.bus.torque_off();
+                    }
+                }
+                return Err(e);
+            }
         }
     }
     Ok(arms)
+}
+
+/// One arm, with [`BRING_UP_ATTEMPTS`] for a lost reply; its simulator if it has one.
+fn bring_up_one(
+    spec: &BusSpec,
+    arm: &ArmDescription,
+    sim: &SimOptions,
+    i: usize,
+    name: &str,
+    torque_off_at_exit: bool,
+    fifo_priority: Option<u8>,
+) -> Result<(ReadyArm, Option<PtySim>), LaunchError> {
+    let mut attempt = 0;
+    loop {
+        attempt += 1;
+        // A device that cannot be opened does not open on a second try.
+        let (transport, pty, host_latency) = open(spec, arm, sim, i, fifo_priority)?;
+        let config = DriverConfig {
+            return_delay_us: 0,
+            host_latency,
+            ..DriverConfig::default()
+        };
+        let driver = Driver::new(transport, config).map_err(|source| LaunchError::Driver {
+            arm: name.to_owned(),
+            source,
+        })?;
+        match ArmBus::bring_up(driver, arm.clone(), SyncReadMode::Fast, torque_off_at_exit) {
+            Ok((bus, initial)) => {
+                let ready = ReadyArm {
+                    name: name.to_owned(),
+                    bus,
+                    initial,
+                };
+                return Ok((ready, pty));
+            }
+            Err(source) => {
+                if let Some(pty) = pty {
+                    let _ = pty.stop();
+                }
+                if !source.is_retryable() || attempt >= BRING_UP_ATTEMPTS {
+                    return Err(LaunchError::BringUp {
+                        arm: name.to_owned(),
+                        source,
+                    });
+                }
+            }
+        }
+    }
 }
 
 type Opened = (Box<dyn Transport>, Option<PtySim>, Duration);
