@@ -6,9 +6,9 @@
 
 use std::sync::Arc;
 
-use kernels::cpu::conv::int8_packed::{self, PackedInt8Conv};
-use kernels::cpu::conv::prepared::PreparedConv;
-use kernels::cpu::conv::{gemm, int8};
+use kernels::cpu::conv::form::F32Conv;
+use kernels::cpu::conv::int8;
+use kernels::cpu::conv::int8_packed::{self, Int8Kernel, PackedInt8Conv};
 use kernels::cpu::{attention, elementwise, layout, linear, norm, pool};
 
 use crate::plan::{InputId, Op, Plan, Storage, TensorId};
@@ -49,66 +49,70 @@ pub struct CpuExecutor {
     arena: Vec<f32>,
     scratch: Vec<f32>,
     scratch_u8: Vec<u8>,
-    /// Per op: its int8 weights packed for [`int8_packed`] (`None`: other ops, or weights
-    /// the packer refused, which then run on the reference int8 kernel).
-    packed_int8: Vec<Option<PackedInt8Conv>>,
-    /// Per op: its f32 conv weights transformed for a faster algorithm where this CPU has
-    /// one (Winograd, or output-channel lanes; `None`: every other op, and convs that run
-    /// `conv2d`).
-    prepared: Vec<Option<PreparedConv>>,
+    /// Per op: its int8 weights packed for [`int8_packed`] and the micro-kernel chosen for
+    /// its shape (`None`: other ops, or weights the packer refused, which then run on the
+    /// reference int8 kernel).
+    packed_int8: Vec<Option<(PackedInt8Conv, Int8Kernel)>>,
+    /// Per op: the f32 conv's form chosen for its shape ([`crate::tuning`]), with any
+    /// weights it transformed at load (`None`: every other op).
+    f32_convs: Vec<Option<F32Conv>>,
 }
 
 impl CpuExecutor {
-    /// Allocates the arena and prepares the weights for this CPU's kernels (int8 packing,
-    /// Winograd transforms); no allocation happens on later runs.
+    /// Allocates the arena, chooses each convolution's form ([`crate::tuning`]: timed on
+    /// this CPU under [`crate::tuning::Selection::Measure`]) and prepares the weights for it
+    /// (int8 packing, Winograd transforms); no allocation happens on later runs.
     pub fn new(plan: Arc<Plan>) -> Self {
         let arena = vec![0.0; plan.arena_len];
-        let prepared: Vec<Option<PreparedConv>> = plan
+        // The kernels' helper thread starts before anything is timed.
+        kernels::cpu::parallel::join(|| {}, || {});
+        let f32_convs: Vec<Option<F32Conv>> = plan
             .ops
             .iter()
             .map(|op| match op {
                 Op::Conv2d { w, shape, .. } => match plan.tensor(*w).storage {
-                    Storage::Weight { offset } => plan
-                        .weights
-                        .get(offset..)
-                        .and_then(|w| PreparedConv::new(shape, w)),
+                    Storage::Weight { offset } => plan.weights.get(offset..).and_then(|w| {
+                        let form = crate::tuning::f32_form(shape, w);
+                        F32Conv::new(form, shape, w).or_else(|| {
+                            F32Conv::new(kernels::cpu::conv::form::ConvForm::Packed, shape, w)
+                        })
+                    }),
                     Storage::Activation => None,
                 },
                 _ => None,
             })
             .collect();
-        let scratch_len = prepared
+        let scratch_len = plan
+            .ops
             .iter()
-            .flatten()
-            .map(PreparedConv::scratch_len)
+            .zip(&f32_convs)
+            .filter_map(|(op, c)| match (op, c) {
+                (Op::Conv2d { shape, .. }, Some(c)) => Some(c.scratch_len(shape)),
+                _ => None,
+            })
             .fold(plan.scratch_len, usize::max);
         let scratch = vec![0.0; scratch_len];
-        let packed_int8: Vec<Option<PackedInt8Conv>> = plan
+        let packed_int8: Vec<Option<(PackedInt8Conv, Int8Kernel)>> = plan
             .ops
             .iter()
             .map(|op| match op {
-                Op::Conv2dInt8 { weights, shape, .. } => plan
-                    .quantized
-                    .get(*weights)
-                    .and_then(|w| PackedInt8Conv::new(shape, w).ok()),
+                Op::Conv2dInt8 { weights, shape, .. } => {
+                    let q = plan.quantized.get(*weights)?;
+                    let packed = PackedInt8Conv::new(shape, q).ok()?;
+                    Some((packed, crate::tuning::int8_kernel(shape, q)))
+                }
                 _ => None,
             })
             .collect();
-        let packed_scratch = packed_int8
-            .iter()
-            .flatten()
-            .map(PackedInt8Conv::scratch_len);
+        let packed_scratch = packed_int8.iter().flatten().map(|(p, _)| p.scratch_len());
         let scratch_u8 = vec![0; packed_scratch.fold(plan.scratch_u8_len, usize::max)];
-        // Start the kernels' helper thread now, so the first run that splits a kernel does not
-        // allocate it.
-        kernels::cpu::parallel::join(|| {}, || {});
         Self {
             plan,
             arena,
             scratch,
             scratch_u8,
             packed_int8,
-            prepared,
+            f32_convs,
         }
     }
 
@@ -223,9 +227,18 @@ impl CpuExecutor {
                 shape,
                 act,
                 ..
-            } => match &self.prepared[index] {
-                Some(fast) => fast.run(view(x), b.map(view), residual.map(view), act, y, scratch),
-                None => gemm::conv2d(
+            } => match &self.f32_convs[index] {
+                Some(c) => c.run(
+                    &shape,
+                    view(x),
+                    view(w),
+                    b.map(view),
+                    residual.map(view),
+                    act,
+                    y,
+                    scratch,
+                ),
+                None => kernels::cpu::conv::gemm::conv2d(
                     &shape,
                     view(x),
                     view(w),
@@ -298,7 +311,8 @@ impl CpuExecutor {
                 act,
                 ..
             } => match &self.packed_int8[index] {
-                Some(packed) => int8_packed::conv2d_int8_packed(
+                Some((packed, kernel)) => int8_packed::conv2d_int8_packed_with(
+                    *kernel,
                     packed,
                     view(x),
                     input_quant,

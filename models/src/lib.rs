@@ -22,4 +22,5 @@ pub mod quant;
 pub mod representation;
 pub mod resnet;
 pub mod transformer;
+pub mod tuning;
 pub mod weights;

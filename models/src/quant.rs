@@ -111,6 +111,10 @@ pub fn quantize(
             continue;
         };
         let weights = &plan.weights[offset..offset + desc.len()];
+        // Marked int8, but int8 only where it pays on this CPU (always, unless measuring).
+        if !crate::tuning::int8_pays(&shape, weights) {
+            continue;
+        }
         let q = QuantizedWeights::quantize(weights, shape.out_c, shape.in_c * shape.kh * shape.kw);
         out.scratch_u8_len = out
             .scratch_u8_len

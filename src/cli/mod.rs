@@ -3,6 +3,7 @@
 mod bus_cycle;
 mod dataset;
 mod eval;
+mod kernel_choice;
 mod model_cmds;
 mod output;
 mod run;
@@ -215,6 +216,9 @@ pub enum CliError {
     /// `midmoe eval`.
     #[error("eval")]
     Eval(#[from] midmoe_eval::EvalError),
+    /// A kernel tuning file.
+    #[error(transparent)]
+    Tuning(#[from] models::tuning::TuningFileError),
     /// An int8 calibration file.
     #[error("calibration file")]
     Calibration(#[from] models::calibration::CalibrationFileError),
@@ -270,6 +274,8 @@ fn load_model(
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {
+    // A misspelt tier would otherwise cap every kernel to portable in silence.
+    kernels::cpu::isa::IsaCap::from_env().map_err(|e| CliError::Argument(e.to_string()))?;
     match cli.command {
         Command::Run(args) => run::run(*args),
         Command::BusCycle(args) => bus_cycle::run(args),

@@ -18,6 +18,7 @@ use models::policy::{Frame, Policy, policy_spec};
 use models::quant::measure_int8_expert;
 use models::weights::WeightSet;
 
+use super::kernel_choice::KernelArgs;
 use super::{Backend, CliError};
 
 mod bench;
@@ -53,6 +54,10 @@ impl ModelArgs {
 pub struct InspectArgs {
     #[command(flatten)]
     model: ModelArgs,
+    /// With `--kernels` (or `--tuning`): also build the policy on the CPU and list the form
+    /// each convolution shape runs, with the timings it was chosen by.
+    #[command(flatten)]
+    kernels: KernelArgs,
 }
 
 /// Parameters per module, FLOPs per inference and arena bytes.
@@ -93,6 +98,17 @@ pub fn inspect(args: InspectArgs) -> Result<(), CliError> {
         "FLOPs per inference: {:.2} GFLOP; arena bytes (all plans): {arena}",
         flops * 1e-9
     );
+    if args.kernels.kernels.is_some() || args.kernels.tuning.is_some() {
+        let session = args.kernels.begin(&cfg, "measure")?;
+        let frames = frames_or_synthetic(&[], 0..1, cfg.cameras.count)?;
+        let views: Vec<Vec<Frame<'_>>> = frames.iter().map(frame_views).collect();
+        Policy::new(&cfg, &ws, &views, 0)?;
+        println!();
+        println!("{}", session.finish()?);
+        for line in models::tuning::describe(&models::tuning::choices()) {
+            println!("  {line}");
+        }
+    }
     Ok(())
 }
 

@@ -23,6 +23,7 @@ use runtime::system::SystemConfig;
 use runtime::system::policy_thread::OnStale;
 use serde::Deserialize;
 
+use super::kernel_choice::KernelArgs;
 use super::output::write_json;
 use super::{Backend, CliError, FaultArgs};
 
@@ -106,6 +107,8 @@ pub struct RunArgs {
     run_seed: Option<u64>,
     #[command(flatten)]
     faults: FaultArgs,
+    #[command(flatten)]
+    kernels: KernelArgs,
 }
 
 /// `--config FILE`: every option; `[run]` holds the run-time settings.
@@ -298,6 +301,7 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
         Some(file) => Calibration::File(file),
         None => Calibration::Cameras { start_ns: start },
     };
+    let kernels = args.kernels.begin(&cfg, "measure")?;
     let (policy, placement) = build_policy(
         &cfg,
         &ws,
@@ -318,6 +322,7 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
         sys.rate_hz,
         sys.blend
     );
+    println!("{}", kernels.finish()?);
     let placed = PlacedPolicy::new(policy, &placement, origin);
     let done = launch(&launch_cfg, placed, cameras, clock)?;
     Ok((done, report_path))

@@ -6,6 +6,7 @@ pub mod attention;
 pub mod conv;
 pub mod elementwise;
 pub mod image;
+pub mod isa;
 pub mod layout;
 pub mod linear;
 pub mod norm;

@@ -32,27 +32,25 @@ pub enum Isa {
 }
 
 impl Isa {
-    /// The best kernel this CPU runs (`MIDMOE_ISA=avx2|portable` caps it, for comparisons).
+    /// The best kernel this CPU runs ([`crate::cpu::isa::caps`]: `MIDMOE_ISA` caps it).
     pub fn detect() -> Self {
-        use std::sync::OnceLock;
-        static ISA: OnceLock<Isa> = OnceLock::new();
-        *ISA.get_or_init(|| {
-            let cap = std::env::var("MIDMOE_ISA").unwrap_or_default();
-            #[cfg(target_arch = "x86_64")]
-            {
-                let avx512 = std::arch::is_x86_feature_detected!("avx512f");
-                let avx2 = std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma");
-                if avx512 && cap.is_empty() {
-                    return Isa::Avx512;
-                }
-                if avx2 && cap != "portable" {
-                    return Isa::Avx2;
-                }
-            }
-            let _ = cap;
+        let caps = crate::cpu::isa::caps();
+        if caps.avx512 {
+            Isa::Avx512
+        } else if caps.avx2_fma {
+            Isa::Avx2
+        } else {
             Isa::Portable
-        })
+        }
+    }
+    /// Whether this CPU (as capped) runs the kernel.
+    pub fn runs_here(self) -> bool {
+        let caps = crate::cpu::isa::caps();
+        match self {
+            Isa::Avx512 => caps.avx512,
+            Isa::Avx2 => caps.avx2_fma,
+            Isa::Portable => true,
+        }
     }
     /// Rows of C per micro-kernel call.
     pub const fn mr(self) -> usize {

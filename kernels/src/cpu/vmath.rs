@@ -2,23 +2,10 @@
 //! GELU (erf), horizontal sums and tail masks. Every function here is `unsafe` only because
 //! it needs the `avx2`/`fma` target features: callers check [`avx2_fma`] once.
 
-/// Whether the AVX2+FMA kernels may run (a cached CPUID test; `MIDMOE_ISA=portable` turns
-/// them off, to compare against the reference kernels).
+/// Whether the AVX2+FMA kernels may run ([`super::isa::caps`]: CPUID capped by
+/// `MIDMOE_ISA`; `portable` turns them off, to compare against the reference kernels).
 pub fn avx2_fma() -> bool {
-    use std::sync::OnceLock;
-    static OK: OnceLock<bool> = OnceLock::new();
-    *OK.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let off = std::env::var("MIDMOE_ISA").is_ok_and(|v| v == "portable");
-            !off && std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            false
-        }
-    })
+    super::isa::caps().avx2_fma
 }
 
 /// Whether the linear and attention kernels may split work with the helper thread

@@ -12,6 +12,7 @@ use models::bench::{BenchOptions, BenchReport};
 use super::bench_system::{DEFAULT_DURATION_S, SystemBench, bench_system, check_output};
 use super::{Backend, ModelArgs};
 use crate::cli::CliError;
+use crate::cli::kernel_choice::KernelArgs;
 use crate::cli::output::{png_result, write_json};
 
 #[derive(Debug, Args)]
@@ -45,6 +46,8 @@ pub struct BenchArgs {
         allow_negative_numbers = true
     )]
     duration: Option<f64>,
+    #[command(flatten)]
+    kernels: KernelArgs,
 }
 
 /// The kernels' threads: the caller and one helper unless `MIDMOE_THREADS=1`.
@@ -79,6 +82,7 @@ pub fn bench(args: BenchArgs) -> Result<(), CliError> {
     let choice = args.backend.choose()?;
     println!("backend: {choice}");
     let (cfg, ws) = args.model.load()?;
+    let kernels = args.kernels.begin(&cfg, "measure")?;
     let options = BenchOptions {
         runs: args.runs,
         per_kernel: args.per_kernel,
@@ -90,6 +94,10 @@ pub fn bench(args: BenchArgs) -> Result<(), CliError> {
         eprintln!("{module}: on wgpu: {e}; timing it on the CPU instead");
     })
     .map_err(CliError::Bench)?;
+    println!("{}", kernels.finish()?);
+    for line in models::tuning::describe(&models::tuning::choices()) {
+        println!("  {line}");
+    }
     print_report(&args, &report)?;
     let failed = report.failures();
     if failed.is_empty() {

@@ -39,6 +39,35 @@ pub fn conv2d(
     y: &mut [f32],
     scratch: &mut [f32],
 ) {
+    conv2d_with(true, s, x, w, b, residual, act, y, scratch);
+}
+
+/// Whether [`conv2d`] runs `s` as the direct (no-im2col) form on this CPU.
+pub fn direct_runs(s: &Conv2dShape) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        !s.is_narrow() && Isa::detect() == Isa::Avx512 && super::direct::applies(s)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = s;
+        false
+    }
+}
+
+/// [`conv2d`], with the direct form allowed where it [runs](direct_runs) or never
+/// (`direct: false`: always im2col into packed panels).
+pub fn conv2d_with(
+    direct: bool,
+    s: &Conv2dShape,
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Activation,
+    y: &mut [f32],
+    scratch: &mut [f32],
+) {
     let (m, n, k) = (s.out_c, s.out_h() * s.out_w(), s.depth());
     if m == 0 || n == 0 || k == 0 {
         return reference_conv2d(s, x, w, b, residual, act, y, scratch);
@@ -66,7 +95,7 @@ pub fn conv2d(
     // cache lines).
     let panels = parallel::TwoEnded::new(n_panels);
     #[cfg(target_arch = "x86_64")]
-    let direct = parallel::TwoEnded::new(super::direct::items(s));
+    let direct_work = parallel::TwoEnded::new(super::direct::items(s));
     let col = SharedMut(scratch.as_mut_ptr());
     let out = SharedMut(y.as_mut_ptr());
     let wp = SharedMut(w.as_ptr().cast_mut());
@@ -102,11 +131,13 @@ pub fn conv2d(
             };
         };
         #[cfg(target_arch = "x86_64")]
-        if !narrow && isa == Isa::Avx512 && super::direct::applies(s) {
+        if direct && direct_runs(s) {
             let len = super::direct::scratch_half(s);
             let xpad = unsafe { std::slice::from_raw_parts_mut(col.ptr().add(h * len), len) };
             // SAFETY: AVX-512 detected, the shape qualifies, slices sized by `sizes_ok`.
-            unsafe { super::direct::run_half(s, x, wp.ptr(), out.ptr(), &epi, xpad, h, &direct) };
+            unsafe {
+                super::direct::run_half(s, x, wp.ptr(), out.ptr(), &epi, xpad, h, &direct_work)
+            };
             return;
         }
         if !narrow {

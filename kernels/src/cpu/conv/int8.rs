@@ -255,7 +255,7 @@ fn dot_block(
         }
         if rows == 4
             && px == 2
-            && std::is_x86_feature_detected!("avx2")
+            && crate::cpu::isa::caps().avx2_fma
             && let (Some(a), Some(wr)) = (
                 cols.get(p * kp..(p + 2) * kp),
                 wdata.get(oc * kp..(oc + 4) * kp),
@@ -280,13 +280,7 @@ fn dot_block(
 /// bit-identical to the AVX2 path: neither saturates with 7-bit activations.
 #[cfg(target_arch = "x86_64")]
 fn vnni() -> bool {
-    // Decided once: reading the environment allocates, and this sits in the inner loop.
-    static VNNI: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *VNNI.get_or_init(|| {
-        std::is_x86_feature_detected!("avx512vnni")
-            && std::is_x86_feature_detected!("avx512vl")
-            && std::env::var_os("MIDMOE_ISA").is_none_or(|v| v != "avx2" && v != "portable")
-    })
+    crate::cpu::isa::caps().avx512_vnni
 }
 
 /// [`dot_4x2_avx2`] with `vpdpbusd` on 256-bit registers.
@@ -361,7 +355,7 @@ unsafe fn dot_4x2_avx2(a: &[u8], w: &[i8], kp: usize, acc: &mut [i32; 8]) {
 pub fn dot_u8_i8(a: &[u8], b: &[i8]) -> i32 {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx2") {
+        if crate::cpu::isa::caps().avx2_fma {
             // SAFETY: AVX2 is available (checked above).
             return unsafe { dot_u8_i8_avx2(a, b) };
         }

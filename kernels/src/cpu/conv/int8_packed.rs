@@ -30,57 +30,63 @@ const GROUP: usize = 4;
 const MR_MAX: usize = 8;
 const NR_MAX: usize = 32;
 
-/// Which int8 micro-kernel runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Which int8 micro-kernel runs. All are bit-identical (exact i32 sums of the same
+/// products); they differ only in speed, which the executor measures to choose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Int8Kernel {
-    /// AVX-512 VNNI (`vpdpbusd`) 8 × 32.
+    /// AVX-512 VNNI (`vpdpbusd` on zmm) 8 × 32.
     Vnni512,
-    /// AVX2 4 × 16.
+    /// AVX-VNNI (VEX `vpdpbusd` on ymm) 4 × 16.
+    AvxVnni,
+    /// AVX2 4 × 16: `vpmaddubsw` + `vpmaddwd`.
     Avx2,
     /// Portable 4 × 16 (the compiler vectorises it).
     Portable,
 }
 
 impl Int8Kernel {
-    /// The best kernel this CPU runs (a cached CPUID test; `MIDMOE_ISA=avx2|portable` caps
-    /// it). Decided once: reading the environment allocates.
+    /// Every kernel, fastest first where the CPU has it (the order [`detect`](Self::detect)
+    /// falls back along).
+    pub const ALL: [Int8Kernel; 4] = [
+        Int8Kernel::Vnni512,
+        Int8Kernel::AvxVnni,
+        Int8Kernel::Avx2,
+        Int8Kernel::Portable,
+    ];
+
+    /// The best kernel this CPU runs, by the order of [`ALL`](Self::ALL) (for callers that do
+    /// not measure; [`crate::cpu::isa::caps`] applies `MIDMOE_ISA`).
     pub fn detect() -> Self {
-        static KERNEL: std::sync::OnceLock<Int8Kernel> = std::sync::OnceLock::new();
-        *KERNEL.get_or_init(|| {
-            let cap = std::env::var("MIDMOE_ISA").unwrap_or_default();
-            Self::available()
-                .into_iter()
-                .find(|k| match cap.as_str() {
-                    "avx2" => *k != Int8Kernel::Vnni512,
-                    "portable" => *k == Int8Kernel::Portable,
-                    _ => true,
-                })
-                .unwrap_or(Int8Kernel::Portable)
-        })
-    }
-
-    /// Every kernel this CPU can run, best first (the tests compare them all).
-    pub fn available() -> Vec<Self> {
-        [Int8Kernel::Vnni512, Int8Kernel::Avx2, Int8Kernel::Portable]
+        Self::ALL
             .into_iter()
-            .filter(|k| k.runs_here())
-            .collect()
+            .find(|k| k.runs_here())
+            .unwrap_or(Int8Kernel::Portable)
     }
 
-    /// Whether this CPU has the kernel's instructions (std caches the CPUID test).
+    /// Every kernel this CPU can run, best first (the tests compare them all; the
+    /// executor times them).
+    pub fn available() -> Vec<Self> {
+        Self::ALL.into_iter().filter(|k| k.runs_here()).collect()
+    }
+
+    /// Whether this CPU (as capped by `MIDMOE_ISA`) has the kernel's instructions.
     pub fn runs_here(self) -> bool {
+        let caps = crate::cpu::isa::caps();
         match self {
-            #[cfg(target_arch = "x86_64")]
-            Int8Kernel::Vnni512 => {
-                std::is_x86_feature_detected!("avx512f")
-                    && std::is_x86_feature_detected!("avx512bw")
-                    && std::is_x86_feature_detected!("avx512vnni")
-            }
-            #[cfg(target_arch = "x86_64")]
-            Int8Kernel::Avx2 => std::is_x86_feature_detected!("avx2"),
+            Int8Kernel::Vnni512 => caps.avx512_vnni,
+            Int8Kernel::AvxVnni => caps.avx_vnni,
+            Int8Kernel::Avx2 => caps.avx2_fma,
             Int8Kernel::Portable => true,
-            #[allow(unreachable_patterns)]
-            _ => false,
+        }
+    }
+
+    /// Its name in reports and tuning files.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Int8Kernel::Vnni512 => "int8-vnni512",
+            Int8Kernel::AvxVnni => "int8-avxvnni",
+            Int8Kernel::Avx2 => "int8-avx2",
+            Int8Kernel::Portable => "int8-portable",
         }
     }
 
@@ -335,7 +341,8 @@ fn quantize_groups(
     g0: usize,
     dst: &mut [u8],
 ) {
-    let fast = kernel == Int8Kernel::Vnni512;
+    let wide = kernel == Int8Kernel::Vnni512;
+    let narrow = matches!(kernel, Int8Kernel::AvxVnni | Int8Kernel::Avx2);
     let s = &w.shape;
     let st = s.stride;
     let inv = 1.0 / aq.scale;
@@ -352,14 +359,19 @@ fn quantize_groups(
             let yp = iy + s.pad;
             let (py, ry) = (yp % st, yp / st);
             #[cfg(target_arch = "x86_64")]
-            if fast && st == 1 && chans == GROUP {
+            if (wide || narrow) && st == 1 && chans == GROUP {
                 let src: [&[f32]; GROUP] = std::array::from_fn(|c| {
                     &x[(g * GROUP + c) * plane_len + iy * s.in_w..][..s.in_w]
                 });
                 let at = (ry * w.pw + s.pad) * GROUP;
                 let row = &mut planes[at..at + s.in_w * GROUP];
-                // SAFETY: AVX-512F (the VNNI kernel runs); 4 rows of in_w, in_w words out.
-                unsafe { x86::quantize_row4(src, inv, zp, row) };
+                if wide {
+                    // SAFETY: AVX-512F (the VNNI kernel runs); 4 rows of in_w, in_w words out.
+                    unsafe { x86::quantize_row4(src, inv, zp, row) };
+                } else {
+                    // SAFETY: AVX2 (the AVX2 or AVX-VNNI kernel runs); as above.
+                    unsafe { x86::quantize_row4_avx2(src, inv, zp, row) };
+                }
                 continue;
             }
             let src: [&[f32]; GROUP] = std::array::from_fn(|c| {
@@ -422,6 +434,8 @@ unsafe fn tile(
             }
         },
         #[cfg(target_arch = "x86_64")]
+        Int8Kernel::AvxVnni => unsafe { x86::micro_avx_vnni(&w.offs, b, &a, &mut acc) },
+        #[cfg(target_arch = "x86_64")]
         Int8Kernel::Avx2 => unsafe { x86::micro_avx2(&w.offs, b, &a, &mut acc) },
         _ => unsafe { micro_portable(&w.offs, b, &a, &mut acc) },
     }
@@ -429,6 +443,13 @@ unsafe fn tile(
     if kernel == Int8Kernel::Vnni512 && matches!(epi.act, Activation::None | Activation::Relu) {
         // SAFETY: AVX-512F present (VNNI implies it); as this function's contract.
         return unsafe { x86::epilogue_avx512(w, &acc, map, m0, rows, epi, out.ptr()) };
+    }
+    #[cfg(target_arch = "x86_64")]
+    if matches!(kernel, Int8Kernel::AvxVnni | Int8Kernel::Avx2)
+        && matches!(epi.act, Activation::None | Activation::Relu)
+    {
+        // SAFETY: AVX2 present (both kernels need it); as this function's contract.
+        return unsafe { x86::epilogue_avx2(w, &acc, map, m0, rows, epi, out.ptr()) };
     }
     // SAFETY: as this function's contract.
     unsafe { epilogue_scalar(w, &acc, map, m0, rows, epi, out.ptr()) };
@@ -613,6 +634,113 @@ mod x86 {
         }
     }
 
+    /// [`quantize_row4`] on AVX2, 8 pixels at a time (the same operations, so the same bytes).
+    ///
+    /// # Safety
+    /// AVX2; every `src` row as long as `dst.len() / 4`.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn quantize_row4_avx2(src: [&[f32]; GROUP], inv: f32, zp: f32, dst: &mut [u8]) {
+        let len = dst.len() / GROUP;
+        let (vinv, vzp) = (_mm256_set1_ps(inv), _mm256_set1_ps(zp));
+        let (lo, hi, half) = (
+            _mm256_setzero_ps(),
+            _mm256_set1_ps(127.0),
+            _mm256_set1_ps(0.5),
+        );
+        let mut i = 0;
+        // SAFETY: i + 8 ≤ len ≤ every row's length; dst holds 4·len bytes.
+        unsafe {
+            while i + 8 <= len {
+                let mut word = _mm256_setzero_si256();
+                for (c, row) in src.iter().enumerate() {
+                    let v = _mm256_loadu_ps(row.as_ptr().add(i));
+                    let t = _mm256_add_ps(_mm256_mul_ps(v, vinv), vzp);
+                    let t = _mm256_add_ps(_mm256_min_ps(_mm256_max_ps(t, lo), hi), half);
+                    let q = _mm256_cvttps_epi32(t);
+                    let q = _mm256_sllv_epi32(q, _mm256_set1_epi32(8 * c as i32));
+                    word = _mm256_or_si256(word, q);
+                }
+                _mm256_storeu_si256(dst.as_mut_ptr().add(i * GROUP).cast(), word);
+                i += 8;
+            }
+        }
+        for p in i..len {
+            for (c, row) in src.iter().enumerate() {
+                dst[p * GROUP + c] = ((row[p] * inv + zp).clamp(0.0, 127.0) + 0.5) as u8;
+            }
+        }
+    }
+
+    /// The reference's epilogue on AVX2, 8 lanes at a time for the 16-lane tiles: a group
+    /// of 8 valid lanes maps to 8 consecutive outputs (dropped grid columns sit at row
+    /// ends), so it is one load of the residual and one store; a group with a dropped
+    /// column goes lane by lane.
+    ///
+    /// # Safety
+    /// AVX2; `out` holds the conv's output; this tile's outputs are this thread's.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn epilogue_avx2(
+        w: &PackedInt8Conv,
+        acc: &[i32; MR_MAX * NR_MAX],
+        map: &PanelMap,
+        m0: usize,
+        rows: usize,
+        epi: &Epi<'_>,
+        out: *mut f32,
+    ) {
+        let n = w.shape.out_h() * w.shape.out_w();
+        let relu = epi.act == Activation::Relu;
+        let groups = map.nr.min(16) / 8;
+        // SAFETY: a full group's outputs are c·n + first .. + 8 < output_len, each lane of a
+        // partial group is bounds-checked by the map (and the residual has output_len
+        // elements, checked by the caller).
+        unsafe {
+            for r in 0..rows {
+                let c = m0 + r;
+                let corr_s = i32::from(epi.aq.zero_point) * w.row_sums[c];
+                let scale_s = epi.aq.scale * w.scales[c];
+                let bias_s = epi.bias.and_then(|b| b.get(c)).copied().unwrap_or(0.0);
+                let (corr, scale, bias) = (
+                    _mm256_set1_epi32(corr_s),
+                    _mm256_set1_ps(scale_s),
+                    _mm256_set1_ps(bias_s),
+                );
+                for g in 0..groups {
+                    let bits = (map.masks[0] >> (8 * g)) & 0xff;
+                    if bits == 0 {
+                        continue;
+                    }
+                    let lane0 = r * NR_MAX + g * 8;
+                    if bits != 0xff {
+                        for q in g * 8..g * 8 + 8 {
+                            let o = map.out[q];
+                            if o == usize::MAX {
+                                continue;
+                            }
+                            let mut v = (acc[r * NR_MAX + q] - corr_s) as f32 * scale_s + bias_s;
+                            if let Some(res) = epi.residual {
+                                v += *res.get_unchecked(c * n + o);
+                            }
+                            *out.add(c * n + o) = epi.act.apply(v);
+                        }
+                        continue;
+                    }
+                    let a = _mm256_loadu_si256(acc.as_ptr().add(lane0).cast());
+                    let f = _mm256_cvtepi32_ps(_mm256_sub_epi32(a, corr));
+                    let mut f = _mm256_add_ps(_mm256_mul_ps(f, scale), bias);
+                    let at = c * n + map.out[g * 8];
+                    if let Some(res) = epi.residual {
+                        f = _mm256_add_ps(f, _mm256_loadu_ps(res.as_ptr().add(at)));
+                    }
+                    if relu {
+                        f = _mm256_max_ps(f, _mm256_setzero_ps());
+                    }
+                    _mm256_storeu_ps(out.add(at), f);
+                }
+            }
+        }
+    }
+
     /// AVX2 4 × 16: `vpmaddubsw` (u8 × i8 pairs → i16, exact for 7-bit activations) then
     /// `vpmaddwd` by 1 (pairs → i32): the same sums as `vpdpbusd`.
     ///
@@ -639,6 +767,38 @@ mod x86 {
                     let p1 = _mm256_madd_epi16(_mm256_maddubs_epi16(b1, av), ones);
                     s[i][0] = _mm256_add_epi32(s[i][0], p0);
                     s[i][1] = _mm256_add_epi32(s[i][1], p1);
+                }
+            }
+            for (i, r) in s.iter().enumerate() {
+                let d = acc.as_mut_ptr().add(i * NR_MAX);
+                _mm256_storeu_si256(d.cast(), r[0]);
+                _mm256_storeu_si256(d.add(8).cast(), r[1]);
+            }
+        }
+    }
+
+    /// [`micro_avx2`] with one VEX `vpdpbusd` per 8 lanes instead of the two-step sum.
+    ///
+    /// # Safety
+    /// AVX-VNNI; as [`micro_avx2`].
+    #[target_feature(enable = "avx2,avxvnni")]
+    pub unsafe fn micro_avx_vnni(
+        offs: &[u32],
+        b: *const u8,
+        a: &[*const i8; MR_MAX],
+        acc: &mut [i32; MR_MAX * NR_MAX],
+    ) {
+        // SAFETY: within the ranges the caller guarantees.
+        unsafe {
+            let mut s = [[_mm256_setzero_si256(); 2]; 4];
+            for (t, &off) in offs.iter().enumerate() {
+                let bp = b.add(off as usize * GROUP);
+                let b0 = _mm256_loadu_si256(bp.cast());
+                let b1 = _mm256_loadu_si256(bp.add(32).cast());
+                for i in 0..4 {
+                    let av = _mm256_set1_epi32(a[i].add(t * GROUP).cast::<i32>().read_unaligned());
+                    s[i][0] = _mm256_dpbusd_avx_epi32(s[i][0], b0, av);
+                    s[i][1] = _mm256_dpbusd_avx_epi32(s[i][1], b1, av);
                 }
             }
             for (i, r) in s.iter().enumerate() {

@@ -11,8 +11,10 @@
 //! - [`winograd`]: Winograd F(2×2, 3×3), tiles in the lanes (3×3 stride-1, many positions);
 //! - `winograd_lanes` (AVX-512): Winograd with output channels in the lanes (12–24 tiles);
 //! - `narrow` (AVX-512): output channels in the lanes for ≤ 24 positions;
-//! - [`prepared`]: [`prepared::PreparedConv`], the choice among the forms whose weights are
-//!   transformed once, at load (winograd, winograd_lanes, narrow);
+//! - [`prepared`]: [`prepared::PreparedConv`], the forms whose weights are transformed
+//!   once, at load (winograd, winograd_lanes, narrow);
+//! - [`form`]: every form by name ([`form::ConvForm`]), which of them run a shape on this
+//!   CPU, and the built-in choice the executor's measurement replaces;
 //! - [`int8`]: the int8 reference (im2col) and the quantisation types;
 //! - [`int8_packed`]: the int8 fast path on weights packed at load;
 //! - [`reference`](mod@reference): the naive loop nest, the oracle of the tests.
@@ -21,6 +23,7 @@
 
 #[cfg(target_arch = "x86_64")]
 mod direct;
+pub mod form;
 pub mod gemm;
 pub mod int8;
 pub mod int8_packed;

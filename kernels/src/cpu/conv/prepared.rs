@@ -1,10 +1,11 @@
 //! A convolution whose weights were transformed at load for a faster algorithm than
 //! [`super::gemm::conv2d`] on this CPU: Winograd F(2×2, 3×3) for the 3×3 stride-1 convs
 //! (tiles in the lanes where there are ≥ 64 tiles, output channels where there are 12–24),
-//! output-channel lanes for the convs with very few positions. The executor builds one per
-//! conv op where [`PreparedConv::new`] finds one, and runs `conv2d` for the rest.
+//! output-channel lanes for the convs with very few positions. Which form a conv runs is
+//! [`super::form`]'s (by the built-in rules) or the executor's (by measurement).
 
 use super::Conv2dShape;
+use super::form::{ConvForm, F32Conv};
 #[cfg(target_arch = "x86_64")]
 use super::narrow::NarrowConv;
 use super::winograd::WinogradConv;
@@ -29,21 +30,13 @@ pub enum PreparedConv {
 }
 
 impl PreparedConv {
-    /// The prepared form this CPU runs `s` fastest in, if any (`None`: `conv2d` is the best
-    /// there is, or `w` is shorter than the shape needs).
+    /// The prepared form the built-in rules pick for `s` ([`ConvForm::fixed_f32`]), if it
+    /// is one (`None`: the rules pick a GEMM form, or `w` is shorter than the shape needs).
     pub fn new(s: &Conv2dShape, w: &[f32]) -> Option<Self> {
-        #[cfg(target_arch = "x86_64")]
-        if NarrowConv::preferred(s) {
-            return NarrowConv::new(s, w).map(Self::Narrow);
+        match F32Conv::new(ConvForm::fixed_f32(s), s, w)? {
+            F32Conv::Prepared(p) => Some(p),
+            F32Conv::Gemm { .. } => None,
         }
-        #[cfg(target_arch = "x86_64")]
-        if WinogradLanes::preferred(s) {
-            return WinogradLanes::new(s, w).map(Self::WinogradLanes);
-        }
-        if WinogradConv::preferred(s) {
-            return WinogradConv::new(s, w).map(Self::Winograd);
-        }
-        None
     }
 
     /// The convolution the weights were prepared for.
