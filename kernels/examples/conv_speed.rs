@@ -1,11 +1,28 @@
 //! GFLOP/s of `conv2d` on the ResNet-18 convolutions at 120×160 (the compact expert).
 //! `cargo run --release -p kernels --example conv_speed` (`MIDMOE_ISA=avx2` caps the kernel).
+//! `... --example conv_speed -- forms` also times, per shape, every other form that applies
+//! on every ISA it runs on here (Winograd, the direct conv), best of 5.
 
 use std::time::Instant;
 
 use kernels::cpu::Activation;
 use kernels::cpu::conv::Conv2dShape;
-use kernels::cpu::conv::gemm::conv2d;
+use kernels::cpu::conv::gemm::{conv2d, conv2d_direct, direct_runs_on};
+use kernels::cpu::conv::winograd::WinogradConv;
+use kernels::cpu::sgemm::Isa;
+
+/// Best of 5 rounds of `iters` calls, seconds per call.
+fn best_of(iters: usize, mut f: impl FnMut()) -> f64 {
+    let mut best = f64::MAX;
+    for _ in 0..5 {
+        let t = Instant::now();
+        for _ in 0..iters {
+            f();
+        }
+        best = best.min(t.elapsed().as_secs_f64() / iters as f64);
+    }
+    best
+}
 
 fn main() {
     let sh = |in_c, in_h, in_w, out_c, k, stride, pad| Conv2dShape {
@@ -45,6 +62,7 @@ fn main() {
         "isa {:?}, {threads} thread(s)",
         kernels::cpu::sgemm::Isa::detect()
     );
+    let forms = std::env::args().any(|a| a == "forms");
     let mut total = 0.0;
     for (s, count) in layers {
         let x = vec![0.5f32; s.input_len()];
@@ -53,23 +71,18 @@ fn main() {
         let mut y = vec![0.0f32; s.output_len()];
         let mut scratch = vec![0.0f32; s.scratch_len()];
         let iters = (2e9 / (2.0 * s.macs() as f64)).max(5.0) as usize;
-        let mut best = f64::MAX;
-        for _ in 0..5 {
-            let t = Instant::now();
-            for _ in 0..iters {
-                conv2d(
-                    &s,
-                    &x,
-                    &w,
-                    Some(&b),
-                    None,
-                    Activation::Relu,
-                    &mut y,
-                    &mut scratch,
-                );
-            }
-            best = best.min(t.elapsed().as_secs_f64() / iters as f64);
-        }
+        let best = best_of(iters, || {
+            conv2d(
+                &s,
+                &x,
+                &w,
+                Some(&b),
+                None,
+                Activation::Relu,
+                &mut y,
+                &mut scratch,
+            )
+        });
         total += best * count as f64;
         println!(
             "{:>3}x{:>3}x{:>3} -> {:>3} k{} s{}: {:7.1} us  {:6.1} GFLOP/s",
@@ -82,6 +95,35 @@ fn main() {
             best * 1e6,
             2.0 * s.macs() as f64 / best / 1e9
         );
+        if !forms {
+            continue;
+        }
+        let isas = [Isa::Avx512, Isa::Avx2, Isa::Portable];
+        if let Some(wc) = WinogradConv::new(&s, &w) {
+            let mut ws = vec![0.0f32; wc.scratch_len()];
+            for isa in isas.into_iter().filter(|&i| WinogradConv::runs_on(i)) {
+                let t = best_of(iters, || {
+                    wc.run_with(isa, &x, Some(&b), None, Activation::Relu, &mut y, &mut ws)
+                });
+                println!("    winograd {isa:?}: {:7.1} us", t * 1e6);
+            }
+        }
+        for isa in isas.into_iter().filter(|&i| direct_runs_on(i, &s)) {
+            let t = best_of(iters, || {
+                conv2d_direct(
+                    isa,
+                    &s,
+                    &x,
+                    &w,
+                    Some(&b),
+                    None,
+                    Activation::Relu,
+                    &mut y,
+                    &mut scratch,
+                )
+            });
+            println!("    direct {isa:?}: {:7.1} us", t * 1e6);
+        }
     }
     println!("resnet18 convs total: {:.2} ms", total * 1e3);
 }

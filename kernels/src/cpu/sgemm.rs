@@ -54,6 +54,31 @@ impl Isa {
             Isa::Portable
         })
     }
+    /// Whether this CPU has the instructions `self`'s kernels use (a CPUID test that ignores
+    /// `MIDMOE_ISA`, so a caller naming an ISA explicitly still gets only what runs here).
+    pub fn supported(self) -> bool {
+        match self {
+            Isa::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+    /// `self` if the CPU [`supports`](Self::supported) it, else the best ISA below it that
+    /// it does (AVX-512 → AVX2 → portable).
+    pub fn or_below(self) -> Isa {
+        match self {
+            Isa::Avx512 if Isa::Avx512.supported() => Isa::Avx512,
+            Isa::Avx512 | Isa::Avx2 if Isa::Avx2.supported() => Isa::Avx2,
+            _ => Isa::Portable,
+        }
+    }
     /// Rows of C per micro-kernel call.
     pub const fn mr(self) -> usize {
         match self {

@@ -1,4 +1,4 @@
-//! Convolutions without im2col (AVX-512): ResNet's conv1 (7×7/2), layer1/layer2 3×3 convs
+//! Convolutions without im2col (AVX-512, and AVX2+FMA): ResNet's conv1 (7×7/2), layer1/layer2 3×3 convs
 //! and layer2's stride-2 3×3, where packing the larger im2col panels cost as much as a third
 //! of the multiply-adds. (Not the 1×1 strided downsamples: they read a quarter of the input,
 //! and the packed path's gather took 0.4× the time of copying all of it into phase planes.)
@@ -15,13 +15,16 @@
 //! 10–14 % faster on layer1/2) reads B straight from `xpad` (the taps of a channel share
 //! cache lines). Columns `ox ≥ out_w` of the grid are computed and dropped
 //! (`(kw − 1) / stride` of every `pw`; used only where that is ≤ 10 %).
+//!
+//! On AVX2 (16 ymm registers) the same 8×48 tile is four 4×24 sub-tiles (12 accumulators,
+//! 3 loads and 4 broadcasts per 12 FMAs), over the same phase planes and offset table.
 
 use std::arch::x86_64::*;
 
 use super::Conv2dShape;
 use crate::cpu::Activation;
 use crate::cpu::parallel::{TwoEnded, rows_to_fill};
-use crate::cpu::sgemm::Epilogue;
+use crate::cpu::sgemm::{Epilogue, Isa};
 
 const MR: usize = 8;
 const NR: usize = 48;
@@ -37,6 +40,12 @@ const fn plane_dims(s: &Conv2dShape) -> (usize, usize) {
         (s.in_h + 2 * s.pad).div_ceil(s.stride),
         (s.in_w + 2 * s.pad).div_ceil(s.stride),
     )
+}
+
+/// Whether [`run_half`] has a kernel for `isa` on this CPU (a CPUID test): AVX-512F, or
+/// AVX2 and FMA.
+pub fn runs_on(isa: Isa) -> bool {
+    matches!(isa, Isa::Avx512 | Isa::Avx2) && isa.supported()
 }
 
 /// Whether [`run_half`] handles this shape (the ISA is checked by the caller).
@@ -66,7 +75,7 @@ pub const fn scratch_half(s: &Conv2dShape) -> usize {
 /// # Safety
 /// AVX-512F; `a[i]` readable for `k`, `b + offs[p] .. + 48` readable for every p < k.
 #[target_feature(enable = "avx512f")]
-unsafe fn kernel(
+unsafe fn kernel_avx512(
     k: usize,
     a: &[*const f32; MR],
     b: *const f32,
@@ -112,15 +121,139 @@ pub const fn items(s: &Conv2dShape) -> usize {
     panels(s) * parts(s)
 }
 
-/// Half `h` of a direct conv: pads `x` into `xpad`, then claims work items (a panel's
-/// part of the output channels) from its end of `work` (made for [`items`]`(s)`).
+/// 8×48 tile over the full depth on AVX2: four 4×24 sub-tiles, B row `p` at
+/// `b + offs[p]`; writes `c` (8×48, stride 48).
 ///
 /// # Safety
-/// AVX-512F; [`applies`]`(s)`; `x`, `w`, `y` and the epilogue slices as long as the shape
-/// needs; `xpad` ≥ [`scratch_half`] floats, this half's own; `y` is written only in the
-/// panels this call claims.
-#[target_feature(enable = "avx512f")]
+/// AVX2 and FMA; `a[i]` readable for `k`, `b + offs[p] .. + 48` readable for every p < k.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_avx2(
+    k: usize,
+    a: &[*const f32; MR],
+    b: *const f32,
+    offs: &[u32],
+    c: &mut [f32; MR * NR],
+) {
+    for c0 in [0, 24] {
+        for r0 in [0, 4] {
+            let ah: [*const f32; 4] = std::array::from_fn(|i| a[r0 + i]);
+            // SAFETY: columns c0 .. c0 + 24 ≤ 48 of B and of c's rows r0 .. r0 + 4.
+            unsafe { kernel_4x24(k, &ah, b.add(c0), offs, c.as_mut_ptr().add(r0 * NR + c0)) };
+        }
+    }
+}
+
+/// 4×24 over the full depth: B row `p` at `b + offs[p]`; writes `c + i·NR .. + 24`.
+///
+/// # Safety
+/// AVX2 and FMA; `a[i]` readable for `k`, `b + offs[p] .. + 24` for every p < k; `c + i·NR
+/// .. + 24` writable for i < 4.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_4x24(k: usize, a: &[*const f32; 4], b: *const f32, offs: &[u32], c: *mut f32) {
+    // SAFETY: within the ranges the caller guarantees.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); 3]; 4];
+        for (p, &off) in offs.iter().enumerate().take(k) {
+            let bp = b.add(off as usize);
+            let b0 = _mm256_loadu_ps(bp);
+            let b1 = _mm256_loadu_ps(bp.add(8));
+            let b2 = _mm256_loadu_ps(bp.add(16));
+            for i in 0..4 {
+                let av = _mm256_broadcast_ss(&*a[i].add(p));
+                acc[i][0] = _mm256_fmadd_ps(av, b0, acc[i][0]);
+                acc[i][1] = _mm256_fmadd_ps(av, b1, acc[i][1]);
+                acc[i][2] = _mm256_fmadd_ps(av, b2, acc[i][2]);
+            }
+        }
+        for (i, r) in acc.iter().enumerate() {
+            _mm256_storeu_ps(c.add(i * NR), r[0]);
+            _mm256_storeu_ps(c.add(i * NR + 8), r[1]);
+            _mm256_storeu_ps(c.add(i * NR + 16), r[2]);
+        }
+    }
+}
+
+/// Half `h` of a direct conv on `isa`'s kernel: pads `x` into `xpad`, then claims work
+/// items (a panel's part of the output channels) from its end of `work` (made for
+/// [`items`]`(s)`). Does nothing unless [`runs_on`]`(isa)` (checked here too).
+///
+/// # Safety
+/// [`applies`]`(s)`; `x`, `w`, `y` and the epilogue slices as long as the shape needs;
+/// `xpad` ≥ [`scratch_half`] floats, this half's own; `y` is written only in the panels
+/// this call claims.
+#[allow(clippy::too_many_arguments)]
 pub unsafe fn run_half(
+    isa: Isa,
+    s: &Conv2dShape,
+    x: &[f32],
+    w: *const f32,
+    y: *mut f32,
+    epi: &Epilogue<'_>,
+    xpad: &mut [f32],
+    h: usize,
+    work: &TwoEnded,
+) {
+    if !runs_on(isa) {
+        return;
+    }
+    // SAFETY: the ISA was detected just above; the rest is the caller's contract.
+    unsafe {
+        if isa == Isa::Avx512 {
+            run_half_avx512(s, x, w, y, epi, xpad, h, work)
+        } else {
+            run_half_avx2(s, x, w, y, epi, xpad, h, work)
+        }
+    }
+}
+
+/// [`run_half`] on AVX-512.
+///
+/// # Safety
+/// AVX-512F; see [`run_half`].
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f")]
+unsafe fn run_half_avx512(
+    s: &Conv2dShape,
+    x: &[f32],
+    w: *const f32,
+    y: *mut f32,
+    epi: &Epilogue<'_>,
+    xpad: &mut [f32],
+    h: usize,
+    work: &TwoEnded,
+) {
+    // SAFETY: forwarded contract.
+    unsafe { run_half_body::<true>(s, x, w, y, epi, xpad, h, work) }
+}
+
+/// [`run_half`] on AVX2 and FMA.
+///
+/// # Safety
+/// AVX2 and FMA; see [`run_half`].
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn run_half_avx2(
+    s: &Conv2dShape,
+    x: &[f32],
+    w: *const f32,
+    y: *mut f32,
+    epi: &Epilogue<'_>,
+    xpad: &mut [f32],
+    h: usize,
+    work: &TwoEnded,
+) {
+    // SAFETY: forwarded contract.
+    unsafe { run_half_body::<false>(s, x, w, y, epi, xpad, h, work) }
+}
+
+/// The body of [`run_half`], inlined into each ISA's wrapper (so the fill and the epilogue
+/// compile for its features): AVX-512 kernels where `AVX512`, else AVX2 ones.
+///
+/// # Safety
+/// AVX-512F where `AVX512`, else AVX2 and FMA; see [`run_half`].
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn run_half_body<const AVX512: bool>(
     s: &Conv2dShape,
     x: &[f32],
     w: *const f32,
@@ -193,7 +326,13 @@ pub unsafe fn run_half(
             // largest offset plus the last panel's 48 columns, see SLACK).
             let a: [*const f32; MR] =
                 std::array::from_fn(|i| unsafe { w.add((m0 + i).min(m - 1) * k) });
-            unsafe { kernel(k, &a, xpad.as_ptr().add(j0), &offs[..k], &mut tile) };
+            unsafe {
+                if AVX512 {
+                    kernel_avx512(k, &a, xpad.as_ptr().add(j0), &offs[..k], &mut tile)
+                } else {
+                    kernel_avx2(k, &a, xpad.as_ptr().add(j0), &offs[..k], &mut tile)
+                }
+            };
             for r in 0..MR.min(m - m0) {
                 let row = m0 + r;
                 let bias = epi.bias.and_then(|b| b.get(row)).copied().unwrap_or(0.0);
@@ -201,7 +340,14 @@ pub unsafe fn run_half(
                     let src = &tile[r * NR + v * 16..r * NR + v * 16 + 16];
                     // SAFETY: the enabled lanes are outputs row·n + at + rank < m·n of this
                     // half's panel; the residual has m·n elements (checked by conv2d).
-                    unsafe { store_row(src, mask, bias, epi, y.add(row * n + at), row * n + at) };
+                    unsafe {
+                        let (dst, at) = (y.add(row * n + at), row * n + at);
+                        if AVX512 {
+                            store_row_avx512(src, mask, bias, epi, dst, at)
+                        } else {
+                            store_row_avx2(src, mask, bias, epi, dst, at)
+                        }
+                    };
                 }
             }
         }
@@ -276,7 +422,7 @@ fn fill_rows(s: &Conv2dShape, x: &[f32], xpad: &mut [f32], ys: std::ops::Range<u
 /// AVX-512F; `dst .. dst + popcount(mask)` writable, this half's; the residual (if any)
 /// holds `at + popcount(mask)` elements.
 #[target_feature(enable = "avx512f")]
-unsafe fn store_row(
+unsafe fn store_row_avx512(
     src: &[f32],
     mask: u16,
     bias: f32,
@@ -315,6 +461,52 @@ unsafe fn store_row(
             _mm512_storeu_ps(dst, f);
         } else {
             compress_store(dst, mask, f);
+        }
+    }
+}
+
+/// [`store_row_avx512`] on AVX2: a full mask with ReLU or no activation on two ymm
+/// vectors, the rest (a row end in the vector, GELU) lane by lane.
+///
+/// # Safety
+/// AVX2 and FMA; `dst .. dst + popcount(mask)` writable, this half's; the residual (if any)
+/// holds `at + popcount(mask)` elements.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn store_row_avx2(
+    src: &[f32],
+    mask: u16,
+    bias: f32,
+    epi: &Epilogue<'_>,
+    dst: *mut f32,
+    at: usize,
+) {
+    if mask == u16::MAX && matches!(epi.act, Activation::None | Activation::Relu) {
+        // SAFETY: src holds 16 lanes; dst and the residual 16 from dst / at (contract).
+        unsafe {
+            let bv = _mm256_set1_ps(bias);
+            for q in [0, 8] {
+                let mut f = _mm256_add_ps(_mm256_loadu_ps(src.as_ptr().add(q)), bv);
+                if let Some(res) = epi.residual {
+                    f = _mm256_add_ps(f, _mm256_loadu_ps(res.as_ptr().add(at + q)));
+                }
+                if epi.act == Activation::Relu {
+                    f = _mm256_max_ps(f, _mm256_setzero_ps());
+                }
+                _mm256_storeu_ps(dst.add(q), f);
+            }
+        }
+        return;
+    }
+    let mut o = 0;
+    for (l, &t) in src.iter().enumerate() {
+        if mask & (1 << l) != 0 {
+            let mut v = t + bias;
+            if let Some(res) = epi.residual.and_then(|res| res.get(at + o)) {
+                v += res;
+            }
+            // SAFETY: o < popcount(mask), see the contract.
+            unsafe { *dst.add(o) = epi.act.apply(v) };
+            o += 1;
         }
     }
 }

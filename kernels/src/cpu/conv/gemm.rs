@@ -29,7 +29,61 @@ use crate::cpu::sgemm::{self, Epilogue, Isa, KC, NR_MAX};
 ///
 /// Slices shorter than the shape needs (which a checked plan never passes) take the
 /// bounds-checked [`reference_conv2d`] instead of the fast path: never a panic.
+#[allow(clippy::too_many_arguments)]
 pub fn conv2d(
+    s: &Conv2dShape,
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Activation,
+    y: &mut [f32],
+    scratch: &mut [f32],
+) {
+    // The direct conv where it was measured faster than the packed path: AVX-512.
+    let direct = (Isa::detect() == Isa::Avx512).then_some(Isa::Avx512);
+    conv2d_on(direct, s, x, w, b, residual, act, y, scratch);
+}
+
+/// Whether [`conv2d_direct`] runs `s` on the no-im2col direct kernel of `isa` on this CPU
+/// (a CPUID test; AVX-512F or AVX2+FMA, and a shape the direct form takes).
+pub fn direct_runs_on(isa: Isa, s: &Conv2dShape) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        !s.is_narrow() && super::direct::runs_on(isa) && super::direct::applies(s)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (isa, s);
+        false
+    }
+}
+
+/// [`conv2d`] with the no-im2col direct conv on `isa`'s kernel wherever
+/// [`direct_runs_on`]`(isa, s)`, for a selector to time against the other forms; elsewhere
+/// it is `conv2d`'s packed path. (On AVX2 `conv2d` itself keeps the packed path: see the
+/// measurements in `direct`.)
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_direct(
+    isa: Isa,
+    s: &Conv2dShape,
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Activation,
+    y: &mut [f32],
+    scratch: &mut [f32],
+) {
+    let direct = direct_runs_on(isa, s).then_some(isa);
+    conv2d_on(direct, s, x, w, b, residual, act, y, scratch);
+}
+
+/// [`conv2d`], with the direct conv on `direct`'s kernel where it applies (`None`: the
+/// packed path only).
+#[allow(clippy::too_many_arguments)]
+fn conv2d_on(
+    direct_isa: Option<Isa>,
     s: &Conv2dShape,
     x: &[f32],
     w: &[f32],
@@ -53,6 +107,8 @@ pub fn conv2d(
         return reference_conv2d(s, x, w, b, residual, act, y, scratch);
     }
     let isa = Isa::detect();
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = direct_isa;
     let (mr, nr) = (isa.mr(), isa.nr());
     let n_panels = isa.panels(n);
     let narrow = s.is_narrow();
@@ -102,11 +158,14 @@ pub fn conv2d(
             };
         };
         #[cfg(target_arch = "x86_64")]
-        if !narrow && isa == Isa::Avx512 && super::direct::applies(s) {
+        if let Some(disa) = direct_isa.filter(|&i| direct_runs_on(i, s)) {
             let len = super::direct::scratch_half(s);
             let xpad = unsafe { std::slice::from_raw_parts_mut(col.ptr().add(h * len), len) };
-            // SAFETY: AVX-512 detected, the shape qualifies, slices sized by `sizes_ok`.
-            unsafe { super::direct::run_half(s, x, wp.ptr(), out.ptr(), &epi, xpad, h, &direct) };
+            // SAFETY: the ISA detected and the shape qualifying (direct_runs_on), slices
+            // sized by `sizes_ok`.
+            unsafe {
+                super::direct::run_half(disa, s, x, wp.ptr(), out.ptr(), &epi, xpad, h, &direct)
+            };
             return;
         }
         if !narrow {
@@ -331,6 +390,13 @@ mod tests {
         assert_matches_reference(&s, bias, res, act, seed, 1e-4, 1e-3, |x, w, b, r, y| {
             conv2d(&s, x, w, b, r, act, y, &mut scratch)
         });
+        // The direct form on every ISA this CPU has a kernel for (elsewhere it is conv2d).
+        for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
+            let mut scratch = vec![f32::NAN; s.scratch_len()];
+            assert_matches_reference(&s, bias, res, act, seed, 1e-4, 1e-3, |x, w, b, r, y| {
+                conv2d_direct(isa, &s, x, w, b, r, act, y, &mut scratch)
+            });
+        }
     }
 
     #[test]
@@ -380,6 +446,50 @@ mod tests {
             true,
             Activation::Gelu,
             12,
+        );
+    }
+
+    #[test]
+    fn resnet_shapes_at_full_size_match_reference() {
+        // The direct-conv shapes of ResNet-18 at 120×160: conv1, layer1, layer2's 3×3 s2
+        // and 3×3 s1.
+        let sh = |in_c, in_h, in_w, out_c, k, stride, pad| Conv2dShape {
+            in_c,
+            in_h,
+            in_w,
+            out_c,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        };
+        check(
+            sh(3, 120, 160, 64, 7, 2, 3),
+            true,
+            false,
+            Activation::Relu,
+            21,
+        );
+        check(
+            sh(64, 30, 40, 64, 3, 1, 1),
+            true,
+            true,
+            Activation::Relu,
+            22,
+        );
+        check(
+            sh(64, 30, 40, 128, 3, 2, 1),
+            true,
+            false,
+            Activation::Relu,
+            23,
+        );
+        check(
+            sh(128, 15, 20, 128, 3, 1, 1),
+            true,
+            true,
+            Activation::Relu,
+            24,
         );
     }
 

@@ -129,6 +129,12 @@ impl WinogradConv {
         enabled() && Isa::detect() == Isa::Avx512 && Self::applies(s)
     }
 
+    /// Whether this form has kernels for `isa` on this CPU (a CPUID test; the portable ones
+    /// run everywhere), i.e. [`run_with`](Self::run_with)`(isa, …)` runs `isa`'s kernels.
+    pub fn runs_on(isa: Isa) -> bool {
+        isa.supported()
+    }
+
     /// Transforms `w` (`[out_c, in_c, 3, 3]`); `None` if the shape does not
     /// [`apply`](Self::applies) or `w` is shorter than it needs.
     pub fn new(s: &Conv2dShape, w: &[f32]) -> Option<Self> {
@@ -177,8 +183,9 @@ impl WinogradConv {
         self.run_with(Isa::detect(), x, b, residual, act, y, scratch);
     }
 
-    /// [`run`](Self::run) on the AVX-512 kernels if `isa` is [`Isa::Avx512`] (and the CPU has
-    /// them), else the portable ones.
+    /// [`run`](Self::run) on `isa`'s kernels: AVX-512 or AVX2+FMA where `isa` names it and
+    /// the CPU has it (a CPUID test, whatever `isa` says), else the best ISA below it that
+    /// the CPU has (see [`Isa::or_below`]); [`Isa::Portable`] runs the portable ones.
     #[allow(clippy::too_many_arguments)]
     pub fn run_with(
         &self,
@@ -200,7 +207,7 @@ impl WinogradConv {
         if !ok {
             return;
         }
-        let avx512 = isa == Isa::Avx512 && Isa::detect() == Isa::Avx512;
+        let simd = Simd::of(isa);
         let scratch_ptr = SharedMut(scratch.as_mut_ptr());
         let y_out = SharedMut(y.as_mut_ptr());
         let oc_blocks = s.out_c.div_ceil(MR);
@@ -241,15 +248,13 @@ impl WinogradConv {
                     }
                     for (c, pl) in planes.chunks_exact_mut(g.planes_len()).enumerate() {
                         let plane = &x[c * s.in_h * s.in_w..][..s.in_h * s.in_w];
-                        fill_plane_rows(avx512, s, &g, plane, pl, rows.clone());
+                        fill_plane_rows(simd, s, &g, plane, pl, rows.clone());
                     }
                 }
                 if transformed != blk {
                     for (c, pl) in planes.chunks_exact(g.planes_len()).enumerate() {
                         // SAFETY: v holds XI · in_c · NB floats, this half's.
-                        unsafe {
-                            transform_tiles(avx512, s, &g, pl, v.as_mut_ptr(), c, NB, t0, t1)
-                        };
+                        unsafe { transform_tiles(simd, s, &g, pl, v.as_mut_ptr(), c, NB, t0, t1) };
                     }
                     transformed = blk;
                 }
@@ -259,8 +264,8 @@ impl WinogradConv {
                     // SAFETY: V of this block complete (above); this item's outputs (its
                     // channel range × its block's tiles) are written by no other item.
                     unsafe {
-                        self.block_gemm(avx512, g.block_width(blk), v.as_ptr(), ob * MR, &mut m);
-                        output_transform(avx512, s, &g, &m, blk, ob * MR, &epi, y_out.ptr());
+                        self.block_gemm(simd, g.block_width(blk), v.as_ptr(), ob * MR, &mut m);
+                        output_transform(simd, s, &g, &m, blk, ob * MR, &epi, y_out.ptr());
                     }
                 }
             }
@@ -279,7 +284,7 @@ impl WinogradConv {
     /// `v` holds `XI · in_c · NB` floats; `oc0 < out_c`; `width` is 16, 32 or 48.
     unsafe fn block_gemm(
         &self,
-        avx512: bool,
+        simd: Simd,
         width: usize,
         v: *const f32,
         oc0: usize,
@@ -296,9 +301,9 @@ impl WinogradConv {
             let bp = unsafe { v.add(xi * xi_stride(ic_n, NB)) };
             let c = &mut m[xi * MR * NB..(xi + 1) * MR * NB];
             #[cfg(target_arch = "x86_64")]
-            if avx512 {
-                // SAFETY: AVX-512F detected; A rows hold in_c, B rows `width` ≤ NB floats
-                // at stride NB for in_c rows.
+            if simd.0 == Isa::Avx512 {
+                // SAFETY: AVX-512F detected (Simd); A rows hold in_c, B rows `width` ≤ NB
+                // floats at stride NB for in_c rows.
                 unsafe {
                     match width {
                         16 => x86::kernel::<1>(ic_n, &a, bp, NB, c),
@@ -308,10 +313,27 @@ impl WinogradConv {
                 }
                 continue;
             }
-            let _ = avx512;
+            #[cfg(target_arch = "x86_64")]
+            if simd.0 == Isa::Avx2 {
+                // SAFETY: AVX2 and FMA detected (Simd); as above.
+                unsafe { avx2::block_kernel(ic_n, &a, bp, width, c) };
+                continue;
+            }
             // SAFETY: as above.
             unsafe { kernel_portable(ic_n, &a, bp, NB, width, c) };
         }
+    }
+}
+
+/// An [`Isa`] this CPU has, made only by [`Simd::of`]: the kernels it selects may run, so
+/// the safe dispatchers below can call them on its word.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) struct Simd(Isa);
+
+impl Simd {
+    /// `isa`, or the best ISA below it this CPU has ([`Isa::or_below`], a CPUID test).
+    pub(super) fn of(isa: Isa) -> Self {
+        Self(isa.or_below())
     }
 }
 
@@ -374,7 +396,7 @@ struct Epi<'a> {
 /// # Safety
 /// `v` holds `XI · in_c · g.padded` floats; no other thread writes channel `c`'s rows.
 pub(super) unsafe fn input_transform(
-    avx512: bool,
+    simd: Simd,
     s: &Conv2dShape,
     g: &Grid,
     plane: &[f32],
@@ -382,19 +404,19 @@ pub(super) unsafe fn input_transform(
     v: *mut f32,
     c: usize,
 ) {
-    fill_planes(avx512, s, g, plane, pl);
+    fill_planes(simd, s, g, plane, pl);
     // SAFETY: the caller's contract.
-    unsafe { transform_tiles(avx512, s, g, pl, v, c, g.padded, 0, g.tiles) }
+    unsafe { transform_tiles(simd, s, g, pl, v, c, g.padded, 0, g.tiles) }
 }
 
 /// [`fill_plane_rows`] of every padded row.
-fn fill_planes(avx512: bool, s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
-    fill_plane_rows(avx512, s, g, plane, pl, 0..g.plane_rows());
+fn fill_planes(simd: Simd, s: &Conv2dShape, g: &Grid, plane: &[f32], pl: &mut [f32]) {
+    fill_plane_rows(simd, s, g, plane, pl, 0..g.plane_rows());
 }
 
-/// [`fill_plane_rows_portable`], on AVX-512 where `avx512`.
+/// [`fill_plane_rows_portable`], on `simd`'s kernels.
 fn fill_plane_rows(
-    avx512: bool,
+    simd: Simd,
     s: &Conv2dShape,
     g: &Grid,
     plane: &[f32],
@@ -402,11 +424,13 @@ fn fill_plane_rows(
     rows: std::ops::Range<usize>,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if avx512 {
-        // SAFETY: AVX-512F detected.
-        return unsafe { x86::fill_plane_rows(s, g, plane, pl, rows) };
+    match simd.0 {
+        // SAFETY: AVX-512F detected (Simd).
+        Isa::Avx512 => return unsafe { x86::fill_plane_rows(s, g, plane, pl, rows) },
+        // SAFETY: AVX2 and FMA detected (Simd).
+        Isa::Avx2 => return unsafe { avx2::fill_plane_rows(s, g, plane, pl, rows) },
+        Isa::Portable => {}
     }
-    let _ = avx512;
     fill_plane_rows_portable(s, g, plane, pl, rows);
 }
 
@@ -426,7 +450,7 @@ fn tile_rows(g: &Grid, t0: usize, t1: usize) -> std::ops::Range<usize> {
 /// writes channel `c`'s rows.
 #[allow(clippy::too_many_arguments)]
 unsafe fn transform_tiles(
-    avx512: bool,
+    simd: Simd,
     s: &Conv2dShape,
     g: &Grid,
     pl: &[f32],
@@ -437,11 +461,13 @@ unsafe fn transform_tiles(
     t1: usize,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if avx512 {
-        // SAFETY: AVX-512F detected; the rest is the caller's contract.
-        return unsafe { x86::transform_tiles(s, g, pl, v, c, ld, t0, t1) };
+    match simd.0 {
+        // SAFETY: AVX-512F detected (Simd); the rest is the caller's contract.
+        Isa::Avx512 => return unsafe { x86::transform_tiles(s, g, pl, v, c, ld, t0, t1) },
+        // SAFETY: AVX2 and FMA detected (Simd); the rest is the caller's contract.
+        Isa::Avx2 => return unsafe { avx2::transform_tiles(s, g, pl, v, c, ld, t0, t1) },
+        Isa::Portable => {}
     }
-    let _ = avx512;
     // SAFETY: the caller's contract.
     unsafe { transform_tiles_portable(s, g, pl, v, c, ld, t0, t1) }
 }
@@ -573,7 +599,7 @@ unsafe fn transform_tiles_portable(
 /// `y` holds `out_c · out_h · out_w` floats; no other thread writes these channels' tiles of
 /// this block.
 unsafe fn output_transform(
-    avx512: bool,
+    simd: Simd,
     s: &Conv2dShape,
     g: &Grid,
     m: &[f32; XI * MR * NB],
@@ -583,11 +609,13 @@ unsafe fn output_transform(
     y: *mut f32,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if avx512 {
-        // SAFETY: AVX-512F detected; the rest is the caller's contract.
-        return unsafe { x86::output_transform(s, g, m, blk, oc0, epi, y) };
+    match simd.0 {
+        // SAFETY: AVX-512F detected (Simd); the rest is the caller's contract.
+        Isa::Avx512 => return unsafe { x86::output_transform(s, g, m, blk, oc0, epi, y) },
+        // SAFETY: AVX2 and FMA detected (Simd); the rest is the caller's contract.
+        Isa::Avx2 => return unsafe { avx2::output_transform(s, g, m, blk, oc0, epi, y) },
+        Isa::Portable => {}
     }
-    let _ = avx512;
     // SAFETY: the caller's contract.
     unsafe { output_transform_body(s, g, m, blk, oc0, epi, y) }
 }
@@ -985,6 +1013,309 @@ mod x86 {
     }
 }
 
+/// The AVX2+FMA kernels: the AVX-512 ones' data layout (16-tile runs, 48-tile blocks), each
+/// 16 lanes as two 8-lane ymm halves.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::{Conv2dShape, Epi, Grid, MR, NB, XI};
+
+    /// Lanes `0 .. n` set (n ≤ 8), for the masked loads and stores.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn lanes(n: usize) -> __m256i {
+        _mm256_cmpgt_epi32(
+            _mm256_set1_epi32(n as i32),
+            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+        )
+    }
+
+    /// [`super::fill_plane_rows_portable`] on AVX2: 16 input columns → 8 odd-plane and 8
+    /// even-plane columns per two loads, two shuffles and two lane permutes.
+    ///
+    /// # Safety
+    /// AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn fill_plane_rows(
+        s: &Conv2dShape,
+        g: &Grid,
+        plane: &[f32],
+        pl: &mut [f32],
+        rows: std::ops::Range<usize>,
+    ) {
+        let (pw, w) = (g.plane_w(), s.in_w);
+        pl[rows.start * 2 * pw..rows.end * 2 * pw].fill(0.0);
+        for iy in rows.start.max(1) - 1..rows.end.min(s.in_h + 1).saturating_sub(1) {
+            let src = plane[iy * w..(iy + 1) * w].as_ptr();
+            let row = (iy + 1) * 2 * pw;
+            for k in (0..w).step_by(16) {
+                let rem = w - k;
+                // SAFETY: (masked) loads read only src[k .. w); stores land in this row's
+                // two planes: odd[k/2 .. k/2 + 8) and even[k/2 + 1 .. k/2 + 9) with
+                // k/2 + 9 ≤ tw + 17 = pw.
+                unsafe {
+                    let a = if rem >= 8 {
+                        _mm256_loadu_ps(src.add(k))
+                    } else {
+                        _mm256_maskload_ps(src.add(k), lanes(rem))
+                    };
+                    let b = if rem >= 16 {
+                        _mm256_loadu_ps(src.add(k + 8))
+                    } else if rem > 8 {
+                        _mm256_maskload_ps(src.add(k + 8), lanes(rem - 8))
+                    } else {
+                        _mm256_setzero_ps()
+                    };
+                    // [a0 a2 b0 b2 | a4 a6 b4 b6] → [a0 a2 a4 a6 b0 b2 b4 b6] (odd likewise).
+                    let ev = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+                    let od = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
+                    let ev = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(
+                        _mm256_castps_pd(ev),
+                    ));
+                    let od = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(
+                        _mm256_castps_pd(od),
+                    ));
+                    let dst = pl.as_mut_ptr().add(row);
+                    // Input column ix is padded column ix + 1: even ix → odd plane ix / 2,
+                    // odd ix → even plane ix / 2 + 1.
+                    _mm256_storeu_ps(dst.add(pw + k / 2), ev);
+                    _mm256_storeu_ps(dst.add(k / 2 + 1), od);
+                }
+            }
+        }
+    }
+
+    /// [`super::transform_tiles`] on AVX2: per 8 tiles of a tile row, 16 loads from the
+    /// planes, `Bᵀ d B` in registers, 16 (masked) stores.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; see [`super::transform_tiles`].
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn transform_tiles(
+        s: &Conv2dShape,
+        g: &Grid,
+        pl: &[f32],
+        v: *mut f32,
+        c: usize,
+        ld: usize,
+        t0: usize,
+        t1: usize,
+    ) {
+        let pw = g.plane_w();
+        let stride_xi = super::xi_stride(s.in_c, ld);
+        // SAFETY: channel c's rows start c·ld into every ξ's rows.
+        let v = unsafe { v.add(c * ld) };
+        for (ty, tx0, n) in super::tile_runs(g, t0, t1) {
+            for l0 in (0..n).step_by(8) {
+                let cnt = (n - l0).min(8);
+                let mask = lanes(cnt);
+                // e[r][j]: row r of d B, for 8 tiles.
+                let mut e = [[_mm256_setzero_ps(); 4]; 4];
+                for (r, er) in e.iter_mut().enumerate() {
+                    let at = (2 * ty + r) * 2 * pw + tx0 + l0;
+                    // SAFETY: at + pw + 9 ≤ planes_len (rows < 2·th + 2, tx0 + l0 + 9 ≤
+                    // tx0 + 17 ≤ pw).
+                    let (d0, d1, d2, d3) = unsafe {
+                        let even = pl.as_ptr().add(at);
+                        let odd = even.add(pw);
+                        (
+                            _mm256_loadu_ps(even),
+                            _mm256_loadu_ps(odd),
+                            _mm256_loadu_ps(even.add(1)),
+                            _mm256_loadu_ps(odd.add(1)),
+                        )
+                    };
+                    *er = [
+                        _mm256_sub_ps(d0, d2),
+                        _mm256_add_ps(d1, d2),
+                        _mm256_sub_ps(d2, d1),
+                        _mm256_sub_ps(d1, d3),
+                    ];
+                }
+                let at = ty * g.tw + tx0 + l0 - t0;
+                #[allow(clippy::needless_range_loop)] // column j of every row of e
+                for j in 0..4 {
+                    let out = [
+                        _mm256_sub_ps(e[0][j], e[2][j]),
+                        _mm256_add_ps(e[1][j], e[2][j]),
+                        _mm256_sub_ps(e[2][j], e[1][j]),
+                        _mm256_sub_ps(e[1][j], e[3][j]),
+                    ];
+                    for (i, &o) in out.iter().enumerate() {
+                        // SAFETY: lanes at .. at + cnt ≤ t1 − t0 ≤ ld of row (ξ, c), this
+                        // call's.
+                        unsafe {
+                            let dst = v.add((i * 4 + j) * stride_xi + at);
+                            if cnt == 8 {
+                                _mm256_storeu_ps(dst, o);
+                            } else {
+                                _mm256_maskstore_ps(dst, mask, o);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// [`super::output_transform`] on AVX2: `Aᵀ M A` for 8 tiles in registers, interleaved
+    /// into output rows by unpacks and lane permutes, then [`super::epilogue`] (which this
+    /// function's features vectorise) on each run of a tile row.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; see [`super::output_transform`].
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn output_transform(
+        s: &Conv2dShape,
+        g: &Grid,
+        m: &[f32; XI * MR * NB],
+        blk: usize,
+        oc0: usize,
+        epi: &Epi<'_>,
+        y: *mut f32,
+    ) {
+        let (oh, ow) = (s.out_h(), s.out_w());
+        let t_begin = blk * NB;
+        let valid = (g.tiles - t_begin).min(g.block_width(blk));
+        for r in 0..MR.min(s.out_c - oc0) {
+            let oc = oc0 + r;
+            let bias = epi.b.map_or(0.0, |b| b[oc]);
+            let base = oc * oh * ow;
+            for l0 in (0..valid).step_by(8) {
+                let cnt = (valid - l0).min(8);
+                // SAFETY: l0 + 8 ≤ the block's width ≤ NB (widths are multiples of 16).
+                let at =
+                    |xi: usize| unsafe { _mm256_loadu_ps(m.as_ptr().add((xi * MR + r) * NB + l0)) };
+                let mut t = [[_mm256_setzero_ps(); 2]; 4];
+                for (i, ti) in t.iter_mut().enumerate() {
+                    let (m0, m1, m2, m3) = (at(4 * i), at(4 * i + 1), at(4 * i + 2), at(4 * i + 3));
+                    ti[0] = _mm256_add_ps(_mm256_add_ps(m0, m1), m2);
+                    ti[1] = _mm256_sub_ps(_mm256_sub_ps(m1, m2), m3);
+                }
+                let mut rows = [[0.0f32; 16]; 2];
+                for (dy, row) in rows.iter_mut().enumerate() {
+                    let (a, b) = if dy == 0 {
+                        (
+                            _mm256_add_ps(_mm256_add_ps(t[0][0], t[1][0]), t[2][0]),
+                            _mm256_add_ps(_mm256_add_ps(t[0][1], t[1][1]), t[2][1]),
+                        )
+                    } else {
+                        (
+                            _mm256_sub_ps(_mm256_sub_ps(t[1][0], t[2][0]), t[3][0]),
+                            _mm256_sub_ps(_mm256_sub_ps(t[1][1], t[2][1]), t[3][1]),
+                        )
+                    };
+                    // [a0 b0 a1 b1 | a4 b4 a5 b5], [a2 b2 a3 b3 | a6 b6 a7 b7] → a0 b0 … a7 b7.
+                    let lo = _mm256_unpacklo_ps(a, b);
+                    let hi = _mm256_unpackhi_ps(a, b);
+                    // SAFETY: row holds 16 floats.
+                    unsafe {
+                        _mm256_storeu_ps(row.as_mut_ptr(), _mm256_permute2f128_ps::<0x20>(lo, hi));
+                        _mm256_storeu_ps(
+                            row.as_mut_ptr().add(8),
+                            _mm256_permute2f128_ps::<0x31>(lo, hi),
+                        );
+                    }
+                }
+                // Runs of tiles in one tile row: two output rows of 2·run contiguous columns.
+                let mut lane = 0;
+                while lane < cnt {
+                    let tile = t_begin + l0 + lane;
+                    let (ty, tx) = (tile / g.tw, tile % g.tw);
+                    let run = (g.tw - tx).min(cnt - lane);
+                    let ox = 2 * tx;
+                    let len = (2 * run).min(ow - ox);
+                    for (dy, row) in rows.iter().enumerate() {
+                        let oy = 2 * ty + dy;
+                        if oy >= oh {
+                            break;
+                        }
+                        let idx = base + oy * ow + ox;
+                        // SAFETY: idx + len ≤ out_c · oh · ow; these outputs are this item's.
+                        let dst = unsafe { std::slice::from_raw_parts_mut(y.add(idx), len) };
+                        super::epilogue(
+                            dst,
+                            &row[2 * lane..2 * lane + len],
+                            bias,
+                            epi.residual.map(|res| &res[idx..idx + len]),
+                            epi.act,
+                        );
+                    }
+                    lane += run;
+                }
+            }
+        }
+    }
+
+    /// The block GEMM of one ξ: `c[r·NB + l] = Σ_p a[r][p] · b[p·NB + l]` for 8 rows and
+    /// `l < width`, as 4 × 24 tiles (12 accumulators, 3 loads and 4 broadcasts per 12
+    /// FMAs) for a 48-wide block, 4 × 16 for the 16 and 32 ones.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `a[r]` readable for `k`; `b + p·NB .. + width` readable for `p < k`;
+    /// `width` is 16, 32 or 48; `c` holds `MR · NB`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn block_kernel(
+        k: usize,
+        a: &[*const f32; MR],
+        b: *const f32,
+        width: usize,
+        c: &mut [f32],
+    ) {
+        assert!(c.len() >= MR * NB);
+        for half in 0..MR / 4 {
+            let ah: [*const f32; 4] = std::array::from_fn(|r| a[half * 4 + r]);
+            // SAFETY: rows half·4 .. half·4 + 4 of c, columns < width ≤ NB; B columns
+            // < width.
+            unsafe {
+                let ch = c.as_mut_ptr().add(half * 4 * NB);
+                if width == NB {
+                    kernel::<3>(k, &ah, b, ch);
+                    kernel::<3>(k, &ah, b.add(24), ch.add(24));
+                } else {
+                    for v0 in (0..width).step_by(16) {
+                        kernel::<2>(k, &ah, b.add(v0), ch.add(v0));
+                    }
+                }
+            }
+        }
+    }
+
+    /// 4 × (8·NV) tile over depth `k`: B row `p` at `b + p·NB`; writes `c[r·NB + l]`.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `a[r]` readable for `k`; `b + p·NB .. + 8·NV` readable for `p < k`;
+    /// `c + r·NB .. + 8·NV` writable for `r < 4`.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn kernel<const NV: usize>(k: usize, a: &[*const f32; 4], b: *const f32, c: *mut f32) {
+        // SAFETY: within the ranges the caller guarantees.
+        unsafe {
+            let mut acc = [[_mm256_setzero_ps(); NV]; 4];
+            let mut bp = b;
+            for p in 0..k {
+                let mut bv = [_mm256_setzero_ps(); NV];
+                for (q, slot) in bv.iter_mut().enumerate() {
+                    *slot = _mm256_loadu_ps(bp.add(8 * q));
+                }
+                for r in 0..4 {
+                    let av = _mm256_broadcast_ss(&*a[r].add(p));
+                    for q in 0..NV {
+                        acc[r][q] = _mm256_fmadd_ps(av, bv[q], acc[r][q]);
+                    }
+                }
+                bp = bp.add(NB);
+            }
+            for (r, row) in acc.iter().enumerate() {
+                for (q, &val) in row.iter().enumerate() {
+                    _mm256_storeu_ps(c.add(r * NB + 8 * q), val);
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -992,7 +1323,10 @@ mod tests {
 
     fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {
         let wc = WinogradConv::new(&s, &values(s.weight_len(), seed + 1)).expect("applies");
-        for isa in [Isa::Avx512, Isa::Portable] {
+        for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
+            if !WinogradConv::runs_on(isa) {
+                continue;
+            }
             // NaN-filled scratch: no stale read.
             let mut scratch = vec![f32::NAN; wc.scratch_len()];
             assert_matches_reference(&s, bias, res, act, seed, 1e-5, 1e-6, |x, _, b, r, y| {
@@ -1019,6 +1353,13 @@ mod tests {
         // layer1 and layer2 at 120×160 (scaled down in channels to keep the test quick).
         check(sh(16, 30, 40, 24), true, true, Activation::Relu, 1);
         check(sh(24, 15, 20, 16), true, false, Activation::Relu, 2);
+    }
+
+    #[test]
+    fn resnet_layer_shapes_at_full_size_match_the_direct_conv() {
+        // layer1 and layer2 of ResNet-18 at 120×160, every channel (every ISA the CPU has).
+        check(sh(64, 30, 40, 64), true, true, Activation::Relu, 7);
+        check(sh(128, 15, 20, 128), true, false, Activation::Relu, 8);
     }
 
     #[test]

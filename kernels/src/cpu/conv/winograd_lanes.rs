@@ -19,7 +19,7 @@ use std::arch::x86_64::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::narrow::kernel_dispatch;
-use super::winograd::{Grid, XI, input_transform, transform_weights, xi_stride};
+use super::winograd::{Grid, Simd, XI, input_transform, transform_weights, xi_stride};
 use super::{Conv2dShape, single_threaded};
 use crate::cpu::Activation;
 use crate::cpu::parallel::{self, SharedMut, TwoEnded};
@@ -164,7 +164,7 @@ impl WinogradLanes {
                 let plane = &x[c * s.in_h * s.in_w..][..s.in_h * s.in_w];
                 // SAFETY: AVX-512F (checked in `new`); channel c's rows of V are written
                 // only by the half that claimed c.
-                unsafe { input_transform(true, s, &g, plane, pl, v_ptr.ptr(), c) };
+                unsafe { input_transform(Simd::of(Isa::Avx512), s, &g, plane, pl, v_ptr.ptr(), c) };
             }
         });
 
