@@ -11,6 +11,15 @@ use kernels::cpu::conv::gemm::{conv2d, conv2d_direct, direct_runs_on};
 use kernels::cpu::conv::winograd::WinogradConv;
 use kernels::cpu::sgemm::Isa;
 
+/// Seconds per call of one round of `iters` calls.
+fn best_of_1(iters: usize, f: &mut dyn FnMut()) -> f64 {
+    let t = Instant::now();
+    for _ in 0..iters {
+        f();
+    }
+    t.elapsed().as_secs_f64() / iters as f64
+}
+
 /// Best of 5 rounds of `iters` calls, seconds per call.
 fn best_of(iters: usize, mut f: impl FnMut()) -> f64 {
     let mut best = f64::MAX;
@@ -98,31 +107,61 @@ fn main() {
         if !forms {
             continue;
         }
+        // Every form on every ISA it runs on here, timed round-robin with conv2d (each round
+        // one batch of each), best round: a shared machine's load hits them alike.
         let isas = [Isa::Avx512, Isa::Avx2, Isa::Portable];
-        if let Some(wc) = WinogradConv::new(&s, &w) {
-            let mut ws = vec![0.0f32; wc.scratch_len()];
+        let wc = WinogradConv::new(&s, &w);
+        let mut variants: Vec<(String, Box<dyn FnMut() + '_>)> = Vec::new();
+        let (x, w, b) = (&x, &w, &b);
+        let mut y0 = vec![0.0f32; s.output_len()];
+        let mut s0 = vec![0.0f32; s.scratch_len()];
+        variants.push((
+            "conv2d".into(),
+            Box::new(move || conv2d(&s, x, w, Some(b), None, Activation::Relu, &mut y0, &mut s0)),
+        ));
+        if let Some(wc) = &wc {
             for isa in isas.into_iter().filter(|&i| WinogradConv::runs_on(i)) {
-                let t = best_of(iters, || {
-                    wc.run_with(isa, &x, Some(&b), None, Activation::Relu, &mut y, &mut ws)
-                });
-                println!("    winograd {isa:?}: {:7.1} us", t * 1e6);
+                let mut y = vec![0.0f32; s.output_len()];
+                let mut ws = vec![0.0f32; wc.scratch_len()];
+                variants.push((
+                    format!("winograd {isa:?}"),
+                    Box::new(move || {
+                        wc.run_with(isa, x, Some(b), None, Activation::Relu, &mut y, &mut ws)
+                    }),
+                ));
             }
         }
         for isa in isas.into_iter().filter(|&i| direct_runs_on(i, &s)) {
-            let t = best_of(iters, || {
-                conv2d_direct(
-                    isa,
-                    &s,
-                    &x,
-                    &w,
-                    Some(&b),
-                    None,
-                    Activation::Relu,
-                    &mut y,
-                    &mut scratch,
-                )
-            });
-            println!("    direct {isa:?}: {:7.1} us", t * 1e6);
+            let mut y = vec![0.0f32; s.output_len()];
+            let mut sc = vec![0.0f32; s.scratch_len()];
+            variants.push((
+                format!("direct {isa:?}"),
+                Box::new(move || {
+                    conv2d_direct(
+                        isa,
+                        &s,
+                        x,
+                        w,
+                        Some(b),
+                        None,
+                        Activation::Relu,
+                        &mut y,
+                        &mut sc,
+                    )
+                }),
+            ));
+        }
+        if variants.len() < 2 {
+            continue;
+        }
+        let mut best = vec![f64::MAX; variants.len()];
+        for _ in 0..15 {
+            for ((_, f), t) in variants.iter_mut().zip(&mut best) {
+                *t = t.min(best_of_1(iters.div_ceil(3), f));
+            }
+        }
+        for ((name, _), t) in variants.iter().zip(&best) {
+            println!("    {name:>18}: {:7.1} us", t * 1e6);
         }
     }
     println!("resnet18 convs total: {:.2} ms", total * 1e3);

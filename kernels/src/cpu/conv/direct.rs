@@ -16,8 +16,8 @@
 //! cache lines). Columns `ox ≥ out_w` of the grid are computed and dropped
 //! (`(kw − 1) / stride` of every `pw`; used only where that is ≤ 10 %).
 //!
-//! On AVX2 (16 ymm registers) the same 8×48 tile is four 4×24 sub-tiles (12 accumulators,
-//! 3 loads and 4 broadcasts per 12 FMAs), over the same phase planes and offset table.
+//! On AVX2 (16 ymm registers) the same 8×48 tile is six 4×16 sub-tiles per depth block,
+//! over the same phase planes and offset table.
 
 use std::arch::x86_64::*;
 
@@ -33,6 +33,9 @@ const MAX_DEPTH: usize = 4608;
 /// Floats past the planes the last panel may read (zeroed): its 48 columns plus the
 /// largest in-row tap offset, `(kw − 1) / stride` ≤ NR.
 const SLACK: usize = 2 * NR;
+/// Depth block of the AVX2 kernel: its six 4×16 passes over a block find the block's B
+/// rows and A in L1.
+const AVX2_KC: usize = 128;
 
 /// Phase-plane rows and columns: `ceil((h + 2p) / stride)`, `ceil((w + 2p) / stride)`.
 const fn plane_dims(s: &Conv2dShape) -> (usize, usize) {
@@ -121,8 +124,9 @@ pub const fn items(s: &Conv2dShape) -> usize {
     panels(s) * parts(s)
 }
 
-/// 8×48 tile over the full depth on AVX2: four 4×24 sub-tiles, B row `p` at
-/// `b + offs[p]`; writes `c` (8×48, stride 48).
+/// 8×48 tile over the full depth on AVX2: 4×16 sub-tiles (8 accumulators) per depth block
+/// of [`avx2_kc`], B row `p` at `b + offs[p]`; writes `c` (8×48, stride 48). (4×24 sub-tiles
+/// fill all 16 ymm registers and LLVM spilled accumulators in the loop.)
 ///
 /// # Safety
 /// AVX2 and FMA; `a[i]` readable for `k`, `b + offs[p] .. + 48` readable for every p < k.
@@ -134,41 +138,74 @@ unsafe fn kernel_avx2(
     offs: &[u32],
     c: &mut [f32; MR * NR],
 ) {
-    for c0 in [0, 24] {
-        for r0 in [0, 4] {
-            let ah: [*const f32; 4] = std::array::from_fn(|i| a[r0 + i]);
-            // SAFETY: columns c0 .. c0 + 24 ≤ 48 of B and of c's rows r0 .. r0 + 4.
-            unsafe { kernel_4x24(k, &ah, b.add(c0), offs, c.as_mut_ptr().add(r0 * NR + c0)) };
+    let kc = avx2_kc();
+    for k0 in (0..k).step_by(kc) {
+        let k1 = (k0 + kc).min(k);
+        for c0 in [0, 16, 32] {
+            for r0 in [0, 4] {
+                // SAFETY: depth k0 .. k1 ≤ k of A rows r0 .. r0 + 4; columns c0 .. c0 + 16 ≤
+                // 48 of B and of c's rows r0 .. r0 + 4.
+                unsafe {
+                    let ah: [*const f32; 4] = std::array::from_fn(|i| a[r0 + i].add(k0));
+                    let cp = c.as_mut_ptr().add(r0 * NR + c0);
+                    kernel_4x16(&ah, b.add(c0), &offs[k0..k1], cp, k0 != 0);
+                }
+            }
         }
     }
 }
 
-/// 4×24 over the full depth: B row `p` at `b + offs[p]`; writes `c + i·NR .. + 24`.
+/// Depth block of the AVX2 direct kernel (`MIDMOE_DIRECT_KC`, for tuning).
+fn avx2_kc() -> usize {
+    use std::sync::OnceLock;
+    static KC: OnceLock<usize> = OnceLock::new();
+    *KC.get_or_init(|| {
+        std::env::var("MIDMOE_DIRECT_KC")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .filter(|&v| v > 0)
+            .unwrap_or(AVX2_KC)
+    })
+}
+
+/// 4×16 over depth `offs.len()`: B row `p` at `b + offs[p]`; writes (`accumulate`: adds to)
+/// `c + i·NR .. + 16`.
 ///
 /// # Safety
-/// AVX2 and FMA; `a[i]` readable for `k`, `b + offs[p] .. + 24` for every p < k; `c + i·NR
-/// .. + 24` writable for i < 4.
+/// AVX2 and FMA; `a[i]` readable for `offs.len()`, `b + offs[p] .. + 16` for every p;
+/// `c + i·NR .. + 16` writable for i < 4.
 #[target_feature(enable = "avx2,fma")]
-unsafe fn kernel_4x24(k: usize, a: &[*const f32; 4], b: *const f32, offs: &[u32], c: *mut f32) {
+unsafe fn kernel_4x16(
+    a: &[*const f32; 4],
+    b: *const f32,
+    offs: &[u32],
+    c: *mut f32,
+    accumulate: bool,
+) {
     // SAFETY: within the ranges the caller guarantees.
     unsafe {
-        let mut acc = [[_mm256_setzero_ps(); 3]; 4];
-        for (p, &off) in offs.iter().enumerate().take(k) {
+        let mut acc = [[_mm256_setzero_ps(); 2]; 4];
+        if accumulate {
+            for (i, r) in acc.iter_mut().enumerate() {
+                for (q, v) in r.iter_mut().enumerate() {
+                    *v = _mm256_loadu_ps(c.add(i * NR + 8 * q));
+                }
+            }
+        }
+        for (p, &off) in offs.iter().enumerate() {
             let bp = b.add(off as usize);
             let b0 = _mm256_loadu_ps(bp);
             let b1 = _mm256_loadu_ps(bp.add(8));
-            let b2 = _mm256_loadu_ps(bp.add(16));
             for i in 0..4 {
                 let av = _mm256_broadcast_ss(&*a[i].add(p));
                 acc[i][0] = _mm256_fmadd_ps(av, b0, acc[i][0]);
                 acc[i][1] = _mm256_fmadd_ps(av, b1, acc[i][1]);
-                acc[i][2] = _mm256_fmadd_ps(av, b2, acc[i][2]);
             }
         }
         for (i, r) in acc.iter().enumerate() {
-            _mm256_storeu_ps(c.add(i * NR), r[0]);
-            _mm256_storeu_ps(c.add(i * NR + 8), r[1]);
-            _mm256_storeu_ps(c.add(i * NR + 16), r[2]);
+            for (q, &v) in r.iter().enumerate() {
+                _mm256_storeu_ps(c.add(i * NR + 8 * q), v);
+            }
         }
     }
 }

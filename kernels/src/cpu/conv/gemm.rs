@@ -11,8 +11,8 @@
 //!   slot (it stays in L1/L2) and runs every output channel over it;
 //! - few positions ([`Conv2dShape::is_narrow`], the deep layers: 4×5 at 120×160): each half
 //!   packs the small im2col matrix and the halves take chunks of output channels;
-//! - stride 1 or 2 with AVX-512 on enough positions (conv1, layer1, layer2): no im2col at
-//!   all, see `direct`.
+//! - stride 1 or 2 with AVX-512 or AVX2 on enough positions (conv1, layer1, layer2): no
+//!   im2col at all, see `direct`.
 //!
 //! [`reference_conv2d`] is the naive loop nest this form is tested against, and what it
 //! falls back to on slices shorter than the shape.
@@ -40,8 +40,14 @@ pub fn conv2d(
     y: &mut [f32],
     scratch: &mut [f32],
 ) {
-    // The direct conv where it was measured faster than the packed path: AVX-512.
-    let direct = (Isa::detect() == Isa::Avx512).then_some(Isa::Avx512);
+    // The direct conv wherever its kernel runs: faster than the packed path on AVX-512 and,
+    // on an AMD EPYC with AVX2+FMA and no AVX-512, 2 threads, best of 15 rounds (conv_speed
+    // forms): conv1 3×120×160 → 64 k7 s2 980 µs vs 1479, 64×30×40 → 64 k3 s1 679 vs 821,
+    // 64×30×40 → 128 k3 s2 385 vs 422, 128×15×20 → 128 k3 s1 684 vs 765.
+    let direct = match Isa::detect() {
+        Isa::Portable => None,
+        isa => Some(isa),
+    };
     conv2d_on(direct, s, x, w, b, residual, act, y, scratch);
 }
 
@@ -60,9 +66,8 @@ pub fn direct_runs_on(isa: Isa, s: &Conv2dShape) -> bool {
 }
 
 /// [`conv2d`] with the no-im2col direct conv on `isa`'s kernel wherever
-/// [`direct_runs_on`]`(isa, s)`, for a selector to time against the other forms; elsewhere
-/// it is `conv2d`'s packed path. (On AVX2 `conv2d` itself keeps the packed path: see the
-/// measurements in `direct`.)
+/// [`direct_runs_on`]`(isa, s)` (`conv2d` takes it with the best ISA the CPU has), for a
+/// selector to time against the other forms; elsewhere it is `conv2d`'s packed path.
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d_direct(
     isa: Isa,

@@ -123,10 +123,12 @@ impl WinogradConv {
     }
 
     /// Whether the executor should run this shape here: it [`applies`](Self::applies) and
-    /// this CPU has the AVX-512 kernel it was measured with (`MIDMOE_WINOGRAD=0` turns it
-    /// off, for comparisons).
+    /// this CPU has the AVX-512 or AVX2 kernels it was measured with (`MIDMOE_WINOGRAD=0`
+    /// turns it off, for comparisons). AVX2: an AMD EPYC with AVX2+FMA and no AVX-512, 2
+    /// threads, against `gemm::conv2d` (with its AVX2 direct conv): 64×30×40 → 64 424 µs vs
+    /// 679, 128×15×20 → 128 471 µs vs 684.
     pub fn preferred(s: &Conv2dShape) -> bool {
-        enabled() && Isa::detect() == Isa::Avx512 && Self::applies(s)
+        enabled() && matches!(Isa::detect(), Isa::Avx512 | Isa::Avx2) && Self::applies(s)
     }
 
     /// Whether this form has kernels for `isa` on this CPU (a CPUID test; the portable ones
@@ -1186,11 +1188,15 @@ mod avx2 {
             for l0 in (0..valid).step_by(8) {
                 let cnt = (valid - l0).min(8);
                 // SAFETY: l0 + 8 ≤ the block's width ≤ NB (widths are multiples of 16).
-                let at =
-                    |xi: usize| unsafe { _mm256_loadu_ps(m.as_ptr().add((xi * MR + r) * NB + l0)) };
+                macro_rules! at {
+                    ($xi:expr) => {
+                        unsafe { _mm256_loadu_ps(m.as_ptr().add(($xi * MR + r) * NB + l0)) }
+                    };
+                }
                 let mut t = [[_mm256_setzero_ps(); 2]; 4];
                 for (i, ti) in t.iter_mut().enumerate() {
-                    let (m0, m1, m2, m3) = (at(4 * i), at(4 * i + 1), at(4 * i + 2), at(4 * i + 3));
+                    let (m0, m1) = (at!(4 * i), at!(4 * i + 1));
+                    let (m2, m3) = (at!(4 * i + 2), at!(4 * i + 3));
                     ti[0] = _mm256_add_ps(_mm256_add_ps(m0, m1), m2);
                     ti[1] = _mm256_sub_ps(_mm256_sub_ps(m1, m2), m3);
                 }
@@ -1250,8 +1256,10 @@ mod avx2 {
     }
 
     /// The block GEMM of one ξ: `c[r·NB + l] = Σ_p a[r][p] · b[p·NB + l]` for 8 rows and
-    /// `l < width`, as 4 × 24 tiles (12 accumulators, 3 loads and 4 broadcasts per 12
-    /// FMAs) for a 48-wide block, 4 × 16 for the 16 and 32 ones.
+    /// `l < width`, as 4 × 16 tiles (8 accumulators). A 4 × 24 tile (12 accumulators, all
+    /// 16 ymm registers with its B vectors and broadcast) had LLVM spill an accumulator in
+    /// the loop: 1 thread on this AMD EPYC (AVX2, no AVX-512), 64×30×40 → 64 took 1124 µs
+    /// with it, 778 µs with 4 × 16; 128×15×20 → 128, 1009 µs and 780 µs.
     ///
     /// # Safety
     /// AVX2 and FMA; `a[r]` readable for `k`; `b + p·NB .. + width` readable for `p < k`;
@@ -1271,13 +1279,8 @@ mod avx2 {
             // < width.
             unsafe {
                 let ch = c.as_mut_ptr().add(half * 4 * NB);
-                if width == NB {
-                    kernel::<3>(k, &ah, b, ch);
-                    kernel::<3>(k, &ah, b.add(24), ch.add(24));
-                } else {
-                    for v0 in (0..width).step_by(16) {
-                        kernel::<2>(k, &ah, b.add(v0), ch.add(v0));
-                    }
+                for v0 in (0..width).step_by(16) {
+                    kernel::<2>(k, &ah, b.add(v0), ch.add(v0));
                 }
             }
         }
