@@ -11,8 +11,8 @@
 //!   slot (it stays in L1/L2) and runs every output channel over it;
 //! - few positions ([`Conv2dShape::is_narrow`], the deep layers: 4×5 at 120×160): each half
 //!   packs the small im2col matrix and the halves take chunks of output channels;
-//! - stride 1 or 2 with AVX-512 on enough positions (conv1, layer1, layer2): no im2col at
-//!   all, see `direct`.
+//! - stride 1 or 2 with AVX-512 or AVX2 on enough positions (conv1, layer1, layer2): no
+//!   im2col at all, see `direct`.
 //!
 //! [`reference_conv2d`] is the naive loop nest this form is tested against, and what it
 //! falls back to on slices shorter than the shape.
@@ -29,6 +29,7 @@ use crate::cpu::sgemm::{self, Epilogue, Isa, KC, NR_MAX};
 ///
 /// Slices shorter than the shape needs (which a checked plan never passes) take the
 /// bounds-checked [`reference_conv2d`] instead of the fast path: never a panic.
+#[allow(clippy::too_many_arguments)]
 pub fn conv2d(
     s: &Conv2dShape,
     x: &[f32],
@@ -42,23 +43,74 @@ pub fn conv2d(
     conv2d_with(true, s, x, w, b, residual, act, y, scratch);
 }
 
-/// Whether [`conv2d`] runs `s` as the direct (no-im2col) form on this CPU.
+/// Whether [`conv2d`] runs `s` as the direct (no-im2col) form on this CPU: wherever its
+/// kernel runs. It beats the packed path on AVX-512 and, on an AMD EPYC with AVX2+FMA and
+/// no AVX-512, 2 threads, best of 15 rounds (conv_speed forms): conv1 3×120×160 → 64 k7 s2
+/// 980 µs vs 1479, 64×30×40 → 64 k3 s1 679 vs 821, 64×30×40 → 128 k3 s2 385 vs 422,
+/// 128×15×20 → 128 k3 s1 684 vs 765. The executor times both where it measures.
 pub fn direct_runs(s: &Conv2dShape) -> bool {
+    let isa = Isa::detect();
+    isa != Isa::Portable && direct_runs_on(isa, s)
+}
+
+/// [`conv2d`], with the direct form where it [runs](direct_runs) (`direct: true`) or never
+/// (`false`: always im2col into packed panels).
+pub fn conv2d_with(
+    direct: bool,
+    s: &Conv2dShape,
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Activation,
+    y: &mut [f32],
+    scratch: &mut [f32],
+) {
+    if direct {
+        conv2d_direct(Isa::detect(), s, x, w, b, residual, act, y, scratch);
+    } else {
+        conv2d_on(None, s, x, w, b, residual, act, y, scratch);
+    }
+}
+
+/// Whether the no-im2col direct kernel of `isa` runs `s` on this CPU
+/// (a CPUID test; AVX-512F or AVX2+FMA, and a shape the direct form takes).
+pub fn direct_runs_on(isa: Isa, s: &Conv2dShape) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        !s.is_narrow() && Isa::detect() == Isa::Avx512 && super::direct::applies(s)
+        !s.is_narrow() && super::direct::runs_on(isa) && super::direct::applies(s)
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = s;
+        let _ = (isa, s);
         false
     }
 }
 
-/// [`conv2d`], with the direct form allowed where it [runs](direct_runs) or never
-/// (`direct: false`: always im2col into packed panels).
-pub fn conv2d_with(
-    direct: bool,
+/// [`conv2d`] with the no-im2col direct conv on `isa`'s kernel wherever
+/// [`direct_runs_on`]`(isa, s)` (`conv2d` takes it with the best ISA the CPU has), for a
+/// selector to time against the other forms; elsewhere it is `conv2d`'s packed path.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_direct(
+    isa: Isa,
+    s: &Conv2dShape,
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Activation,
+    y: &mut [f32],
+    scratch: &mut [f32],
+) {
+    let direct = direct_runs_on(isa, s).then_some(isa);
+    conv2d_on(direct, s, x, w, b, residual, act, y, scratch);
+}
+
+/// [`conv2d`], with the direct conv on `direct`'s kernel where it applies (`None`: the
+/// packed path only).
+#[allow(clippy::too_many_arguments)]
+fn conv2d_on(
+    direct_isa: Option<Isa>,
     s: &Conv2dShape,
     x: &[f32],
     w: &[f32],
@@ -82,6 +134,8 @@ pub fn conv2d_with(
         return reference_conv2d(s, x, w, b, residual, act, y, scratch);
     }
     let isa = Isa::detect();
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = direct_isa;
     let (mr, nr) = (isa.mr(), isa.nr());
     let n_panels = isa.panels(n);
     let narrow = s.is_narrow();
@@ -95,7 +149,7 @@ pub fn conv2d_with(
     // cache lines).
     let panels = parallel::TwoEnded::new(n_panels);
     #[cfg(target_arch = "x86_64")]
-    let direct_work = parallel::TwoEnded::new(super::direct::items(s));
+    let direct = parallel::TwoEnded::new(super::direct::items(s));
     let col = SharedMut(scratch.as_mut_ptr());
     let out = SharedMut(y.as_mut_ptr());
     let wp = SharedMut(w.as_ptr().cast_mut());
@@ -131,12 +185,13 @@ pub fn conv2d_with(
             };
         };
         #[cfg(target_arch = "x86_64")]
-        if direct && direct_runs(s) {
+        if let Some(disa) = direct_isa.filter(|&i| direct_runs_on(i, s)) {
             let len = super::direct::scratch_half(s);
             let xpad = unsafe { std::slice::from_raw_parts_mut(col.ptr().add(h * len), len) };
-            // SAFETY: AVX-512 detected, the shape qualifies, slices sized by `sizes_ok`.
+            // SAFETY: the ISA detected and the shape qualifying (direct_runs_on), slices
+            // sized by `sizes_ok`.
             unsafe {
-                super::direct::run_half(s, x, wp.ptr(), out.ptr(), &epi, xpad, h, &direct_work)
+                super::direct::run_half(disa, s, x, wp.ptr(), out.ptr(), &epi, xpad, h, &direct)
             };
             return;
         }
@@ -362,6 +417,13 @@ mod tests {
         assert_matches_reference(&s, bias, res, act, seed, 1e-4, 1e-3, |x, w, b, r, y| {
             conv2d(&s, x, w, b, r, act, y, &mut scratch)
         });
+        // The direct form on every ISA this CPU has a kernel for (elsewhere it is conv2d).
+        for isa in [Isa::Avx512, Isa::Avx2, Isa::Portable] {
+            let mut scratch = vec![f32::NAN; s.scratch_len()];
+            assert_matches_reference(&s, bias, res, act, seed, 1e-4, 1e-3, |x, w, b, r, y| {
+                conv2d_direct(isa, &s, x, w, b, r, act, y, &mut scratch)
+            });
+        }
     }
 
     #[test]
@@ -411,6 +473,50 @@ mod tests {
             true,
             Activation::Gelu,
             12,
+        );
+    }
+
+    #[test]
+    fn resnet_shapes_at_full_size_match_reference() {
+        // The direct-conv shapes of ResNet-18 at 120×160: conv1, layer1, layer2's 3×3 s2
+        // and 3×3 s1.
+        let sh = |in_c, in_h, in_w, out_c, k, stride, pad| Conv2dShape {
+            in_c,
+            in_h,
+            in_w,
+            out_c,
+            kh: k,
+            kw: k,
+            stride,
+            pad,
+        };
+        check(
+            sh(3, 120, 160, 64, 7, 2, 3),
+            true,
+            false,
+            Activation::Relu,
+            21,
+        );
+        check(
+            sh(64, 30, 40, 64, 3, 1, 1),
+            true,
+            true,
+            Activation::Relu,
+            22,
+        );
+        check(
+            sh(64, 30, 40, 128, 3, 2, 1),
+            true,
+            false,
+            Activation::Relu,
+            23,
+        );
+        check(
+            sh(128, 15, 20, 128, 3, 1, 1),
+            true,
+            true,
+            Activation::Relu,
+            24,
         );
     }
 
