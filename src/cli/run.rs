@@ -14,6 +14,7 @@ use models::calibration::CalibrationFile;
 use runtime::chunk::Blend;
 use runtime::clock::{Clock, MonotonicClock};
 use runtime::launch::policy::{Calibration, build_policy};
+use runtime::launch::warmup::rehearse;
 use runtime::launch::{
     BusSpec, FinishedRun, LaunchConfig, PlacedPolicy, SimOptions, WeightsOrigin, launch,
 };
@@ -75,6 +76,10 @@ pub struct RunArgs {
     /// Expert rate, Hz (0: as fast as frames come) [default: 5].
     #[arg(long)]
     expert_hz: Option<f64>,
+    /// Where the experts run: auto (chosen by measurement at start), threads (their own, at
+    /// --expert-hz) or inline (one per policy cycle, in the policy's thread) [default: auto].
+    #[arg(long, value_name = "HOW")]
+    expert_schedule: Option<String>,
     /// Expert outputs older than this are masked (or waited for), ms [default: 500].
     #[arg(long)]
     max_staleness_ms: Option<f64>,
@@ -181,6 +186,9 @@ fn system_config(args: &RunArgs, file: Option<SystemConfig>) -> Result<SystemCon
     }
     if let Some(v) = args.expert_hz {
         sys.expert_hz = v;
+    }
+    if let Some(s) = &args.expert_schedule {
+        sys.expert_schedule = s.parse().map_err(CliError::Argument)?;
     }
     if let Some(v) = args.max_staleness_ms {
         sys.staleness.max_age_ms = v;
@@ -323,7 +331,18 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
         sys.blend
     );
     println!("{}", kernels.finish()?);
-    let placed = PlacedPolicy::new(policy, &placement, origin);
+    let mut placed = PlacedPolicy::new(policy, &placement, origin);
+    let mut launch_cfg = launch_cfg;
+    let warm = rehearse(
+        &mut placed.parts,
+        &mut cameras,
+        &launch_cfg.system,
+        clock.now_ns(),
+    )?;
+    for line in warm.describe() {
+        println!("{line}");
+    }
+    launch_cfg.system.expert_schedule = warm.chosen;
     let done = launch(&launch_cfg, placed, cameras, clock)?;
     Ok((done, report_path))
 }

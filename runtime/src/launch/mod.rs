@@ -7,6 +7,7 @@
 pub mod arms;
 pub mod policy;
 pub mod signal;
+pub mod warmup;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
@@ -146,6 +147,9 @@ pub enum LaunchError {
         #[source]
         source: crate::observe::CameraError,
     },
+    /// The policy or an expert failed in the warm-up rehearsal.
+    #[error("warm-up rehearsal")]
+    Warmup(#[source] PolicyError),
     /// The policy could not be built or placed.
     #[error("policy")]
     Policy(#[source] PlacementError<PolicyError>),

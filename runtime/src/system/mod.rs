@@ -21,6 +21,7 @@ mod report;
 #[cfg(test)]
 mod tests;
 mod threads;
+pub(crate) use threads::EXPERT_NICE;
 mod wire;
 pub mod workers;
 
@@ -38,7 +39,7 @@ use crate::safety::SafetyConfig;
 use crate::telemetry::RunReport;
 use bus::ArmBus;
 use messages::ArmStateMsg;
-use policy_thread::StalenessConfig;
+use policy_thread::{ExpertSchedule, StalenessConfig};
 use record::Recording;
 
 /// Every run-time option (the `[run]` table of `midmoe run --config FILE`).
@@ -59,9 +60,14 @@ pub struct SystemConfig {
     pub gripper_max_step: f32,
     /// When the policy treats an expert output as too old, and what it does then.
     pub staleness: StalenessConfig,
-    /// Expert rate, Hz (0: as fast as frames come).
+    /// Expert rate, Hz (0: as fast as frames come), on [`ExpertSchedule::Threads`].
     pub expert_hz: f64,
-    /// Camera capture rate, Hz.
+    /// Where the experts run: their own threads, inline in the policy's pipeline, or
+    /// chosen at start by measurement (`auto`).
+    pub expert_schedule: ExpertSchedule,
+    /// Camera capture rate, Hz (ALOHA's cameras give 50–60 fps; a new observation waits
+    /// up to one period for fresh frames, and that wait is part of how long a chunk must
+    /// reach, see `launch::warmup`).
     pub camera_hz: f64,
     /// Robustness probe: σ of the noise added to every expert output (0 = off).
     pub perturb_sigma: f32,
@@ -92,7 +98,8 @@ impl Default for SystemConfig {
             gripper_max_step: 0.1,
             staleness: StalenessConfig::default(),
             expert_hz: 5.0,
-            camera_hz: 25.0,
+            expert_schedule: ExpertSchedule::Auto,
+            camera_hz: 50.0,
             perturb_sigma: 0.0,
             seed: 0,
             fifo_priority: Some(80),
@@ -208,6 +215,13 @@ fn check(cfg: &SystemConfig) -> Result<(), SystemError> {
     }
     if !(cfg.perturb_sigma.is_finite() && cfg.perturb_sigma >= 0.0) {
         return bad("perturb_sigma must be ≥ 0 and finite");
+    }
+    if cfg.expert_schedule == ExpertSchedule::Inline
+        && (cfg.perturb_sigma > 0.0 || cfg.stall_expert.is_some())
+    {
+        return bad(
+            "expert_schedule inline runs no robustness probe or stalled expert: use threads",
+        );
     }
     if !(cfg.max_step_deg.is_finite() && cfg.max_step_deg > 0.0) {
         return bad("max_step_deg must be positive and finite");

@@ -11,10 +11,11 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use models::config::ModelConfig;
 use models::ddim::{GaussianNoise, NoiseSource};
-use models::policy::{Frame, ObservationStage, PolicyHead, preprocess_camera};
+use models::policy::{ExpertRunner, Frame, ObservationStage, PolicyHead, preprocess_camera};
 use serde::Deserialize;
 
 use super::messages::{ChunkMsg, ExpertOutput, FrameSet, JointStateMsg};
+use super::workers::ExpertStats;
 use crate::clock::Clock;
 use crate::latency::LatencyRecorder;
 use crate::sync::triple_buffer::{Reader, Writer};
@@ -60,6 +61,56 @@ pub struct NanAfter {
     pub after_ns: u64,
 }
 
+/// Where the experts run ([`crate::system::SystemConfig::expert_schedule`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ExpertSchedule {
+    /// Chosen at start by measurement (`midmoe run`'s warm-up rehearsal); a run started
+    /// without one takes [`Threads`](Self::Threads).
+    Auto,
+    /// Each expert on its own thread at `expert_hz`, beside the policy.
+    Threads,
+    /// A stage of the policy's pipeline: before each observation the policy thread runs the
+    /// next expert in turn (one per cycle) on the same frames. On few cores this keeps
+    /// the experts from taking the policy's CPU at the moment it needs it.
+    Inline,
+}
+
+impl ExpertSchedule {
+    /// Its name in reports and options.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::Threads => "threads",
+            Self::Inline => "inline",
+        }
+    }
+}
+
+impl std::str::FromStr for ExpertSchedule {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "threads" => Ok(Self::Threads),
+            "inline" => Ok(Self::Inline),
+            _ => Err(format!(
+                "expert schedule {s:?}: expected auto, threads or inline"
+            )),
+        }
+    }
+}
+
+/// One expert the policy thread runs itself ([`ExpertSchedule::Inline`]).
+pub struct InlineExpert {
+    /// What the report calls it: `index:kind`.
+    pub name: String,
+    /// The expert model.
+    pub runner: ExpertRunner,
+    /// Its latest output (seq 0: none yet).
+    pub out: ExpertOutput,
+}
+
 /// The policy on its own thread: everything it reads and writes, wired before the start.
 pub struct PolicyWorker {
     /// The model's configuration (camera size, action width and chunk length).
@@ -70,8 +121,11 @@ pub struct PolicyWorker {
     pub frames: Reader<FrameSet>,
     /// The joint state to condition on, from the control thread.
     pub joints: Reader<JointStateMsg>,
-    /// Each expert's output, in the model's expert order.
+    /// Each expert's output, in the model's expert order (empty when they run inline).
     pub experts: Vec<Reader<ExpertOutput>>,
+    /// The experts this thread runs itself, one per cycle in turn (empty: they run on
+    /// their own threads).
+    pub inline: Vec<InlineExpert>,
     /// Where the chunks go, to the control thread.
     pub chunks: Writer<ChunkMsg>,
     /// How old an expert output may be.
@@ -102,6 +156,8 @@ pub struct PolicyStats {
     /// Per expert: uses where its output was too old (or missing) and its embedding was
     /// replaced by zeros.
     pub masked: Vec<u64>,
+    /// What the experts run inline measured (empty on [`ExpertSchedule::Threads`]).
+    pub inline_experts: Vec<ExpertStats>,
 }
 
 impl PolicyWorker {
@@ -117,7 +173,19 @@ impl PolicyWorker {
         published: &AtomicU64,
         capacity: usize,
     ) -> PolicyStats {
-        let k = self.experts.len();
+        let k = self.experts.len().max(self.inline.len());
+        let mut inline_stats: Vec<ExpertStats> = self
+            .inline
+            .iter_mut()
+            .map(|e| ExpertStats {
+                name: std::mem::take(&mut e.name),
+                runs: 0,
+                errors: 0,
+                run_ns: LatencyRecorder::with_capacity(capacity),
+                record: None,
+            })
+            .collect();
+        let mut cycle = 0usize;
         let mut stats = PolicyStats {
             inferences: 0,
             errors: 0,
@@ -129,6 +197,7 @@ impl PolicyWorker {
                 .map(|_| LatencyRecorder::with_capacity(capacity))
                 .collect(),
             masked: vec![0; k],
+            inline_experts: Vec::new(),
         };
         // Everything the loop touches, made once.
         let cams = self.cfg.cameras.count;
@@ -164,6 +233,48 @@ impl PolicyWorker {
                 };
                 ok &= preprocess_camera(&f, &self.cfg, image).is_ok()
                     && self.head.set_camera_input(i, image).is_ok();
+            }
+            // Inline schedule: the next expert in turn, on these frames.
+            if !self.inline.is_empty() {
+                let j = cycle % self.inline.len();
+                cycle += 1;
+                let e = &mut self.inline[j];
+                let frame = fs.frames.get(e.runner.camera()).map(|data| Frame {
+                    data,
+                    height: fs.height,
+                    width: fs.width,
+                });
+                let t0 = clock.now_ns();
+                match frame.map(|f| e.runner.run(&f)) {
+                    Some(Ok(())) => {
+                        e.out.head.copy_from_slice(e.runner.head_output());
+                        e.out.embed.copy_from_slice(e.runner.embed());
+                        e.out.seq += 1;
+                        e.out.obs_time_ns = obs_time;
+                        inline_stats[j].runs += 1;
+                        inline_stats[j]
+                            .run_ns
+                            .record(clock.now_ns().saturating_sub(t0));
+                    }
+                    _ => inline_stats[j].errors += 1,
+                }
+            }
+            for (j, e) in self.inline.iter().enumerate() {
+                let age = if e.out.seq == 0 {
+                    u64::MAX
+                } else {
+                    obs_time.saturating_sub(e.out.obs_time_ns)
+                };
+                if age != u64::MAX {
+                    stats.staleness_ns[j].record(age);
+                }
+                let embed: &[f32] = if age > max_age {
+                    stats.masked[j] += 1;
+                    &zeros
+                } else {
+                    &e.out.embed
+                };
+                ok &= self.head.set_expert_input(j, embed).is_ok();
             }
             // Expert outputs: fresh enough, or (after waiting, if configured) masked.
             let wait_until = began + wait_ns;
@@ -253,6 +364,7 @@ impl PolicyWorker {
             published.store(stats.inferences, Ordering::Release);
             stats.policy_ns.record(clock.now_ns().saturating_sub(began));
         }
+        stats.inline_experts = inline_stats;
         stats
     }
 }

@@ -21,6 +21,20 @@ use crate::observe::aloha_synthetic_cameras;
 /// bring-up and start-up on a loaded machine, far below the run's 60 s duration.
 const HANG: Duration = Duration::from_secs(40);
 
+/// The tiny policy's parts and its synthetic cameras.
+fn tiny() -> (PolicyParts, Vec<Box<dyn Camera>>) {
+    let cfg = ModelConfig::load("tiny").unwrap();
+    let ws = WeightSet::deterministic(&policy_spec(&cfg).unwrap());
+    let mut cameras: Vec<Box<dyn Camera>> = aloha_synthetic_cameras(48, 64, 1)
+        .into_iter()
+        .map(|c| Box::new(c) as Box<dyn Camera>)
+        .collect();
+    let calibration = Calibration::Cameras { start_ns: 0 };
+    let (policy, _) =
+        build_policy(&cfg, &ws, calibration, &mut cameras, 1, BackendPref::Cpu).unwrap();
+    (policy.into_parts(), cameras)
+}
+
 /// Runs the tiny system for 60 s with the start of `thread` failing; its result.
 fn run_failing(thread: &'static str) -> Result<(RunReport, Option<Recording>), SystemError> {
     let cfg = ModelConfig::load("tiny").unwrap();
@@ -93,4 +107,104 @@ fn a_thread_that_cannot_start_ends_the_run_without_hanging() {
             Ok(_) => panic!("{thread}: the run succeeded with a thread that did not start"),
         }
     }
+}
+
+/// The inline schedule: the policy thread runs every expert in turn; no expert thread
+/// starts (an expert spawn that would fail never happens), and each expert reports its
+/// runs and staleness as a threaded one does.
+#[test]
+fn inline_experts_run_in_the_policy_thread() {
+    let (parts, cameras) = tiny();
+    let experts = parts.experts.len();
+    assert!(experts >= 2, "tiny has experts to schedule");
+    let sys = SystemConfig {
+        duration_s: 3.0,
+        fifo_priority: None,
+        mlockall: false,
+        expert_schedule: policy_thread::ExpertSchedule::Inline,
+        ..SystemConfig::default()
+    };
+    let arms = bring_up_arms(
+        &[BusSpec::Sim, BusSpec::Sim],
+        &ArmDescription::aloha_follower(),
+        &SimOptions::default(),
+        true,
+        None,
+    )
+    .unwrap();
+    let labels = RunLabels {
+        model: "tiny".into(),
+        backend: "cpu".into(),
+    };
+    let stop = AtomicBool::new(false);
+    let (report, _) = run_wired(
+        &sys,
+        parts,
+        cameras,
+        arms.ready,
+        &MonotonicClock,
+        &stop,
+        &labels,
+        false,
+        Some("expert"),
+    )
+    .expect("no expert thread is spawned inline");
+    for sim in arms.sims {
+        sim.stop().unwrap();
+    }
+    assert!(report.chunks > 0);
+    assert_eq!(report.experts.len(), experts);
+    for (name, e) in &report.experts {
+        assert!(e.runs > 0, "{name} never ran");
+        // One expert per policy cycle, in turn.
+        assert!(
+            e.runs <= report.chunks / experts as u64 + 2,
+            "{name}: {} runs",
+            e.runs
+        );
+    }
+}
+
+#[test]
+fn inline_refuses_the_probe_and_fault_injection() {
+    for sys in [
+        SystemConfig {
+            perturb_sigma: 0.1,
+            ..SystemConfig::default()
+        },
+        SystemConfig {
+            stall_expert: Some((0, 1.0)),
+            ..SystemConfig::default()
+        },
+    ] {
+        let sys = SystemConfig {
+            expert_schedule: policy_thread::ExpertSchedule::Inline,
+            ..sys
+        };
+        assert!(matches!(check(&sys), Err(SystemError::Config(m)) if m.contains("inline")));
+    }
+}
+
+/// The warm-up rehearsal measures every schedule on the tiny policy and chooses one.
+#[test]
+fn the_rehearsal_measures_and_chooses() {
+    let (mut parts, mut cameras) = tiny();
+    let sys = SystemConfig::default();
+    let w = crate::launch::warmup::rehearse(&mut parts, &mut cameras, &sys, 0).unwrap();
+    assert!(w.policy_alone_ns > 0 && w.policy_beside_threads_ns > 0 && w.inline_cycle_ns > 0);
+    assert_eq!(w.expert_alone_ns.len(), parts.experts.len());
+    assert!(w.expert_alone_ns.iter().all(|&t| t > 0));
+    assert_eq!(w.camera_period_ns, 20_000_000);
+    assert_eq!(
+        w.horizon_ns,
+        (parts.cfg.action.chunk as u64) * 20_000_000,
+        "chunk × the control period"
+    );
+    assert_ne!(w.chosen, policy_thread::ExpertSchedule::Auto);
+    let forced = SystemConfig {
+        expert_schedule: policy_thread::ExpertSchedule::Threads,
+        ..sys
+    };
+    let w = crate::launch::warmup::rehearse(&mut parts, &mut cameras, &forced, 0).unwrap();
+    assert_eq!(w.chosen, policy_thread::ExpertSchedule::Threads);
 }

@@ -25,7 +25,7 @@ use crate::sync::triple_buffer::triple_buffer;
 /// The experts' nice value: below the policy thread's share of a busy CPU (nice 5 ≈ a third
 /// of nice 0's weight), since the policy's latency decides whether chunks keep up and a
 /// stale expert is masked anyway.
-const EXPERT_NICE: i32 = 5;
+pub(crate) const EXPERT_NICE: i32 = 5;
 
 /// How long after start-up the control loop's first tick comes: late enough for every
 /// thread to have started. The bus threads run their own tickers from it.
@@ -217,11 +217,13 @@ pub(super) fn run_threads(
         stop.store(true, Ordering::Release);
         bus_stop.store(true, Ordering::Release);
         let (control, timing, rt) = join(control, "control")?;
-        let policy = join(pol, "policy")?;
-        let experts = expert_handles
+        let mut policy = join(pol, "policy")?;
+        let mut experts: Vec<ExpertStats> = expert_handles
             .into_iter()
             .map(|h| join(h, "expert"))
             .collect::<Result<_, _>>()?;
+        // Experts run inline report beside threaded ones, in the same rows.
+        experts.append(&mut policy.inline_experts);
         join(cam, "camera")?;
         let bare_loop = join(bare, "bare loop")?;
         let buses = bus_handles

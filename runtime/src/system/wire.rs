@@ -5,7 +5,7 @@ use firmware_bridge::arm::MAX_JOINTS;
 use models::policy::PolicyParts;
 
 use super::messages::{CameraFrame, ChunkMsg, ExpertOutput, FrameSet, JointStateMsg};
-use super::policy_thread::{NanAfter, PolicyWorker};
+use super::policy_thread::{ExpertSchedule, InlineExpert, NanAfter, PolicyWorker};
 use super::record::ExpertRecorder;
 use super::workers::{CameraWorker, ExpertWorker, StallAfter};
 use super::{ReadyArm, SystemConfig, SystemError, check};
@@ -84,13 +84,26 @@ pub(super) fn wire(
     let mut to_experts = Vec::new();
     let mut experts = Vec::new();
     let mut expert_readers = Vec::new();
+    let mut inline = Vec::new();
+    // `auto` is resolved by the launcher's warm-up; a run started without one is threaded.
+    // The record (closed-loop eval) is made by expert threads only.
+    let inline_schedule = cfg.expert_schedule == ExpertSchedule::Inline && !record;
     for (j, runner) in parts.experts.into_iter().enumerate() {
+        let kind = model.experts[j].kind;
+        if inline_schedule {
+            let out = ExpertOutput::new(runner.head_output().len(), runner.embed().len());
+            inline.push(InlineExpert {
+                name: format!("{j}:{}", kind.name()),
+                runner,
+                out,
+            });
+            continue;
+        }
         let (ftx, frx) = triple_buffer(&CameraFrame::new(h, w));
         to_experts.push((runner.camera(), ftx));
         let out = ExpertOutput::new(runner.head_output().len(), runner.embed().len());
         let (etx, erx) = triple_buffer(&out);
         expert_readers.push(erx);
-        let kind = model.experts[j].kind;
         experts.push(ExpertWorker {
             name: format!("{j}:{}", kind.name()),
             runner,
@@ -124,6 +137,7 @@ pub(super) fn wire(
         frames: frames_for_policy,
         joints: joint_rx,
         experts: expert_readers,
+        inline,
         chunks: chunk_tx,
         staleness: cfg.staleness,
         seed: cfg.seed,
