@@ -8,7 +8,8 @@
 //! `wall <precision> <median> <p10> <p90>` of as many whole runs (`MIDMOE_OPS=1` also prints
 //! each op's median as `op` lines).
 //!
-//! `cargo bench --bench expert` (`MIDMOE_ISA=avx2|portable` caps the kernels,
+//! `cargo bench --bench expert` (`MIDMOE_ISA=avx512|avxvnni|avx2|portable` caps the kernels,
+//! `MIDMOE_KERNELS=fixed|FORM` replaces the measured choice,
 //! `MIDMOE_THREADS=1` runs on one thread; `-- f32` or `-- int8` picks one).
 
 use std::sync::Arc;
@@ -121,6 +122,12 @@ fn print_wall(label: &str, ex: &mut CpuExecutor) {
 }
 
 fn expert(c: &mut Criterion) {
+    // As `midmoe run` builds it: each conv's form timed on this CPU, int8 only where it
+    // pays (`MIDMOE_KERNELS=fixed` or a form's name for the built-in rules or one form).
+    let how = std::env::var("MIDMOE_KERNELS").unwrap_or_else(|_| "measure".into());
+    let selection =
+        models::tuning::Selection::parse(&how).expect("MIDMOE_KERNELS: measure, fixed or a form");
+    models::tuning::set_selection(selection);
     let cfg = ModelConfig::load("compact").expect("built-in config");
     let mut e = cfg.experts[0];
     e.int8 = false;
@@ -143,6 +150,20 @@ fn expert(c: &mut Criterion) {
         plan.weight_bytes() >> 20,
         kernels::cpu::sgemm::Isa::detect(),
         kernels::cpu::conv::single_threaded(),
+    );
+    eprintln!(
+        "kernels ({how}, ISA {}): {}; int8 plan: {} of {} convs int8",
+        kernels::cpu::isa::caps().tier(),
+        models::tuning::summary(&models::tuning::choices()),
+        int8_plan
+            .ops
+            .iter()
+            .filter(|op| matches!(op, Op::Conv2dInt8 { .. }))
+            .count(),
+        plan.ops
+            .iter()
+            .filter(|op| matches!(op, Op::Conv2d { .. }))
+            .count(),
     );
     let mut g = c.benchmark_group("expert");
     g.sample_size(60);

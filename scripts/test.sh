@@ -63,6 +63,14 @@ cargo build -p firmware_bridge --no-default-features
 say "tests"
 cargo test --workspace --all-features
 
+# Every kernel family on the lower ISA tiers the CI machine has (the unit tests compare the
+# kernels themselves tier by tier): the policy, the ResNets and int8 against their goldens
+# with AVX2 only, and on the portable path an aarch64 build would run.
+for tier in avx2 portable; do
+  say "the $tier tier through the policy (MIDMOE_ISA=$tier)"
+  MIDMOE_ISA=$tier cargo test -q --workspace --all-features --test policy_parity --test resnet_parity --test int8_accuracy
+done
+
 # The triple buffer's interleavings, model-checked by loom (runtime/sync/tests/loom_triple_buffer.rs).
 # Exhaustive (no LOOM_MAX_PREEMPTIONS bound): ~34k executions, seconds in release; its own
 # target dir because --cfg loom rebuilds everything. Export LOOM_MAX_PREEMPTIONS=3 to bound it.

@@ -997,3 +997,59 @@ fn run_on_wgpu_drives_the_arms() {
     assert!(out.status.success(), "{text}{}", stderr(&out));
     assert!(text.contains("backend cpu (auto: "), "{text}");
 }
+
+/// `--kernels` and `--tuning`: the measured choices are listed, written, read back (and
+/// said to be), and a file for another CPU, a misspelt selection or ISA tier is refused
+/// by name.
+#[test]
+fn kernel_choices_are_listed_saved_and_checked() {
+    let tuning =
+        std::env::temp_dir().join(format!("midmoe-tuning-cli-{}.json", std::process::id()));
+    let _ = std::fs::remove_file(&tuning);
+    let path = tuning.to_str().unwrap();
+    let args = [
+        "inspect",
+        "--model",
+        "tiny",
+        "--kernels",
+        "measure",
+        "--tuning",
+        path,
+    ];
+    let out = midmoe(&args);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(text.contains("kernels (measured, ISA "), "{text}");
+    assert!(text.contains("choices written to"), "{text}");
+    // One line per shape: its label, the chosen form, each candidate's median.
+    assert!(
+        text.lines()
+            .any(|l| l.contains("f32-packed") && l.contains(" µs")),
+        "{text}"
+    );
+    let file: serde_json::Value = serde_json::from_slice(&std::fs::read(&tuning).unwrap()).unwrap();
+    assert_eq!(file["format"], "midmoe-tuning/1");
+    assert!(
+        file["choices"].as_array().is_some_and(|c| !c.is_empty()),
+        "{file}"
+    );
+
+    let out = midmoe(&args);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("from the tuning file"));
+
+    let mut other = file.clone();
+    other["cpu"] = "another CPU".into();
+    std::fs::write(&tuning, other.to_string()).unwrap();
+    assert_clean_failure(&midmoe(&args), "made for CPU \"another CPU\"");
+    std::fs::remove_file(&tuning).unwrap();
+
+    let out = midmoe(&["inspect", "--model", "tiny", "--kernels", "fastest"]);
+    assert_clean_failure(&out, "--kernels \"fastest\"");
+    let out = Command::new(env!("CARGO_BIN_EXE_midmoe"))
+        .args(["inspect", "--model", "tiny"])
+        .env("MIDMOE_ISA", "avx-512")
+        .output()
+        .unwrap();
+    assert_clean_failure(&out, "MIDMOE_ISA=\"avx-512\"");
+}

@@ -55,7 +55,11 @@ impl KernelArgs {
         Ok(KernelSession {
             selection,
             key,
-            save_to: self.tuning.clone().filter(|_| !loaded),
+            // Only measured choices are worth a file.
+            save_to: self
+                .tuning
+                .clone()
+                .filter(|_| !loaded && selection == Selection::Measure),
             loaded,
             began: Instant::now(),
         })
