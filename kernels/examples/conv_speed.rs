@@ -1,7 +1,8 @@
 //! GFLOP/s of `conv2d` on the ResNet-18 convolutions at 120×160 (the compact expert).
 //! `cargo run --release -p kernels --example conv_speed` (`MIDMOE_ISA=avx2` caps the kernel).
 //! `... --example conv_speed -- forms` also times, per shape, every other form that applies
-//! on every ISA it runs on here (Winograd, the direct conv), best of 5.
+//! on every ISA it runs on here (Winograd, the direct conv), and the output-channel-lane
+//! forms (narrow, Winograd lanes) on the best ISA here, taking turns per round.
 
 use std::time::Instant;
 
@@ -9,6 +10,8 @@ use kernels::cpu::Activation;
 use kernels::cpu::conv::Conv2dShape;
 use kernels::cpu::conv::gemm::{conv2d, conv2d_direct, direct_runs_on};
 use kernels::cpu::conv::winograd::WinogradConv;
+#[cfg(target_arch = "x86_64")]
+use kernels::cpu::conv::{narrow::NarrowConv, winograd_lanes::WinogradLanes};
 use kernels::cpu::sgemm::Isa;
 
 /// Seconds per call of one round of `iters` calls.
@@ -111,6 +114,8 @@ fn main() {
         // one batch of each), best round: a shared machine's load hits them alike.
         let isas = [Isa::Avx512, Isa::Avx2, Isa::Portable];
         let wc = WinogradConv::new(&s, &w);
+        #[cfg(target_arch = "x86_64")]
+        let (nc, wl) = (NarrowConv::new(&s, &w), WinogradLanes::new(&s, &w));
         let mut variants: Vec<(String, Box<dyn FnMut() + '_>)> = Vec::new();
         let (x, w, b) = (&x, &w, &b);
         let mut y0 = vec![0.0f32; s.output_len()];
@@ -149,6 +154,24 @@ fn main() {
                         &mut sc,
                     )
                 }),
+            ));
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(nc) = &nc {
+            let mut y = vec![0.0f32; s.output_len()];
+            let mut sc = vec![0.0f32; nc.scratch_len()];
+            variants.push((
+                format!("narrow {:?}", Isa::detect()),
+                Box::new(move || nc.run(x, Some(b), None, Activation::Relu, &mut y, &mut sc)),
+            ));
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(wl) = &wl {
+            let mut y = vec![0.0f32; s.output_len()];
+            let mut sc = vec![0.0f32; wl.scratch_len()];
+            variants.push((
+                format!("winograd-lanes {:?}", Isa::detect()),
+                Box::new(move || wl.run(x, Some(b), None, Activation::Relu, &mut y, &mut sc)),
             ));
         }
         if variants.len() < 2 {

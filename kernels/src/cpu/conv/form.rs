@@ -77,11 +77,9 @@ impl ConvForm {
             ConvForm::Direct => gemm::direct_runs(s),
             ConvForm::Winograd => WinogradConv::applies(s),
             #[cfg(target_arch = "x86_64")]
-            ConvForm::WinogradLanes => {
-                isa == crate::cpu::sgemm::Isa::Avx512 && WinogradLanes::applies(s)
-            }
+            ConvForm::WinogradLanes => WinogradLanes::runs_on(isa) && WinogradLanes::applies(s),
             #[cfg(target_arch = "x86_64")]
-            ConvForm::Narrow => isa == crate::cpu::sgemm::Isa::Avx512 && NarrowConv::applies(s),
+            ConvForm::Narrow => NarrowConv::runs_on(isa) && NarrowConv::applies(s),
             ConvForm::Int8(k) => k.runs_here() && s.output_len() > 0 && s.in_c > 0,
             #[allow(unreachable_patterns)]
             _ => false,

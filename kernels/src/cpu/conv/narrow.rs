@@ -1,5 +1,5 @@
 //! Convolutions with very few output positions (≤ 24: ResNet's layer4 at 120×160 has 4×5),
-//! AVX-512, with output channels as the vector dimension.
+//! AVX-512 or AVX2+FMA, with output channels as the vector dimension.
 //!
 //! Such a conv is weight-bandwidth bound: a 512→512 3×3 streams 9.4 MB of weights for 20
 //! positions. [`super::gemm::conv2d`] puts positions in the lanes (20 of 32 used) and reads
@@ -14,6 +14,13 @@
 //!
 //! Measured on one thread (same run, this machine's noisy host): the 512→512 3×3 of layer4
 //! takes ≈ 0.6–1.0 ms against ≈ 1.3 ms on the generic path.
+//!
+//! AVX2+FMA keeps the same packing (one packing, whatever the CPU): a 16-channel block is
+//! read as two 8-lane halves, so each broadcast feeds two FMAs. 16 ymm registers hold at most
+//! 6 positions' accumulator pairs (12, plus the two weight halves and the broadcast: the
+//! spill-free size), so [`avx2_dispatch`] runs the positions in groups of ≤ 6 over depth
+//! sub-blocks of [`AVX2_KD`]: the group after the first re-reads the sub-block's weights from
+//! L1, and only the first prefetches.
 
 use std::arch::x86_64::*;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -31,6 +38,11 @@ const KC: usize = 256;
 const CHUNK: usize = 4;
 /// Floats ahead of the weight being read that the kernel prefetches (4 KiB).
 const PREFETCH: usize = 1024;
+/// AVX2: depth sub-block whose weights (4 KiB) and im2col rows (≤ 6 KiB) the position
+/// groups share in L1; it is also the prefetch distance (`PREFETCH / 16`).
+const AVX2_KD: usize = PREFETCH / 16;
+/// AVX2: most positions per group (12 accumulators).
+const AVX2_Q: usize = 6;
 
 /// A conv with ≤ 24 output positions and its weights repacked for [`NarrowConv::run`].
 #[derive(Debug, Clone)]
@@ -38,6 +50,9 @@ pub struct NarrowConv {
     shape: Conv2dShape,
     /// See the module docs; output channels zero-padded to a multiple of 16.
     packed: Vec<f32>,
+    /// The kernels [`run`](Self::run) uses: AVX-512 or AVX2 (checked by
+    /// [`runs_on`](Self::runs_on) in `new`), the best this CPU has.
+    isa: Isa,
 }
 
 impl NarrowConv {
@@ -57,10 +72,22 @@ impl NarrowConv {
         !off && Isa::detect() == Isa::Avx512 && Self::applies(s)
     }
 
-    /// Repacks `w` (`[out_c, in_c, kh, kw]`); `None` if the shape does not
-    /// [`apply`](Self::applies), the CPU lacks AVX-512, or `w` is too short.
+    /// Whether this form has kernels for `isa` on this CPU (AVX-512 or AVX2+FMA, a CPUID
+    /// test).
+    pub fn runs_on(isa: Isa) -> bool {
+        matches!(isa, Isa::Avx512 | Isa::Avx2) && isa.supported()
+    }
+
+    /// Repacks `w` (`[out_c, in_c, kh, kw]`) for the best kernels this CPU has; `None` if
+    /// the shape does not [`apply`](Self::applies), the CPU has neither AVX-512 nor AVX2+FMA,
+    /// or `w` is too short.
     pub fn new(s: &Conv2dShape, w: &[f32]) -> Option<Self> {
-        if !Self::applies(s) || Isa::detect() != Isa::Avx512 || w.len() < s.weight_len() {
+        Self::with_isa(Isa::detect(), s, w)
+    }
+
+    /// [`new`](Self::new) for `isa`'s kernels (`None` unless [`runs_on`](Self::runs_on)).
+    fn with_isa(isa: Isa, s: &Conv2dShape, w: &[f32]) -> Option<Self> {
+        if !Self::applies(s) || !Self::runs_on(isa) || w.len() < s.weight_len() {
             return None;
         }
         let (k, oc_n) = (s.depth(), s.out_c);
@@ -84,7 +111,11 @@ impl NarrowConv {
                 }
             }
         }
-        Some(Self { shape: *s, packed })
+        Some(Self {
+            shape: *s,
+            packed,
+            isa,
+        })
     }
 
     /// The convolution these weights were packed for.
@@ -156,12 +187,13 @@ impl NarrowConv {
             for k0 in (0..k).step_by(KC) {
                 let kc = KC.min(k - k0);
                 for ob in ob0..ob0 + in_chunk {
-                    // SAFETY: AVX-512F (checked in `new`); `w` walks this chunk's packed
-                    // weights in order (kc × 16 per block); col rows k0 .. k0 + kc hold p
-                    // floats each; accumulator block ob (p × 16) is this chunk's.
+                    // SAFETY: self.isa runs here (checked in `new`); `w` walks this chunk's
+                    // packed weights in order (kc × 16 per block); col rows k0 .. k0 + kc
+                    // hold p floats each; accumulator block ob (p × 16) is this chunk's.
                     unsafe {
                         let c = acc_ptr.ptr().add(ob * 16 * p);
-                        kernel_dispatch(p, kc, col[k0 * p..].as_ptr(), w, c, k0 == 0);
+                        let col = col[k0 * p..].as_ptr();
+                        kernel_dispatch(self.isa, p, kc, col, w, c, k0 == 0);
                         w = w.add(kc * 16);
                     }
                 }
@@ -258,11 +290,13 @@ unsafe fn store(
     }
 }
 
-/// [`kernel`] for `p` positions (a multiple of 4, ≤ [`MAX_POSITIONS`]).
+/// [`kernel`] (AVX-512) or [`avx2_dispatch`] (AVX2) for `p` positions (a multiple of 4,
+/// ≤ [`MAX_POSITIONS`]).
 ///
 /// # Safety
-/// See [`kernel`].
+/// `isa` is [`Isa::Avx512`] or [`Isa::Avx2`] and this CPU has it; otherwise see [`kernel`].
 pub(super) unsafe fn kernel_dispatch(
+    isa: Isa,
     p: usize,
     kc: usize,
     col: *const f32,
@@ -270,7 +304,11 @@ pub(super) unsafe fn kernel_dispatch(
     c: *mut f32,
     first: bool,
 ) {
-    // SAFETY: forwarded contract.
+    if isa == Isa::Avx2 {
+        // SAFETY: forwarded contract (AVX2 and FMA present).
+        return unsafe { avx2_dispatch(p, kc, col, w, c, first) };
+    }
+    // SAFETY: forwarded contract (AVX-512F present).
     unsafe {
         match p {
             4 => kernel::<4>(kc, col, w, c, first),
@@ -319,23 +357,121 @@ unsafe fn kernel<const P: usize>(
     }
 }
 
+/// [`kernel`] on AVX2+FMA: for each depth sub-block of [`AVX2_KD`], the `p` positions in
+/// groups of ≤ [`AVX2_Q`] ([`kernel_avx2`]), sizes as even as they go (20: 5 + 5 + 5 + 5).
+///
+/// # Safety
+/// AVX2 and FMA; otherwise [`kernel`]'s contract for `P = p`.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn avx2_dispatch(
+    p: usize,
+    kc: usize,
+    col: *const f32,
+    w: *const f32,
+    c: *mut f32,
+    first: bool,
+) {
+    let groups = p.div_ceil(AVX2_Q);
+    for d0 in (0..kc).step_by(AVX2_KD) {
+        let kd = AVX2_KD.min(kc - d0);
+        let first = first && d0 == 0;
+        let mut q0 = 0;
+        for g in 0..groups {
+            let q = (p - q0) / (groups - g);
+            // SAFETY: rows d0 .. d0 + kd of col (p floats each, columns q0 .. q0 + q < p),
+            // their weights (16 floats per row), accumulators q0 .. q0 + q of c (16 each).
+            unsafe {
+                let (col, w, c) = (col.add(d0 * p + q0), w.add(d0 * 16), c.add(16 * q0));
+                macro_rules! go {
+                    ($($n:literal)*) => {
+                        match (q, g == 0) {
+                            $(($n, true) => kernel_avx2::<$n, true>(kd, col, p, w, c, first),
+                              ($n, false) => kernel_avx2::<$n, false>(kd, col, p, w, c, first),)*
+                            _ => {}
+                        }
+                    };
+                }
+                go!(1 2 3 4 5 6);
+            }
+            q0 += q;
+        }
+    }
+}
+
+/// `c[q][·] (+)= Σ_d col[d·ld + q] · w[d·16 ..]` for `d < kd`, `q < Q`: two 8-lane halves of
+/// 16 output channels per position; `first` overwrites `c`; `PF` prefetches the weights
+/// [`PREFETCH`] floats ahead.
+///
+/// # Safety
+/// AVX2 and FMA; `col` rows `d < kd` hold `Q` floats at `d · ld`, `w` holds `kd · 16`
+/// floats, `c` holds `Q · 16`.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn kernel_avx2<const Q: usize, const PF: bool>(
+    kd: usize,
+    col: *const f32,
+    ld: usize,
+    w: *const f32,
+    c: *mut f32,
+    first: bool,
+) {
+    // SAFETY: within the ranges the caller guarantees (the prefetch may point past them; a
+    // prefetch never faults).
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); 2]; Q];
+        if !first {
+            for (q, a) in acc.iter_mut().enumerate() {
+                a[0] = _mm256_loadu_ps(c.add(16 * q));
+                a[1] = _mm256_loadu_ps(c.add(16 * q + 8));
+            }
+        }
+        for d in 0..kd {
+            if PF {
+                _mm_prefetch::<_MM_HINT_T0>(w.wrapping_add(16 * d + PREFETCH).cast());
+            }
+            let w0 = _mm256_loadu_ps(w.add(16 * d));
+            let w1 = _mm256_loadu_ps(w.add(16 * d + 8));
+            let cp = col.add(ld * d);
+            for (q, a) in acc.iter_mut().enumerate() {
+                let v = _mm256_broadcast_ss(&*cp.add(q));
+                a[0] = _mm256_fmadd_ps(v, w0, a[0]);
+                a[1] = _mm256_fmadd_ps(v, w1, a[1]);
+            }
+        }
+        for (q, a) in acc.iter().enumerate() {
+            _mm256_storeu_ps(c.add(16 * q), a[0]);
+            _mm256_storeu_ps(c.add(16 * q + 8), a[1]);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::cpu::conv::testing::{assert_matches_reference, values};
     use proptest::prelude::*;
 
+    /// Checks `s` on every ISA the form runs on here (none: the executor never builds one
+    /// either, and `new` refuses).
     fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {
-        let Some(form) = NarrowConv::new(&s, &values(s.weight_len(), seed + 1)) else {
-            // No AVX-512 here: the executor never builds one either.
+        assert!(NarrowConv::applies(&s), "{s:?}");
+        let w = values(s.weight_len(), seed + 1);
+        if !NarrowConv::runs_on(Isa::detect()) {
+            assert!(NarrowConv::new(&s, &w).is_none());
             assert!(!NarrowConv::preferred(&s));
             return;
-        };
-        // NaN-filled scratch: no stale read.
-        let mut scratch = vec![f32::NAN; form.scratch_len()];
-        assert_matches_reference(&s, bias, res, act, seed, 1e-5, 1e-6, |x, _, b, r, y| {
-            form.run(x, b, r, act, y, &mut scratch)
-        });
+        }
+        assert_eq!(NarrowConv::new(&s, &w).map(|f| f.isa), Some(Isa::detect()));
+        for isa in [Isa::Avx512, Isa::Avx2] {
+            let Some(form) = NarrowConv::with_isa(isa, &s, &w) else {
+                assert!(!NarrowConv::runs_on(isa));
+                continue;
+            };
+            // NaN-filled scratch: no stale read.
+            let mut scratch = vec![f32::NAN; form.scratch_len()];
+            assert_matches_reference(&s, bias, res, act, seed, 1e-5, 1e-6, |x, _, b, r, y| {
+                form.run(x, b, r, act, y, &mut scratch)
+            });
+        }
     }
 
     fn sh(
@@ -380,6 +516,22 @@ mod tests {
     }
 
     #[test]
+    fn resnet18_shapes_at_120x160_match_the_reference() {
+        // Every conv of ResNet-18 at 120×160 with ≤ 24 positions: layer4's.
+        for (i, s) in [
+            sh(512, 4, 5, 512, 3, 1, 1),
+            sh(256, 8, 10, 512, 3, 2, 1),
+            sh(256, 8, 10, 512, 1, 2, 0),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            assert!(NarrowConv::applies(&s));
+            check(s, true, i == 0, Activation::Relu, 10 + i as u64);
+        }
+    }
+
+    #[test]
     fn ragged_shapes_match_the_reference() {
         // Depth past one block and not a multiple of it, channels not a multiple of 16 or
         // of a chunk, every position count class, GELU.
@@ -387,6 +539,9 @@ mod tests {
         check(sh(30, 1, 1, 70, 3, 1, 1), false, false, Activation::None, 5);
         check(sh(9, 6, 4, 65, 3, 1, 1), true, false, Activation::Relu, 6);
         check(sh(17, 3, 7, 64, 3, 1, 1), false, true, Activation::Relu, 7);
+        // Depth past several AVX2 sub-blocks and not a multiple of one; 24 positions.
+        check(sh(23, 4, 6, 72, 3, 1, 1), true, false, Activation::None, 8);
+        check(sh(8, 2, 3, 64, 3, 1, 1), false, false, Activation::Relu, 9);
     }
 
     #[test]

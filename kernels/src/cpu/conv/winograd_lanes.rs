@@ -1,5 +1,7 @@
 //! Winograd F(2×2, 3×3) with output channels in the lanes, for the 3×3 stride-1 convs with
-//! 12–24 tiles (ResNet's layer3 at 120×160: 8×10 outputs, 4×5 tiles), AVX-512.
+//! 12–24 tiles (ResNet's layer3 at 120×160: 8×10 outputs, 4×5 tiles), AVX-512 or AVX2+FMA
+//! (the same packing; AVX2 reads each 16-channel block as two 8-lane halves, see
+//! [`super::narrow`]).
 //!
 //! [`super::winograd`] puts tiles in the lanes, which needs ≥ 64 tiles to fill its GEMM
 //! blocks; with 20 tiles that form re-reads `V` for every 8 output channels and lost to the
@@ -37,6 +39,9 @@ pub struct WinogradLanes {
     shape: Conv2dShape,
     /// `U[ξ][16-channel block][in_c][16]` (output channels zero-padded to 16).
     packed: Vec<f32>,
+    /// The kernels [`run`](Self::run) uses: AVX-512 or AVX2 (checked by
+    /// [`runs_on`](Self::runs_on) in `new`), the best this CPU has.
+    isa: Isa,
 }
 
 impl WinogradLanes {
@@ -60,10 +65,21 @@ impl WinogradLanes {
         super::winograd::enabled() && Isa::detect() == Isa::Avx512 && Self::applies(s)
     }
 
-    /// Transforms and packs `w`; `None` if the shape does not apply, the CPU lacks
-    /// AVX-512, or `w` is too short.
+    /// Whether this form has kernels for `isa` on this CPU (AVX-512 or AVX2+FMA, a CPUID
+    /// test).
+    pub fn runs_on(isa: Isa) -> bool {
+        matches!(isa, Isa::Avx512 | Isa::Avx2) && isa.supported()
+    }
+
+    /// Transforms and packs `w` for the best kernels this CPU has; `None` if the shape does
+    /// not apply, the CPU has neither AVX-512 nor AVX2+FMA, or `w` is too short.
     pub fn new(s: &Conv2dShape, w: &[f32]) -> Option<Self> {
-        if !Self::applies(s) || Isa::detect() != Isa::Avx512 || w.len() < s.weight_len() {
+        Self::with_isa(Isa::detect(), s, w)
+    }
+
+    /// [`new`](Self::new) for `isa`'s kernels (`None` unless [`runs_on`](Self::runs_on)).
+    fn with_isa(isa: Isa, s: &Conv2dShape, w: &[f32]) -> Option<Self> {
+        if !Self::applies(s) || !Self::runs_on(isa) || w.len() < s.weight_len() {
             return None;
         }
         let u = transform_weights(s, w);
@@ -83,7 +99,11 @@ impl WinogradLanes {
                 }
             }
         }
-        Some(Self { shape: *s, packed })
+        Some(Self {
+            shape: *s,
+            packed,
+            isa,
+        })
     }
 
     /// The convolution these weights were transformed for.
@@ -162,9 +182,8 @@ impl WinogradLanes {
             };
             while let Some(c) = work.claim(h) {
                 let plane = &x[c * s.in_h * s.in_w..][..s.in_h * s.in_w];
-                // SAFETY: AVX-512F (checked in `new`); channel c's rows of V are written
-                // only by the half that claimed c.
-                unsafe { input_transform(Simd::of(Isa::Avx512), s, &g, plane, pl, v_ptr.ptr(), c) };
+                // SAFETY: channel c's rows of V are written only by the half that claimed c.
+                unsafe { input_transform(Simd::of(self.isa), s, &g, plane, pl, v_ptr.ptr(), c) };
             }
         });
 
@@ -177,13 +196,14 @@ impl WinogradLanes {
                     break;
                 }
                 for ob in 0..blocks {
-                    // SAFETY: Vᵀ[ξ] holds in_c × p floats; U[ξ][ob] in_c × 16; Mᵀ[ξ][ob]
-                    // p × 16, written only by the half that claimed ξ.
+                    // SAFETY: self.isa runs here (checked in `new`); Vᵀ[ξ] holds in_c × p
+                    // floats; U[ξ][ob] in_c × 16; Mᵀ[ξ][ob] p × 16, written only by the
+                    // half that claimed ξ.
                     unsafe {
                         let col = v_ptr.ptr().add(xi * xi_stride(ic_n, p));
                         let w = self.packed.as_ptr().add(((xi * blocks + ob) * ic_n) * 16);
                         let c = m_ptr.ptr().add(xi * m_xi_stride(blocks, p) + ob * p * 16);
-                        kernel_dispatch(p, ic_n, col, w, c, true);
+                        kernel_dispatch(self.isa, p, ic_n, col, w, c, true);
                     }
                 }
             }
@@ -197,20 +217,15 @@ impl WinogradLanes {
                 if ob >= blocks {
                     break;
                 }
-                // SAFETY: AVX-512F; Mᵀ complete (phase 2 joined); block ob's outputs are
-                // written only by the half that claimed it.
+                let (m, y) = (m_ptr.ptr(), y_ptr.ptr());
+                // SAFETY: self.isa runs here (checked in `new`); Mᵀ complete (phase 2
+                // joined); block ob's outputs are written only by the half that claimed it.
                 unsafe {
-                    output_block(
-                        s,
-                        &g,
-                        m_ptr.ptr(),
-                        blocks,
-                        ob,
-                        b,
-                        residual,
-                        act,
-                        y_ptr.ptr(),
-                    )
+                    if self.isa == Isa::Avx2 {
+                        output_block_avx2(s, &g, m, blocks, ob, b, residual, act, y)
+                    } else {
+                        output_block(s, &g, m, blocks, ob, b, residual, act, y)
+                    }
                 };
             }
         });
@@ -321,22 +336,116 @@ unsafe fn output_block(
     }
 }
 
+/// [`output_block`] on AVX2+FMA: each 8-channel half of the block through `Aᵀ M A` on
+/// 8-lane vectors, the bias added there, then the residual and activation per output as it
+/// is stored (no scatter in AVX2).
+///
+/// # Safety
+/// AVX2 and FMA; otherwise [`output_block`]'s contract.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn output_block_avx2(
+    s: &Conv2dShape,
+    g: &Grid,
+    m: *const f32,
+    blocks: usize,
+    ob: usize,
+    b: Option<&[f32]>,
+    residual: Option<&[f32]>,
+    act: Activation,
+    y: *mut f32,
+) {
+    let (oh, ow) = (s.out_h(), s.out_w());
+    let plane = oh * ow;
+    let left = s.out_c - ob * 16;
+    for h in 0..2 {
+        let lanes = 8.min(left.saturating_sub(8 * h));
+        if lanes == 0 {
+            break;
+        }
+        let oc0 = ob * 16 + 8 * h;
+        let mut bias = [0.0f32; 8];
+        if let Some(b) = b {
+            bias[..lanes].copy_from_slice(&b[oc0..oc0 + lanes]);
+        }
+        // SAFETY (all loads and stores below): Mᵀ indices < XI · m_xi_stride; outputs and
+        // residuals of channels oc0 .. oc0 + lanes (this caller's), positions < oh · ow.
+        unsafe {
+            let bias = _mm256_loadu_ps(bias.as_ptr());
+            for tile in 0..g.tiles {
+                let mut t = [[_mm256_setzero_ps(); 2]; 4];
+                for (i, ti) in t.iter_mut().enumerate() {
+                    let at = |xi: usize| {
+                        m.add(xi * m_xi_stride(blocks, g.padded) + (ob * g.padded + tile) * 16)
+                            .add(8 * h)
+                    };
+                    let m0 = _mm256_loadu_ps(at(4 * i));
+                    let m1 = _mm256_loadu_ps(at(4 * i + 1));
+                    let m2 = _mm256_loadu_ps(at(4 * i + 2));
+                    let m3 = _mm256_loadu_ps(at(4 * i + 3));
+                    ti[0] = _mm256_add_ps(_mm256_add_ps(m0, m1), m2);
+                    ti[1] = _mm256_sub_ps(_mm256_sub_ps(m1, m2), m3);
+                }
+                let (oy, ox) = (2 * (tile / g.tw), 2 * (tile % g.tw));
+                #[allow(clippy::needless_range_loop)] // column dx of rows 0..4 of t
+                for dy in 0..2 {
+                    if oy + dy >= oh {
+                        break;
+                    }
+                    for dx in 0..2 {
+                        if ox + dx >= ow {
+                            break;
+                        }
+                        let v = if dy == 0 {
+                            _mm256_add_ps(_mm256_add_ps(t[0][dx], t[1][dx]), t[2][dx])
+                        } else {
+                            _mm256_sub_ps(_mm256_sub_ps(t[1][dx], t[2][dx]), t[3][dx])
+                        };
+                        let mut tmp = [0.0f32; 8];
+                        _mm256_storeu_ps(tmp.as_mut_ptr(), _mm256_add_ps(v, bias));
+                        let q = (oy + dy) * ow + ox + dx;
+                        for (l, &e) in tmp[..lanes].iter().enumerate() {
+                            let at = (oc0 + l) * plane + q;
+                            let e = residual.map_or(e, |r| e + r[at]);
+                            *y.add(at) = act.apply(e);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::cpu::conv::testing::{assert_matches_reference, values};
 
+    /// Checks `s` on every ISA the form runs on here (none: the executor never builds one
+    /// either, and `new` refuses).
     fn check(s: Conv2dShape, bias: bool, res: bool, act: Activation, seed: u64) {
-        let Some(form) = WinogradLanes::new(&s, &values(s.weight_len(), seed + 1)) else {
-            // No AVX-512 here: the executor never builds one either.
+        assert!(WinogradLanes::applies(&s), "{s:?}");
+        let w = values(s.weight_len(), seed + 1);
+        if !WinogradLanes::runs_on(Isa::detect()) {
+            assert!(WinogradLanes::new(&s, &w).is_none());
             assert!(!WinogradLanes::preferred(&s));
             return;
-        };
-        // NaN-filled scratch: no stale read.
-        let mut scratch = vec![f32::NAN; form.scratch_len()];
-        assert_matches_reference(&s, bias, res, act, seed, 1e-5, 1e-6, |x, _, b, r, y| {
-            form.run(x, b, r, act, y, &mut scratch)
-        });
+        }
+        assert_eq!(
+            WinogradLanes::new(&s, &w).map(|f| f.isa),
+            Some(Isa::detect())
+        );
+        for isa in [Isa::Avx512, Isa::Avx2] {
+            let Some(form) = WinogradLanes::with_isa(isa, &s, &w) else {
+                assert!(!WinogradLanes::runs_on(isa));
+                continue;
+            };
+            // NaN-filled scratch: no stale read.
+            let mut scratch = vec![f32::NAN; form.scratch_len()];
+            assert_matches_reference(&s, bias, res, act, seed, 1e-5, 1e-6, |x, _, b, r, y| {
+                form.run(x, b, r, act, y, &mut scratch)
+            });
+        }
     }
 
     fn sh(in_c: usize, h: usize, w: usize, out_c: usize) -> Conv2dShape {
@@ -360,13 +469,23 @@ mod tests {
     }
 
     #[test]
+    fn resnet18_shapes_at_120x160_match_the_reference() {
+        // The only conv of ResNet-18 at 120×160 with 12–24 tiles: layer3's 3×3 s1.
+        let s = sh(256, 8, 10, 256);
+        assert!(WinogradLanes::applies(&s));
+        check(s, true, true, Activation::Relu, 10);
+        check(s, true, false, Activation::Relu, 11);
+    }
+
+    #[test]
     fn ragged_shapes_match_the_reference() {
         // Odd sizes (half tiles), channels not a multiple of 16, every tile count class
         // from 12 to 24, GELU and no activation.
         check(sh(64, 7, 9, 70), true, true, Activation::Gelu, 3);
         check(sh(65, 6, 8, 64), false, false, Activation::None, 4);
-        check(sh(64, 9, 9, 81), true, true, Activation::Relu, 5);
+        check(sh(64, 7, 12, 81), true, true, Activation::Relu, 5);
         check(sh(72, 5, 11, 64), false, true, Activation::None, 6);
+        check(sh(64, 8, 7, 88), true, false, Activation::Relu, 7);
     }
 
     #[test]
