@@ -64,6 +64,10 @@ fn main() {
         (sh(64, 30, 40, 128, 3, 1, 1), 0),
         (sh(64, 15, 20, 64, 3, 1, 1), 0),
         (sh(128, 30, 40, 64, 3, 1, 1), 0),
+        // The smallest convs the output-channel-lane forms apply to.
+        (sh(64, 8, 10, 64, 3, 1, 1), 0),
+        (sh(64, 4, 5, 64, 3, 1, 1), 0),
+        (sh(64, 2, 2, 64, 1, 1, 0), 0),
     ];
     let threads = if kernels::cpu::conv::single_threaded() {
         1

@@ -64,12 +64,16 @@ impl NarrowConv {
     }
 
     /// Whether the executor should use it: it [`applies`](Self::applies) and the CPU has
-    /// AVX-512 (`MIDMOE_NARROW=0` turns it off, for comparisons).
+    /// AVX-512 or AVX2+FMA (`MIDMOE_NARROW=0` turns it off, for comparisons). AVX2: an AMD
+    /// EPYC with AVX2+FMA and no AVX-512, against `gemm::conv2d` in the same run (`conv_speed
+    /// -- forms`), 2 threads / 1 thread: 512×4×5 → 512 3×3 599 / 1230 µs vs 1079 / 1983,
+    /// 256×8×10 → 512 3×3 s2 303 / 592 µs vs 537 / 968, 256×8×10 → 512 1×1 s2 36 / 71 µs vs
+    /// 62 / 113, and the smallest it applies to, 64×4×5 → 64 3×3, 30 / 32 µs vs 44 / 57.
     pub fn preferred(s: &Conv2dShape) -> bool {
         use std::sync::OnceLock;
         static OFF: OnceLock<bool> = OnceLock::new();
         let off = *OFF.get_or_init(|| std::env::var("MIDMOE_NARROW").is_ok_and(|v| v == "0"));
-        !off && Isa::detect() == Isa::Avx512 && Self::applies(s)
+        !off && Self::runs_on(Isa::detect()) && Self::applies(s)
     }
 
     /// Whether this form has kernels for `isa` on this CPU (AVX-512 or AVX2+FMA, a CPUID

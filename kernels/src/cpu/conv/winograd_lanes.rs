@@ -59,10 +59,13 @@ impl WinogradLanes {
             && tiles <= MAX_TILES
     }
 
-    /// It [`applies`](Self::applies) and the CPU has AVX-512 (`MIDMOE_WINOGRAD=0` turns it
-    /// off with the other Winograd form).
+    /// It [`applies`](Self::applies) and the CPU has AVX-512 or AVX2+FMA
+    /// (`MIDMOE_WINOGRAD=0` turns it off with the other Winograd form). AVX2: an AMD EPYC
+    /// with AVX2+FMA and no AVX-512, against `gemm::conv2d` in the same run (`conv_speed --
+    /// forms`), 2 threads / 1 thread: 256×8×10 → 256 (layer3) 318 / 619 µs vs 785 / 1332,
+    /// and the smallest it applies to, 64×8×10 → 64, 38 / 61 µs vs 103 / 132.
     pub fn preferred(s: &Conv2dShape) -> bool {
-        super::winograd::enabled() && Isa::detect() == Isa::Avx512 && Self::applies(s)
+        super::winograd::enabled() && Self::runs_on(Isa::detect()) && Self::applies(s)
     }
 
     /// Whether this form has kernels for `isa` on this CPU (AVX-512 or AVX2+FMA, a CPUID
