@@ -17,14 +17,14 @@ use crate::cpu::Activation;
 /// shape.
 #[derive(Debug, Clone)]
 pub enum PreparedConv {
-    /// Winograd F(2×2, 3×3), portable.
+    /// Winograd F(2×2, 3×3), tiles in the lanes (AVX-512, AVX2+FMA or portable).
     Winograd(WinogradConv),
     /// Winograd F(2×2, 3×3) with output channels in the SIMD lanes, for 12–24 tiles (x86-64,
-    /// AVX-512).
+    /// AVX-512 or AVX2+FMA).
     #[cfg(target_arch = "x86_64")]
     WinogradLanes(WinogradLanes),
     /// Output channels in the SIMD lanes, for convs with very few output positions (x86-64,
-    /// AVX-512).
+    /// AVX-512 or AVX2+FMA).
     #[cfg(target_arch = "x86_64")]
     Narrow(NarrowConv),
 }
