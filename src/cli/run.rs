@@ -188,7 +188,9 @@ fn system_config(args: &RunArgs, file: Option<SystemConfig>) -> Result<SystemCon
         sys.expert_hz = v;
     }
     if let Some(s) = &args.expert_schedule {
-        sys.expert_schedule = s.parse().map_err(CliError::Argument)?;
+        sys.expert_schedule = s
+            .parse()
+            .map_err(|e| CliError::Argument(format!("--expert-schedule {e}")))?;
     }
     if let Some(v) = args.max_staleness_ms {
         sys.staleness.max_age_ms = v;

@@ -94,11 +94,21 @@ impl std::str::FromStr for ExpertSchedule {
             "auto" => Ok(Self::Auto),
             "threads" => Ok(Self::Threads),
             "inline" => Ok(Self::Inline),
-            _ => Err(format!(
-                "expert schedule {s:?}: expected auto, threads or inline"
-            )),
+            _ => Err(format!("{s:?}: expected auto, threads or inline")),
         }
     }
+}
+
+/// Whether a chunk begun at `began_ns` and taking `expected_ns` arrives before the last
+/// chunk (observed at `last_obs_ns`, reaching `reach_ns` past it) runs out; with no chunk
+/// yet there is nothing to run out.
+pub fn arrives_in_time(
+    began_ns: u64,
+    expected_ns: u64,
+    last_obs_ns: Option<u64>,
+    reach_ns: u64,
+) -> bool {
+    last_obs_ns.is_none_or(|o| began_ns.saturating_add(expected_ns) <= o.saturating_add(reach_ns))
 }
 
 /// One expert the policy thread runs itself ([`ExpertSchedule::Inline`]).
@@ -126,6 +136,10 @@ pub struct PolicyWorker {
     /// The experts this thread runs itself, one per cycle in turn (empty: they run on
     /// their own threads).
     pub inline: Vec<InlineExpert>,
+    /// How far past its observation one chunk reaches (actions × control period): an
+    /// inline expert waits for a later cycle when running it now would make this chunk
+    /// arrive after the last one runs out.
+    pub chunk_reach_ns: u64,
     /// Where the chunks go, to the control thread.
     pub chunks: Writer<ChunkMsg>,
     /// How old an expert output may be.
@@ -186,6 +200,12 @@ impl PolicyWorker {
             })
             .collect();
         let mut cycle = 0usize;
+        // Running averages (1/8 per sample) of the policy's own time per cycle and of each
+        // inline expert's, and the last chunk's observation time: the inline deadline.
+        let mut policy_avg_ns = 0u64;
+        let mut expert_avg_ns = vec![0u64; self.inline.len()];
+        let mut last_obs: Option<u64> = None;
+        let avg = |a: u64, x: u64| if a == 0 { x } else { a - a / 8 + x / 8 };
         let mut stats = PolicyStats {
             inferences: 0,
             errors: 0,
@@ -234,9 +254,20 @@ impl PolicyWorker {
                 ok &= preprocess_camera(&f, &self.cfg, image).is_ok()
                     && self.head.set_camera_input(i, image).is_ok();
             }
-            // Inline schedule: the next expert in turn, on these frames.
-            if !self.inline.is_empty() {
-                let j = cycle % self.inline.len();
+            // Inline schedule: the next expert in turn, on these frames — unless the chunk
+            // would then arrive after the last one runs out (the arms come first; the
+            // expert runs on a later cycle, and its ageing output is masked past the bound).
+            let mut expert_ns = 0;
+            let turn = (!self.inline.is_empty()).then(|| cycle % self.inline.len());
+            let in_time = |j: usize| {
+                arrives_in_time(
+                    began,
+                    policy_avg_ns + expert_avg_ns[j],
+                    last_obs,
+                    self.chunk_reach_ns,
+                )
+            };
+            if let Some(j) = turn.filter(|&j| in_time(j)) {
                 cycle += 1;
                 let e = &mut self.inline[j];
                 let frame = fs.frames.get(e.runner.camera()).map(|data| Frame {
@@ -251,10 +282,10 @@ impl PolicyWorker {
                         e.out.embed.copy_from_slice(e.runner.embed());
                         e.out.seq += 1;
                         e.out.obs_time_ns = obs_time;
+                        expert_ns = clock.now_ns().saturating_sub(t0);
+                        expert_avg_ns[j] = avg(expert_avg_ns[j], expert_ns);
                         inline_stats[j].runs += 1;
-                        inline_stats[j]
-                            .run_ns
-                            .record(clock.now_ns().saturating_sub(t0));
+                        inline_stats[j].run_ns.record(expert_ns);
                     }
                     _ => inline_stats[j].errors += 1,
                 }
@@ -362,9 +393,43 @@ impl PolicyWorker {
             self.chunks.publish();
             stats.inferences += 1;
             published.store(stats.inferences, Ordering::Release);
-            stats.policy_ns.record(clock.now_ns().saturating_sub(began));
+            let took = clock.now_ns().saturating_sub(began);
+            stats.policy_ns.record(took);
+            policy_avg_ns = avg(policy_avg_ns, took.saturating_sub(expert_ns));
+            last_obs = Some(obs_time);
         }
         stats.inline_experts = inline_stats;
         stats
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_inline_expert_waits_when_the_chunk_would_come_too_late() {
+        const MS: u64 = 1_000_000;
+        // The last chunk saw frames at 1000 ms and reaches 200 ms: due by 1200 ms.
+        assert!(arrives_in_time(
+            1080 * MS,
+            70 * MS,
+            Some(1000 * MS),
+            200 * MS
+        ));
+        assert!(arrives_in_time(
+            1130 * MS,
+            70 * MS,
+            Some(1000 * MS),
+            200 * MS
+        ));
+        assert!(!arrives_in_time(
+            1131 * MS,
+            70 * MS,
+            Some(1000 * MS),
+            200 * MS
+        ));
+        // Before the first chunk nothing runs out.
+        assert!(arrives_in_time(u64::MAX, u64::MAX, None, 200 * MS));
     }
 }

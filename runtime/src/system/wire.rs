@@ -138,6 +138,7 @@ pub(super) fn wire(
         joints: joint_rx,
         experts: expert_readers,
         inline,
+        chunk_reach_ns: model.action.chunk as u64 * period_ns,
         chunks: chunk_tx,
         staleness: cfg.staleness,
         seed: cfg.seed,
