@@ -215,7 +215,7 @@ fn pin_to_cpu(cpu: usize) -> Result<usize, RtError> {
 }
 
 /// mlockall is process-wide: the first request does it, later ones get the same answer.
-fn lock_memory_once() -> Result<(), RtError> {
+pub(crate) fn lock_memory_once() -> Result<(), RtError> {
     static LOCKED: OnceLock<Result<(), RtError>> = OnceLock::new();
     *LOCKED.get_or_init(|| {
         // SAFETY: mlockall takes only flags; it changes no memory we hold references to.

@@ -116,6 +116,13 @@ pub(super) fn run_threads(
     let chunks_published = AtomicU64::new(0);
     let expert_runs: Vec<AtomicU64> = experts.iter().map(|_| AtomicU64::new(0)).collect();
     let bus_stop = AtomicBool::new(false);
+    // mlockall faults in and locks the whole process (the weights: hundreds of MB). Done by
+    // the control thread after the epoch, it cost the first 4–9 ticks (a 4–20 ms tick
+    // late) and a failed read on a 2-core EPYC. Done now, before the clock starts, the
+    // threads' own requests find it done (the control thread still reports its outcome).
+    if control_rt.lock_memory {
+        let _ = crate::rt::lock_memory_once();
+    }
     let start_ns = clock.now_ns();
     let epoch_ns = start_ns + EPOCH_DELAY_NS;
     thread::scope(|s| {
