@@ -42,6 +42,9 @@ pub enum ExecError {
     },
 }
 
+/// What a conv whose weights are an activation (no form prepared for them) runs.
+static GEMM: F32Conv = F32Conv::Gemm { direct: true };
+
 /// A plan bound to its arena.
 #[derive(Debug)]
 pub struct CpuExecutor {
@@ -227,28 +230,16 @@ impl CpuExecutor {
                 shape,
                 act,
                 ..
-            } => match &self.f32_convs[index] {
-                Some(c) => c.run(
-                    &shape,
-                    view(x),
-                    view(w),
-                    b.map(view),
-                    residual.map(view),
-                    act,
-                    y,
-                    scratch,
-                ),
-                None => kernels::cpu::conv::gemm::conv2d(
-                    &shape,
-                    view(x),
-                    view(w),
-                    b.map(view),
-                    residual.map(view),
-                    act,
-                    y,
-                    scratch,
-                ),
-            },
+            } => self.f32_convs[index].as_ref().unwrap_or(&GEMM).run(
+                &shape,
+                view(x),
+                view(w),
+                b.map(view),
+                residual.map(view),
+                act,
+                y,
+                scratch,
+            ),
             Op::MaxPool2d {
                 x,
                 c,

@@ -53,22 +53,8 @@ impl Selection {
 /// What a choice is for: one convolution shape in one precision.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct ConvKey {
-    /// Input channels, rows, columns.
-    pub in_c: usize,
-    /// Input rows.
-    pub in_h: usize,
-    /// Input columns.
-    pub in_w: usize,
-    /// Output channels.
-    pub out_c: usize,
-    /// Kernel size (square kernels only in these models; kh is kept, kw must equal it).
-    pub kh: usize,
-    /// Kernel columns.
-    pub kw: usize,
-    /// Stride.
-    pub stride: usize,
-    /// Padding.
-    pub pad: usize,
+    /// The convolution.
+    pub shape: Conv2dShape,
     /// Whether the choice is among int8 forms.
     pub int8: bool,
 }
@@ -76,49 +62,47 @@ pub struct ConvKey {
 impl ConvKey {
     /// The key of `s` in a precision.
     pub const fn new(s: &Conv2dShape, int8: bool) -> Self {
-        Self {
-            in_c: s.in_c,
-            in_h: s.in_h,
-            in_w: s.in_w,
-            out_c: s.out_c,
-            kh: s.kh,
-            kw: s.kw,
-            stride: s.stride,
-            pad: s.pad,
-            int8,
-        }
+        Self { shape: *s, int8 }
     }
 
-    /// The shape.
-    pub const fn shape(&self) -> Conv2dShape {
-        Conv2dShape {
-            in_c: self.in_c,
-            in_h: self.in_h,
-            in_w: self.in_w,
-            out_c: self.out_c,
-            kh: self.kh,
-            kw: self.kw,
-            stride: self.stride,
-            pad: self.pad,
-        }
+    /// The shape as a tuning file holds it: `[in_c, in_h, in_w, out_c, kh, kw, stride, pad]`.
+    const fn to_array(self) -> [usize; 8] {
+        let s = &self.shape;
+        [s.in_c, s.in_h, s.in_w, s.out_c, s.kh, s.kw, s.stride, s.pad]
+    }
+
+    /// The key a tuning file's shape array and precision name.
+    const fn from_array(a: [usize; 8], int8: bool) -> Self {
+        let [in_c, in_h, in_w, out_c, kh, kw, stride, pad] = a;
+        let shape = Conv2dShape {
+            in_c,
+            in_h,
+            in_w,
+            out_c,
+            kh,
+            kw,
+            stride,
+            pad,
+        };
+        Self { shape, int8 }
     }
 
     /// `64×30×40→128 k3 s2 p1 int8`, as reports print it.
     pub fn label(&self) -> String {
+        let s = &self.shape;
+        let kernel = if s.kw == s.kh {
+            s.kh.to_string()
+        } else {
+            format!("{}×{}", s.kh, s.kw)
+        };
         format!(
-            "{}×{}×{}→{} k{}{} s{} p{}{}",
-            self.in_c,
-            self.in_h,
-            self.in_w,
-            self.out_c,
-            self.kh,
-            if self.kw == self.kh {
-                String::new()
-            } else {
-                format!("×{}", self.kw)
-            },
-            self.stride,
-            self.pad,
+            "{}×{}×{}→{} k{kernel} s{} p{}{}",
+            s.in_c,
+            s.in_h,
+            s.in_w,
+            s.out_c,
+            s.stride,
+            s.pad,
             if self.int8 { " int8" } else { "" }
         )
     }
@@ -285,7 +269,7 @@ fn measure(
     w: &[f32],
     q: Option<&QuantizedWeights>,
 ) -> Choice {
-    let s = key.shape();
+    let s = key.shape;
     let x: Vec<f32> = (0..s.input_len())
         .map(|i| ((i * 7919 % 251) as f32 / 125.0) - 1.0)
         .collect();
@@ -508,7 +492,7 @@ impl TuningFile {
                 let k = c.key;
                 FileChoice {
                     conv: k.label(),
-                    shape: [k.in_c, k.in_h, k.in_w, k.out_c, k.kh, k.kw, k.stride, k.pad],
+                    shape: k.to_array(),
                     int8: k.int8,
                     form: c.form.name().to_owned(),
                     timings_us: c
@@ -567,17 +551,7 @@ impl TuningFile {
             }
         }
         for c in &file.choices {
-            let [in_c, in_h, in_w, out_c, kh, kw, stride, pad] = c.shape;
-            let shape = Conv2dShape {
-                in_c,
-                in_h,
-                in_w,
-                out_c,
-                kh,
-                kw,
-                stride,
-                pad,
-            };
+            let shape = ConvKey::from_array(c.shape, c.int8).shape;
             let ok = ConvForm::from_name(&c.form)
                 .is_some_and(|f| f.is_int8() == c.int8 && f.runs(&shape));
             if !ok {
@@ -595,18 +569,7 @@ impl TuningFile {
         let mut t = table();
         t.choices.clear();
         for c in &self.choices {
-            let [in_c, in_h, in_w, out_c, kh, kw, stride, pad] = c.shape;
-            let key = ConvKey {
-                in_c,
-                in_h,
-                in_w,
-                out_c,
-                kh,
-                kw,
-                stride,
-                pad,
-                int8: c.int8,
-            };
+            let key = ConvKey::from_array(c.shape, c.int8);
             let Some(form) = ConvForm::from_name(&c.form) else {
                 continue;
             };

@@ -35,23 +35,8 @@ fn tiny() -> (PolicyParts, Vec<Box<dyn Camera>>) {
     (policy.into_parts(), cameras)
 }
 
-/// Runs the tiny system for 60 s with the start of `thread` failing; its result.
-fn run_failing(thread: &'static str) -> Result<(RunReport, Option<Recording>), SystemError> {
-    let cfg = ModelConfig::load("tiny").unwrap();
-    let ws = WeightSet::deterministic(&policy_spec(&cfg).unwrap());
-    let mut cameras: Vec<Box<dyn Camera>> = aloha_synthetic_cameras(48, 64, 1)
-        .into_iter()
-        .map(|c| Box::new(c) as Box<dyn Camera>)
-        .collect();
-    let calibration = Calibration::Cameras { start_ns: 0 };
-    let (policy, _) =
-        build_policy(&cfg, &ws, calibration, &mut cameras, 1, BackendPref::Cpu).unwrap();
-    let sys = SystemConfig {
-        duration_s: 60.0,
-        fifo_priority: None,
-        mlockall: false,
-        ..SystemConfig::default()
-    };
+/// Two simulated ALOHA followers, up, and the tiny run's labels.
+fn sim_arms() -> (crate::launch::arms::Arms, RunLabels) {
     let arms = bring_up_arms(
         &[BusSpec::Sim, BusSpec::Sim],
         &ArmDescription::aloha_follower(),
@@ -64,8 +49,20 @@ fn run_failing(thread: &'static str) -> Result<(RunReport, Option<Recording>), S
         model: "tiny".into(),
         backend: "cpu".into(),
     };
+    (arms, labels)
+}
+
+/// Runs the tiny system for 60 s with the start of `thread` failing; its result.
+fn run_failing(thread: &'static str) -> Result<(RunReport, Option<Recording>), SystemError> {
+    let (parts, cameras) = tiny();
+    let sys = SystemConfig {
+        duration_s: 60.0,
+        fifo_priority: None,
+        mlockall: false,
+        ..SystemConfig::default()
+    };
+    let (arms, labels) = sim_arms();
     let (tx, rx) = mpsc::channel();
-    let parts = policy.into_parts();
     std::thread::spawn(move || {
         let stop = AtomicBool::new(false);
         let r = run_wired(
@@ -124,18 +121,7 @@ fn inline_experts_run_in_the_policy_thread() {
         expert_schedule: policy_thread::ExpertSchedule::Inline,
         ..SystemConfig::default()
     };
-    let arms = bring_up_arms(
-        &[BusSpec::Sim, BusSpec::Sim],
-        &ArmDescription::aloha_follower(),
-        &SimOptions::default(),
-        true,
-        None,
-    )
-    .unwrap();
-    let labels = RunLabels {
-        model: "tiny".into(),
-        backend: "cpu".into(),
-    };
+    let (arms, labels) = sim_arms();
     let stop = AtomicBool::new(false);
     let (report, _) = run_wired(
         &sys,

@@ -40,7 +40,7 @@ pub mod winograd_lanes;
 use crate::cpu::sgemm::NR_MAX;
 
 /// Shape of one convolution.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct Conv2dShape {
     /// Input channels.
     pub in_c: usize,
