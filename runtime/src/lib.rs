@@ -7,6 +7,7 @@ pub mod clock;
 pub mod jitter;
 pub mod latency;
 pub mod launch;
+pub mod lockstep;
 pub mod observe;
 pub mod rt;
 pub mod safety;
