@@ -55,17 +55,11 @@ impl Isa {
     /// Whether this CPU has the instructions `self`'s kernels use (a CPUID test that ignores
     /// `MIDMOE_ISA`, so a caller naming an ISA explicitly still gets only what runs here).
     pub fn supported(self) -> bool {
+        let cpu = crate::cpu::isa::Caps::cpu();
         match self {
             Isa::Portable => true,
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => {
-                std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-            }
-            #[cfg(not(target_arch = "x86_64"))]
-            _ => false,
+            Isa::Avx512 => cpu.avx512,
+            Isa::Avx2 => cpu.avx2_fma,
         }
     }
     /// `self` if the CPU [`supports`](Self::supported) it, else the best ISA below it that
