@@ -111,11 +111,11 @@ pub fn quantize(
             continue;
         };
         let weights = &plan.weights[offset..offset + desc.len()];
+        let q = QuantizedWeights::quantize(weights, shape.out_c, shape.in_c * shape.kh * shape.kw);
         // Marked int8, but int8 only where it pays on this CPU (always, unless measuring).
-        if !crate::tuning::int8_pays(&shape, weights) {
+        if !crate::tuning::int8_pays(&shape, weights, &q) {
             continue;
         }
-        let q = QuantizedWeights::quantize(weights, shape.out_c, shape.in_c * shape.kh * shape.kw);
         out.scratch_u8_len = out
             .scratch_u8_len
             .max(int8::scratch_len(&shape, q.k_padded));

@@ -226,13 +226,13 @@ pub fn int8_kernel(s: &Conv2dShape, q: &QuantizedWeights) -> Int8Kernel {
 
 /// Whether a convolution the config marks int8 should run int8: always under
 /// [`Selection::Fixed`]; under [`Selection::Measure`] only where its fastest int8 form beats
-/// its fastest f32 form on this CPU (both measured here, on `w`).
-pub fn int8_pays(s: &Conv2dShape, w: &[f32]) -> bool {
+/// its fastest f32 form on this CPU (both measured here: on `w`, and on `q`, its int8
+/// quantisation).
+pub fn int8_pays(s: &Conv2dShape, w: &[f32], q: &QuantizedWeights) -> bool {
     match selection() {
         Selection::Fixed => true,
         Selection::Force(f) => f.is_int8(),
         Selection::Measure => {
-            let q = QuantizedWeights::quantize(w, s.out_c, s.depth());
             let best = |int8: bool| {
                 table()
                     .choices
@@ -240,7 +240,7 @@ pub fn int8_pays(s: &Conv2dShape, w: &[f32]) -> bool {
                     .and_then(|c| c.timings_us.iter().find(|t| t.0 == c.form).map(|t| t.1))
             };
             f32_form(s, w);
-            int8_kernel(s, &q);
+            int8_kernel(s, q);
             match (best(true), best(false)) {
                 (Some(i), Some(f)) => i < f,
                 // A loaded choice without timings: int8 as the config says.

@@ -30,7 +30,37 @@ pub enum Calibration<'a> {
 }
 
 /// One frame per camera: RGB bytes, height, width.
-type FrameSet = Vec<(Vec<u8>, usize, usize)>;
+pub(super) type FrameSet = Vec<(Vec<u8>, usize, usize)>;
+
+/// One frame from every camera at `time_ns` (camera time).
+pub(super) fn capture_set(
+    cameras: &mut [Box<dyn Camera>],
+    time_ns: u64,
+) -> Result<FrameSet, LaunchError> {
+    cameras
+        .iter_mut()
+        .map(|c| {
+            let mut buf = vec![0; c.frame_len()];
+            c.capture(time_ns, &mut buf)
+                .map_err(|source| LaunchError::Camera {
+                    camera: c.name().to_owned(),
+                    source,
+                })?;
+            Ok((buf, c.height(), c.width()))
+        })
+        .collect()
+}
+
+/// The frames of a set, as the models take them.
+pub(super) fn frame_views(set: &FrameSet) -> Vec<Frame<'_>> {
+    set.iter()
+        .map(|(data, height, width)| Frame {
+            data,
+            height: *height,
+            width: *width,
+        })
+        .collect()
+}
 
 /// [`CALIBRATION_SETS`] frame sets from `cameras`.
 fn calibration_frames(
@@ -38,20 +68,7 @@ fn calibration_frames(
     start_ns: u64,
 ) -> Result<Vec<FrameSet>, LaunchError> {
     (0..CALIBRATION_SETS)
-        .map(|k| {
-            cameras
-                .iter_mut()
-                .map(|c| {
-                    let mut buf = vec![0; c.frame_len()];
-                    c.capture(start_ns + k * CALIBRATION_SPACING_NS, &mut buf)
-                        .map_err(|source| LaunchError::Camera {
-                            camera: c.name().to_owned(),
-                            source,
-                        })?;
-                    Ok((buf, c.height(), c.width()))
-                })
-                .collect()
-        })
+        .map(|k| capture_set(cameras, start_ns + k * CALIBRATION_SPACING_NS))
         .collect()
 }
 
@@ -71,18 +88,7 @@ pub fn build_policy(
     let build = || match calibration {
         Calibration::File(file) => Policy::with_calibration_file(cfg, ws, file, seed),
         Calibration::Cameras { .. } => {
-            let views: Vec<Vec<Frame<'_>>> = sets
-                .iter()
-                .map(|set| {
-                    set.iter()
-                        .map(|(data, height, width)| Frame {
-                            data,
-                            height: *height,
-                            width: *width,
-                        })
-                        .collect()
-                })
-                .collect();
+            let views: Vec<Vec<Frame<'_>>> = sets.iter().map(frame_views).collect();
             Policy::new(cfg, ws, &views, seed)
         }
     };

@@ -12,9 +12,10 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use models::policy::{Frame, PolicyParts, preprocess_camera};
+use models::policy::{PolicyParts, preprocess_camera};
 
 use super::LaunchError;
+use super::policy::{capture_set, frame_views};
 use crate::observe::Camera;
 use crate::system::SystemConfig;
 use crate::system::policy_thread::ExpertSchedule;
@@ -116,25 +117,9 @@ pub fn rehearse(
     cfg: &SystemConfig,
     now_ns: u64,
 ) -> Result<Warmup, LaunchError> {
-    let frames = cameras
-        .iter_mut()
-        .map(|c| {
-            let mut buf = vec![0; c.frame_len()];
-            c.capture(now_ns, &mut buf)
-                .map_err(|source| LaunchError::Camera {
-                    camera: c.name().to_owned(),
-                    source,
-                })?;
-            Ok((buf, c.height(), c.width()))
-        })
-        .collect::<Result<Vec<_>, LaunchError>>()?;
-    let frame = |i: usize| {
-        frames.get(i).map(|(data, height, width)| Frame {
-            data,
-            height: *height,
-            width: *width,
-        })
-    };
+    let frames = capture_set(cameras, now_ns)?;
+    let views = frame_views(&frames);
+    let frame = |i: usize| views.get(i).copied();
     let model = parts.cfg.clone();
     let hw = 3 * model.cameras.height * model.cameras.width;
     let mut images = vec![vec![0.0f32; hw]; frames.len()];
@@ -183,19 +168,14 @@ pub fn rehearse(
         Duration::ZERO
     };
     let experts = &mut parts.experts;
-    let frames_ref = &frames;
+    let views_ref = &views;
     let policy_beside_threads_ns = std::thread::scope(|sc| {
         for e in experts.iter_mut() {
             let stop = &stop;
             sc.spawn(move || {
                 let _ = crate::rt::set_this_thread_nice(crate::system::EXPERT_NICE);
-                let Some((data, height, width)) = frames_ref.get(e.camera()) else {
+                let Some(f) = views_ref.get(e.camera()).copied() else {
                     return;
-                };
-                let f = Frame {
-                    data,
-                    height: *height,
-                    width: *width,
                 };
                 while !stop.load(Ordering::Relaxed) {
                     let next = Instant::now() + period;

@@ -446,10 +446,12 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn simd_blocks_agree_bit_for_bit() {
-        if !std::is_x86_feature_detected!("avx2") {
-            eprintln!("SKIPPED: no AVX2");
-            return;
-        }
+        // Every x86-64 CPU this project runs on has AVX2; one without it fails here loudly
+        // rather than passing without comparing anything.
+        assert!(
+            std::is_x86_feature_detected!("avx2"),
+            "this test compares the AVX2 blocks: the CPU has no AVX2"
+        );
         let kp = 5 * K_BLOCK;
         let mut st = 7u64;
         let mut next = || {
