@@ -128,6 +128,9 @@ pub struct SimConfig {
     pub faults: FaultRates,
     /// Seed of the fault injector: same seed and requests, same faults.
     pub seed: u64,
+    /// The shafts are moved by an outside plant (a physics engine) through
+    /// [`Servo::follow`], not by the servos' own motion model ([`Servo::set_external_plant`]).
+    pub external_plant: bool,
 }
 
 /// Why a simulated bus could not be set up.
@@ -159,6 +162,7 @@ impl SimConfig {
             return_delay: None,
             faults: FaultRates::NONE,
             seed: 0,
+            external_plant: false,
         }
     }
 
@@ -213,6 +217,7 @@ impl SimConfig {
                 servo.configure(&ct::RETURN_DELAY_TIME, i32::from(delay));
             }
             servo.place_at(spec.initial_position);
+            servo.set_external_plant(self.external_plant);
             bus.add(servo)?;
         }
         Ok(bus)
@@ -264,6 +269,11 @@ impl PtySim {
     /// What the server has seen and done so far.
     pub fn stats(&self) -> SimStats {
         self.server.stats()
+    }
+
+    /// See [`SimServer::wait_drained`].
+    pub fn wait_drained(&self, timeout: std::time::Duration) -> bool {
+        self.server.wait_drained(timeout)
     }
 
     /// Stops serving; the pty and its symlink are removed.

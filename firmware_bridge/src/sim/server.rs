@@ -74,6 +74,9 @@ struct Counters {
     bad_packets: AtomicU64,
     truncated: AtomicU64,
     io_errors: AtomicU64,
+    /// Times the server found the transport empty with no packet half-read (see
+    /// [`SimServer::wait_drained`]).
+    idle_reads: AtomicU64,
 }
 
 impl Counters {
@@ -180,6 +183,23 @@ impl SimServer {
     /// What the server has seen and done so far.
     pub fn stats(&self) -> SimStats {
         self.counters.snapshot()
+    }
+
+    /// Waits until the server has taken in and served every byte written to its transport
+    /// before this call (it then finds the transport empty twice, between packets). A
+    /// lockstep world calls it before stepping physics, so a Sync Write the host sent just
+    /// before it slept is applied at the same simulated instant every run. `false` when
+    /// `timeout` passed first or the server stopped.
+    pub fn wait_drained(&self, timeout: Duration) -> bool {
+        let start = self.counters.idle_reads.load(Ordering::SeqCst);
+        let deadline = Instant::now() + timeout;
+        while self.counters.idle_reads.load(Ordering::SeqCst) < start + 2 {
+            if !self.is_running() || Instant::now() >= deadline {
+                return false;
+            }
+            thread::sleep(Duration::from_micros(50));
+        }
+        true
     }
 
     /// Whether the thread still serves (it ends when the transport closes).
@@ -321,6 +341,9 @@ impl<T: Transport> Server<T> {
         };
         self.pump(timeout);
         self.step_models(Instant::now());
+        if self.pending.is_empty() && !self.parser.in_packet() {
+            Counters::bump(&self.counters.idle_reads);
+        }
         let chunk = self.pending.pop_front();
         if chunk.is_none()
             && self.parser.in_packet()

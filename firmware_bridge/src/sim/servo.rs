@@ -166,6 +166,8 @@ pub struct Servo {
     external_load: f64,
     saturated_s: f64,
     tick_ms: f64,
+    /// The shaft is moved by an outside plant ([`Servo::follow`]), not by the motion model.
+    external_plant: bool,
 }
 
 impl Servo {
@@ -187,6 +189,7 @@ impl Servo {
             external_load: 0.0,
             saturated_s: 0.0,
             tick_ms: 0.0,
+            external_plant: false,
         };
         servo.load_defaults(0..CONTROL_TABLE_SIZE);
         servo.set(&ct::ID, i32::from(id));
@@ -210,6 +213,33 @@ impl Servo {
         self.motion.shaft = self.direction() * directed;
         self.motion.velocity = 0.0;
         self.set(&ct::GOAL_POSITION, position);
+        self.publish();
+    }
+
+    /// Hands the shaft to an outside plant (a physics engine, `world`): from now on
+    /// [`Servo::step`] advances only the clock-driven registers and the temperature, and
+    /// [`Servo::follow`] says where the shaft is. The control table, instruction semantics
+    /// and error handling stay this servo's own.
+    pub fn set_external_plant(&mut self, on: bool) {
+        self.external_plant = on;
+    }
+
+    /// Where the outside plant put the shaft, in the register frame (as Present Position,
+    /// Present Velocity and Present Current would read, before rounding): `position` in
+    /// pulses, `velocity` in pulses/s, `current` in Present Current units. Non-finite values
+    /// are ignored (the registers keep their last value: a failed plant read never becomes
+    /// a made-up position).
+    pub fn follow(&mut self, position: f64, velocity: f64, current: f64) {
+        if !(position.is_finite() && velocity.is_finite() && current.is_finite()) {
+            return;
+        }
+        let direction = self.direction();
+        let directed = position - self.homing_offset() + self.motion.turn_base;
+        self.motion.shaft = direction * directed;
+        self.motion.velocity = direction * velocity;
+        self.motion.commanded_velocity = self.motion.velocity;
+        let limit = self.current_limit();
+        self.motion.current = (direction * current).clamp(-limit, limit);
         self.publish();
     }
 
@@ -460,6 +490,10 @@ impl Servo {
     }
 
     fn substep(&mut self, h: f64) {
+        if self.external_plant {
+            self.thermal_substep(h);
+            return;
+        }
         let mode = OperatingMode::from_raw(self.get(&ct::OPERATING_MODE) as u8);
         let torque = self.torque_enabled();
         let acceleration_limit = self.acceleration_limit();
@@ -814,6 +848,30 @@ mod tests {
 
     fn error_number(result: Result<(), ServoError>) -> u8 {
         result.err().map_or(0, |e| e.number())
+    }
+
+    #[test]
+    fn an_external_plant_moves_the_shaft_and_the_model_does_not() {
+        for reverse in [0, 1] {
+            let mut servo = Servo::new(Xm540W270, 2);
+            servo.configure(Xm540W270.drive_mode(), reverse);
+            servo.set_external_plant(true);
+            written(&mut servo, &ct::TORQUE_ENABLE, 1).unwrap();
+            written(&mut servo, &ct::GOAL_POSITION, 3000).unwrap();
+            servo.step(secs(1.0));
+            // The motion model would have reached 3000 by now; the plant has not moved.
+            assert_eq!(servo.present_position(), 2048, "reverse {reverse}");
+            servo.follow(2500.4, 40.0 * PULSES_PER_S_PER_VELOCITY_UNIT, -120.0);
+            assert_eq!(servo.present_position(), 2500, "reverse {reverse}");
+            assert_eq!(servo.present_velocity(), 40, "reverse {reverse}");
+            assert_eq!(servo.present_current(), -120, "reverse {reverse}");
+            assert_eq!(servo.goal_position(), 3000);
+            // A failed plant read leaves the last values in place.
+            servo.follow(f64::NAN, 0.0, 0.0);
+            assert_eq!(servo.present_position(), 2500);
+            servo.step(secs(0.5));
+            assert_eq!(servo.present_position(), 2500);
+        }
     }
 
     #[test]

@@ -1,0 +1,346 @@
+//! Scripted demonstrations: end-effector waypoints for the task, turned into a joint
+//! trajectory by inverse kinematics on our own forward kinematics
+//! (`models::geometry::PoeArm`, which equals the scene's arm), then replayed in the
+//! joint-space scene. gym-aloha's mocap scenes do not follow such waypoints (see
+//! docs/world.md), so the joint-space route is the one that works.
+//!
+//! *lift*: the right arm goes above the cube with the gripper open and pointing down,
+//! descends, closes, and lifts; the left arm holds its start pose.
+
+use models::geometry::PoeArm;
+use nalgebra::{
+    Isometry3, Matrix3, Matrix6, Point3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6,
+};
+
+use crate::WorldError;
+use crate::task::Task;
+
+/// gym-aloha's START_ARM_POSE for one arm: six joints, then the normalised gripper of its
+/// finger position 0.02239 m (computed by the caller's finger mapping).
+pub const START_JOINTS: [f64; 6] = [0.0, -0.96, 1.16, 0.0, -0.3, 0.0];
+/// gym-aloha's start finger position, m.
+pub const START_FINGER_M: f64 = 0.02239;
+
+/// The scene's right arm base in the world: (0.469, 0.5, 0), turned π about z.
+pub fn right_base() -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(0.469, 0.5, 0.0),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
+    )
+}
+
+/// The scene's left arm base in the world: (−0.469, 0.5, 0).
+pub fn left_base() -> Isometry3<f64> {
+    Isometry3::translation(-0.469, 0.5, 0.0)
+}
+
+/// One waypoint: where the end effector is, how open the gripper is (normalised) and when.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Waypoint {
+    /// Time from the episode's start, s.
+    pub t: f64,
+    /// End-effector position in the world, m.
+    pub pos: [f64; 3],
+    /// Normalised gripper, 0 closed … 1 open.
+    pub gripper: f64,
+}
+
+/// Damped least-squares inverse kinematics on a [`PoeArm`].
+#[derive(Debug, Clone)]
+pub struct Ik {
+    arm: PoeArm,
+    limits: [(f64, f64); 6],
+}
+
+/// Orientation for a top-down grasp in the base frame: the gripper's x (its approach axis)
+/// points down, its y (the fingers' closing axis) along the world axis nearest to the
+/// arm's natural one at that waist angle.
+pub fn top_down(base: &Isometry3<f64>, target_world: &Point3<f64>) -> UnitQuaternion<f64> {
+    let p = base.inverse_transform_point(target_world);
+    let yaw = p.y.atan2(p.x);
+    let natural = Vector3::new(-yaw.sin(), yaw.cos(), 0.0);
+    let world_axes = [Vector3::x(), -Vector3::x(), Vector3::y(), -Vector3::y()];
+    let y = world_axes
+        .iter()
+        .map(|a| base.rotation.inverse_transform_vector(a))
+        .max_by(|a, b| a.dot(&natural).total_cmp(&b.dot(&natural)))
+        .unwrap_or(natural);
+    let x = Vector3::new(0.0, 0.0, -1.0);
+    let z = x.cross(&y);
+    let m = Matrix3::from_columns(&[x, y, z]);
+    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m))
+}
+
+impl Ik {
+    /// The ViperX-300s within the given joint limits, rad.
+    pub fn new(limits: [(f64, f64); 6]) -> Self {
+        Self {
+            arm: PoeArm::vx300s(),
+            limits,
+        }
+    }
+
+    fn error(&self, q: &[f64; 6], target: &Isometry3<f64>) -> Vector6<f64> {
+        let now = self.arm.forward(q);
+        let dp = target.translation.vector - now.translation.vector;
+        let dr = (target.rotation * now.rotation.inverse()).scaled_axis();
+        Vector6::new(dp.x, dp.y, dp.z, dr.x, dr.y, dr.z)
+    }
+
+    /// Joints reaching `target` (base frame) from `seed`; `None` when 200 iterations leave
+    /// it more than 1 mm / 0.01 rad away.
+    pub fn solve(&self, target: &Isometry3<f64>, seed: &[f64; 6]) -> Option<[f64; 6]> {
+        let mut q = *seed;
+        let lambda2 = 1e-4;
+        for _ in 0..200 {
+            let e = self.error(&q, target);
+            if e.fixed_rows::<3>(0).norm() < 1e-4 && e.fixed_rows::<3>(3).norm() < 1e-3 {
+                return Some(q);
+            }
+            let mut j = Matrix6::<f64>::zeros();
+            let h = 1e-6;
+            for i in 0..6 {
+                let mut qi = q;
+                qi[i] += h;
+                // error(q) − error(q + h e_i) ≈ J_i h
+                let col = (e - self.error(&qi, target)) / h;
+                j.set_column(i, &col);
+            }
+            let jjt = j * j.transpose() + Matrix6::identity() * lambda2;
+            let step = j.transpose() * jjt.try_inverse()? * e;
+            for i in 0..6 {
+                let s = step[i].clamp(-0.2, 0.2);
+                q[i] = (q[i] + s).clamp(self.limits[i].0, self.limits[i].1);
+            }
+        }
+        let e = self.error(&q, target);
+        (e.fixed_rows::<3>(0).norm() < 1e-3 && e.fixed_rows::<3>(3).norm() < 1e-2).then_some(q)
+    }
+}
+
+/// The *lift* waypoints for a cube whose centre is at `cube` (world, m).
+pub fn lift_waypoints(cube: [f64; 3]) -> Vec<Waypoint> {
+    let [x, y, _] = cube;
+    let grasp_z = 0.025;
+    vec![
+        Waypoint {
+            t: 0.0,
+            pos: [x, y, 0.25],
+            gripper: 1.0,
+        },
+        Waypoint {
+            t: 1.4,
+            pos: [x, y, 0.12],
+            gripper: 1.0,
+        },
+        Waypoint {
+            t: 2.2,
+            pos: [x, y, grasp_z],
+            gripper: 1.0,
+        },
+        Waypoint {
+            t: 2.5,
+            pos: [x, y, grasp_z],
+            gripper: 1.0,
+        },
+        Waypoint {
+            t: 3.1,
+            pos: [x, y, grasp_z],
+            gripper: 0.0,
+        },
+        Waypoint {
+            t: 4.1,
+            pos: [x, y, 0.18],
+            gripper: 0.0,
+        },
+        Waypoint {
+            t: 5.0,
+            pos: [x, y, 0.18],
+            gripper: 0.0,
+        },
+    ]
+}
+
+/// A scripted episode: per 50 Hz control step, the right arm's 6 joint targets and
+/// normalised gripper (the left arm holds its start pose).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Script {
+    /// Per step: six joints, then the normalised gripper.
+    pub right: Vec<[f64; 7]>,
+}
+
+/// Plans `task` for the objects at the given poses, from the right arm's `start` joints and
+/// normalised gripper, at `dt` s per step.
+pub fn plan(
+    task: Task,
+    cube: [f64; 3],
+    start: [f64; 7],
+    limits: [(f64, f64); 6],
+    dt: f64,
+) -> Result<Script, WorldError> {
+    let waypoints = match task {
+        Task::Lift => lift_waypoints(cube),
+        other => {
+            return Err(WorldError::Scripted {
+                task: other,
+                what: "no scripted policy yet (lift only)".into(),
+            });
+        }
+    };
+    let base = right_base();
+    let ik = Ik::new(limits);
+    let orientation = top_down(&base, &Point3::new(cube[0], cube[1], cube[2]));
+    let mut q: [f64; 6] = std::array::from_fn(|i| start[i]);
+    let first_pose = |wp: &Waypoint| {
+        let p = base.inverse_transform_point(&Point3::from(wp.pos));
+        Isometry3::from_parts(Translation3::new(p.x, p.y, p.z), orientation)
+    };
+    // The first waypoint is reached from the start pose by interpolating in joint space.
+    let first = waypoints.first().ok_or_else(|| WorldError::Scripted {
+        task,
+        what: "no waypoints".into(),
+    })?;
+    let q_first = ik
+        .solve(&first_pose(first), &q)
+        .ok_or_else(|| WorldError::Scripted {
+            task,
+            what: format!("no joint solution above the cube at {cube:?}"),
+        })?;
+    let mut right = Vec::new();
+    let reach_steps = (1.2 / dt).round() as usize;
+    for k in 0..reach_steps {
+        let s = smooth((k + 1) as f64 / reach_steps as f64);
+        let mut step = [0.0; 7];
+        for i in 0..6 {
+            step[i] = start[i] + s * (q_first[i] - start[i]);
+        }
+        step[6] = start[6] + s * (first.gripper - start[6]);
+        right.push(step);
+    }
+    q = q_first;
+    let end = waypoints.last().map_or(0.0, |w| w.t);
+    let steps = (end / dt).round() as usize;
+    for k in 1..=steps {
+        let t = k as f64 * dt;
+        let (pos, gripper) = interpolate(&waypoints, t);
+        let target = first_pose(&Waypoint { t, pos, gripper });
+        q = ik.solve(&target, &q).ok_or_else(|| WorldError::Scripted {
+            task,
+            what: format!("no joint solution at t = {t:.2} s for {pos:?}"),
+        })?;
+        right.push([q[0], q[1], q[2], q[3], q[4], q[5], gripper]);
+    }
+    Ok(Script { right })
+}
+
+/// Smoothstep, so joint-space moves start and end at rest.
+fn smooth(s: f64) -> f64 {
+    let s = s.clamp(0.0, 1.0);
+    s * s * (3.0 - 2.0 * s)
+}
+
+fn interpolate(waypoints: &[Waypoint], t: f64) -> ([f64; 3], f64) {
+    let last = waypoints[waypoints.len() - 1];
+    for pair in waypoints.windows(2) {
+        let (a, b) = (pair[0], pair[1]);
+        if t <= b.t {
+            let s = smooth(((t - a.t) / (b.t - a.t).max(1e-9)).clamp(0.0, 1.0));
+            let pos = std::array::from_fn(|i| a.pos[i] + s * (b.pos[i] - a.pos[i]));
+            return (pos, a.gripper + s * (b.gripper - a.gripper));
+        }
+    }
+    (last.pos, last.gripper)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ik_reaches_what_forward_kinematics_says() {
+        let ik = Ik::new([
+            (-3.1, 3.1),
+            (-1.85, 1.25),
+            (-1.76, 1.6),
+            (-3.1, 3.1),
+            (-1.86, 2.23),
+            (-3.1, 3.1),
+        ]);
+        let arm = PoeArm::vx300s();
+        let truth = [0.2, -0.3, 0.5, 0.1, 0.6, -0.2];
+        let target = arm.forward(&truth);
+        let q = ik.solve(&target, &START_JOINTS).expect("reachable");
+        let got = arm.forward(&q);
+        assert!((got.translation.vector - target.translation.vector).norm() < 1e-3);
+        assert!(got.rotation.angle_to(&target.rotation) < 1e-2);
+    }
+}
+
+/// The joint limits of `arm`'s six gym-aloha joints, rad.
+pub fn joint_limits(
+    arm: &firmware_bridge::arm::ArmDescription,
+) -> Result<[(f64, f64); 6], WorldError> {
+    let mut limits = [(0.0, 0.0); 6];
+    for (l, name) in limits.iter_mut().zip(crate::plant::ARM_JOINTS) {
+        let j = arm.joint(name).map_err(|e| WorldError::ArmMismatch {
+            arm: arm.name().to_owned(),
+            what: e.to_string(),
+        })?;
+        *l = (j.min_radians, j.max_radians);
+    }
+    Ok(limits)
+}
+
+/// How a rollout ended.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rollout {
+    /// The highest reward seen.
+    pub max_reward: u32,
+    /// Whether it reached the task's success reward.
+    pub success: bool,
+    /// Control steps taken.
+    pub steps: usize,
+}
+
+/// Resets the world to `seed` and plays `task`'s scripted policy in it, physics only; `each`
+/// sees every step's actuator targets and the state they produced. Stops at the script's
+/// end (a scripted demonstration holds its last pose until then).
+pub fn rollout(
+    physics: &mut crate::physics::Physics,
+    plants: &[crate::plant::ArmPlant; 2],
+    task: Task,
+    seed: u64,
+    limits: [(f64, f64); 6],
+    mut each: impl FnMut(&[f64; crate::physics::ACTUATORS], &crate::physics::PhysicsState),
+) -> Result<Rollout, WorldError> {
+    use crate::physics::{ACTUATORS, CONTROL_PERIOD_NS, STEPS_PER_CONTROL};
+    let (state, _) = physics.reset(task, seed)?;
+    let cube = state
+        .objects
+        .values()
+        .next()
+        .map(|p| [p[0], p[1], p[2]])
+        .ok_or_else(|| WorldError::Scripted {
+            task,
+            what: "the scene has no object".into(),
+        })?;
+    let right_start = plants[1].measured(&state.qpos);
+    let left_hold = plants[0].measured(&state.qpos);
+    let dt = CONTROL_PERIOD_NS as f64 * 1e-9;
+    let script = plan(task, cube, right_start, limits, dt)?;
+    let mut ctrl = [0.0; ACTUATORS];
+    let on = [true; ACTUATORS];
+    let mut max_reward = 0;
+    for right in &script.right {
+        plants[0].ctrl_from_joint_vector(&left_hold, &mut ctrl);
+        plants[1].ctrl_from_joint_vector(right, &mut ctrl);
+        let s = physics.step(&ctrl, &on, STEPS_PER_CONTROL)?;
+        max_reward = max_reward.max(s.reward);
+        each(&ctrl, &s);
+    }
+    Ok(Rollout {
+        max_reward,
+        success: max_reward >= task.success_reward(),
+        steps: script.right.len(),
+    })
+}
