@@ -11,6 +11,7 @@
 
 #![warn(missing_docs)]
 
+pub mod cameras;
 pub mod gripper;
 pub mod physics;
 pub mod plant;
