@@ -12,10 +12,13 @@
 #![warn(missing_docs)]
 
 pub mod cameras;
+pub mod client;
+pub mod episode;
 pub mod gripper;
 pub mod physics;
 pub mod plant;
 pub mod scripted;
+pub mod server;
 pub mod task;
 pub mod wire;
 

@@ -1,0 +1,85 @@
+//! A client of the world's socket (docs/world.md, "Socket protocol"): what `midmoe run`'s
+//! world cameras and lockstep clock use; any other client speaks the same messages.
+
+use std::os::unix::net::UnixStream;
+use std::path::Path;
+
+use serde::Deserialize;
+
+use crate::WorldError;
+use crate::server::{Advanced, FramesHeader, Hello};
+use crate::wire::{read_message, write_message};
+
+/// One connection to a world.
+#[derive(Debug)]
+pub struct WorldClient {
+    stream: UnixStream,
+    buf: Vec<u8>,
+}
+
+impl WorldClient {
+    /// Connects to the world listening on `socket`.
+    pub fn connect(socket: &Path) -> Result<Self, WorldError> {
+        let stream = UnixStream::connect(socket).map_err(|source| WorldError::File {
+            what: format!("cannot reach the world at {}", socket.display()),
+            source,
+        })?;
+        Ok(Self {
+            stream,
+            buf: Vec::new(),
+        })
+    }
+
+    fn call<T: for<'de> Deserialize<'de>>(
+        &mut self,
+        req: serde_json::Value,
+    ) -> Result<T, WorldError> {
+        let bytes = serde_json::to_vec(&req).map_err(|e| WorldError::Protocol(e.to_string()))?;
+        write_message(&mut self.stream, &bytes).map_err(WorldError::Io)?;
+        if !read_message(&mut self.stream, &mut self.buf).map_err(WorldError::Io)? {
+            return Err(WorldError::Protocol(
+                "the world closed the connection".into(),
+            ));
+        }
+        let value: serde_json::Value =
+            serde_json::from_slice(&self.buf).map_err(|e| WorldError::Protocol(e.to_string()))?;
+        if let Some(e) = value.get("error").and_then(|e| e.as_str()) {
+            return Err(WorldError::Physics(e.to_owned()));
+        }
+        serde_json::from_value(value).map_err(|e| WorldError::Protocol(e.to_string()))
+    }
+
+    /// The world's task, clock, frame size, cameras, buses and time.
+    pub fn hello(&mut self) -> Result<Hello, WorldError> {
+        self.call(serde_json::json!({"op": "hello"}))
+    }
+
+    /// Renders the four cameras now; their pixels (HWC RGB, one camera after another) go
+    /// to `pixels`.
+    pub fn frames(&mut self, pixels: &mut Vec<u8>) -> Result<FramesHeader, WorldError> {
+        let header: FramesHeader = self.call(serde_json::json!({"op": "frames"}))?;
+        if !read_message(&mut self.stream, pixels).map_err(WorldError::Io)? {
+            return Err(WorldError::Protocol(
+                "the world closed the connection".into(),
+            ));
+        }
+        if pixels.len() != header.bytes {
+            return Err(WorldError::Protocol(format!(
+                "{} frame bytes, the header said {}",
+                pixels.len(),
+                header.bytes
+            )));
+        }
+        Ok(header)
+    }
+
+    /// Lockstep: steps the world to `to_ns` (world time) and returns when it is there.
+    pub fn advance(&mut self, to_ns: u64) -> Result<Advanced, WorldError> {
+        self.call(serde_json::json!({"op": "advance", "to_ns": to_ns}))
+    }
+
+    /// Ends the current episode as a safety stop.
+    pub fn end_episode(&mut self) -> Result<Advanced, WorldError> {
+        self.call(serde_json::json!({"op": "end_episode"}))
+    }
+}
