@@ -38,6 +38,13 @@ else
   echo "WARNING: dynamixel-sdk could not be installed; the SDK interoperability test will be SKIPPED" >&2
 fi
 
+# The simulated world (MuJoCo + gym-aloha, pinned, in target/world-venv). Its tests are
+# required from here on: an install that failed fails them loudly instead of skipping.
+say "the world's Python (scripts/world-venv.sh)"
+scripts/world-venv.sh || echo "WARNING: the world's Python could not be installed; the world tests will FAIL" >&2
+export MIDMOE_WORLD_PYTHON="$PWD/target/world-venv/bin/python"
+export MIDMOE_REQUIRE_WORLD=1
+
 # A Vulkan adapter exists here (lavapipe at least): a missing one must fail the GPU tests,
 # not skip them.
 export MIDMOE_REQUIRE_GPU=1

@@ -761,8 +761,8 @@ fn run_replays_an_aloha_episode() {
         "tiny",
         "--duration",
         "1",
-        "--replay",
-        episode.to_str().unwrap(),
+        "--camera",
+        &format!("replay:{}", episode.display()),
     ]);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}{}", stderr(&out));
@@ -770,8 +770,34 @@ fn run_replays_an_aloha_episode() {
     let bad = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("runtime/tests/data/bad_no_action.hdf5");
     assert_clean_failure(
-        &midmoe(&["run", "--model", "tiny", "--replay", bad.to_str().unwrap()]),
+        &midmoe(&[
+            "run",
+            "--model",
+            "tiny",
+            "--camera",
+            &format!("replay:{}", bad.display()),
+        ]),
         "action",
+    );
+    assert_clean_failure(
+        &midmoe(&["run", "--model", "tiny", "--camera", "usb:0"]),
+        "expected synthetic, replay:FILE or world:SOCKET",
+    );
+    assert_clean_failure(
+        &midmoe(&["run", "--model", "tiny", "--world", "stack"]),
+        "unknown task \"stack\"",
+    );
+    assert_clean_failure(
+        &midmoe(&[
+            "run",
+            "--model",
+            "tiny",
+            "--bus",
+            "world:/dev/null",
+            "--bus",
+            "world:/dev/null",
+        ]),
+        "not a pseudo-terminal",
     );
 }
 

@@ -10,6 +10,7 @@ mod run;
 mod scan;
 mod schedule;
 mod servo_sim;
+mod world;
 
 use std::path::PathBuf;
 
@@ -37,6 +38,9 @@ enum Command {
     BusCycle(bus_cycle::BusCycleArgs),
     /// Serve a simulated servo bus on a pseudo-terminal, for any Dynamixel client.
     ServoSim(servo_sim::ServoSimArgs),
+    /// The simulated ALOHA world (MuJoCo, gym-aloha's scenes): two servo buses on
+    /// pseudo-terminals and four rendered cameras on a socket; episodes judged by the task.
+    World(world::WorldArgs),
     /// Ping every servo on a bus and list what answers.
     Scan(scan::ScanArgs),
     /// The DDIM timesteps and alphas_cumprod the runtime will use.
@@ -114,6 +118,22 @@ impl ArmArgs {
 /// Fault injection for the simulator.
 #[derive(Debug, Clone, Args)]
 struct FaultArgs {
+    #[command(flatten)]
+    rates: FaultRateArgs,
+    /// Seed of the fault injector (same seed and requests, same faults).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+impl FaultArgs {
+    fn rates(&self) -> Result<FaultRates, CliError> {
+        self.rates.rates()
+    }
+}
+
+/// The simulator's wire fault rates.
+#[derive(Debug, Clone, Args)]
+struct FaultRateArgs {
     /// Probability that a reply is dropped.
     #[arg(long, default_value_t = 0.0)]
     drop_rate: f64,
@@ -126,12 +146,9 @@ struct FaultArgs {
     /// How late a late reply is, ms.
     #[arg(long, default_value_t = 20.0)]
     late_by_ms: f64,
-    /// Seed of the fault injector (same seed and requests, same faults).
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
 }
 
-impl FaultArgs {
+impl FaultRateArgs {
     fn rates(&self) -> Result<FaultRates, CliError> {
         if !(self.late_by_ms.is_finite() && self.late_by_ms >= 0.0) {
             return Err(CliError::Argument(format!(
@@ -192,6 +209,9 @@ pub enum CliError {
     /// The simulated servo bus.
     #[error("simulator")]
     Sim(#[from] SimError),
+    /// The simulated world.
+    #[error("world")]
+    World(#[from] midmoe_world::WorldError),
     /// A bus device.
     #[error("bus")]
     Transport(#[from] TransportError),
@@ -280,6 +300,7 @@ pub fn dispatch(cli: Cli) -> Result<(), CliError> {
         Command::Run(args) => run::run(*args),
         Command::BusCycle(args) => bus_cycle::run(args),
         Command::ServoSim(args) => servo_sim::run(args),
+        Command::World(args) => world::run(args),
         Command::Scan(args) => scan::run(args),
         Command::Schedule(args) => schedule::run(args),
         Command::Inspect(args) => model_cmds::inspect(args),

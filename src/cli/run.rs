@@ -19,7 +19,7 @@ use runtime::launch::{
     BusSpec, FinishedRun, LaunchConfig, PlacedPolicy, SimOptions, WeightsOrigin, launch,
 };
 use runtime::observe::synthetic::aloha_synthetic_cameras;
-use runtime::observe::{Camera, parse_camera_size};
+use runtime::observe::{Camera, CameraSource, parse_camera_size};
 use runtime::system::SystemConfig;
 use runtime::system::policy_thread::OnStale;
 use serde::Deserialize;
@@ -66,11 +66,15 @@ pub struct RunArgs {
     /// TOML holding every option (flags given on the command line win).
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
-    /// Cameras from an ALOHA-layout HDF5 episode instead of synthetic ones (needs the
-    /// `hdf5` feature).
-    #[arg(long, value_name = "FILE")]
-    replay: Option<PathBuf>,
-    /// Synthetic camera size, HEIGHTxWIDTH [default: 480x640].
+    /// Cameras: synthetic, replay:FILE (an ALOHA-layout HDF5 episode; needs the `hdf5`
+    /// feature) or world:SOCKET (a running `midmoe world`) [default: synthetic].
+    #[arg(long, value_name = "SOURCE")]
+    camera: Option<String>,
+    /// Start the simulated world in this process and run in it: TASK[:SEED], e.g. lift:3
+    /// (its buses and cameras replace --bus and --camera).
+    #[arg(long, value_name = "TASK[:SEED]")]
+    world: Option<String>,
+    /// Synthetic (and --world) camera size, HEIGHTxWIDTH [default: 480x640; --world 120x160].
     #[arg(long, value_name = "HxW")]
     camera_size: Option<String>,
     /// Expert rate, Hz (0: as fast as frames come) [default: 5].
@@ -127,7 +131,8 @@ struct RunFile {
     arm: Option<PathBuf>,
     backend: Option<String>,
     report: Option<PathBuf>,
-    replay: Option<PathBuf>,
+    camera: Option<String>,
+    world: Option<String>,
     camera_size: Option<String>,
     allow_untrained: Option<bool>,
     #[serde(default)]
@@ -249,24 +254,57 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
         (None, None) => Backend::Auto,
     };
     let report_path = args.report.clone().or(file.report);
-    let replay = args.replay.clone().or(file.replay);
+    let world_spec = match args.world.as_ref().or(file.world.as_ref()) {
+        Some(s) => Some(super::world::WorldSpec::parse(s)?),
+        None => None,
+    };
     let camera_size = match args.camera_size.as_ref().or(file.camera_size.as_ref()) {
         Some(s) => parse_camera_size(s).map_err(arg_err)?,
+        None if world_spec.is_some() => super::world::DEFAULT_CAMERA_SIZE,
         None => (480, 640),
     };
+    let arm = match args.arm.as_ref().or(file.arm.as_ref()) {
+        Some(p) => ArmDescription::from_path(p).map_err(CliError::Arm)?,
+        None => ArmDescription::aloha_follower(),
+    };
+    let camera_word = args.camera.clone().or(file.camera);
     let bus_words = match (&args.bus[..], file.bus) {
         ([], Some(b)) => b,
         ([], None) => vec!["sim".to_owned(), "sim".to_owned()],
         (b, _) => b.to_vec(),
     };
+    // The world brings its own buses and cameras: naming others as well is a mistake.
+    let world = match &world_spec {
+        Some(spec) => {
+            if !args.bus.is_empty() || camera_word.is_some() {
+                return Err(CliError::Argument(
+                    "--world brings its own buses and cameras: drop --bus and --camera".into(),
+                ));
+            }
+            Some(spec.start_in_process(&arm, camera_size)?)
+        }
+        None => None,
+    };
+    let (bus_words, camera) = match &world {
+        Some(w) => (
+            w.bus_paths()
+                .iter()
+                .map(|p| format!("world:{}", p.display()))
+                .collect(),
+            CameraSource::World(w.socket().to_owned()),
+        ),
+        None => (
+            bus_words,
+            match camera_word {
+                Some(s) => s.parse::<CameraSource>().map_err(arg_err)?,
+                None => CameraSource::Synthetic,
+            },
+        ),
+    };
     let buses = bus_words
         .iter()
         .map(|s| s.parse::<BusSpec>().map_err(CliError::Bus))
         .collect::<Result<Vec<_>, _>>()?;
-    let arm = match args.arm.as_ref().or(file.arm.as_ref()) {
-        Some(p) => ArmDescription::from_path(p).map_err(CliError::Arm)?,
-        None => ArmDescription::aloha_follower(),
-    };
     if let Some(p) = &report_path
         && let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty())
         && !dir.is_dir()
@@ -300,7 +338,7 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
     let sys = &launch_cfg.system;
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
     let start = clock.now_ns();
-    let mut cameras = open_cameras(replay.as_deref(), camera_size, sys.seed, start)?;
+    let mut cameras = open_cameras(&camera, camera_size, sys.seed, start)?;
     let file = match &calibration_file {
         Some(path) => Some(CalibrationFile::load(path, &cfg.name).map_err(CliError::Calibration)?),
         None => None,
@@ -346,21 +384,37 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
     }
     launch_cfg.system.expert_schedule = warm.chosen;
     let done = launch(&launch_cfg, placed, cameras, clock)?;
+    if let Some(w) = world {
+        for line in super::world::summary_lines(&w.stop().map_err(CliError::World)?) {
+            println!("{line}");
+        }
+    }
     Ok((done, report_path))
 }
 
 fn open_cameras(
-    replay: Option<&Path>,
+    source: &CameraSource,
     (h, w): (usize, usize),
     seed: u64,
     start: u64,
 ) -> Result<Vec<Box<dyn Camera>>, CliError> {
-    match replay {
-        None => Ok(aloha_synthetic_cameras(h, w, seed)
+    match source {
+        CameraSource::Synthetic => Ok(aloha_synthetic_cameras(h, w, seed)
             .into_iter()
             .map(|c| Box::new(c) as Box<dyn Camera>)
             .collect()),
-        Some(path) => open_replay(path, start),
+        CameraSource::Replay(path) => open_replay(path, start),
+        CameraSource::World(socket) => Ok(runtime::observe::world::world_cameras(socket, start)
+            .map_err(|e| {
+                CliError::Argument(format!(
+                    "--camera world:{}: {e}: {}",
+                    socket.display(),
+                    e.source
+                ))
+            })?
+            .into_iter()
+            .map(|c| Box::new(c) as Box<dyn Camera>)
+            .collect()),
     }
 }
 
@@ -369,7 +423,7 @@ fn open_replay(path: &Path, start: u64) -> Result<Vec<Box<dyn Camera>>, CliError
     use runtime::observe::replay::{Episode, ReplayCamera};
     let ep = Arc::new(
         Episode::open(path)
-            .map_err(|e| CliError::Argument(format!("--replay {}: {e}", path.display())))?,
+            .map_err(|e| CliError::Argument(format!("--camera replay:{}: {e}", path.display())))?,
     );
     Ok(ReplayCamera::all(&ep, start)
         .into_iter()
@@ -380,7 +434,7 @@ fn open_replay(path: &Path, start: u64) -> Result<Vec<Box<dyn Camera>>, CliError
 #[cfg(not(feature = "hdf5"))]
 fn open_replay(path: &Path, _start: u64) -> Result<Vec<Box<dyn Camera>>, CliError> {
     Err(CliError::Argument(format!(
-        "--replay {}: this midmoe was built without HDF5 support (build with --features hdf5; needs libhdf5-dev)",
+        "--camera replay:{}: this midmoe was built without HDF5 support (build with --features hdf5; needs libhdf5-dev)",
         path.display()
     )))
 }

@@ -73,6 +73,46 @@ impl WorldClient {
         Ok(header)
     }
 
+    /// Like [`frames`](Self::frames), without allocating once `pixels` has its size: what
+    /// a camera thread calls every frame. Returns the set's world time and number.
+    pub fn frames_stamp(&mut self, pixels: &mut Vec<u8>) -> Result<(u64, u64), WorldError> {
+        #[derive(Deserialize)]
+        struct Stamp<'a> {
+            #[serde(borrow, default)]
+            error: Option<&'a str>,
+            #[serde(default)]
+            time_ns: u64,
+            #[serde(default)]
+            seq: u64,
+            #[serde(default)]
+            bytes: usize,
+        }
+        write_message(&mut self.stream, br#"{"op":"frames"}"#).map_err(WorldError::Io)?;
+        if !read_message(&mut self.stream, &mut self.buf).map_err(WorldError::Io)? {
+            return Err(WorldError::Protocol(
+                "the world closed the connection".into(),
+            ));
+        }
+        let stamp: Stamp<'_> =
+            serde_json::from_slice(&self.buf).map_err(|e| WorldError::Protocol(e.to_string()))?;
+        if let Some(e) = stamp.error {
+            return Err(WorldError::Physics(e.to_owned()));
+        }
+        let (time_ns, seq, bytes) = (stamp.time_ns, stamp.seq, stamp.bytes);
+        if !read_message(&mut self.stream, pixels).map_err(WorldError::Io)? {
+            return Err(WorldError::Protocol(
+                "the world closed the connection".into(),
+            ));
+        }
+        if pixels.len() != bytes {
+            return Err(WorldError::Protocol(format!(
+                "{} frame bytes, the header said {bytes}",
+                pixels.len()
+            )));
+        }
+        Ok((time_ns, seq))
+    }
+
     /// Lockstep: steps the world to `to_ns` (world time) and returns when it is there.
     pub fn advance(&mut self, to_ns: u64) -> Result<Advanced, WorldError> {
         self.call(serde_json::json!({"op": "advance", "to_ns": to_ns}))

@@ -235,3 +235,76 @@ fn a_real_time_world_advances_on_its_own_and_refuses_the_clock_channel() {
     let summary = world.stop().unwrap();
     assert_eq!(summary.episodes[0].end, EpisodeEnd::Stopped);
 }
+
+fn sdk_python() -> Option<String> {
+    let python = std::env::var("MIDMOE_SDK_PYTHON").unwrap_or_else(|_| "python3".to_owned());
+    let ok = std::process::Command::new(&python)
+        .args(["-c", "import dynamixel_sdk"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if ok {
+        return Some(python);
+    }
+    assert!(
+        std::env::var_os("MIDMOE_REQUIRE_SDK").is_none(),
+        "MIDMOE_REQUIRE_SDK is set but no Python with dynamixel_sdk was found"
+    );
+    eprintln!("SKIPPED: no Python with dynamixel_sdk (set MIDMOE_SDK_PYTHON)");
+    None
+}
+
+#[test]
+fn the_dynamixel_sdk_drives_the_worlds_buses_as_it_drives_servo_sim() {
+    let Some(python) = world_python() else { return };
+    let Some(sdk) = sdk_python() else { return };
+    let dir = scratch("sdk");
+    let world = World::start(config(python, ClockMode::RealTime, &dir, 0)).expect("world");
+    let arm = ArmDescription::aloha_follower();
+    let goals: Vec<String> = goals(&arm, 0.15)
+        .iter()
+        .map(|(id, p)| format!("{id}:{p}"))
+        .collect();
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/sdk/world_sdk_client.py");
+    let out = std::process::Command::new(&sdk)
+        .arg(&script)
+        .arg(&world.bus_paths()[1])
+        .arg(goals.join(","))
+        .output()
+        .expect("the SDK client runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let summary = world.stop().expect("stop");
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("all checks passed"), "{text}");
+    assert!(summary.sim_s > 1.4, "{summary:?}");
+}
+
+#[test]
+fn bus_faults_work_on_the_worlds_buses_as_on_servo_sim() {
+    let Some(python) = world_python() else { return };
+    let dir = scratch("faults");
+    let world = World::start(config(python, ClockMode::Lockstep, &dir, 0)).expect("world");
+    let controls = world.bus_controls();
+    let mut bus = open_bus(&world.bus_paths()[0]);
+    assert!(bus.ping(1).is_ok());
+    controls[0].set_silent(true);
+    assert!(bus.ping(1).is_err(), "a silent bus does not answer");
+    controls[0].set_silent(false);
+    let all = firmware_bridge::sim::FaultRates {
+        drop: 1.0,
+        ..firmware_bridge::sim::FaultRates::NONE
+    };
+    controls[0].set_fault_rates(all).unwrap();
+    assert!(bus.ping(1).is_err(), "every reply dropped");
+    controls[0]
+        .set_fault_rates(firmware_bridge::sim::FaultRates::NONE)
+        .unwrap();
+    assert!(bus.ping(1).is_ok(), "the bus answers again");
+    // The other arm's bus never saw any of it.
+    assert!(open_bus(&world.bus_paths()[1]).ping(1).is_ok());
+    world.stop().unwrap();
+}

@@ -217,7 +217,8 @@ impl Servo {
     }
 
     /// Hands the shaft to an outside plant (a physics engine, `world`): from now on
-    /// [`Servo::step`] advances only the clock-driven registers and the temperature, and
+    /// [`Servo::step`] advances only the clock-driven registers (no motion, no heating,
+    /// no overload), and
     /// [`Servo::follow`] says where the shaft is. The control table, instruction semantics
     /// and error handling stay this servo's own.
     pub fn set_external_plant(&mut self, on: bool) {
@@ -490,8 +491,10 @@ impl Servo {
     }
 
     fn substep(&mut self, h: f64) {
+        // The outside plant decides what the motor can do (a physics scene's actuators
+        // may be stronger than the servo): its force is reported as current, clamped at
+        // the Current Limit, and the overload and thermal models stay off.
         if self.external_plant {
-            self.thermal_substep(h);
             return;
         }
         let mode = OperatingMode::from_raw(self.get(&ct::OPERATING_MODE) as u8);

@@ -24,6 +24,9 @@ pub enum BusSpec {
     Sim,
     /// A serial device (a U2D2 at `/dev/ttyUSB0`, a pty).
     Serial(PathBuf),
+    /// One of the simulated world's buses (`midmoe world`): a pseudo-terminal, checked at
+    /// open, so a real device can never pass for it.
+    World(PathBuf),
     /// Our CAN FD bridge on a SocketCAN interface, with the bridge's bus id.
     Can {
         /// The SocketCAN interface, e.g. `can0`.
@@ -39,19 +42,20 @@ impl BusSpec {
         match self {
             BusSpec::Sim => "sim",
             BusSpec::Serial(_) => "serial",
+            BusSpec::World(_) => "world",
             BusSpec::Can { .. } => "CAN",
         }
     }
 
     /// Whether real servos may be behind this bus.
     pub fn is_hardware(&self) -> bool {
-        !matches!(self, BusSpec::Sim)
+        !matches!(self, BusSpec::Sim | BusSpec::World(_))
     }
 }
 
 /// A bus spec that is none of `sim`, `serial:PATH`, `can:IFACE[:BUS]`.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("bus {0:?}: expected sim, serial:PATH or can:IFACE[:BUS]")]
+#[error("bus {0:?}: expected sim, serial:PATH, world:PTY or can:IFACE[:BUS]")]
 pub struct BadBusSpec(pub String);
 
 impl FromStr for BusSpec {
@@ -67,6 +71,13 @@ impl FromStr for BusSpec {
                 Err(bad())
             } else {
                 Ok(BusSpec::Serial(p.into()))
+            };
+        }
+        if let Some(p) = s.strip_prefix("world:") {
+            return if p.is_empty() {
+                Err(bad())
+            } else {
+                Ok(BusSpec::World(p.into()))
             };
         }
         if let Some(rest) = s.strip_prefix("can:") {
@@ -247,6 +258,21 @@ fn open(
             }
             Ok((Box::new(t), None, default_latency))
         }
+        BusSpec::World(path) => {
+            let shown = path.display().to_string();
+            let real = std::fs::canonicalize(path).map_err(|source| LaunchError::Transport {
+                bus: shown.clone(),
+                source: firmware_bridge::transport::TransportError::Open {
+                    path: shown.clone(),
+                    source,
+                },
+            })?;
+            if !real.starts_with("/dev/pts") {
+                return Err(LaunchError::NotAWorldBus(path.clone()));
+            }
+            let t = SerialTransport::open(&real, arm.baud_rate()).map_err(transport_err(shown))?;
+            Ok((Box::new(t), None, SIM_HOST_LATENCY))
+        }
         BusSpec::Can { iface, bus } => Ok((
             open_can(iface, *bus, arm.baud_rate())?,
             None,
@@ -300,7 +326,20 @@ mod tests {
                 bus: 3
             })
         );
-        for bad in ["", "serial:", "can:", "can:can0:300", "usb:0", "simulated"] {
+        assert_eq!(
+            "world:/dev/pts/3".parse::<BusSpec>(),
+            Ok(BusSpec::World("/dev/pts/3".into()))
+        );
+        assert!(!BusSpec::World("/dev/pts/3".into()).is_hardware());
+        for bad in [
+            "",
+            "serial:",
+            "world:",
+            "can:",
+            "can:can0:300",
+            "usb:0",
+            "simulated",
+        ] {
             let e = bad.parse::<BusSpec>().unwrap_err();
             assert!(e.to_string().contains(&format!("{bad:?}")), "{e}");
         }

@@ -102,6 +102,9 @@ pub enum LaunchError {
         .0.kind()
     )]
     Untrained(BusSpec),
+    /// A `world:` bus that is not a pseudo-terminal.
+    #[error("--bus world:{}: not a pseudo-terminal (a world bus is one of the ptys `midmoe world` prints); a real device is `serial:`", .0.display())]
+    NotAWorldBus(std::path::PathBuf),
     /// A simulated bus could not be served.
     #[error("simulated bus")]
     Sim(#[source] SimError),

@@ -5,12 +5,14 @@
 //! - [`synthetic`]: deterministic moving shapes, a pure function of (seed, camera, time).
 //! - `replay` (cargo feature `hdf5`): frames, joint positions and actions of a recorded
 //!   episode in the ALOHA HDF5 layout.
+//! - [`world`]: the simulated world's rendered cameras, over its socket.
 
 #[cfg(feature = "hdf5")]
 mod frame_reader;
 #[cfg(feature = "hdf5")]
 pub mod replay;
 pub mod synthetic;
+pub mod world;
 
 #[cfg(feature = "hdf5")]
 pub use replay::{Episode, ReplayCamera, ReplayError};
@@ -23,6 +25,45 @@ pub const ALOHA_CAMERA_NAMES: [&str; 4] =
 pub const ALOHA_HEIGHT: usize = 480;
 /// ALOHA's camera frame width, columns (see [`ALOHA_HEIGHT`]).
 pub const ALOHA_WIDTH: usize = 640;
+
+/// Where a run's cameras come from (`--camera`): one option for every kind of source.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum CameraSource {
+    /// [`synthetic`] moving shapes.
+    Synthetic,
+    /// A recorded ALOHA HDF5 episode (`replay:FILE`; cargo feature `hdf5`).
+    Replay(std::path::PathBuf),
+    /// The simulated world's rendered cameras (`world:SOCKET`, what `midmoe world` prints).
+    World(std::path::PathBuf),
+}
+
+/// A camera source that is none of `synthetic`, `replay:FILE`, `world:SOCKET`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("camera {0:?}: expected synthetic, replay:FILE or world:SOCKET")]
+pub struct BadCameraSource(pub String);
+
+impl std::str::FromStr for CameraSource {
+    type Err = BadCameraSource;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let path = |p: &str| {
+            if p.is_empty() {
+                Err(BadCameraSource(s.to_owned()))
+            } else {
+                Ok(std::path::PathBuf::from(p))
+            }
+        };
+        if s == "synthetic" {
+            Ok(Self::Synthetic)
+        } else if let Some(p) = s.strip_prefix("replay:") {
+            path(p).map(Self::Replay)
+        } else if let Some(p) = s.strip_prefix("world:") {
+            path(p).map(Self::World)
+        } else {
+            Err(BadCameraSource(s.to_owned()))
+        }
+    }
+}
 
 /// What a capture produced, besides the pixels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -109,6 +150,23 @@ pub fn parse_camera_size(s: &str) -> Result<(usize, usize), BadCameraSize> {
 #[cfg(test)]
 mod size_tests {
     use super::*;
+
+    #[test]
+    fn camera_sources_parse_or_are_refused_by_name() {
+        assert_eq!("synthetic".parse(), Ok(CameraSource::Synthetic));
+        assert_eq!(
+            "replay:a.hdf5".parse(),
+            Ok(CameraSource::Replay("a.hdf5".into()))
+        );
+        assert_eq!(
+            "world:/tmp/w.sock".parse(),
+            Ok(CameraSource::World("/tmp/w.sock".into()))
+        );
+        for bad in ["", "replay:", "world:", "usb:0"] {
+            let e = bad.parse::<CameraSource>().unwrap_err();
+            assert!(e.to_string().contains(&format!("{bad:?}")), "{e}");
+        }
+    }
 
     #[test]
     fn camera_sizes_parse_or_are_refused() {
