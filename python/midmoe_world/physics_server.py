@@ -14,6 +14,8 @@ Requests (`op`) and replies:
   gain and bias 0, no force).
 - `render {height, width, cameras: [names]}` -> camera models, then frames (HWC RGB, one
   camera after another).
+- `pose {qpos: [16], bodies: [names]}` -> puts the arms at `qpos` (kinematics only, no
+  step) and returns each body's world position and rotation (`xpos`, row-major `xmat`).
 - `bye` -> the child exits.
 A bad request gets `{"error": "..."}` and the child carries on.
 """
@@ -196,6 +198,21 @@ class World:
         pixels = np.ascontiguousarray(np.stack(frames), dtype=np.uint8).tobytes()
         return {"time": float(d.time), "cameras": models, "bytes": len(pixels)}, pixels
 
+    def pose(self, qpos, bodies):
+        m, d = self.model, self.data
+        if len(qpos) != ARM_QPOS:
+            raise ValueError(f"pose needs {ARM_QPOS} arm qpos")
+        d.qpos[:ARM_QPOS] = qpos
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        out = {}
+        for name in bodies:
+            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+            if b < 0:
+                raise ValueError(f"no body {name!r} in the scene")
+            out[name] = {"pos": [float(v) for v in d.xpos[b]], "xmat": [float(v) for v in d.xmat[b]]}
+        return {"bodies": out}
+
     def close_renderers(self):
         for r in self.renderers.values():
             r.close()
@@ -246,6 +263,8 @@ def main():
                 reply = world.step(req["ctrl"], req["hold"], req.get("n", 1))
             elif op == "render":
                 reply, extra = world.render(req["height"], req["width"], req["cameras"])
+            elif op == "pose":
+                reply = world.pose(req["qpos"], req["bodies"])
             elif op == "bye":
                 write_message(out, b'{"bye": true}')
                 out.flush()

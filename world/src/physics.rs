@@ -86,6 +86,20 @@ pub struct CameraPose {
     pub xmat: [f64; 9],
 }
 
+/// A body's pose as MuJoCo computes it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BodyPose {
+    /// Position in the world, m (`data.xpos`).
+    pub pos: [f64; 3],
+    /// Rotation, row-major (`data.xmat`).
+    pub xmat: [f64; 9],
+}
+
+#[derive(Deserialize)]
+struct PoseReply {
+    bodies: BTreeMap<String, BodyPose>,
+}
+
 #[derive(Deserialize)]
 struct ResetReply {
     state: PhysicsState,
@@ -262,6 +276,19 @@ impl Physics {
             time: reply.time,
             cameras: reply.cameras,
         })
+    }
+
+    /// Puts the arms at `qpos` (16, gym-aloha's order, fingers in m) by kinematics alone
+    /// and returns the named bodies' poses: an independent source for the arm's geometry.
+    pub fn pose(
+        &mut self,
+        qpos: &[f64; ARM_QPOS],
+        bodies: &[&str],
+    ) -> Result<BTreeMap<String, BodyPose>, WorldError> {
+        let reply: PoseReply = self.call(&serde_json::json!({
+            "op": "pose", "qpos": qpos, "bodies": bodies,
+        }))?;
+        Ok(reply.bodies)
     }
 
     fn call<T: for<'de> Deserialize<'de>>(

@@ -21,11 +21,13 @@ pub const START_JOINTS: [f64; 6] = [0.0, -0.96, 1.16, 0.0, -0.3, 0.0];
 /// gym-aloha's start finger position, m.
 pub const START_FINGER_M: f64 = 0.02239;
 
-/// The scene's right arm base in the world: (0.469, 0.5, 0), turned π about z.
+/// The scene's right arm base in the world: (0.469, 0.5, 0), turned about z by the
+/// scene's `euler="0 0 3.1416"` (7 µrad past π; tests/geometry.rs checks it against
+/// MuJoCo's body).
 pub fn right_base() -> Isometry3<f64> {
     Isometry3::from_parts(
         Translation3::new(0.469, 0.5, 0.0),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 3.1416),
     )
 }
 
