@@ -24,6 +24,8 @@ pub const START_FINGER_M: f64 = 0.02239;
 /// The scene's right arm base in the world: (0.469, 0.5, 0), turned about z by the
 /// scene's `euler="0 0 3.1416"` (7 µrad past π; tests/geometry.rs checks it against
 /// MuJoCo's body).
+// Not π: the scene's own number.
+#[allow(clippy::approx_constant)]
 pub fn right_base() -> Isometry3<f64> {
     Isometry3::from_parts(
         Translation3::new(0.469, 0.5, 0.0),
