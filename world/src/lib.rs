@@ -7,6 +7,8 @@
 //! - [`plant`]: servos ⇄ joints; [`gripper`]: servo angle ⇄ normalised ⇄ finger, once.
 //! - [`task`]: tasks, success rules, seeds; [`episode`]: the per-episode JSON record.
 //! - [`scripted`]: inverse-kinematics demonstrations; [`server`]: the world process.
+//! - `record` (feature `hdf5`): scripted demonstrations as ALOHA HDF5 episodes with the
+//!   simulator's ground truth (camera poses, object poses and 2D boxes, gripper contacts).
 //! - [`wire`]: the one message framing (docs/world.md documents the protocols).
 
 #![warn(missing_docs)]
@@ -15,6 +17,8 @@ pub mod cameras;
 pub mod gripper;
 pub mod physics;
 pub mod plant;
+#[cfg(feature = "hdf5")]
+pub mod record;
 pub mod scripted;
 pub mod task;
 pub mod wire;
@@ -80,4 +84,14 @@ pub enum WorldError {
     /// Other I/O.
     #[error("world I/O")]
     Io(#[source] std::io::Error),
+    /// Writing an HDF5 episode failed.
+    #[cfg(feature = "hdf5")]
+    #[error("{what}")]
+    Hdf5 {
+        /// What was being done, naming the path.
+        what: String,
+        /// The HDF5 library's error.
+        #[source]
+        source: hdf5::Error,
+    },
 }

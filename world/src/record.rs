@@ -1,0 +1,494 @@
+//! Scripted demonstrations recorded as ALOHA HDF5 episodes, with what stage-1 relabelling
+//! needs from a simulator: camera poses and intrinsics, object poses, the objects'
+//! ground-truth 2D boxes in every camera and the grippers' contacts.
+//!
+//! Layout (T time steps, H×W frames; `runtime::observe::replay` reads the ALOHA part):
+//!
+//! ```text
+//! /observations/qpos                     f64 [T, 14]  left 6 joints, gripper, right 6, gripper
+//! /observations/qvel                     f64 [T, 14]  grippers as gym-aloha normalises them
+//! /action                                f64 [T, 14]  grippers normalised (0 closed … 1 open)
+//! /observations/images/<cam>             u8  [T, H, W, 3]  gzip, one frame per chunk
+//! /world/cameras/<cam>/position          f64 [T, 3]   cam_xpos, m
+//! /world/cameras/<cam>/xmat              f64 [T, 9]   cam_xmat, row-major, axes as columns
+//! /world/cameras/<cam>/intrinsics        f64 [3, 3]   attribute fovy_deg
+//! /world/arm_bases                       f64 [2, 7]   left, right: position, quaternion wxyz
+//! /world/objects/<body>                  f64 [T, 7]   position, quaternion wxyz
+//! /world/boxes/<cam>                     f64 [T, 4]   u_min, v_min, u_max, v_max (NaN: unseen)
+//! /world/contacts                        u8  [T, 2]   left, right finger touches an object
+//! ```
+//!
+//! `<cam>` are ALOHA's camera names ([`crate::cameras::CAMERAS`]). Time convention, ALOHA's
+//! (ACT's `record_sim_episodes`): at index t the observations — qpos, qvel, images and
+//! everything under `/world` but `arm_bases` — are the state *before* action t, action t is
+//! the command sent after observing it (held for one 50 Hz step), and the state it leads to
+//! is observation t + 1. Observation 0 is the state after the reset; the state after the
+//! last action is not stored.
+//!
+//! Pixel convention: see [`CAMERA_CONVENTION`] (also a root attribute).
+//!
+//! The demonstration is played twice: once physics only, to learn whether it succeeds (a
+//! failed one is neither rendered nor written), then again from the same reset with the same
+//! commands, rendering every step; the second pass must retrace the first (MuJoCo is
+//! deterministic), or recording stops with an error. The file is written as
+//! `<out>.partial` and renamed to `<out>` only once complete.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use hdf5::types::VarLenUnicode;
+use nalgebra::Isometry3;
+
+use crate::WorldError;
+use crate::cameras::{CAMERAS, cuboid_box, intrinsics};
+use crate::physics::{ACTUATORS, CameraPose, Physics, PhysicsState, STEPS_PER_CONTROL};
+use crate::plant::ArmPlant;
+use crate::scripted::{left_base, right_base, rollout};
+use crate::task::Task;
+
+/// The root attribute `camera_convention`.
+pub const CAMERA_CONVENTION: &str = "MuJoCo cameras. /world/cameras/<cam>/position is \
+cam_xpos (m); xmat is cam_xmat, row-major, whose columns are the camera's x (right), y (up) \
+and z axes in world coordinates: the camera looks along -z. A world point p is at \
+c = xmat^T (p - position) in the camera frame. Pixels: u right, v down, row 0 at the top, \
+integer coordinates at pixel centres (the image spans -0.5..W-0.5 by -0.5..H-0.5); \
+u = cx + f c.x / (-c.z), v = cy - f c.y / (-c.z) with f = (H/2) / tan(fovy/2), \
+cx = (W-1)/2, cy = (H-1)/2 (dm_control's Camera.matrix); intrinsics is that K for the frame \
+(c.x, -c.y, -c.z). Boxes are the projections of the objects' corners, cut at 1 mm in front \
+of the camera and clipped to the image; NaN when nothing of the object is in front of the \
+camera or its box misses the image.";
+
+/// The root attribute `time_convention`.
+pub const TIME_CONVENTION: &str = "Index t: observations (qpos, qvel, images, /world \
+cameras, objects, boxes, contacts) are the state before action t; action t is the command \
+sent after observing it and held for one 50 Hz control step (10 physics steps of 2 ms); the \
+state it leads to is observation t+1. Observation 0 is the reset state; the state after the \
+last action is not stored (ACT's record_sim_episodes).";
+
+/// How close in front of a camera the boxes cut the objects, m. Not the renderer's near
+/// plane (MuJoCo's `znear`, which the physics child does not report): a box is the geometric
+/// truth of where the object lies in the view.
+pub const BOX_NEAR_M: f64 = 1e-3;
+
+/// gzip level of the image chunks (h5py's default for `compression="gzip"`).
+pub const GZIP_LEVEL: u8 = 4;
+
+/// How far the second pass may drift from the first before recording is refused, rad or m.
+const RETRACE_TOLERANCE: f64 = 1e-9;
+
+/// What [`record_demo`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoSummary {
+    /// The task.
+    pub task: Task,
+    /// The seed.
+    pub seed: u64,
+    /// Whether the whole demonstration reached the task's success reward.
+    pub success: bool,
+    /// The highest reward of the whole demonstration.
+    pub max_reward: u32,
+    /// Control steps of the whole demonstration.
+    pub demo_steps: usize,
+    /// Time steps written (0 when nothing was).
+    pub recorded_steps: usize,
+    /// Whether fewer steps than the demonstration's were written (`max_steps`).
+    pub truncated: bool,
+    /// The episode written; `None` when the demonstration failed.
+    pub path: Option<PathBuf>,
+    /// Wall time of the physics-only pass, s.
+    pub rollout_seconds: f64,
+    /// Wall time of the recording pass (replaying, rendering, writing), s; 0 when nothing
+    /// was recorded.
+    pub record_seconds: f64,
+}
+
+/// The box-shaped objects whose ground-truth 2D boxes are recorded: (body, half extents, m).
+fn boxed_objects(task: Task) -> &'static [(&'static str, [f64; 3])] {
+    match task {
+        // gym-aloha's red cube: geom `red_box`, size 0.02 0.02 0.02, centred on body `box`.
+        Task::Lift | Task::TransferCube => &[("box", [0.02, 0.02, 0.02])],
+        Task::Insertion => &[],
+    }
+}
+
+/// Plays `task`'s scripted demonstration for `seed` and, if it succeeds, records it as an
+/// ALOHA HDF5 episode at `out` with frames of `size` = (height, width) from the four cameras
+/// (see the module documentation for the layout and conventions). `max_steps` writes only
+/// the first steps (for quick checks; the root attribute `truncated` says so). A failed
+/// demonstration writes nothing and says so in the summary. An existing file at `out` is
+/// replaced once the new one is complete.
+#[allow(clippy::too_many_arguments)]
+pub fn record_demo(
+    physics: &mut Physics,
+    plants: &[ArmPlant; 2],
+    task: Task,
+    seed: u64,
+    limits: [(f64, f64); 6],
+    size: (usize, usize),
+    out: &Path,
+    max_steps: Option<usize>,
+) -> Result<DemoSummary, WorldError> {
+    let (height, width) = size;
+    if height == 0 || width == 0 {
+        return Err(WorldError::Protocol(format!(
+            "frames of {height}x{width} pixels asked for"
+        )));
+    }
+    if max_steps == Some(0) {
+        return Err(WorldError::Protocol(
+            "max_steps 0: an episode needs a time step".into(),
+        ));
+    }
+    let partial = partial_path(out)?;
+    // Fail before the demonstration runs, not after.
+    let dir = match out.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    if !dir.is_dir() {
+        return Err(WorldError::File {
+            what: format!(
+                "cannot record {}: {} is not a directory",
+                out.display(),
+                dir.display()
+            ),
+            source: std::io::ErrorKind::NotFound.into(),
+        });
+    }
+
+    let started = Instant::now();
+    let mut ctrls: Vec<[f64; ACTUATORS]> = Vec::new();
+    let mut qposes: Vec<Vec<f64>> = Vec::new();
+    let r = rollout(physics, plants, task, seed, limits, |ctrl, s| {
+        ctrls.push(*ctrl);
+        qposes.push(s.qpos.clone());
+    })?;
+    let rollout_seconds = started.elapsed().as_secs_f64();
+    let mut summary = DemoSummary {
+        task,
+        seed,
+        success: r.success,
+        max_reward: r.max_reward,
+        demo_steps: r.steps,
+        recorded_steps: 0,
+        truncated: false,
+        path: None,
+        rollout_seconds,
+        record_seconds: 0.0,
+    };
+    if !r.success || ctrls.is_empty() {
+        return Ok(summary);
+    }
+    let steps = max_steps.map_or(ctrls.len(), |m| m.min(ctrls.len()));
+    let truncated = steps < ctrls.len();
+
+    let started = Instant::now();
+    let recorder = Recorder {
+        plants,
+        task,
+        seed,
+        height,
+        width,
+        ctrls: &ctrls[..steps],
+        qposes: &qposes,
+        truncated,
+        demo_steps: r.steps,
+    };
+    // Removes the partial file on every way out but the rename, panics included.
+    let guard = RemovePartial(&partial);
+    recorder.write(physics, &partial)?;
+    std::fs::rename(&partial, out).map_err(|source| WorldError::File {
+        what: format!("cannot rename {} to {}", partial.display(), out.display()),
+        source,
+    })?;
+    std::mem::forget(guard);
+    summary.record_seconds = started.elapsed().as_secs_f64();
+    summary.recorded_steps = steps;
+    summary.truncated = truncated;
+    summary.path = Some(out.to_owned());
+    Ok(summary)
+}
+
+/// Deletes a partial episode when dropped.
+struct RemovePartial<'a>(&'a Path);
+
+impl Drop for RemovePartial<'_> {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(self.0);
+    }
+}
+
+/// `<out>.partial`, next to `out`.
+fn partial_path(out: &Path) -> Result<PathBuf, WorldError> {
+    let Some(name) = out.file_name() else {
+        return Err(WorldError::File {
+            what: format!("cannot record to {}: no file name", out.display()),
+            source: std::io::ErrorKind::InvalidInput.into(),
+        });
+    };
+    let mut partial = name.to_owned();
+    partial.push(".partial");
+    Ok(out.with_file_name(partial))
+}
+
+/// One recording pass: the inputs that do not change while it runs.
+struct Recorder<'a> {
+    plants: &'a [ArmPlant; 2],
+    task: Task,
+    seed: u64,
+    height: usize,
+    width: usize,
+    /// The actions to record, one per time step.
+    ctrls: &'a [[f64; ACTUATORS]],
+    /// The first pass's arm qpos after each action, to check the replay against.
+    qposes: &'a [Vec<f64>],
+    truncated: bool,
+    demo_steps: usize,
+}
+
+/// Per-step series kept in memory until the end (small next to the frames, which are
+/// written as they come).
+#[derive(Default)]
+struct Series {
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+    action: Vec<f64>,
+    /// Per camera: positions (3 a step) and xmats (9 a step).
+    cam_pos: [Vec<f64>; 4],
+    cam_xmat: [Vec<f64>; 4],
+    fovy: [f64; 4],
+    /// Per object (the reset state's bodies, in its order): 7 a step.
+    objects: Vec<(String, Vec<f64>)>,
+    /// Per camera: 4 a step.
+    boxes: [Vec<f64>; 4],
+    contacts: Vec<u8>,
+}
+
+fn h5(what: impl FnOnce() -> String) -> impl FnOnce(hdf5::Error) -> WorldError {
+    move |source| WorldError::Hdf5 {
+        what: what(),
+        source,
+    }
+}
+
+impl Recorder<'_> {
+    fn write(&self, physics: &mut Physics, path: &Path) -> Result<(), WorldError> {
+        let (h, w) = (self.height, self.width);
+        let t_len = self.ctrls.len();
+        let file =
+            hdf5::File::create(path).map_err(h5(|| format!("cannot create {}", path.display())))?;
+        let err = |what: &str| {
+            let what = format!("{}: {what}", path.display());
+            h5(move || what)
+        };
+        let mut images = Vec::with_capacity(CAMERAS.len());
+        for (_, aloha) in CAMERAS {
+            let name = format!("observations/images/{aloha}");
+            let ds = file
+                .new_dataset::<u8>()
+                .shape([t_len, h, w, 3])
+                .chunk([1, h, w, 3])
+                .deflate(GZIP_LEVEL)
+                .create(name.as_str())
+                .map_err(err(&format!("cannot create /{name}")))?;
+            images.push(ds);
+        }
+
+        let scene = crate::cameras::scene_names();
+        let (mut state, _) = physics.reset(self.task, self.seed)?;
+        let mut series = Series {
+            objects: state
+                .objects
+                .keys()
+                .map(|k| (k.clone(), Vec::with_capacity(7 * t_len)))
+                .collect(),
+            ..Series::default()
+        };
+        let boxed = boxed_objects(self.task);
+        let mut pixels = Vec::with_capacity(4 * h * w * 3);
+        let frame = h * w * 3;
+        for (t, ctrl) in self.ctrls.iter().enumerate() {
+            let rendered = physics.render(h, w, &scene, &mut pixels)?;
+            for (c, ds) in images.iter().enumerate() {
+                let view = ndarray::ArrayView4::from_shape(
+                    (1, h, w, 3),
+                    &pixels[c * frame..(c + 1) * frame],
+                )
+                .map_err(|e| WorldError::Protocol(format!("frame shape: {e}")))?;
+                ds.write_slice(view, (t..t + 1, .., .., ..))
+                    .map_err(err(&format!("cannot write frame {t} of {}", CAMERAS[c].1)))?;
+            }
+            self.observe(&mut series, &state, &rendered.cameras, boxed, ctrl)?;
+            if t + 1 < t_len {
+                state = physics.step(ctrl, &[true; ACTUATORS], STEPS_PER_CONTROL)?;
+                self.check_retrace(t, &state)?;
+            }
+        }
+        drop(images);
+        self.write_series(&file, &series, t_len)
+            .map_err(err("cannot write the episode's series"))?;
+        self.write_attributes(&file, physics)
+            .map_err(err("cannot write the episode's attributes"))?;
+        file.flush().map_err(err("cannot flush"))?;
+        file.close().map_err(err("cannot close"))?;
+        Ok(())
+    }
+
+    /// Appends observation t (the state before action t) and action t.
+    fn observe(
+        &self,
+        s: &mut Series,
+        state: &PhysicsState,
+        cameras: &[CameraPose],
+        boxed: &[(&str, [f64; 3])],
+        ctrl: &[f64; ACTUATORS],
+    ) -> Result<(), WorldError> {
+        for plant in self.plants {
+            s.qpos.extend(plant.measured(&state.qpos));
+            // gym-aloha normalises the finger's velocity by the finger's travel: the linear
+            // part of the position normalisation.
+            let mut v = plant.measured(&state.qvel);
+            v[6] -= plant.gripper().finger.finger_to_normalized(0.0);
+            s.qvel.extend(v);
+            s.action.extend(plant.commanded(ctrl));
+        }
+        if cameras.len() != CAMERAS.len() {
+            return Err(WorldError::Protocol(format!(
+                "{} camera poses for {} cameras",
+                cameras.len(),
+                CAMERAS.len()
+            )));
+        }
+        for (c, pose) in cameras.iter().enumerate() {
+            s.cam_pos[c].extend(pose.pos);
+            s.cam_xmat[c].extend(pose.xmat);
+            s.fovy[c] = pose.fovy_deg;
+            // One boxed object per task for now: the dataset is [T, 4].
+            let b = boxed.first().and_then(|(body, half)| {
+                let p = state.objects.get(*body)?;
+                cuboid_box(
+                    pose,
+                    self.height,
+                    self.width,
+                    [p[0], p[1], p[2]],
+                    [p[3], p[4], p[5], p[6]],
+                    *half,
+                    BOX_NEAR_M,
+                )
+            });
+            s.boxes[c].extend(b.unwrap_or([f64::NAN; 4]));
+        }
+        for (body, poses) in &mut s.objects {
+            let p = state.objects.get(body).ok_or_else(|| {
+                WorldError::Protocol(format!("object {body:?} vanished from the state"))
+            })?;
+            poses.extend(p);
+        }
+        s.contacts.extend([
+            u8::from(state.contacts.left),
+            u8::from(state.contacts.right),
+        ]);
+        Ok(())
+    }
+
+    /// The replay must retrace the physics-only pass it was judged on.
+    fn check_retrace(&self, t: usize, state: &PhysicsState) -> Result<(), WorldError> {
+        let first = self.qposes.get(t).map_or(&[][..], Vec::as_slice);
+        let drift = first
+            .iter()
+            .zip(&state.qpos)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, |m: f64, d| if d > m || d.is_nan() { d } else { m });
+        if first.len() != state.qpos.len() || drift.is_nan() || drift > RETRACE_TOLERANCE {
+            return Err(WorldError::Physics(format!(
+                "the recording pass left the judged demonstration after step {t} (qpos drift \
+                 {drift:e}): the physics is not deterministic across resets"
+            )));
+        }
+        Ok(())
+    }
+
+    fn write_series(&self, file: &hdf5::File, s: &Series, t_len: usize) -> hdf5::Result<()> {
+        let f64s = |name: &str, shape: &[usize], data: &[f64]| -> hdf5::Result<()> {
+            file.new_dataset::<f64>()
+                .shape(shape)
+                .create(name)?
+                .write_raw(data)
+        };
+        let joints = 2 * 7;
+        f64s("observations/qpos", &[t_len, joints], &s.qpos)?;
+        f64s("observations/qvel", &[t_len, joints], &s.qvel)?;
+        f64s("action", &[t_len, joints], &s.action)?;
+        for (c, (_, aloha)) in CAMERAS.iter().enumerate() {
+            let g = format!("world/cameras/{aloha}");
+            f64s(&format!("{g}/position"), &[t_len, 3], &s.cam_pos[c])?;
+            f64s(&format!("{g}/xmat"), &[t_len, 9], &s.cam_xmat[c])?;
+            let k = intrinsics(s.fovy[c], self.height, self.width);
+            f64s(&format!("{g}/intrinsics"), &[3, 3], k.as_flattened())?;
+            file.group(&g)?
+                .new_attr::<f64>()
+                .create("fovy_deg")?
+                .write_scalar(&s.fovy[c])?;
+            f64s(&format!("world/boxes/{aloha}"), &[t_len, 4], &s.boxes[c])?;
+        }
+        if let Some((body, _)) = boxed_objects(self.task).first() {
+            file.group("world/boxes")?
+                .new_attr::<VarLenUnicode>()
+                .create("object")?
+                .write_scalar(&unicode(body)?)?;
+        }
+        let bases = [pose7(&left_base()), pose7(&right_base())];
+        f64s("world/arm_bases", &[2, 7], bases.as_flattened())?;
+        for (body, poses) in &s.objects {
+            f64s(&format!("world/objects/{body}"), &[t_len, 7], poses)?;
+        }
+        file.new_dataset::<u8>()
+            .shape([t_len, 2])
+            .create("world/contacts")?
+            .write_raw(&s.contacts)?;
+        Ok(())
+    }
+
+    fn write_attributes(&self, file: &hdf5::File, physics: &Physics) -> hdf5::Result<()> {
+        let v = physics.versions();
+        for (name, value) in [
+            ("task", self.task.name()),
+            ("mujoco", &v.mujoco),
+            ("gym_aloha", &v.gym_aloha),
+            ("assets_sha256", &v.assets_sha256),
+            ("camera_convention", CAMERA_CONVENTION),
+            ("time_convention", TIME_CONVENTION),
+        ] {
+            file.new_attr::<VarLenUnicode>()
+                .create(name)?
+                .write_scalar(&unicode(value)?)?;
+        }
+        file.new_attr::<u64>()
+            .create("seed")?
+            .write_scalar(&self.seed)?;
+        // ALOHA's simulated episodes carry `sim`; h5py reads this as numpy's True.
+        file.new_attr::<bool>().create("sim")?.write_scalar(&true)?;
+        file.new_attr::<bool>()
+            .create("truncated")?
+            .write_scalar(&self.truncated)?;
+        file.new_attr::<u64>()
+            .create("demo_steps")?
+            .write_scalar(&(self.demo_steps as u64))?;
+        file.new_attr::<f64>()
+            .create("control_period_s")?
+            .write_scalar(&(crate::physics::CONTROL_PERIOD_NS as f64 * 1e-9))?;
+        Ok(())
+    }
+}
+
+fn unicode(s: &str) -> hdf5::Result<VarLenUnicode> {
+    s.parse::<VarLenUnicode>()
+        .map_err(|e| hdf5::Error::Internal(format!("attribute text {s:?}: {e}")))
+}
+
+/// Position, then quaternion (w, x, y, z).
+fn pose7(p: &Isometry3<f64>) -> [f64; 7] {
+    let t = p.translation.vector;
+    let q = p.rotation;
+    [t.x, t.y, t.z, q.w, q.i, q.j, q.k]
+}
