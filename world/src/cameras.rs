@@ -57,23 +57,46 @@ pub fn to_camera(pose: &CameraPose, point: [f64; 3]) -> [f64; 3] {
     std::array::from_fn(|j| m[j] * d[0] + m[3 + j] * d[1] + m[6 + j] * d[2])
 }
 
+/// `pose`'s camera rendered at `height`×`width` as the runtime's OpenCV pinhole
+/// (`models::geometry::PinholeCamera`: x right, y down, looking along +z, i.e. MuJoCo's camera
+/// axes times diag(1, −1, −1)), with [`intrinsics`]: one projection for the world's boxes,
+/// the relabelling and the tests.
+pub fn pinhole(pose: &CameraPose, height: usize, width: usize) -> models::geometry::PinholeCamera {
+    use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+    let flip = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
+    let r = Matrix3::from_row_slice(&pose.xmat) * flip;
+    let k = intrinsics(pose.fovy_deg, height, width);
+    models::geometry::PinholeCamera {
+        name: pose.name.clone(),
+        width: width as u32,
+        height: height as u32,
+        fx: k[0][0],
+        fy: k[1][1],
+        cx: k[0][2],
+        cy: k[1][2],
+        world_from_camera: Isometry3::from_parts(
+            Translation3::new(pose.pos[0], pose.pos[1], pose.pos[2]),
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
+        ),
+    }
+}
+
 /// The pixel (u, v) at which the camera, rendered at `height`×`width`, sees the camera-frame
 /// point `c` ([`to_camera`]); `None` when it is not in front of the camera. The pixel may lie
-/// outside the image.
+/// outside the image. Projected by [`pinhole`].
 pub fn project_camera_point(
-    fovy_deg: f64,
+    pose: &CameraPose,
     height: usize,
     width: usize,
     c: [f64; 3],
 ) -> Option<[f64; 2]> {
-    let depth = -c[2];
-    if depth.is_nan() || depth <= 0.0 {
-        return None;
-    }
-    let f = focal_px(fovy_deg, height);
+    let camera = pinhole(pose, height, width);
+    let p = camera
+        .project_camera(&nalgebra::Point3::new(c[0], -c[1], -c[2]))
+        .ok()?;
     Some([
-        (width as f64 - 1.0) / 2.0 + f * c[0] / depth,
-        (height as f64 - 1.0) / 2.0 - f * c[1] / depth,
+        f64::from(p.uv.x) * width as f64,
+        f64::from(p.uv.y) * height as f64,
     ])
 }
 
@@ -86,7 +109,7 @@ pub fn project(
     width: usize,
     point: [f64; 3],
 ) -> Option<[f64; 2]> {
-    project_camera_point(pose.fovy_deg, height, width, to_camera(pose, point))
+    project_camera_point(pose, height, width, to_camera(pose, point))
 }
 
 /// The 2D box `[u_min, v_min, u_max, v_max]` (pixels, clipped to the image's extent
@@ -119,7 +142,7 @@ pub fn cuboid_box(
     let mut lo = [f64::INFINITY; 2];
     let mut hi = [f64::NEG_INFINITY; 2];
     let mut add = |c: [f64; 3]| {
-        if let Some(p) = project_camera_point(pose.fovy_deg, height, width, c) {
+        if let Some(p) = project_camera_point(pose, height, width, c) {
             for i in 0..2 {
                 lo[i] = lo[i].min(p[i]);
                 hi[i] = hi[i].max(p[i]);
@@ -209,14 +232,14 @@ mod tests {
         // Straight below: the principal point.
         let p = project(&cam, 48, 64, [0.0, 0.0, 0.0]).unwrap();
         assert!(
-            (p[0] - 31.5).abs() < 1e-12 && (p[1] - 23.5).abs() < 1e-12,
+            (p[0] - 31.5).abs() < 1e-4 && (p[1] - 23.5).abs() < 1e-4,
             "{p:?}"
         );
         // 0.5 m to the world's +x and +y at depth 1: right of centre by 12 px, and above
         // it (v smaller) by 12 px since the camera's up is +y.
         let p = project(&cam, 48, 64, [0.5, 0.5, 0.0]).unwrap();
         assert!(
-            (p[0] - 43.5).abs() < 1e-12 && (p[1] - 11.5).abs() < 1e-12,
+            (p[0] - 43.5).abs() < 1e-4 && (p[1] - 11.5).abs() < 1e-4,
             "{p:?}"
         );
         // Behind the camera: none.
@@ -227,7 +250,7 @@ mod tests {
         let (x, y, z) = (c[0], -c[1], -c[2]);
         let u = (k[0][0] * x + k[0][2] * z) / z;
         let v = (k[1][1] * y + k[1][2] * z) / z;
-        assert!((u - 43.5).abs() < 1e-12 && (v - 11.5).abs() < 1e-12);
+        assert!((u - 43.5).abs() < 1e-4 && (v - 11.5).abs() < 1e-4);
     }
 
     #[test]
@@ -244,7 +267,7 @@ mod tests {
         // v = 23.5 − 24·0.5/2.
         let p = project(&cam, 48, 64, [2.0, -1.0, 0.5]).unwrap();
         assert!(
-            (p[0] - 43.5).abs() < 1e-12 && (p[1] - 17.5).abs() < 1e-12,
+            (p[0] - 43.5).abs() < 1e-4 && (p[1] - 17.5).abs() < 1e-4,
             "{p:?}"
         );
     }
@@ -259,13 +282,13 @@ mod tests {
         let e = 0.1 * 24.0 / 0.9;
         let want = [31.5 - e, 23.5 - e, 31.5 + e, 23.5 + e];
         for i in 0..4 {
-            assert!((b[i] - want[i]).abs() < 1e-9, "{b:?} vs {want:?}");
+            assert!((b[i] - want[i]).abs() < 1e-4, "{b:?} vs {want:?}");
         }
         // Turned 90° about z: the same box.
         let s = std::f64::consts::FRAC_1_SQRT_2;
         let b2 = cuboid_box(&cam, 48, 64, [0.0; 3], [s, 0.0, 0.0, s], [0.1; 3], 0.01).unwrap();
         for i in 0..4 {
-            assert!((b2[i] - want[i]).abs() < 1e-9, "{b2:?}");
+            assert!((b2[i] - want[i]).abs() < 1e-4, "{b2:?}");
         }
         // Far to the side: outside the image. Behind: nothing in front.
         assert_eq!(

@@ -7,8 +7,8 @@ mod support;
 use midmoe_world::physics::{ARM_QPOS, Physics};
 use midmoe_world::scripted::{left_base, right_base};
 use midmoe_world::task::Task;
-use models::geometry::{PinholeCamera, PoeArm};
-use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use models::geometry::PoeArm;
+use nalgebra::{Matrix3, Point3, Vector3};
 
 /// Interbotix's `ee_gripper_link`: 0.1072 m along `gripper_link`'s own x.
 const EE_OFFSET_M: f64 = 0.1072;
@@ -69,34 +69,6 @@ fn forward_kinematics_matches_mujocos_bodies_on_both_arms() {
     eprintln!("forward kinematics vs MuJoCo: worst {worst:.1e} m over 40 poses");
 }
 
-/// A MuJoCo camera (looks along −z, y up) as an OpenCV pinhole (looks along +z, y down),
-/// square pixels, principal point at the image centre.
-fn pinhole(
-    name: &str,
-    pos: [f64; 3],
-    xmat: &[f64; 9],
-    fovy_deg: f64,
-    h: u32,
-    w: u32,
-) -> PinholeCamera {
-    let flip = Matrix3::from_diagonal(&Vector3::new(1.0, -1.0, -1.0));
-    let r = rotation(xmat) * flip;
-    let f = f64::from(h) / 2.0 / (fovy_deg.to_radians() / 2.0).tan();
-    PinholeCamera {
-        name: name.to_owned(),
-        width: w,
-        height: h,
-        fx: f,
-        fy: f,
-        cx: f64::from(w) / 2.0,
-        cy: f64::from(h) / 2.0,
-        world_from_camera: Isometry3::from_parts(
-            Translation3::new(pos[0], pos[1], pos[2]),
-            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
-        ),
-    }
-}
-
 #[test]
 fn the_cube_appears_where_our_projection_puts_it() {
     let Some(python) = support::world_python() else {
@@ -116,8 +88,9 @@ fn the_cube_appears_where_our_projection_puts_it() {
             let (mut sx, mut sy, mut n) = (0.0, 0.0, 0.0);
             for (k, px) in frame.chunks_exact(3).enumerate() {
                 if px[0] > 120 && px[1] < 60 && px[2] < 60 {
-                    sx += (k % w) as f64 + 0.5;
-                    sy += (k / w) as f64 + 0.5;
+                    // Integer coordinates at pixel centres (cameras::intrinsics).
+                    sx += (k % w) as f64;
+                    sy += (k / w) as f64;
                     n += 1.0;
                 }
             }
@@ -126,14 +99,7 @@ fn the_cube_appears_where_our_projection_puts_it() {
                 "{}: the cube is visible ({n} red pixels)",
                 cam.name
             );
-            let camera = pinhole(
-                &cam.name,
-                cam.pos,
-                &cam.xmat,
-                cam.fovy_deg,
-                h as u32,
-                w as u32,
-            );
+            let camera = midmoe_world::cameras::pinhole(cam, h, w);
             let p = camera
                 .project_world(&Point3::new(cube[0], cube[1], cube[2]))
                 .expect("in front of the camera");

@@ -167,10 +167,11 @@ fn a_truncated_lift_demo_reads_back_in_the_aloha_layout_with_consistent_ground_t
     }
     let bases = read_f64(&file, "world/arm_bases", &[2, 7]);
     assert_eq!(&bases[..7], &[-0.469, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0]);
-    assert!((bases[7] - 0.469).abs() < 1e-12 && bases[10].abs() < 1e-12);
+    // The right base turns by the scene's 3.1416 rad, 7 µrad past π: w = cos(1.5708).
+    assert!((bases[7] - 0.469).abs() < 1e-12 && (bases[10] - 1.5708f64.cos()).abs() < 1e-12);
     assert!(
-        (bases[13].abs() - 1.0).abs() < 1e-12,
-        "right base turned π about z"
+        (bases[13] - 1.5708f64.sin()).abs() < 1e-12,
+        "right base turned 3.1416 rad about z"
     );
     let contacts = file.dataset("world/contacts").expect("contacts");
     assert_eq!(contacts.shape(), [steps, 2]);
