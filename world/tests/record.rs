@@ -167,12 +167,22 @@ fn a_truncated_lift_demo_reads_back_in_the_aloha_layout_with_consistent_ground_t
     }
     let bases = read_f64(&file, "world/arm_bases", &[2, 7]);
     assert_eq!(&bases[..7], &[-0.469, 0.5, 0.0, 1.0, 0.0, 0.0, 0.0]);
-    // The right base turns by the scene's 3.1416 rad, 7 µrad past π: w = cos(1.5708).
-    assert!((bases[7] - 0.469).abs() < 1e-12 && (bases[10] - 1.5708f64.cos()).abs() < 1e-12);
-    assert!(
-        (bases[13] - 1.5708f64.sin()).abs() < 1e-12,
-        "right base turned 3.1416 rad about z"
-    );
+    // The right base turns by the scene's 3.1416 rad (7 µrad past π).
+    let right = midmoe_world::scripted::right_base();
+    let q = right.rotation.quaternion();
+    let want = [
+        right.translation.x,
+        right.translation.y,
+        right.translation.z,
+        q.w,
+        q.i,
+        q.j,
+        q.k,
+    ];
+    assert!((bases[7] - 0.469).abs() < 1e-12, "{bases:?}");
+    for (got, want) in bases[7..].iter().zip(want) {
+        assert!((got - want).abs() < 1e-12, "right base {bases:?} vs {want}");
+    }
     let contacts = file.dataset("world/contacts").expect("contacts");
     assert_eq!(contacts.shape(), [steps, 2]);
     assert_eq!(&contacts.read_raw::<u8>().expect("contacts")[..2], &[0, 0]);
