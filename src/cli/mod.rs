@@ -2,6 +2,7 @@
 
 mod bus_cycle;
 mod dataset;
+mod demos;
 mod eval;
 mod kernel_choice;
 mod model_cmds;
@@ -41,6 +42,10 @@ enum Command {
     /// The simulated ALOHA world (MuJoCo, gym-aloha's scenes): two servo buses on
     /// pseudo-terminals and four rendered cameras on a socket; episodes judged by the task.
     World(world::WorldArgs),
+    /// Scripted demonstrations in the world, recorded as ALOHA HDF5 episodes with what
+    /// relabelling needs (camera models, object poses and boxes, contacts; needs --features
+    /// hdf5).
+    Demos(demos::DemosArgs),
     /// Ping every servo on a bus and list what answers.
     Scan(scan::ScanArgs),
     /// The DDIM timesteps and alphas_cumprod the runtime will use.
@@ -301,6 +306,7 @@ pub fn dispatch(cli: Cli) -> Result<(), CliError> {
         Command::BusCycle(args) => bus_cycle::run(args),
         Command::ServoSim(args) => servo_sim::run(args),
         Command::World(args) => world::run(args),
+        Command::Demos(args) => demos::run(args),
         Command::Scan(args) => scan::run(args),
         Command::Schedule(args) => schedule::run(args),
         Command::Inspect(args) => model_cmds::inspect(args),
