@@ -18,6 +18,11 @@
 //! orientation in the camera frame — the raw layouts of the trace experts' heads. A frame
 //! where any τ point is at or behind the camera (the other arm seen from a wrist camera,
 //! say) has no trace in that camera: its row is NaN and `labels.json` counts it.
+//!
+//! Camera models and arm bases: an episode a simulator recorded (`midmoe demos`: a `/world`
+//! group with each camera's intrinsics and per-frame pose and the arm bases) is labelled
+//! with its own; any other episode with the rig (`--rig`, default the built-in layout).
+//! `labels.json` says which (`camera_models`: `episode` or `rig`).
 
 use std::path::PathBuf;
 
@@ -58,7 +63,7 @@ mod imp {
 mod imp {
     use std::path::Path;
 
-    use models::geometry::{ArmSide, Horizon, RigConfig, TracePoint, achieved_trace};
+    use models::geometry::{ArmSide, CameraModels, Horizon, RigConfig, TracePoint, achieved_trace};
     use runtime::observe::replay::Episode;
     use serde_json::json;
 
@@ -78,6 +83,8 @@ mod imp {
         },
         #[error("qpos rows have {got} values, the ALOHA layout needs 14")]
         QposWidth { got: usize },
+        #[error("recorded camera models: {0}")]
+        Recorded(String),
     }
 
     /// One (camera, arm) label set of an episode.
@@ -180,6 +187,14 @@ mod imp {
         if episode.dim() != 14 {
             return Err(EpisodeError::QposWidth { got: episode.dim() }.into());
         }
+        // A simulator's episode carries its exact camera models and arm bases: they win
+        // over the hand-edited rig.
+        let recorded = episodes::recorded_cameras(&file.path, &cameras)
+            .map_err(|e| Skip::Episode(EpisodeError::Recorded(e)))?;
+        let models: CameraModels<'_> = match &recorded {
+            Some(r) => r.into(),
+            None => rig.into(),
+        };
         let len = episode.len();
         progress.start(index, total, &file.stem, len * cameras.len() * 2);
         let mut sets = Vec::new();
@@ -197,7 +212,7 @@ mod imp {
                 };
                 for t in 0..len {
                     let qpos = |k: usize| episode.qpos(k);
-                    match achieved_trace(rig, camera, side, qpos, len, t, horizon, &mut tau) {
+                    match achieved_trace(models, camera, side, qpos, len, t, horizon, &mut tau) {
                         Ok(()) => fill(&mut l, t, p, &tau),
                         Err(e) if e.is_frame_local() => l.undefined += 1,
                         Err(source) => return Err(EpisodeError::Geometry { t, source }.into()),
@@ -234,6 +249,7 @@ mod imp {
             "file": file.file_name,
             "frames": len,
             "horizon": {"points": horizon.points, "stride": horizon.stride},
+            "camera_models": if models.is_recorded() { "episode" } else { "rig" },
             "undefined_frames": undefined,
         });
         episodes::write_json(&staged.path().join("labels.json"), &labels)?;

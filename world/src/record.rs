@@ -12,6 +12,8 @@
 //! /world/cameras/<cam>/position          f64 [T, 3]   cam_xpos, m
 //! /world/cameras/<cam>/xmat              f64 [T, 9]   cam_xmat, row-major, axes as columns
 //! /world/cameras/<cam>/intrinsics        f64 [3, 3]   attribute fovy_deg
+//! /world/cameras/<cam>/world_from_camera f64 [T, 7]   the OpenCV camera (x right, y down,
+//!                                                     looking along +z): position, quaternion wxyz
 //! /world/arm_bases                       f64 [2, 7]   left, right: position, quaternion wxyz
 //! /world/objects/<body>                  f64 [T, 7]   position, quaternion wxyz
 //! /world/boxes/<cam>                     f64 [T, 4]   u_min, v_min, u_max, v_max (NaN: unseen)
@@ -256,6 +258,8 @@ struct Series {
     /// Per camera: positions (3 a step) and xmats (9 a step).
     cam_pos: [Vec<f64>; 4],
     cam_xmat: [Vec<f64>; 4],
+    /// Per camera: the OpenCV pose (7 a step), as `models::geometry` reads it.
+    cam_opencv: [Vec<f64>; 4],
     fovy: [f64; 4],
     /// Per object (the reset state's bodies, in its order): 7 a step.
     objects: Vec<(String, Vec<f64>)>,
@@ -362,6 +366,8 @@ impl Recorder<'_> {
         for (c, pose) in cameras.iter().enumerate() {
             s.cam_pos[c].extend(pose.pos);
             s.cam_xmat[c].extend(pose.xmat);
+            let opencv = crate::cameras::pinhole(pose, self.height, self.width);
+            s.cam_opencv[c].extend(pose7(&opencv.world_from_camera));
             s.fovy[c] = pose.fovy_deg;
             // One boxed object per task for now: the dataset is [T, 4].
             let b = boxed.first().and_then(|(body, half)| {
@@ -423,6 +429,11 @@ impl Recorder<'_> {
             let g = format!("world/cameras/{aloha}");
             f64s(&format!("{g}/position"), &[t_len, 3], &s.cam_pos[c])?;
             f64s(&format!("{g}/xmat"), &[t_len, 9], &s.cam_xmat[c])?;
+            f64s(
+                &format!("{g}/world_from_camera"),
+                &[t_len, 7],
+                &s.cam_opencv[c],
+            )?;
             let k = intrinsics(s.fovy[c], self.height, self.width);
             f64s(&format!("{g}/intrinsics"), &[3, 3], k.as_flattened())?;
             file.group(&g)?

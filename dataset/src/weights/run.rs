@@ -76,8 +76,9 @@ pub(crate) fn run(
     let stop_after = args.stop_after_episodes;
 
     let base_inputs = base_fingerprint(args, &cfg, &rig, backend, calibration.as_ref())?;
+    let camera_names: Vec<&str> = expert_cameras.iter().map(String::as_str).collect();
     let measure = EpisodeMeasure {
-        rig: &rig,
+        cameras_from: (&rig).into(),
         horizon,
         lambda_depth: SEED_LAMBDA_DEPTH,
         cameras: &expert_cameras,
@@ -94,6 +95,21 @@ pub(crate) fn run(
             done.push(record);
             continue;
         }
+        // A simulator's episode carries its exact camera models and arm bases: they win
+        // over the hand-edited rig.
+        let recorded = match episodes::recorded_cameras(&file.path, &camera_names) {
+            Ok(r) => r,
+            Err(e) => {
+                progress.done(&format!("{}: skipped: {e}", file.file_name));
+                episodes::remove_stale(&args.out, &file.stem)?;
+                skipped.push(json!({"file": file.file_name, "reason": e}));
+                continue;
+            }
+        };
+        let measure = EpisodeMeasure {
+            cameras_from: recorded.as_ref().map_or(measure.cameras_from, Into::into),
+            ..measure
+        };
         let stop_midway = stop_after == Some(computed);
         let t0 = Instant::now();
         let at = (i, files.len());

@@ -22,11 +22,13 @@
 
 mod camera;
 mod fk;
+mod recorded;
 mod rig;
 mod trace;
 
 pub use camera::{ImagePoint, PinholeCamera};
 pub use fk::{ArmSide, Bimanual, PoeArm, QPOS_LEN, ScrewAxis, exp_twist};
+pub use recorded::{CameraModels, RecordedCamera, RecordedCameras};
 pub use rig::{ALOHA_RIG_TOML, BasePose, CameraConfig, CameraMount, RigConfig};
 pub use trace::{Horizon, TracePoint, achieved_trace};
 

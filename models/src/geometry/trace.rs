@@ -4,7 +4,7 @@
 use glam::{Quat, Vec2};
 use nalgebra::Point3;
 
-use super::{ArmSide, GeometryError, RigConfig};
+use super::{ArmSide, CameraModels, GeometryError};
 
 /// Trace horizon: `points` future poses, one every `stride` timesteps.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -43,8 +43,8 @@ pub struct TracePoint {
 /// τ (as the seed's fixed-size traces need). `qpos(k)` returns frame `k`'s 14 values;
 /// `len` frames exist. `out` is cleared first and left empty on error.
 #[allow(clippy::too_many_arguments)] // the contract's signature (api6.md)
-pub fn achieved_trace<'a>(
-    rig: &RigConfig,
+pub fn achieved_trace<'a, 'm>(
+    models: impl Into<CameraModels<'m>>,
     camera: &str,
     side: ArmSide,
     qpos: impl Fn(usize) -> &'a [f32],
@@ -54,7 +54,7 @@ pub fn achieved_trace<'a>(
     out: &mut Vec<TracePoint>,
 ) -> Result<(), GeometryError> {
     out.clear();
-    let result = fill_trace(rig, camera, side, qpos, len, t, horizon, out);
+    let result = fill_trace(models.into(), camera, side, qpos, len, t, horizon, out);
     if result.is_err() {
         out.clear();
     }
@@ -63,7 +63,7 @@ pub fn achieved_trace<'a>(
 
 #[allow(clippy::too_many_arguments)]
 fn fill_trace<'a>(
-    rig: &RigConfig,
+    models: CameraModels<'_>,
     camera: &str,
     side: ArmSide,
     qpos: impl Fn(usize) -> &'a [f32],
@@ -81,8 +81,8 @@ fn fill_trace<'a>(
     if t >= len {
         return Err(GeometryError::FrameOutOfRange { t, len });
     }
-    let arms = rig.bimanual();
-    let cam = rig.camera_with(&arms, camera, qpos(t))?;
+    let arms = models.arms();
+    let cam = models.camera(camera, t, qpos(t))?;
     let camera_from_world = cam.world_from_camera.inverse();
     out.reserve(horizon.points);
     for i in 0..horizon.points {

@@ -32,7 +32,7 @@ use serde::{Deserialize, Serialize};
 use super::{MetricError, adherence};
 use crate::config::RepresentationKind;
 use crate::geometry::{
-    ArmSide, GeometryError, Horizon, PinholeCamera, RigConfig, TracePoint, achieved_trace,
+    ArmSide, CameraModels, GeometryError, Horizon, PinholeCamera, TracePoint, achieved_trace,
 };
 use crate::representation::{Representation, RepresentationError};
 
@@ -52,18 +52,19 @@ impl ArmTraces {
     ///
     /// `Err` only for errors of the input (module docs): an arm whose τ fails for a reason
     /// of the frame ([`GeometryError::is_frame_local`]) is left out instead.
-    pub fn new<'q>(
-        rig: &RigConfig,
+    pub fn new<'q, 'm>(
+        models: impl Into<CameraModels<'m>>,
         camera: &str,
         qpos: impl Fn(usize) -> &'q [f32] + Copy,
         len: usize,
         t: usize,
         horizon: Horizon,
     ) -> Result<Self, GeometryError> {
-        let posed = rig.camera(camera, qpos(t))?;
+        let models = models.into();
+        let posed = models.camera(camera, t, qpos(t))?;
         let trace = |side| {
             let mut tau = Vec::with_capacity(horizon.points);
-            match achieved_trace(rig, camera, side, qpos, len, t, horizon, &mut tau) {
+            match achieved_trace(models, camera, side, qpos, len, t, horizon, &mut tau) {
                 Ok(()) => Ok(Ok(tau)),
                 Err(e) if e.is_frame_local() => Ok(Err(e)),
                 Err(e) => Err(e),

@@ -13,14 +13,14 @@ use super::bimanual::{
 };
 use super::{Lambdas, MetricError, self_consistency_weight};
 use crate::config::RepresentationKind;
-use crate::geometry::{GeometryError, Horizon, RigConfig};
+use crate::geometry::{CameraModels, GeometryError, Horizon};
 use crate::representation::{Representation, RepresentationError};
 
 /// What every episode of a pass shares.
 #[derive(Debug, Clone, Copy)]
 pub struct EpisodeMeasure<'a> {
-    /// The rig τ is computed on.
-    pub rig: &'a RigConfig,
+    /// The cameras and arm bases τ is computed on (the rig, or the episode's own).
+    pub cameras_from: CameraModels<'a>,
     /// τ's points and their spacing.
     pub horizon: Horizon,
     /// λ of the depth-aware trace's depth term.
@@ -124,7 +124,7 @@ pub fn measure_episode<'q, X: FrameExperts>(
         }
         traces.clear();
         for name in &cameras {
-            let at_t = ArmTraces::new(shared.rig, name, qpos, len, t, shared.horizon)
+            let at_t = ArmTraces::new(shared.cameras_from, name, qpos, len, t, shared.horizon)
                 .map_err(|source| EpisodeError::Geometry { t, source })?;
             traces.push(at_t);
         }
@@ -184,6 +184,7 @@ pub fn episode_weights(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::RigConfig;
     use crate::metrics::decode_normalised;
 
     /// Experts that output a fixed raw head per expert, counting the frames asked for.
@@ -229,7 +230,7 @@ mod tests {
         ];
         let cameras = vec!["cam_high".to_owned(); 3];
         let shared = EpisodeMeasure {
-            rig: &rig,
+            cameras_from: (&rig).into(),
             horizon: Horizon::SEED,
             lambda_depth: 1.0,
             cameras: &cameras,
@@ -289,7 +290,7 @@ mod tests {
         let qpos = vec![vec![0.0f32; 14]; 10];
         let cameras = vec!["cam_high".to_owned()];
         let shared = EpisodeMeasure {
-            rig: &rig,
+            cameras_from: (&rig).into(),
             horizon: Horizon::SEED,
             lambda_depth: 1.0,
             cameras: &cameras,

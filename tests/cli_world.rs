@@ -1,0 +1,121 @@
+//! `midmoe demos` then `midmoe relabel` on its episodes: the labels take the simulator's
+//! recorded camera models and arm bases, so the achieved trace puts the right gripper on
+//! the cube at the moment it grasps it (the hand-edited rig's bases are 0.35 m from the
+//! centre, the world's 0.469 m). Needs the world's Python (see world/tests/support).
+
+mod support;
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use support::midmoe;
+
+fn world_python_or_skip() -> bool {
+    let python = std::env::var("MIDMOE_WORLD_PYTHON")
+        .unwrap_or_else(|_| "target/world-venv/bin/python".into());
+    let ok = Command::new(&python)
+        .args(["-c", "import mujoco, gym_aloha, dm_control"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    assert!(
+        ok || std::env::var_os("MIDMOE_REQUIRE_WORLD").is_none(),
+        "MIDMOE_REQUIRE_WORLD is set but {python} lacks mujoco, gym_aloha or dm_control"
+    );
+    if !ok {
+        eprintln!("SKIPPED: {python} lacks the world's packages (set MIDMOE_WORLD_PYTHON)");
+    }
+    ok
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("midmoe-world-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn relabelled_demos_put_the_right_gripper_on_the_cube_when_it_grasps() {
+    if !world_python_or_skip() {
+        return;
+    }
+    let demos = scratch("demos");
+    let labels = demos.with_extension("labels");
+    let out = midmoe(&[
+        "demos",
+        "--count",
+        "1",
+        "--camera-size",
+        "96x128",
+        "--out",
+        demos.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", support::stderr(&out));
+    let out = midmoe(&[
+        "relabel",
+        "--dataset",
+        demos.to_str().unwrap(),
+        "--out",
+        labels.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", support::stderr(&out));
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(labels.join("episode_0/labels.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["camera_models"], "episode", "{info}");
+
+    let file = hdf5::File::open(demos.join("episode_0.hdf5")).unwrap();
+    let contacts: Vec<u8> = file.dataset("world/contacts").unwrap().read_raw().unwrap();
+    let boxes: Vec<f64> = file
+        .dataset("world/boxes/cam_high")
+        .unwrap()
+        .read_raw()
+        .unwrap();
+    let trace = models::npy::NpyArray::read(&labels.join("episode_0/cam_high_right_trace2d.npy"))
+        .unwrap()
+        .to_f32()
+        .unwrap();
+    let stride = 10;
+    let grasp = (0..contacts.len() / 2)
+        .find(|&k| contacts[2 * k + 1] == 1 && k >= stride)
+        .expect("the right gripper touches the cube");
+    // Trace point 0 of frame `grasp − stride` is the end effector at `grasp`.
+    let t = grasp - stride;
+    let (u, v) = (
+        f64::from(trace[t * 20]) * 128.0,
+        f64::from(trace[t * 20 + 1]) * 96.0,
+    );
+    let b = &boxes[grasp * 4..grasp * 4 + 4];
+    let slack = 2.0;
+    assert!(
+        u > b[0] - slack && u < b[2] + slack && v > b[1] - slack && v < b[3] + slack,
+        "frame {grasp}: the gripper at ({u:.1}, {v:.1}) px, the cube's box {b:?}"
+    );
+}
+
+#[test]
+fn demos_refuse_bad_input_by_name_before_starting_the_world() {
+    let dir = scratch("refusals");
+    let out = dir.to_str().unwrap();
+    support::assert_clean_failure(
+        &midmoe(&["demos", "--out", dir.join("absent").to_str().unwrap()]),
+        "no such directory",
+    );
+    support::assert_clean_failure(
+        &midmoe(&["demos", "--out", out, "--first-seed", "1000000"]),
+        "evaluation seeds",
+    );
+    support::assert_clean_failure(
+        &midmoe(&["demos", "--out", out, "--task", "stack"]),
+        "unknown task \"stack\"",
+    );
+    support::assert_clean_failure(
+        &midmoe(&["world", "--task", "lift", "--clock", "fast"]),
+        "expected real-time or lockstep",
+    );
+    assert_eq!(
+        std::fs::read_dir(&dir).unwrap().count(),
+        0,
+        "nothing written"
+    );
+}
