@@ -119,3 +119,43 @@ fn demos_refuse_bad_input_by_name_before_starting_the_world() {
         "nothing written"
     );
 }
+
+/// The episode line a `midmoe run --world lift:3 --lockstep` prints: its verdict and its
+/// trajectory's digest.
+fn lockstep_episode_line() -> String {
+    let out = midmoe(&[
+        "run",
+        "--world",
+        "lift:3",
+        "--lockstep",
+        "--model",
+        "tiny",
+        "--duration",
+        "0.6",
+        "--no-realtime",
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{text}{}", support::stderr(&out));
+    assert!(text.contains("lockstep: experts on Threads"), "{text}");
+    text.lines()
+        .find(|l| l.starts_with("episode seed 3:"))
+        .unwrap_or_else(|| panic!("no episode line in {text}"))
+        .to_owned()
+}
+
+#[test]
+fn a_lockstep_run_in_the_world_repeats_to_the_bit() {
+    if !world_python_or_skip() {
+        return;
+    }
+    let first = lockstep_episode_line();
+    assert!(
+        first.contains("failure"),
+        "seeded weights do not lift: {first}"
+    );
+    assert_eq!(lockstep_episode_line(), first, "same seeds, same run");
+    support::assert_clean_failure(
+        &midmoe(&["run", "--model", "tiny", "--lockstep"]),
+        "--lockstep needs --world",
+    );
+}

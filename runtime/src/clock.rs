@@ -8,6 +8,36 @@ pub trait Clock: Send + Sync {
     fn now_ns(&self) -> u64;
     /// Sleeps until `deadline_ns` (absolute, on this clock). Returns at once if it has passed.
     fn sleep_until(&self, deadline_ns: u64);
+    /// A place for a thread about to start among the clock's participants (only a lockstep
+    /// clock has them: time then waits for that thread). Reserve it before spawning, move
+    /// it in, and [`ClockSeat::sit`] on the thread for as long as it uses the clock.
+    fn seat(&self) -> ClockSeat {
+        ClockSeat::none()
+    }
+}
+
+/// A reserved participant place ([`Clock::seat`]); nothing for a real clock.
+#[derive(Debug)]
+pub struct ClockSeat(Option<crate::lockstep::Seat>);
+
+/// A thread's participation, held while it uses the clock; leaves on drop.
+#[derive(Debug)]
+pub struct SeatGuard(#[allow(dead_code)] Option<crate::lockstep::Participant>);
+
+impl ClockSeat {
+    /// No seat: the clock does not wait for threads.
+    pub const fn none() -> Self {
+        Self(None)
+    }
+
+    pub(crate) fn lockstep(seat: crate::lockstep::Seat) -> Self {
+        Self(Some(seat))
+    }
+
+    /// Takes the seat on the calling thread.
+    pub fn sit(self) -> SeatGuard {
+        SeatGuard(self.0.map(crate::lockstep::Seat::sit))
+    }
 }
 
 /// `CLOCK_MONOTONIC`, sleeping with `clock_nanosleep(TIMER_ABSTIME)`: an absolute deadline

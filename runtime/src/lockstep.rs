@@ -1,36 +1,62 @@
 //! A simulated clock that advances only when every participating thread waits on it: the
 //! lockstep mode's clock, where an outcome may depend on seeds only, never on how fast the
 //! machine is. A thread that is computing holds simulated time still; once every
-//! participant sleeps, time jumps to the earliest deadline and exactly the threads due then
-//! run. [`SimClock`](crate::clock::SimClock), by contrast, lets any thread's sleep push time
-//! forward for all.
+//! participant sleeps, time jumps to the earliest deadline. [`SimClock`](crate::clock::SimClock),
+//! by contrast, lets any thread's sleep push time forward for all.
 //!
-//! Each thread that takes part holds a [`Participant`] (from [`LockstepClock::join`]) for as
-//! long as it uses the clock; dropping it leaves, so a thread that ends never stalls the
-//! others. A sleep from a thread that is not a participant returns at once without moving
-//! time, since time could not wait for it.
+//! Participants due at the same instant run **one at a time, in seat order** (the order
+//! they took their seats): each runs until it sleeps again, then the next is released.
+//! Two threads that meet at one simulated instant (a producer publishing, a consumer
+//! reading) therefore always meet in the same order, whatever the machine's scheduler does:
+//! that is what makes a lockstep run reproducible to the bit. Only the threads' start (up
+//! to their first sleep) runs in parallel.
 //!
-//! This is the primitive only: the run's threads do not use it yet.
+//! A thread takes part through a [`Seat`] ([`LockstepClock::seat`], `Send`, so the spawner
+//! can reserve it before the thread exists and time cannot run ahead of a thread that has
+//! not started) turned into a [`Participant`] on the thread ([`Seat::sit`]); dropping
+//! either leaves, so a thread that ends never stalls the others. A sleep from a thread that
+//! is not a participant returns at once without moving time, since time could not wait for
+//! it. An advance hook ([`LockstepClock::with_advance_hook`]) runs each time time moves,
+//! before anyone wakes: the simulated world steps there.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 use crate::clock::Clock;
 
-#[derive(Debug)]
-struct State {
-    /// Threads that take part.
-    participants: usize,
-    /// The participants asleep: (ticket, deadline).
-    waiting: Vec<(u64, u64)>,
-    next_ticket: u64,
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum SeatState {
+    /// Reserved or running: time cannot move.
+    Awake,
+    /// Asleep until this instant.
+    Asleep(u64),
+    /// Left.
+    Gone,
 }
 
 #[derive(Debug)]
+struct State {
+    seats: Vec<SeatState>,
+}
+
+/// Called with the new time, each time time moves (before any participant wakes).
+pub type AdvanceHook = Box<dyn Fn(u64) + Send + Sync>;
+
 struct Shared {
     now: AtomicU64,
     state: Mutex<State>,
     wake: Condvar,
+    hook: Option<AdvanceHook>,
+}
+
+impl std::fmt::Debug for Shared {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Shared")
+            .field("now", &self.now)
+            .field("state", &self.state)
+            .field("hook", &self.hook.is_some())
+            .finish()
+    }
 }
 
 /// The lockstep clock; cheap to clone (the clones share one time).
@@ -39,45 +65,75 @@ pub struct LockstepClock {
     shared: Arc<Shared>,
 }
 
+/// A reserved place among the participants, not yet taken by a thread: time cannot move
+/// while it is held. Give it to the thread that will use the clock, which calls
+/// [`Seat::sit`]; dropping it untaken leaves.
+#[derive(Debug)]
+pub struct Seat {
+    clock: LockstepClock,
+    index: usize,
+    taken: bool,
+}
+
 /// One thread's membership of a [`LockstepClock`]; leaves on drop. It stays on the thread
 /// that joined (not `Send`): membership is that thread's.
 #[derive(Debug)]
 pub struct Participant {
-    clock: LockstepClock,
+    // Held for its drop (which leaves).
+    #[allow(dead_code)]
+    seat: Seat,
     _this_thread: std::marker::PhantomData<*const ()>,
 }
 
 thread_local! {
-    /// How many lockstep memberships this thread holds (a sleep from a thread with none
-    /// could never be waited for).
-    static JOINED: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+    /// The seat this thread sits in, per clock (a sleep from a thread with none could never
+    /// be waited for).
+    static SEATS: std::cell::RefCell<Vec<(usize, usize)>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+fn clock_id(shared: &Arc<Shared>) -> usize {
+    Arc::as_ptr(shared) as usize
 }
 
 impl LockstepClock {
     /// A clock at `start_ns` with no participant yet.
     pub fn new(start_ns: u64) -> Self {
+        Self::build(start_ns, None)
+    }
+
+    /// A clock at `start_ns` that calls `hook(now)` each time time moves, before any
+    /// participant wakes (with the clock's lock held: the hook must not use the clock).
+    pub fn with_advance_hook(start_ns: u64, hook: AdvanceHook) -> Self {
+        Self::build(start_ns, Some(hook))
+    }
+
+    fn build(start_ns: u64, hook: Option<AdvanceHook>) -> Self {
         Self {
             shared: Arc::new(Shared {
                 now: AtomicU64::new(start_ns),
-                state: Mutex::new(State {
-                    participants: 0,
-                    waiting: Vec::new(),
-                    next_ticket: 0,
-                }),
+                state: Mutex::new(State { seats: Vec::new() }),
                 wake: Condvar::new(),
+                hook,
             }),
         }
     }
 
-    /// Makes the calling thread a participant until the guard drops. Time cannot advance
-    /// while this thread is awake.
-    pub fn join(&self) -> Participant {
-        self.lock().participants += 1;
-        JOINED.with(|j| j.set(j.get() + 1));
-        Participant {
+    /// Reserves a seat: from now on time cannot move until it is taken and its thread
+    /// sleeps, or it is dropped.
+    pub fn seat(&self) -> Seat {
+        let mut s = self.lock();
+        s.seats.push(SeatState::Awake);
+        Seat {
             clock: self.clone(),
-            _this_thread: std::marker::PhantomData,
+            index: s.seats.len() - 1,
+            taken: false,
         }
+    }
+
+    /// Makes the calling thread a participant until the guard drops (a seat taken at
+    /// once).
+    pub fn join(&self) -> Participant {
+        self.seat().sit()
     }
 
     fn lock(&self) -> MutexGuard<'_, State> {
@@ -85,28 +141,72 @@ impl LockstepClock {
         self.shared.state.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// If every participant waits, moves time to the earliest deadline and releases every
-    /// waiter due then.
-    fn advance_if_all_wait(&self, s: &mut State) {
-        if s.participants == 0 || s.waiting.len() < s.participants {
+    /// If nobody is awake, moves time to the earliest deadline and wakes the one sleeper
+    /// due first (lowest seat at equal deadlines).
+    fn release_next(&self, s: &mut State) {
+        if s.seats.contains(&SeatState::Awake) {
             return;
         }
-        let Some(next) = s.waiting.iter().map(|w| w.1).min() else {
+        let next = s
+            .seats
+            .iter()
+            .enumerate()
+            .filter_map(|(i, st)| match st {
+                SeatState::Asleep(d) => Some((*d, i)),
+                _ => None,
+            })
+            .min();
+        let Some((deadline, seat)) = next else {
             return;
         };
-        let now = self.shared.now.load(Ordering::Acquire).max(next);
-        self.shared.now.store(now, Ordering::Release);
-        s.waiting.retain(|w| w.1 > now);
+        let before = self.shared.now.load(Ordering::Acquire);
+        if deadline > before {
+            self.shared.now.store(deadline, Ordering::Release);
+            if let Some(hook) = &self.shared.hook {
+                hook(deadline);
+            }
+        }
+        s.seats[seat] = SeatState::Awake;
         self.shared.wake.notify_all();
+    }
+
+    fn seat_of_this_thread(&self) -> Option<usize> {
+        let id = clock_id(&self.shared);
+        SEATS.with(|seats| {
+            seats
+                .borrow()
+                .iter()
+                .find(|(c, _)| *c == id)
+                .map(|(_, s)| *s)
+        })
     }
 }
 
-impl Drop for Participant {
+impl Seat {
+    /// Takes the seat on the calling thread.
+    pub fn sit(mut self) -> Participant {
+        self.taken = true;
+        let id = clock_id(&self.clock.shared);
+        SEATS.with(|seats| seats.borrow_mut().push((id, self.index)));
+        Participant {
+            seat: self,
+            _this_thread: std::marker::PhantomData,
+        }
+    }
+}
+
+impl Drop for Seat {
     fn drop(&mut self) {
-        JOINED.with(|j| j.set(j.get().saturating_sub(1)));
+        if self.taken {
+            let id = clock_id(&self.clock.shared);
+            let index = self.index;
+            SEATS.with(|seats| seats.borrow_mut().retain(|&(c, s)| (c, s) != (id, index)));
+        }
         let mut s = self.clock.lock();
-        s.participants = s.participants.saturating_sub(1);
-        self.clock.advance_if_all_wait(&mut s);
+        if let Some(st) = s.seats.get_mut(self.index) {
+            *st = SeatState::Gone;
+        }
+        self.clock.release_next(&mut s);
     }
 }
 
@@ -116,18 +216,20 @@ impl Clock for LockstepClock {
     }
 
     fn sleep_until(&self, deadline_ns: u64) {
-        if deadline_ns <= self.now_ns() || JOINED.with(|j| j.get()) == 0 {
+        let Some(seat) = self.seat_of_this_thread() else {
             return;
-        }
+        };
         let mut s = self.lock();
-        let ticket = s.next_ticket;
-        s.next_ticket += 1;
-        s.waiting.push((ticket, deadline_ns));
-        self.advance_if_all_wait(&mut s);
-        // Released when an advance removes this ticket (its deadline has come).
-        while s.waiting.iter().any(|w| w.0 == ticket) {
+        s.seats[seat] = SeatState::Asleep(deadline_ns);
+        self.release_next(&mut s);
+        // Woken when this seat is released (its deadline has come and its turn with it).
+        while s.seats[seat] != SeatState::Awake {
             s = self.shared.wake.wait(s).unwrap_or_else(|e| e.into_inner());
         }
+    }
+
+    fn seat(&self) -> crate::clock::ClockSeat {
+        crate::clock::ClockSeat::lockstep(LockstepClock::seat(self))
     }
 }
 
@@ -195,6 +297,49 @@ mod tests {
         );
         for seed in 2..5 {
             assert_eq!(run(seed), first, "seed {seed}");
+        }
+    }
+
+    /// Threads due at one instant run one at a time in seat order, each until it sleeps;
+    /// the advance hook sees every new time once, before anyone wakes; a seat reserved
+    /// before its thread starts holds time.
+    #[test]
+    fn one_instant_runs_its_threads_in_seat_order_after_the_hook() {
+        let run = |jitter: u64| {
+            let log = Arc::new(Mutex::new(Vec::new()));
+            let hook_log = Arc::clone(&log);
+            let clock = LockstepClock::with_advance_hook(
+                0,
+                Box::new(move |t| hook_log.lock().unwrap().push(format!("t={t}"))),
+            );
+            let seats: Vec<Seat> = (0..3).map(|_| clock.seat()).collect();
+            std::thread::scope(|sc| {
+                for (i, seat) in seats.into_iter().enumerate() {
+                    let (clock, log) = (clock.clone(), Arc::clone(&log));
+                    sc.spawn(move || {
+                        // Late starters: the reserved seat keeps time at 0 meanwhile.
+                        std::thread::sleep(Duration::from_micros((jitter * (3 - i as u64)) % 2000));
+                        let _me = seat.sit();
+                        for k in 1..=3u64 {
+                            clock.sleep_until(k * 10);
+                            std::thread::sleep(Duration::from_micros((jitter * i as u64) % 500));
+                            log.lock().unwrap().push(format!("{i}@{}", clock.now_ns()));
+                        }
+                    });
+                }
+            });
+            log.lock().unwrap().clone()
+        };
+        let first = run(1);
+        assert_eq!(
+            first,
+            [
+                "t=10", "0@10", "1@10", "2@10", "t=20", "0@20", "1@20", "2@20", "t=30", "0@30",
+                "1@30", "2@30"
+            ]
+        );
+        for jitter in [7, 300, 1999] {
+            assert_eq!(run(jitter), first, "jitter {jitter}");
         }
     }
 

@@ -74,6 +74,12 @@ pub struct RunArgs {
     /// (its buses and cameras replace --bus and --camera).
     #[arg(long, value_name = "TASK[:SEED]")]
     world: Option<String>,
+    /// With --world: the world and the run on one lockstep clock (deterministic: the
+    /// outcome depends on seeds only; kernels fixed unless --tuning, stages take their
+    /// `emulated_latency`). A `midmoe world --clock lockstep` behind --camera world:SOCKET
+    /// is joined the same way.
+    #[arg(long)]
+    lockstep: bool,
     /// Synthetic (and --world) camera size, HEIGHTxWIDTH [default: 480x640; --world 120x160].
     #[arg(long, value_name = "HxW")]
     camera_size: Option<String>,
@@ -281,7 +287,12 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
                     "--world brings its own buses and cameras: drop --bus and --camera".into(),
                 ));
             }
-            Some(spec.start_in_process(&arm, camera_size)?)
+            Some(spec.start_in_process(&arm, camera_size, args.lockstep)?)
+        }
+        None if args.lockstep => {
+            return Err(CliError::Argument(
+                "--lockstep needs --world (or a lockstep `midmoe world` behind --camera world:SOCKET, which is joined without it)".into(),
+            ));
         }
         None => None,
     };
@@ -334,9 +345,35 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
     // Before anything is loaded or opened.
     launch_cfg.check_weights(&origin)?;
 
+    // A lockstep world sets the run's clock: every thread on it, the world stepped at each
+    // advance.
+    let lockstep = match &camera {
+        CameraSource::World(socket) => {
+            runtime::observe::world::lockstep_clock(socket).map_err(|e| {
+                CliError::Argument(format!(
+                    "--camera world:{}: {e}: {}",
+                    socket.display(),
+                    e.source
+                ))
+            })?
+        }
+        _ => None,
+    };
+    let mut launch_cfg = launch_cfg;
+    if lockstep.is_some() {
+        let sys = &mut launch_cfg.system;
+        sys.emulated_latency.get_or_insert_with(Default::default);
+        // The warm-up's choice is a wall-clock measurement: not in a run that must repeat.
+        if sys.expert_schedule == runtime::system::policy_thread::ExpertSchedule::Auto {
+            sys.expert_schedule = runtime::system::policy_thread::ExpertSchedule::Threads;
+        }
+    }
     let (cfg, ws) = super::load_model(&model, weights.as_deref())?;
     let sys = &launch_cfg.system;
-    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
+    let clock: Arc<dyn Clock> = match &lockstep {
+        Some(c) => Arc::new(c.clone()),
+        None => Arc::new(MonotonicClock),
+    };
     let start = clock.now_ns();
     let mut cameras = open_cameras(&camera, camera_size, sys.seed, start)?;
     let file = match &calibration_file {
@@ -349,7 +386,14 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
         Some(file) => Calibration::File(file),
         None => Calibration::Cameras { start_ns: start },
     };
-    let kernels = args.kernels.begin(&cfg, "measure")?;
+    let kernels = args.kernels.begin(
+        &cfg,
+        if lockstep.is_some() {
+            "fixed"
+        } else {
+            "measure"
+        },
+    )?;
     let (policy, placement) = build_policy(
         &cfg,
         &ws,
@@ -372,17 +416,23 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
     );
     println!("{}", kernels.finish()?);
     let mut placed = PlacedPolicy::new(policy, &placement, origin);
-    let mut launch_cfg = launch_cfg;
-    let warm = rehearse(
-        &mut placed.parts,
-        &mut cameras,
-        &launch_cfg.system,
-        clock.now_ns(),
-    )?;
-    for line in warm.describe() {
-        println!("{line}");
+    if lockstep.is_some() {
+        println!(
+            "lockstep: experts on {:?}, emulated latency {:?}",
+            launch_cfg.system.expert_schedule, launch_cfg.system.emulated_latency
+        );
+    } else {
+        let warm = rehearse(
+            &mut placed.parts,
+            &mut cameras,
+            &launch_cfg.system,
+            clock.now_ns(),
+        )?;
+        for line in warm.describe() {
+            println!("{line}");
+        }
+        launch_cfg.system.expert_schedule = warm.chosen;
     }
-    launch_cfg.system.expert_schedule = warm.chosen;
     let done = launch(&launch_cfg, placed, cameras, clock)?;
     if let Some(w) = world {
         for line in super::world::summary_lines(&w.stop().map_err(CliError::World)?) {

@@ -85,11 +85,13 @@ impl WorldSpec {
         Ok(Self { task, seed })
     }
 
-    /// A real-time world of one episode in this process, on a socket of its own.
+    /// A world of one episode in this process, on a socket of its own: real time, or on
+    /// the run's lockstep clock.
     pub fn start_in_process(
         &self,
         arm: &ArmDescription,
         camera_size: (usize, usize),
+        lockstep: bool,
     ) -> Result<World, CliError> {
         let socket = std::env::temp_dir().join(format!("midmoe-world-{}.sock", std::process::id()));
         let world = World::start(WorldConfig {
@@ -98,7 +100,11 @@ impl WorldSpec {
             episodes: Some(1),
             python: choose_python(None),
             camera_size,
-            clock: ClockMode::RealTime,
+            clock: if lockstep {
+                ClockMode::Lockstep
+            } else {
+                ClockMode::RealTime
+            },
             arm: arm.clone(),
             bus_links: [None, None],
             socket,
@@ -127,11 +133,12 @@ pub fn summary_lines(s: &WorldSummary) -> Vec<String> {
         .iter()
         .map(|e| {
             format!(
-                "episode seed {}: {} (max reward {}, {:?}){}",
+                "episode seed {}: {} (max reward {}, {:?}, trajectory {:016x}){}",
                 e.seed,
                 if e.success { "success" } else { "failure" },
                 e.max_reward,
                 e.end,
+                e.digest,
                 e.record
                     .as_ref()
                     .map_or(String::new(), |p| format!(", record {}", p.display()))

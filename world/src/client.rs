@@ -114,8 +114,50 @@ impl WorldClient {
     }
 
     /// Lockstep: steps the world to `to_ns` (world time) and returns when it is there.
+    /// Allocates nothing once the connection's buffer has grown: the run's threads call it
+    /// on every advance of the clock.
     pub fn advance(&mut self, to_ns: u64) -> Result<Advanced, WorldError> {
-        self.call(serde_json::json!({"op": "advance", "to_ns": to_ns}))
+        #[derive(Deserialize)]
+        struct Reply<'a> {
+            #[serde(borrow, default)]
+            error: Option<&'a str>,
+            time_ns: Option<u64>,
+            seed: Option<u64>,
+            episodes_done: Option<u32>,
+            finished: Option<bool>,
+        }
+        use std::io::Write as _;
+        let mut request = [0u8; 64];
+        let mut w = &mut request[..];
+        write!(w, r#"{{"op":"advance","to_ns":{to_ns}}}"#).map_err(WorldError::Io)?;
+        let len = 64 - w.len();
+        write_message(&mut self.stream, &request[..len]).map_err(WorldError::Io)?;
+        if !read_message(&mut self.stream, &mut self.buf).map_err(WorldError::Io)? {
+            return Err(WorldError::Protocol(
+                "the world closed the connection".into(),
+            ));
+        }
+        let reply: Reply<'_> =
+            serde_json::from_slice(&self.buf).map_err(|e| WorldError::Protocol(e.to_string()))?;
+        if let Some(e) = reply.error {
+            return Err(WorldError::Physics(e.to_owned()));
+        }
+        match (
+            reply.time_ns,
+            reply.seed,
+            reply.episodes_done,
+            reply.finished,
+        ) {
+            (Some(time_ns), Some(seed), Some(episodes_done), Some(finished)) => Ok(Advanced {
+                time_ns,
+                seed,
+                episodes_done,
+                finished,
+            }),
+            _ => Err(WorldError::Protocol(
+                "an advance reply without its fields".into(),
+            )),
+        }
     }
 
     /// Ends the current episode as a safety stop.

@@ -180,6 +180,9 @@ pub struct EpisodeSummary {
     pub end: EpisodeEnd,
     /// Its record, if written.
     pub record: Option<PathBuf>,
+    /// FNV-1a over the bits of its commanded and measured trajectories: two episodes with
+    /// the same digest moved the same, to the bit.
+    pub digest: u64,
 }
 
 /// What the world did.
@@ -750,6 +753,7 @@ impl Sim {
             max_reward: record.max_reward,
             end,
             record: path,
+            digest: record.trajectory_digest(),
         });
         let done = self
             .cfg

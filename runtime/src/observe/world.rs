@@ -123,3 +123,36 @@ impl Camera for WorldCamera {
         })
     }
 }
+
+/// The run's clock for the world at `socket` when that world runs in lockstep: a
+/// [`LockstepClock`](crate::lockstep::LockstepClock) at the world's time whose every
+/// advance first steps the world there over the clock channel (`advance`). `None` for a
+/// real-time world (the run then keeps the monotonic clock).
+pub fn lockstep_clock(
+    socket: &Path,
+) -> Result<Option<crate::lockstep::LockstepClock>, WorldCameraError> {
+    let err = |source| WorldCameraError {
+        socket: socket.display().to_string(),
+        source,
+    };
+    let mut client = WorldClient::connect(socket).map_err(err)?;
+    let hello = client.hello().map_err(err)?;
+    if hello.clock != midmoe_world::server::ClockMode::Lockstep {
+        return Ok(None);
+    }
+    let client = Mutex::new(client);
+    let warned = std::sync::atomic::AtomicBool::new(false);
+    Ok(Some(crate::lockstep::LockstepClock::with_advance_hook(
+        hello.time_ns,
+        Box::new(move |t| {
+            let mut c = client.lock().unwrap_or_else(|e| e.into_inner());
+            // A world that is gone leaves the buses silent: the safety layer handles that;
+            // say it once here.
+            if let Err(e) = c.advance(t)
+                && !warned.swap(true, std::sync::atomic::Ordering::Relaxed)
+            {
+                eprintln!("warning: the world's clock channel at {t} ns: {e}");
+            }
+        }),
+    )))
+}

@@ -85,6 +85,41 @@ pub struct SystemConfig {
     pub stall_expert: Option<(usize, f64)>,
     /// Fault injection: every chunk after this many seconds carries a NaN.
     pub nan_after_s: Option<f64>,
+    /// On a lockstep clock, where computing takes no simulated time: how long each stage
+    /// takes in simulated time. Each output is published only once its stage's latency has
+    /// passed since its input was taken (`None`: as soon as it is computed — real time).
+    pub emulated_latency: Option<EmulatedLatency>,
+}
+
+/// Simulated time each stage takes on a lockstep clock (configured, so a run depends on
+/// seeds only; a measured figure — the warm-up's, say — may be written here).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EmulatedLatency {
+    /// From a camera tick to its frames reaching the policy and the experts, ms.
+    pub camera_ms: f64,
+    /// One expert run, ms.
+    pub expert_ms: f64,
+    /// One policy inference (observation to chunk), ms.
+    pub policy_ms: f64,
+}
+
+impl Default for EmulatedLatency {
+    /// A camera's frame a tick late, the compact expert and policy at about their speed on
+    /// a 2-core CPU.
+    fn default() -> Self {
+        Self {
+            camera_ms: 5.0,
+            expert_ms: 10.0,
+            policy_ms: 90.0,
+        }
+    }
+}
+
+impl EmulatedLatency {
+    fn ns(ms: f64) -> u64 {
+        (ms.max(0.0) * 1e6) as u64
+    }
 }
 
 impl Default for SystemConfig {
@@ -108,6 +143,7 @@ impl Default for SystemConfig {
             torque_off_at_exit: true,
             stall_expert: None,
             nan_after_s: None,
+            emulated_latency: None,
         }
     }
 }

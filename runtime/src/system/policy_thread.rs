@@ -148,6 +148,9 @@ pub struct PolicyWorker {
     pub seed: u64,
     /// Fault injection: NaN chunks from a time on; None: off.
     pub nan_after: Option<NanAfter>,
+    /// Emulated latency (lockstep): a chunk is published this long after its inference
+    /// began.
+    pub latency_ns: u64,
 }
 
 /// What the policy thread measured, handed back when it stops.
@@ -385,6 +388,8 @@ impl PolicyWorker {
             {
                 actions[0] = f32::NAN;
             }
+            // Lockstep: the chunk is out once the policy's latency has passed.
+            clock.sleep_until(began + self.latency_ns);
             let out = self.chunks.input();
             out.actions.copy_from_slice(&actions);
             seq += 1;

@@ -123,6 +123,10 @@ pub(super) fn run_threads(
     if control_rt.lock_memory {
         let _ = crate::rt::lock_memory_once();
     }
+    // On a lockstep clock every thread takes a seat, reserved here before it starts, so
+    // time cannot run ahead of a thread not yet started; the main thread's own seat holds
+    // time still while it spawns the others (a real clock has no seats).
+    let main_seat = clock.seat().sit();
     let start_ns = clock.now_ns();
     let epoch_ns = start_ns + EPOCH_DELAY_NS;
     thread::scope(|s| {
@@ -146,7 +150,9 @@ pub(super) fn run_threads(
                 offset_ns: BUS_OFFSET_NS,
             };
             let (bus, initial) = (arm.bus, arm.initial);
+            let seat = clock.seat();
             bus_handles.push(sp.spawn(&format!("bus-{a}"), move || {
+                let _seat = seat.sit();
                 alloc_count::count_this_thread();
                 let _ = apply_to_current_thread(bus_rt);
                 run_bus(
@@ -156,13 +162,17 @@ pub(super) fn run_threads(
             ports.push(ArmPort::new(arm.name, offset, n, state_rx, cmd_tx, safety));
             offset += n;
         }
+        let seat = clock.seat();
         let cam = sp.spawn("cameras", move || {
+            let _seat = seat.sit();
             alloc_count::count_this_thread();
             camera.run(clock, stop, capacity)
         })?;
         let mut expert_handles = Vec::new();
         for (e, runs) in experts.into_iter().zip(&expert_runs) {
+            let seat = clock.seat();
             expert_handles.push(sp.spawn("expert", move || {
+                let _seat = seat.sit();
                 alloc_count::count_this_thread();
                 // Raising one's own nice is always permitted.
                 let _ = crate::rt::set_this_thread_nice(EXPERT_NICE);
@@ -170,7 +180,9 @@ pub(super) fn run_threads(
             })?);
         }
         let published = &chunks_published;
+        let seat = clock.seat();
         let pol = sp.spawn("policy", move || {
+            let _seat = seat.sit();
             alloc_count::count_this_thread();
             policy.run(clock, start_ns, stop, published, capacity)
         })?;
@@ -178,14 +190,18 @@ pub(super) fn run_threads(
         // half a period out of phase so the two never wake together.
         let control_rt = &control_rt;
         let rate_hz = cfg.rate_hz;
+        let seat = clock.seat();
         let bare = sp.spawn("bare-loop", move || {
+            let _seat = seat.sit();
             let _ = apply_to_current_thread(control_rt);
             clock.sleep_until(clock.now_ns() + period_ns / 2);
             let mut r = LatencyRecorder::with_capacity(capacity);
             bare_sleep_loop(clock, rate_hz, ticks, stop, &mut r);
             r
         })?;
+        let seat = clock.seat();
         let control = sp.spawn("control", move || {
+            let _seat = seat.sit();
             alloc_count::count_this_thread();
             let outcome = apply_to_current_thread(control_rt);
             if let Some(w) = outcome.warning() {
@@ -219,6 +235,8 @@ pub(super) fn run_threads(
             clock.sleep_until(clock.now_ns() + 10_000_000);
         }
         let allocs_at_end = alloc_count::allocations();
+        // Joining blocks: a seat held meanwhile would stop the others' time.
+        drop(main_seat);
         // The control loop has ended (or died): everything else stops now, whatever the
         // join says, so an early return below never leaves the scope waiting on a thread.
         stop.store(true, Ordering::Release);

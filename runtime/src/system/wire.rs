@@ -8,7 +8,7 @@ use super::messages::{CameraFrame, ChunkMsg, ExpertOutput, FrameSet, JointStateM
 use super::policy_thread::{ExpertSchedule, InlineExpert, NanAfter, PolicyWorker};
 use super::record::ExpertRecorder;
 use super::workers::{CameraWorker, ExpertWorker, StallAfter};
-use super::{ReadyArm, SystemConfig, SystemError, check};
+use super::{EmulatedLatency, ReadyArm, SystemConfig, SystemError, check};
 use crate::chunk::{ChunkPlayer, PlayerConfig};
 use crate::observe::Camera;
 use crate::rt::RtRequest;
@@ -123,6 +123,9 @@ pub(super) fn wire(
                     after_ns: (s * 1e9) as u64,
                 }),
             record: record.then(|| ExpertRecorder::new(kind.out_dim(), expert_capacity)),
+            latency_ns: cfg
+                .emulated_latency
+                .map_or(0, |l| EmulatedLatency::ns(l.expert_ms)),
         });
     }
     let camera = CameraWorker {
@@ -130,6 +133,9 @@ pub(super) fn wire(
         to_policy,
         to_experts,
         period_ns: (1e9 / cfg.camera_hz) as u64,
+        latency_ns: cfg
+            .emulated_latency
+            .map_or(0, |l| EmulatedLatency::ns(l.camera_ms)),
     };
     let policy = PolicyWorker {
         cfg: model.clone(),
@@ -145,6 +151,9 @@ pub(super) fn wire(
         nan_after: cfg.nan_after_s.map(|s| NanAfter {
             after_ns: (s * 1e9) as u64,
         }),
+        latency_ns: cfg
+            .emulated_latency
+            .map_or(0, |l| EmulatedLatency::ns(l.policy_ms)),
     };
     let player = ChunkPlayer::new(PlayerConfig {
         dim,

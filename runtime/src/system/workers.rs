@@ -26,6 +26,8 @@ pub struct CameraWorker {
     pub to_experts: Vec<(usize, Writer<CameraFrame>)>,
     /// Capture period, ns on the injected clock.
     pub period_ns: u64,
+    /// Emulated latency (lockstep): frames are published this long after their tick.
+    pub latency_ns: u64,
 }
 
 /// What the camera thread measured, handed back when it stops.
@@ -66,6 +68,8 @@ impl CameraWorker {
                 stats.errors += 1;
                 continue;
             }
+            // Lockstep: the frames reach their readers once the camera's latency has passed.
+            clock.sleep_until(tick.deadline_ns + self.latency_ns);
             seq += 1;
             set.seq = seq;
             set.time_ns = tick.deadline_ns;
@@ -114,6 +118,8 @@ pub struct ExpertWorker {
     pub stall: Option<StallAfter>,
     /// Optional record of every published output (`midmoe eval`); None: off.
     pub record: Option<ExpertRecorder>,
+    /// Emulated latency (lockstep): an output is published this long after its run began.
+    pub latency_ns: u64,
 }
 
 /// What an expert thread measured, handed back when it stops.
@@ -203,6 +209,9 @@ impl ExpertWorker {
             seq += 1;
             out.seq = seq;
             out.obs_time_ns = obs_time;
+            // Lockstep: the output is out once the expert's latency has passed.
+            clock.sleep_until(began + self.latency_ns);
+            let out = self.out.input();
             if let Some(r) = &mut stats.record {
                 r.record(obs_time, clock.now_ns(), &out.head);
             }
