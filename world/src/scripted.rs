@@ -6,6 +6,10 @@
 //!
 //! *lift*: the right arm goes above the cube with the gripper open and pointing down,
 //! descends, closes, and lifts; the left arm holds its start pose.
+//! *transfer_cube*: the same pick, then the right arm carries the cube to [`MEET`]; the left
+//! comes in level from −x with its fingers closing along z on the cube's top and bottom
+//! faces (the right fingers hold its ±y faces), closes, and the right lets go and rises.
+//! *insertion*: no scripted policy yet.
 
 use models::geometry::PoeArm;
 use nalgebra::{
@@ -122,119 +126,184 @@ impl Ik {
     }
 }
 
-/// The *lift* waypoints for a cube whose centre is at `cube` (world, m).
-pub fn lift_waypoints(cube: [f64; 3]) -> Vec<Waypoint> {
+/// How the right gripper's end-effector point sits over a cube it grasps from above: the
+/// fingertips 5 mm above the cube's centre.
+const GRASP_ABOVE_CENTRE_M: f64 = -0.004;
+/// Where the cube's centre is handed over in TransferCube: between the arms, 0.2 m up.
+pub const MEET: [f64; 3] = [0.0, 0.5, 0.2];
+/// How far below the right gripper's end-effector point a lifted cube hangs (it slides to
+/// the fingertips as it leaves the table; seen 0.036–0.038 m on every seed tried).
+const HANG_M: f64 = 0.037;
+
+/// One arm's part of a script.
+#[derive(Debug, Clone)]
+pub struct ArmPlan {
+    /// The arm's base in the world.
+    pub base: Isometry3<f64>,
+    /// The end effector's orientation throughout, in the base frame.
+    pub orientation: UnitQuaternion<f64>,
+    /// When the arm leaves its start pose (joint-space move to the first waypoint), s.
+    pub reach_from: f64,
+    /// Its waypoints, the first reached at its time by the joint-space move.
+    pub waypoints: Vec<Waypoint>,
+}
+
+fn wp(t: f64, pos: [f64; 3], gripper: f64) -> Waypoint {
+    Waypoint { t, pos, gripper }
+}
+
+/// The right arm's pick: above the cube, down, close, up to `lift_z`; times from `t0`.
+fn pick_waypoints(cube: [f64; 3], t0: f64, lift_z: f64) -> Vec<Waypoint> {
     let [x, y, _] = cube;
-    let grasp_z = 0.025;
+    let grasp_z = cube[2].min(0.02) + GRASP_ABOVE_CENTRE_M;
     vec![
-        Waypoint {
-            t: 0.0,
-            pos: [x, y, 0.25],
-            gripper: 1.0,
-        },
-        Waypoint {
-            t: 1.4,
-            pos: [x, y, 0.12],
-            gripper: 1.0,
-        },
-        Waypoint {
-            t: 2.2,
-            pos: [x, y, grasp_z],
-            gripper: 1.0,
-        },
-        Waypoint {
-            t: 2.5,
-            pos: [x, y, grasp_z],
-            gripper: 1.0,
-        },
-        Waypoint {
-            t: 3.1,
-            pos: [x, y, grasp_z],
-            gripper: 0.0,
-        },
-        Waypoint {
-            t: 4.1,
-            pos: [x, y, 0.18],
-            gripper: 0.0,
-        },
-        Waypoint {
-            t: 5.0,
-            pos: [x, y, 0.18],
-            gripper: 0.0,
-        },
+        wp(t0, [x, y, 0.25], 1.0),
+        wp(t0 + 1.0, [x, y, 0.12], 1.0),
+        wp(t0 + 1.6, [x, y, grasp_z], 1.0),
+        wp(t0 + 1.8, [x, y, grasp_z], 1.0),
+        wp(t0 + 2.3, [x, y, grasp_z], 0.0),
+        wp(t0 + 3.1, [x, y, lift_z], 0.0),
     ]
 }
 
-/// A scripted episode: per 50 Hz control step, the right arm's 6 joint targets and
-/// normalised gripper (the left arm holds its start pose).
+/// The scripted policy of `task` for the objects at `objects` (the cube's centre).
+pub fn task_plan(task: Task, cube: [f64; 3]) -> Result<[Option<ArmPlan>; 2], WorldError> {
+    let right = |waypoints| ArmPlan {
+        base: right_base(),
+        orientation: top_down(&right_base(), &Point3::from(cube)),
+        reach_from: 0.0,
+        waypoints,
+    };
+    match task {
+        Task::Lift => {
+            let mut w = pick_waypoints(cube, 1.2, 0.18);
+            let last = w[w.len() - 1];
+            w.push(wp(last.t + 0.9, last.pos, 0.0));
+            Ok([None, Some(right(w))])
+        }
+        Task::TransferCube => {
+            // The right arm carries the cube to MEET (fingertips as grasped); the left comes
+            // in level from −x, fingers closing along z on the cube's top and bottom faces
+            // (the right fingers hold its ±y faces), then the right lets go and rises.
+            let above = [MEET[0], MEET[1], MEET[2] + HANG_M];
+            let mut r = pick_waypoints(cube, 1.0, 0.18);
+            r.extend([
+                wp(5.0, above, 0.0),
+                wp(6.1, above, 0.0),
+                wp(6.5, above, 1.0),
+                wp(7.1, [above[0], above[1], above[2] + 0.08], 1.0),
+                wp(7.4, [above[0], above[1], above[2] + 0.08], 1.0),
+            ]);
+            let tip = [MEET[0] + 0.005, MEET[1], MEET[2]];
+            let left = ArmPlan {
+                base: left_base(),
+                orientation: level_closing_along_z(),
+                reach_from: 3.0,
+                waypoints: vec![
+                    wp(5.0, [tip[0] - 0.12, tip[1], tip[2]], 1.0),
+                    wp(5.6, tip, 1.0),
+                    wp(6.0, tip, 0.0),
+                    wp(7.4, tip, 0.0),
+                ],
+            };
+            Ok([Some(left), Some(right(r))])
+        }
+        Task::Insertion => Err(WorldError::Scripted {
+            task,
+            what: "no scripted policy yet (lift and transfer_cube)".into(),
+        }),
+    }
+}
+
+/// The left gripper level, pointing along +x (towards the right arm), its fingers closing
+/// along the world's z.
+pub fn level_closing_along_z() -> UnitQuaternion<f64> {
+    let x = Vector3::x();
+    let y = Vector3::z();
+    let z = x.cross(&y);
+    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(
+        &[x, y, z],
+    )))
+}
+
+/// A scripted episode: per 50 Hz control step, each arm's 6 joint targets and normalised
+/// gripper (gym-aloha's order: left, then right).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Script {
-    /// Per step: six joints, then the normalised gripper.
+    /// Per step: the left arm's six joints, then its normalised gripper.
+    pub left: Vec<[f64; 7]>,
+    /// Per step: the right arm's.
     pub right: Vec<[f64; 7]>,
 }
 
-/// Plans `task` for the objects at the given poses, from the right arm's `start` joints and
-/// normalised gripper, at `dt` s per step.
+/// Plans `task` for a cube at `cube` from the arms' `start` (7 each: joints, normalised
+/// gripper), at `dt` s per step.
 pub fn plan(
     task: Task,
     cube: [f64; 3],
-    start: [f64; 7],
+    start: [[f64; 7]; 2],
     limits: [(f64, f64); 6],
     dt: f64,
 ) -> Result<Script, WorldError> {
-    let waypoints = match task {
-        Task::Lift => lift_waypoints(cube),
-        other => {
-            return Err(WorldError::Scripted {
-                task: other,
-                what: "no scripted policy yet (lift only)".into(),
-            });
-        }
-    };
-    let base = right_base();
-    let ik = Ik::new(limits);
-    let orientation = top_down(&base, &Point3::new(cube[0], cube[1], cube[2]));
-    let mut q: [f64; 6] = std::array::from_fn(|i| start[i]);
-    let first_pose = |wp: &Waypoint| {
-        let p = base.inverse_transform_point(&Point3::from(wp.pos));
-        Isometry3::from_parts(Translation3::new(p.x, p.y, p.z), orientation)
-    };
-    // The first waypoint is reached from the start pose by interpolating in joint space.
-    let first = waypoints.first().ok_or_else(|| WorldError::Scripted {
-        task,
-        what: "no waypoints".into(),
-    })?;
-    let q_first = ik
-        .solve(&first_pose(first), &q)
-        .ok_or_else(|| WorldError::Scripted {
-            task,
-            what: format!("no joint solution above the cube at {cube:?}"),
-        })?;
-    let mut right = Vec::new();
-    let reach_steps = (1.2 / dt).round() as usize;
-    for k in 0..reach_steps {
-        let s = smooth((k + 1) as f64 / reach_steps as f64);
-        let mut step = [0.0; 7];
-        for i in 0..6 {
-            step[i] = start[i] + s * (q_first[i] - start[i]);
-        }
-        step[6] = start[6] + s * (first.gripper - start[6]);
-        right.push(step);
-    }
-    q = q_first;
-    let end = waypoints.last().map_or(0.0, |w| w.t);
+    let plans = task_plan(task, cube)?;
+    let end = plans
+        .iter()
+        .flatten()
+        .filter_map(|p| p.waypoints.last().map(|w| w.t))
+        .fold(0.0, f64::max);
     let steps = (end / dt).round() as usize;
+    let ik = Ik::new(limits);
+    let mut arms = [Vec::new(), Vec::new()];
+    for (side, plan) in plans.iter().enumerate() {
+        arms[side] = match plan {
+            None => vec![start[side]; steps],
+            Some(p) => arm_trajectory(&ik, p, start[side], dt, steps)
+                .map_err(|what| WorldError::Scripted { task, what })?,
+        };
+    }
+    let [left, right] = arms;
+    Ok(Script { left, right })
+}
+
+/// One arm's joint targets for `steps` steps: its start until `reach_from`, a joint-space
+/// move to the first waypoint, then inverse kinematics along the waypoints.
+fn arm_trajectory(
+    ik: &Ik,
+    plan: &ArmPlan,
+    start: [f64; 7],
+    dt: f64,
+    steps: usize,
+) -> Result<Vec<[f64; 7]>, String> {
+    let pose = |pos: [f64; 3]| {
+        let p = plan.base.inverse_transform_point(&Point3::from(pos));
+        Isometry3::from_parts(Translation3::new(p.x, p.y, p.z), plan.orientation)
+    };
+    let first = *plan.waypoints.first().ok_or("no waypoints")?;
+    let q0: [f64; 6] = std::array::from_fn(|i| start[i]);
+    let q_first = ik
+        .solve(&pose(first.pos), &q0)
+        .ok_or_else(|| format!("no joint solution at {:?}", first.pos))?;
+    let mut q = q_first;
+    let mut out = Vec::with_capacity(steps);
     for k in 1..=steps {
         let t = k as f64 * dt;
-        let (pos, gripper) = interpolate(&waypoints, t);
-        let target = first_pose(&Waypoint { t, pos, gripper });
-        q = ik.solve(&target, &q).ok_or_else(|| WorldError::Scripted {
-            task,
-            what: format!("no joint solution at t = {t:.2} s for {pos:?}"),
-        })?;
-        right.push([q[0], q[1], q[2], q[3], q[4], q[5], gripper]);
+        if t <= first.t {
+            let s = smooth((t - plan.reach_from) / (first.t - plan.reach_from).max(dt));
+            let mut step = [0.0; 7];
+            for i in 0..6 {
+                step[i] = start[i] + s * (q_first[i] - start[i]);
+            }
+            step[6] = start[6] + s * (first.gripper - start[6]);
+            out.push(step);
+            continue;
+        }
+        let (pos, gripper) = interpolate(&plan.waypoints, t);
+        q = ik
+            .solve(&pose(pos), &q)
+            .ok_or_else(|| format!("no joint solution at t = {t:.2} s for {pos:?}"))?;
+        out.push([q[0], q[1], q[2], q[3], q[4], q[5], gripper]);
     }
-    Ok(Script { right })
+    Ok(out)
 }
 
 /// Smoothstep, so joint-space moves start and end at rest.
@@ -328,15 +397,17 @@ pub fn rollout(
             task,
             what: "the scene has no object".into(),
         })?;
-    let right_start = plants[1].measured(&state.qpos);
-    let left_hold = plants[0].measured(&state.qpos);
+    let start = [
+        plants[0].measured(&state.qpos),
+        plants[1].measured(&state.qpos),
+    ];
     let dt = CONTROL_PERIOD_NS as f64 * 1e-9;
-    let script = plan(task, cube, right_start, limits, dt)?;
+    let script = plan(task, cube, start, limits, dt)?;
     let mut ctrl = [0.0; ACTUATORS];
     let on = [true; ACTUATORS];
     let mut max_reward = 0;
-    for right in &script.right {
-        plants[0].ctrl_from_joint_vector(&left_hold, &mut ctrl);
+    for (left, right) in script.left.iter().zip(&script.right) {
+        plants[0].ctrl_from_joint_vector(left, &mut ctrl);
         plants[1].ctrl_from_joint_vector(right, &mut ctrl);
         let s = physics.step(&ctrl, &on, STEPS_PER_CONTROL)?;
         max_reward = max_reward.max(s.reward);

@@ -1,4 +1,4 @@
-//! The tasks can be done and can fail: the scripted demonstration succeeds, an idle policy
+//! The tasks can be done and can fail: the scripted demonstrations succeed, an idle policy
 //! does not (physics only, no rendering).
 
 mod support;
@@ -9,51 +9,63 @@ use midmoe_world::plant::ArmPlant;
 use midmoe_world::scripted::{joint_limits, rollout};
 use midmoe_world::task::Task;
 
-#[test]
-fn scripted_lift_succeeds_on_at_least_19_of_20_seeds_and_idling_fails() {
-    let Some(python) = support::world_python() else {
-        return;
-    };
+/// Scripted rollouts of `task` on seeds 0..20: how many succeed.
+fn successes(physics: &mut Physics, task: Task) -> usize {
     let arm = ArmDescription::aloha_follower();
     let plants = [
         ArmPlant::new(&arm, 0).unwrap(),
         ArmPlant::new(&arm, 8).unwrap(),
     ];
     let limits = joint_limits(&arm).unwrap();
-    let mut physics = Physics::spawn(&python).expect("physics");
-    let successes = (0..20)
+    (0..20)
         .filter(|&seed| {
-            rollout(&mut physics, &plants, Task::Lift, seed, limits, |_, _| {})
+            rollout(physics, &plants, task, seed, limits, |_, _| {})
                 .expect("rollout")
                 .success
         })
-        .count();
-    assert!(
-        successes >= 19,
-        "scripted lift succeeded on {successes} of 20 seeds"
-    );
+        .count()
+}
 
-    // Holding the start pose for the whole time limit never lifts the cube.
-    for seed in [0, 1, 2] {
-        let (state, _) = physics.reset(Task::Lift, seed).unwrap();
-        let mut ctrl = [0.0; ACTUATORS];
-        ctrl.copy_from_slice(&state.qpos[..ACTUATORS]);
-        let mut max_reward = 0;
-        for _ in 0..Task::Lift.time_limit_steps() {
-            let s = physics
-                .step(&ctrl, &[true; ACTUATORS], STEPS_PER_CONTROL)
-                .unwrap();
-            max_reward = max_reward.max(s.reward);
-        }
-        assert!(
-            max_reward < Task::Lift.success_reward(),
-            "idle lifted on seed {seed}"
-        );
+#[test]
+fn scripted_lift_and_transfer_cube_succeed_on_at_least_19_of_20_seeds() {
+    let Some(python) = support::world_python() else {
+        return;
+    };
+    let mut physics = Physics::spawn(&python).expect("physics");
+    for task in [Task::Lift, Task::TransferCube] {
+        let n = successes(&mut physics, task);
+        assert!(n >= 19, "scripted {task} succeeded on {n} of 20 seeds");
     }
 }
 
 #[test]
-fn scripted_transfer_cube_and_insertion_are_not_claimed() {
+fn holding_the_start_pose_fails_every_task() {
+    let Some(python) = support::world_python() else {
+        return;
+    };
+    let mut physics = Physics::spawn(&python).expect("physics");
+    for task in Task::ALL {
+        for seed in [0, 1] {
+            let (state, _) = physics.reset(task, seed).unwrap();
+            let mut ctrl = [0.0; ACTUATORS];
+            ctrl.copy_from_slice(&state.qpos[..ACTUATORS]);
+            let mut max_reward = 0;
+            for _ in 0..task.time_limit_steps() {
+                let s = physics
+                    .step(&ctrl, &[true; ACTUATORS], STEPS_PER_CONTROL)
+                    .unwrap();
+                max_reward = max_reward.max(s.reward);
+            }
+            assert!(
+                max_reward < task.success_reward(),
+                "idle {task} reached {max_reward} on seed {seed}"
+            );
+        }
+    }
+}
+
+#[test]
+fn scripted_insertion_is_not_claimed() {
     let Some(python) = support::world_python() else {
         return;
     };
@@ -64,8 +76,6 @@ fn scripted_transfer_cube_and_insertion_are_not_claimed() {
     ];
     let limits = joint_limits(&arm).unwrap();
     let mut physics = Physics::spawn(&python).expect("physics");
-    for task in [Task::TransferCube, Task::Insertion] {
-        let e = rollout(&mut physics, &plants, task, 0, limits, |_, _| {}).unwrap_err();
-        assert!(e.to_string().contains("lift only"), "{e}");
-    }
+    let e = rollout(&mut physics, &plants, Task::Insertion, 0, limits, |_, _| {}).unwrap_err();
+    assert!(e.to_string().contains("no scripted policy yet"), "{e}");
 }
