@@ -16,6 +16,8 @@ use nalgebra::{
     Isometry3, Matrix3, Matrix6, Point3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6,
 };
 
+use std::collections::BTreeMap;
+
 use crate::WorldError;
 use crate::task::Task;
 
@@ -73,6 +75,12 @@ pub fn top_down(base: &Isometry3<f64>, target_world: &Point3<f64>) -> UnitQuater
         .map(|a| base.rotation.inverse_transform_vector(a))
         .max_by(|a, b| a.dot(&natural).total_cmp(&b.dot(&natural)))
         .unwrap_or(natural);
+    pointing_down_closing_along(y)
+}
+
+/// The gripper pointing down (its x along −z), its fingers closing along `y` (base frame,
+/// horizontal).
+fn pointing_down_closing_along(y: Vector3<f64>) -> UnitQuaternion<f64> {
     let x = Vector3::new(0.0, 0.0, -1.0);
     let z = x.cross(&y);
     let m = Matrix3::from_columns(&[x, y, z]);
@@ -126,8 +134,8 @@ impl Ik {
     }
 }
 
-/// How the right gripper's end-effector point sits over a cube it grasps from above: the
-/// fingertips 5 mm above the cube's centre.
+/// Where the gripper's end-effector point (its fingertips) goes on a cube it grasps from
+/// above: 4 mm below the cube's centre (from resting on the table, 2 cm up).
 const GRASP_ABOVE_CENTRE_M: f64 = -0.004;
 /// Where the cube's centre is handed over in TransferCube: between the arms, 0.2 m up.
 pub const MEET: [f64; 3] = [0.0, 0.5, 0.2];
@@ -166,25 +174,40 @@ fn pick_waypoints(cube: [f64; 3], t0: f64, lift_z: f64) -> Vec<Waypoint> {
     ]
 }
 
-/// The scripted policy of `task` for the objects at `objects` (the cube's centre).
-pub fn task_plan(task: Task, cube: [f64; 3]) -> Result<[Option<ArmPlan>; 2], WorldError> {
-    let right = |waypoints| ArmPlan {
-        base: right_base(),
-        orientation: top_down(&right_base(), &Point3::from(cube)),
+fn centre(objects: &BTreeMap<String, [f64; 7]>, body: &str) -> Result<[f64; 3], String> {
+    objects
+        .get(body)
+        .map(|p| [p[0], p[1], p[2]])
+        .ok_or_else(|| format!("the scene has no {body:?}"))
+}
+
+/// `task`'s scripted policy for the objects at their start poses (open loop), each arm's
+/// part or `None` where the arm holds its start pose.
+pub fn task_plan(
+    task: Task,
+    objects: &BTreeMap<String, [f64; 7]>,
+) -> Result<[Option<ArmPlan>; 2], WorldError> {
+    let err = |what: String| WorldError::Scripted { task, what };
+    let picker = |base: Isometry3<f64>, at: [f64; 3], waypoints| ArmPlan {
+        orientation: top_down(&base, &Point3::from(at)),
+        base,
         reach_from: 0.0,
         waypoints,
     };
     match task {
         Task::Lift => {
+            let cube = centre(objects, "box").map_err(err)?;
             let mut w = pick_waypoints(cube, 1.2, 0.18);
             let last = w[w.len() - 1];
             w.push(wp(last.t + 0.9, last.pos, 0.0));
-            Ok([None, Some(right(w))])
+            Ok([None, Some(picker(right_base(), cube, w))])
         }
         Task::TransferCube => {
-            // The right arm carries the cube to MEET (fingertips as grasped); the left comes
-            // in level from −x, fingers closing along z on the cube's top and bottom faces
-            // (the right fingers hold its ±y faces), then the right lets go and rises.
+            // The right arm carries the cube to MEET (it hangs HANG_M below the gripper);
+            // the left comes in level from −x, fingers closing along z on the cube's top and
+            // bottom faces (the right fingers hold its ±y faces), then the right lets go and
+            // rises.
+            let cube = centre(objects, "box").map_err(err)?;
             let above = [MEET[0], MEET[1], MEET[2] + HANG_M];
             let mut r = pick_waypoints(cube, 1.0, 0.18);
             r.extend([
@@ -206,12 +229,9 @@ pub fn task_plan(task: Task, cube: [f64; 3]) -> Result<[Option<ArmPlan>; 2], Wor
                     wp(7.4, tip, 0.0),
                 ],
             };
-            Ok([Some(left), Some(right(r))])
+            Ok([Some(left), Some(picker(right_base(), cube, r))])
         }
-        Task::Insertion => Err(WorldError::Scripted {
-            task,
-            what: "no scripted policy yet (lift and transfer_cube)".into(),
-        }),
+        Task::Insertion => Err(err("no scripted policy yet (lift and transfer_cube)".into())),
     }
 }
 
@@ -236,16 +256,15 @@ pub struct Script {
     pub right: Vec<[f64; 7]>,
 }
 
-/// Plans `task` for a cube at `cube` from the arms' `start` (7 each: joints, normalised
-/// gripper), at `dt` s per step.
+/// One stage's joint targets for `plans` (from [`task_plan`]) from the arms' `start` (7
+/// each: joints, normalised gripper), at `dt` s per step.
 pub fn plan(
     task: Task,
-    cube: [f64; 3],
+    plans: &[Option<ArmPlan>; 2],
     start: [[f64; 7]; 2],
     limits: [(f64, f64); 6],
     dt: f64,
 ) -> Result<Script, WorldError> {
-    let plans = task_plan(task, cube)?;
     let end = plans
         .iter()
         .flatten()
@@ -388,21 +407,13 @@ pub fn rollout(
 ) -> Result<Rollout, WorldError> {
     use crate::physics::{ACTUATORS, CONTROL_PERIOD_NS, STEPS_PER_CONTROL};
     let (state, _) = physics.reset(task, seed)?;
-    let cube = state
-        .objects
-        .values()
-        .next()
-        .map(|p| [p[0], p[1], p[2]])
-        .ok_or_else(|| WorldError::Scripted {
-            task,
-            what: "the scene has no object".into(),
-        })?;
     let start = [
         plants[0].measured(&state.qpos),
         plants[1].measured(&state.qpos),
     ];
     let dt = CONTROL_PERIOD_NS as f64 * 1e-9;
-    let script = plan(task, cube, start, limits, dt)?;
+    let plans = task_plan(task, &state.objects)?;
+    let script = plan(task, &plans, start, limits, dt)?;
     let mut ctrl = [0.0; ACTUATORS];
     let on = [true; ACTUATORS];
     let mut max_reward = 0;
