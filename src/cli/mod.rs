@@ -120,6 +120,19 @@ impl ArmArgs {
     }
 }
 
+/// When a `--duration-s` that long from now ends (`None`: never); refused unless ≥ 0.
+fn deadline_after(duration_s: Option<f64>) -> Result<Option<std::time::Instant>, CliError> {
+    match duration_s {
+        Some(s) if s.is_finite() && s >= 0.0 => Ok(Some(
+            std::time::Instant::now() + std::time::Duration::from_secs_f64(s),
+        )),
+        Some(s) => Err(CliError::Argument(format!(
+            "--duration-s must be ≥ 0, got {s}"
+        ))),
+        None => Ok(None),
+    }
+}
+
 /// Fault injection for the simulator.
 #[derive(Debug, Clone, Args)]
 struct FaultArgs {

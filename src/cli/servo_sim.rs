@@ -39,15 +39,7 @@ pub fn run(args: ServoSimArgs) -> Result<(), CliError> {
     config.return_delay = Some(return_delay_units(args.return_delay_us)?);
     config.faults = args.faults.rates()?;
     config.seed = args.faults.seed;
-    let until = match args.duration_s {
-        Some(s) if s.is_finite() && s >= 0.0 => Some(Instant::now() + Duration::from_secs_f64(s)),
-        Some(s) => {
-            return Err(CliError::Argument(format!(
-                "--duration-s must be ≥ 0, got {s}"
-            )));
-        }
-        None => None,
-    };
+    let until = super::deadline_after(args.duration_s)?;
 
     signal::install();
     let sim = serve_pty(config.clone(), args.link.as_deref()).map_err(CliError::Sim)?;

@@ -172,15 +172,7 @@ pub fn run(args: WorldArgs) -> Result<(), CliError> {
         Some(s) => parse_camera_size(s).map_err(|e| CliError::Argument(e.to_string()))?,
         None => DEFAULT_CAMERA_SIZE,
     };
-    let until = match args.duration_s {
-        Some(s) if s.is_finite() && s >= 0.0 => Some(Instant::now() + Duration::from_secs_f64(s)),
-        Some(s) => {
-            return Err(CliError::Argument(format!(
-                "--duration-s must be ≥ 0, got {s}"
-            )));
-        }
-        None => None,
-    };
+    let until = super::deadline_after(args.duration_s)?;
     let cfg = WorldConfig {
         task,
         seed: args.seed,
