@@ -137,6 +137,8 @@ fn lockstep_episode_line() -> String {
     let text = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(out.status.success(), "{text}{}", support::stderr(&out));
     assert!(text.contains("lockstep: experts on Threads"), "{text}");
+    // The world's cameras and clock channel allocate nothing on the run's threads.
+    assert!(text.contains("allocations after start 0"), "{text}");
     text.lines()
         .find(|l| l.starts_with("episode seed 3:"))
         .unwrap_or_else(|| panic!("no episode line in {text}"))

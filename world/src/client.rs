@@ -10,6 +10,9 @@ use crate::WorldError;
 use crate::server::{Advanced, FramesHeader, Hello};
 use crate::wire::{read_message, write_message};
 
+/// Bytes reserved for a reply's JSON (a frames header is under 2 KB).
+const REPLY_CAPACITY: usize = 64 << 10;
+
 /// One connection to a world.
 #[derive(Debug)]
 pub struct WorldClient {
@@ -26,7 +29,9 @@ impl WorldClient {
         })?;
         Ok(Self {
             stream,
-            buf: Vec::new(),
+            // Replies vary by a few bytes (number formatting): room for any header up front,
+            // so a camera or clock thread never grows it mid-run.
+            buf: Vec::with_capacity(REPLY_CAPACITY),
         })
     }
 
@@ -41,12 +46,7 @@ impl WorldClient {
                 "the world closed the connection".into(),
             ));
         }
-        let value: serde_json::Value =
-            serde_json::from_slice(&self.buf).map_err(|e| WorldError::Protocol(e.to_string()))?;
-        if let Some(e) = value.get("error").and_then(|e| e.as_str()) {
-            return Err(WorldError::Physics(e.to_owned()));
-        }
-        serde_json::from_value(value).map_err(|e| WorldError::Protocol(e.to_string()))
+        parse(&self.buf)
     }
 
     /// The world's task, clock, frame size, cameras, buses and time.
@@ -76,29 +76,26 @@ impl WorldClient {
     /// Like [`frames`](Self::frames), without allocating once `pixels` has its size: what
     /// a camera thread calls every frame. Returns the set's world time and number.
     pub fn frames_stamp(&mut self, pixels: &mut Vec<u8>) -> Result<(u64, u64), WorldError> {
-        #[derive(Deserialize)]
-        struct Stamp<'a> {
-            #[serde(borrow, default)]
-            error: Option<&'a str>,
-            #[serde(default)]
-            time_ns: u64,
-            #[serde(default)]
-            seq: u64,
-            #[serde(default)]
-            bytes: usize,
-        }
         write_message(&mut self.stream, br#"{"op":"frames"}"#).map_err(WorldError::Io)?;
         if !read_message(&mut self.stream, &mut self.buf).map_err(WorldError::Io)? {
             return Err(WorldError::Protocol(
                 "the world closed the connection".into(),
             ));
         }
-        let stamp: Stamp<'_> =
-            serde_json::from_slice(&self.buf).map_err(|e| WorldError::Protocol(e.to_string()))?;
-        if let Some(e) = stamp.error {
-            return Err(WorldError::Physics(e.to_owned()));
-        }
-        let (time_ns, seq, bytes) = (stamp.time_ns, stamp.seq, stamp.bytes);
+        // The three numbers are read off the header without a JSON parser (which allocates
+        // a little per call); anything else, an error reply included, takes the full parse.
+        let stamp = (
+            top_level_u64(&self.buf, b"time_ns"),
+            top_level_u64(&self.buf, b"seq"),
+            top_level_u64(&self.buf, b"bytes"),
+        );
+        let (time_ns, seq, bytes) = match stamp {
+            (Some(t), Some(q), Some(b)) => (t, q, b as usize),
+            _ => {
+                let h: FramesHeader = parse(&self.buf)?;
+                (h.time_ns, h.seq, h.bytes)
+            }
+        };
         if !read_message(&mut self.stream, pixels).map_err(WorldError::Io)? {
             return Err(WorldError::Protocol(
                 "the world closed the connection".into(),
@@ -163,5 +160,71 @@ impl WorldClient {
     /// Ends the current episode as a safety stop.
     pub fn end_episode(&mut self) -> Result<Advanced, WorldError> {
         self.call(serde_json::json!({"op": "end_episode"}))
+    }
+}
+
+/// A reply as `T`, or the world's `{"error": ...}` as an error.
+fn parse<T: for<'de> Deserialize<'de>>(buf: &[u8]) -> Result<T, WorldError> {
+    let value: serde_json::Value =
+        serde_json::from_slice(buf).map_err(|e| WorldError::Protocol(e.to_string()))?;
+    if let Some(e) = value.get("error").and_then(|e| e.as_str()) {
+        return Err(WorldError::Physics(e.to_owned()));
+    }
+    serde_json::from_value(value).map_err(|e| WorldError::Protocol(e.to_string()))
+}
+
+/// The unsigned integer of `"key":` at the top level of a compact JSON object (as the world
+/// writes it), `None` when absent or not a plain integer. Nested objects are skipped, so a
+/// camera's own fields never match.
+fn top_level_u64(json: &[u8], key: &[u8]) -> Option<u64> {
+    let mut depth = 0usize;
+    let mut in_string = false;
+    let mut i = 0;
+    while i < json.len() {
+        let c = json[i];
+        if in_string {
+            match c {
+                b'\\' => i += 1,
+                b'"' => in_string = false,
+                _ => {}
+            }
+        } else {
+            match c {
+                b'{' | b'[' => depth += 1,
+                b'}' | b']' => depth = depth.saturating_sub(1),
+                b'"' => {
+                    let name = json.get(i + 1..i + 1 + key.len())?;
+                    if depth == 1
+                        && name == key
+                        && json.get(i + 1 + key.len()..i + 3 + key.len()) == Some(&b"\":"[..])
+                    {
+                        let digits = &json[i + 3 + key.len()..];
+                        let n = digits.iter().take_while(|d| d.is_ascii_digit()).count();
+                        return std::str::from_utf8(&digits[..n]).ok()?.parse().ok();
+                    }
+                    in_string = true;
+                }
+                _ => {}
+            }
+        }
+        i += 1;
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn top_level_numbers_are_read_and_nested_ones_are_not() {
+        let header =
+            br#"{"time_ns":20000000,"seq":7,"cameras":[{"name":"seq","seq":99}],"bytes":230400}"#;
+        assert_eq!(top_level_u64(header, b"time_ns"), Some(20_000_000));
+        assert_eq!(top_level_u64(header, b"seq"), Some(7));
+        assert_eq!(top_level_u64(header, b"bytes"), Some(230_400));
+        assert_eq!(top_level_u64(header, b"height"), None);
+        assert_eq!(top_level_u64(br#"{"error":"x"}"#, b"seq"), None);
+        assert_eq!(top_level_u64(br#"{"seq":-1}"#, b"seq"), None);
     }
 }
