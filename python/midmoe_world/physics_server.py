@@ -16,6 +16,8 @@ Requests (`op`) and replies:
   camera after another).
 - `pose {qpos: [16], bodies: [names]}` -> puts the arms at `qpos` (kinematics only, no
   step) and returns each body's world position and rotation (`xpos`, row-major `xmat`).
+- `show {qpos_all, time}` -> puts the whole scene at `qpos_all` (objects too; kinematics
+  only) at `time`: a render-only child mirrors the stepping one this way.
 - `bye` -> the child exits.
 A bad request gets `{"error": "..."}` and the child carries on.
 """
@@ -136,6 +138,7 @@ class World:
         return {
             "time": float(d.time),
             "qpos": [float(v) for v in d.qpos[:ARM_QPOS]],
+            "qpos_all": [float(v) for v in d.qpos],
             "qvel": [float(v) for v in d.qvel[:ARM_QPOS]],
             "force": [float(v) for v in d.actuator_force],
             "reward": reward,
@@ -213,6 +216,15 @@ class World:
             out[name] = {"pos": [float(v) for v in d.xpos[b]], "xmat": [float(v) for v in d.xmat[b]]}
         return {"bodies": out}
 
+    def show(self, qpos_all, time):
+        m, d = self.model, self.data
+        if len(qpos_all) != m.nq:
+            raise ValueError(f"show needs {m.nq} qpos")
+        d.qpos[:] = qpos_all
+        d.time = time
+        mujoco.mj_forward(m, d)
+        return {"time": float(d.time)}
+
     def close_renderers(self):
         for r in self.renderers.values():
             r.close()
@@ -263,6 +275,8 @@ def main():
                 reply = world.step(req["ctrl"], req["hold"], req.get("n", 1))
             elif op == "render":
                 reply, extra = world.render(req["height"], req["width"], req["cameras"])
+            elif op == "show":
+                reply = world.show(req["qpos_all"], float(req["time"]))
             elif op == "pose":
                 reply = world.pose(req["qpos"], req["bodies"])
             elif op == "bye":

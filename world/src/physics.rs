@@ -58,6 +58,9 @@ pub struct PhysicsState {
     pub time: f64,
     /// The arms' joint positions (rad; fingers in m), gym-aloha's order, 16.
     pub qpos: Vec<f64>,
+    /// The whole scene's qpos (arms, then the objects' free joints), for a render-only
+    /// child to mirror ([`Physics::show`]).
+    pub qpos_all: Vec<f64>,
     /// Their velocities (rad/s, m/s), 16.
     pub qvel: Vec<f64>,
     /// Each actuator's force (N·m for the arm joints, N for the fingers), 16.
@@ -289,6 +292,21 @@ impl Physics {
             "op": "pose", "qpos": qpos, "bodies": bodies,
         }))?;
         Ok(reply.bodies)
+    }
+
+    /// Puts the whole scene at `qpos_all` (from another child's [`PhysicsState`]) at `time`,
+    /// by kinematics alone: a render-only child mirrors the stepping one so that rendering
+    /// never stops physics.
+    pub fn show(&mut self, qpos_all: &[f64], time: f64) -> Result<(), WorldError> {
+        #[derive(Deserialize)]
+        struct Shown {
+            #[allow(dead_code)]
+            time: f64,
+        }
+        let _: Shown = self.call(&serde_json::json!({
+            "op": "show", "qpos_all": qpos_all, "time": time,
+        }))?;
+        Ok(())
     }
 
     fn call<T: for<'de> Deserialize<'de>>(

@@ -21,7 +21,7 @@ use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -218,6 +218,7 @@ pub struct World {
     stop: Arc<AtomicBool>,
     sim: Option<JoinHandle<Result<WorldSummary, WorldError>>>,
     listener: Option<JoinHandle<()>>,
+    renderer: Option<JoinHandle<()>>,
     buses: Vec<Arc<PtySim>>,
     socket: PathBuf,
     bus_paths: Vec<PathBuf>,
@@ -269,7 +270,7 @@ impl World {
         };
         let stop = Arc::new(AtomicBool::new(false));
         let (tx, rx) = mpsc::channel();
-        let sim = Sim::new(
+        let mut sim = Sim::new(
             cfg.clone(),
             physics,
             plants,
@@ -277,6 +278,14 @@ impl World {
             state,
             hello.clone(),
         );
+        let renderer = match cfg.clock {
+            ClockMode::RealTime => {
+                let (jobs, handle) = spawn_renderer(&cfg, Arc::clone(&sim.render_ns))?;
+                sim.renderer = Some(jobs);
+                Some(handle)
+            }
+            ClockMode::Lockstep => None,
+        };
         sim.publish();
         let sim_stop = Arc::clone(&stop);
         let sim = std::thread::Builder::new()
@@ -292,6 +301,7 @@ impl World {
             stop,
             sim: Some(sim),
             listener: Some(listener),
+            renderer,
             buses,
             socket: cfg.socket,
             bus_paths,
@@ -339,6 +349,10 @@ impl World {
                 .unwrap_or_else(|_| Err(WorldError::Protocol("the world thread panicked".into()))),
             None => Err(WorldError::Protocol("the world was already stopped".into())),
         };
+        // The world thread has ended and dropped the renderer's jobs: it ends too.
+        if let Some(h) = self.renderer.take() {
+            let _ = h.join();
+        }
         if let Some(h) = self.listener.take() {
             let _ = h.join();
         }
@@ -512,6 +526,10 @@ struct Sim {
     pixels: Vec<u8>,
     frame_seq: u64,
     render_s: f64,
+    /// Real time: the render-only child's jobs (frames never stop physics there).
+    renderer: Option<Sender<RenderJob>>,
+    /// Its rendering time so far, ns.
+    render_ns: Arc<AtomicU64>,
     slipped: u64,
     hello: Hello,
 }
@@ -544,6 +562,8 @@ impl Sim {
             pixels: Vec::new(),
             frame_seq: 0,
             render_s: 0.0,
+            renderer: None,
+            render_ns: Arc::new(AtomicU64::new(0)),
             slipped: 0,
             hello,
         }
@@ -596,7 +616,8 @@ impl Sim {
             mean_render_s: if frame_sets == 0 {
                 0.0
             } else {
-                self.render_s / frame_sets as f64
+                (self.render_s + self.render_ns.load(Ordering::Relaxed) as f64 * 1e-9)
+                    / frame_sets as f64
             },
         })
     }
@@ -609,6 +630,22 @@ impl Sim {
                 h.time_ns = self.time_ns;
                 h.seed = self.episode.seed;
                 let _ = reply.send(h);
+            }
+            Request::Frames(reply) if self.renderer.is_some() => {
+                let seq = self.frame_seq;
+                self.frame_seq += 1;
+                let job = RenderJob {
+                    time_ns: self.time_ns,
+                    qpos_all: self.state.qpos_all.clone(),
+                    seq,
+                    reply,
+                };
+                if let Some(Err(mpsc::SendError(job))) = self.renderer.as_ref().map(|r| r.send(job))
+                {
+                    let _ = job
+                        .reply
+                        .send(Err("the world's renderer has stopped".into()));
+                }
             }
             Request::Frames(reply) => {
                 let result = self.render();
@@ -774,33 +811,90 @@ impl Sim {
     }
 
     fn render(&mut self) -> Result<(FramesHeader, Vec<u8>), WorldError> {
-        let (h, w) = self.cfg.camera_size;
-        let t = Instant::now();
-        let rendered = self
-            .physics
-            .render(h, w, &scene_names(), &mut self.pixels)?;
-        self.render_s += t.elapsed().as_secs_f64();
-        let cameras = rendered
-            .cameras
-            .into_iter()
-            .zip(CAMERAS)
-            .map(|(pose, (_, aloha))| FrameCamera {
-                name: aloha.to_owned(),
-                scene: pose.name,
-                fovy_deg: pose.fovy_deg,
-                pos: pose.pos,
-                xmat: pose.xmat,
-            })
-            .collect();
-        let header = FramesHeader {
-            time_ns: self.time_ns,
-            seq: self.frame_seq,
-            height: h,
-            width: w,
-            cameras,
-            bytes: self.pixels.len(),
-        };
+        let seq = self.frame_seq;
         self.frame_seq += 1;
-        Ok((header, self.pixels.clone()))
+        let (frames, took) = render_set(
+            &mut self.physics,
+            self.cfg.camera_size,
+            self.time_ns,
+            seq,
+            &mut self.pixels,
+        )?;
+        self.render_s += took;
+        Ok(frames)
     }
+}
+
+/// Renders the four cameras from `physics`'s state: the frame set and how long it took, s.
+fn render_set(
+    physics: &mut Physics,
+    (h, w): (usize, usize),
+    time_ns: u64,
+    seq: u64,
+    pixels: &mut Vec<u8>,
+) -> Result<((FramesHeader, Vec<u8>), f64), WorldError> {
+    let t = Instant::now();
+    let rendered = physics.render(h, w, &scene_names(), pixels)?;
+    let took = t.elapsed().as_secs_f64();
+    let cameras = rendered
+        .cameras
+        .into_iter()
+        .zip(CAMERAS)
+        .map(|(pose, (_, aloha))| FrameCamera {
+            name: aloha.to_owned(),
+            scene: pose.name,
+            fovy_deg: pose.fovy_deg,
+            pos: pose.pos,
+            xmat: pose.xmat,
+        })
+        .collect();
+    let header = FramesHeader {
+        time_ns,
+        seq,
+        height: h,
+        width: w,
+        cameras,
+        bytes: pixels.len(),
+    };
+    Ok(((header, pixels.clone()), took))
+}
+
+/// One frame set for the render-only child: the scene to show and who waits for it.
+struct RenderJob {
+    time_ns: u64,
+    qpos_all: Vec<f64>,
+    seq: u64,
+    reply: Sender<Result<(FramesHeader, Vec<u8>), String>>,
+}
+
+/// Real time: a second physics child that only renders, mirroring the stepping one's state
+/// for each frame set, so that rendering never stops physics. Its thread ends when the
+/// world drops the job sender.
+fn spawn_renderer(
+    cfg: &WorldConfig,
+    render_ns: Arc<AtomicU64>,
+) -> Result<(Sender<RenderJob>, JoinHandle<()>), WorldError> {
+    let mut physics = Physics::spawn(&cfg.python)?;
+    physics.reset(cfg.task, cfg.seed)?;
+    let size = cfg.camera_size;
+    let (tx, rx) = mpsc::channel::<RenderJob>();
+    let handle = std::thread::Builder::new()
+        .name("midmoe-world-render".into())
+        .spawn(move || {
+            let mut pixels = Vec::new();
+            for job in rx {
+                let result = physics
+                    .show(&job.qpos_all, job.time_ns as f64 * 1e-9)
+                    .and_then(|()| {
+                        render_set(&mut physics, size, job.time_ns, job.seq, &mut pixels)
+                    });
+                let answer = result.map(|(frames, took)| {
+                    render_ns.fetch_add((took * 1e9) as u64, Ordering::Relaxed);
+                    frames
+                });
+                let _ = job.reply.send(answer.map_err(|e| e.to_string()));
+            }
+        })
+        .map_err(WorldError::Io)?;
+    Ok((tx, handle))
 }

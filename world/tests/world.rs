@@ -232,6 +232,22 @@ fn a_real_time_world_advances_on_its_own_and_refuses_the_clock_channel() {
     assert!(t >= 100_000_000, "real time moved the world to {t} ns");
     let e = c.advance(t + 1).unwrap_err();
     assert!(e.to_string().contains("real time"), "{e}");
+    // Frames come from the render-only child, mirroring the stepping one's state.
+    let mut pixels = Vec::new();
+    let a = c.frames(&mut pixels).expect("frames");
+    let top = &pixels[..48 * 64 * 3];
+    assert!(
+        top.iter().any(|&p| p != top[0]),
+        "the top camera sees a scene"
+    );
+    let b = c.frames(&mut pixels).expect("frames");
+    assert_eq!(b.seq, a.seq + 1);
+    assert!(
+        b.time_ns >= a.time_ns && a.time_ns >= t,
+        "{} then {}",
+        a.time_ns,
+        b.time_ns
+    );
     let summary = world.stop().unwrap();
     assert_eq!(summary.episodes[0].end, EpisodeEnd::Stopped);
 }
