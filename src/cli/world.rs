@@ -172,7 +172,8 @@ pub fn run(args: WorldArgs) -> Result<(), CliError> {
         Some(s) => parse_camera_size(s).map_err(|e| CliError::Argument(e.to_string()))?,
         None => DEFAULT_CAMERA_SIZE,
     };
-    let until = super::deadline_after(args.duration_s)?;
+    // Checked now, counted once the world is up (starting its children takes seconds).
+    super::deadline_after(args.duration_s)?;
     let cfg = WorldConfig {
         task,
         seed: args.seed,
@@ -192,6 +193,7 @@ pub fn run(args: WorldArgs) -> Result<(), CliError> {
     };
     signal::install();
     let world = World::start(cfg)?;
+    let until = super::deadline_after(args.duration_s)?;
     let hello = world.hello();
     println!("left bus: {}", world.bus_paths()[0].display());
     println!("right bus: {}", world.bus_paths()[1].display());
