@@ -10,7 +10,7 @@ use super::CliError;
 
 #[derive(Debug, Args)]
 pub struct DemosArgs {
-    /// The task (lift has a scripted policy).
+    /// The task: lift, transfer_cube or insertion (each has a scripted policy).
     #[arg(long, default_value = "lift")]
     task: String,
     /// Successful demonstrations to record.

@@ -9,7 +9,8 @@
 //! *transfer_cube*: the same pick, then the right arm carries the cube to [`MEET`]; the left
 //! comes in level from −x with its fingers closing along z on the cube's top and bottom
 //! faces (the right fingers hold its ±y faces), closes, and the right lets go and rises.
-//! *insertion*: no scripted policy yet.
+//! *insertion*: each arm picks its object deep and off-centre (the left the socket, the
+//! right the peg), both lift, and the peg lines up with the socket and slides in.
 
 use models::geometry::PoeArm;
 use nalgebra::{
@@ -231,8 +232,82 @@ pub fn task_plan(
             };
             Ok([Some(left), Some(picker(right_base(), cube, r))])
         }
-        Task::Insertion => Err(err("no scripted policy yet (lift and transfer_cube)".into())),
+        Task::Insertion => {
+            // Each arm picks its object deep (fingertips 3 mm over the table, the 6 cm pads
+            // along x) off-centre, so the ends that meet stay free: the left the socket by
+            // its −x part, the right the peg by its +x half; both lift, the socket goes to
+            // SOCKET_AT, the peg lines up with it 4 cm out and slides in until its end is
+            // 3 cm inside (the pin starts at 2 cm). A deep grasp does not slip, so where
+            // each object sits in its gripper is known from the pick.
+            let peg = centre(objects, "peg").map_err(err)?;
+            let socket = centre(objects, "socket").map_err(err)?;
+            let (grab_socket, grab_peg) = (-0.02, 0.03);
+            let at_socket = [socket[0] + grab_socket, socket[1], DEEP_EE_Z];
+            let at_peg = [peg[0] + grab_peg, peg[1], DEEP_EE_Z];
+            // The objects' centres from their gripper's end-effector point.
+            let d_socket = [-grab_socket, 0.0, socket[2] - DEEP_EE_Z];
+            let d_peg = [-grab_peg, 0.0, peg[2] - DEEP_EE_Z];
+            let minus = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+            let left_meet = minus(SOCKET_AT, d_socket);
+            let mouth = SOCKET_AT[0] + HALF_LENGTH_M;
+            let line = |x: f64| minus([x, SOCKET_AT[1], SOCKET_AT[2]], d_peg);
+            let (outside, inside) = (
+                line(mouth + HALF_LENGTH_M + 0.04),
+                line(mouth + HALF_LENGTH_M - 0.03),
+            );
+            let mut l = deep_pick(at_socket, 1.0);
+            l.extend([wp(4.9, left_meet, 0.0), wp(7.8, left_meet, 0.0)]);
+            let mut r = deep_pick(at_peg, 1.0);
+            r.extend([
+                wp(4.9, outside, 0.0),
+                wp(5.2, outside, 0.0),
+                wp(6.2, inside, 0.0),
+                wp(7.8, inside, 0.0),
+            ]);
+            let across = |base: Isometry3<f64>, at: [f64; 3], waypoints| ArmPlan {
+                orientation: top_down_across_y(&base, &Point3::from(at)),
+                base,
+                reach_from: 0.0,
+                waypoints,
+            };
+            Ok([
+                Some(across(left_base(), at_socket, l)),
+                Some(across(right_base(), at_peg, r)),
+            ])
+        }
     }
+}
+
+/// Where the socket's centre is held for the insertion.
+pub const SOCKET_AT: [f64; 3] = [-0.08, 0.5, 0.22];
+/// Half the length of gym-aloha's peg and socket (both 0.12 m along x).
+const HALF_LENGTH_M: f64 = 0.06;
+/// The end-effector height of a deep pick: the fingertips reach 4.65 cm past the
+/// end-effector point (the finger meshes), so this leaves them 3 mm over the table.
+const DEEP_EE_Z: f64 = 0.0495;
+
+/// A deep pick at `at` (its z is [`DEEP_EE_Z`]) from `t0`: above, down, a dwell, close, a
+/// dwell while the fingers (slow: kp 200) close, then up to 0.25 m.
+fn deep_pick(at: [f64; 3], t0: f64) -> Vec<Waypoint> {
+    let [x, y, z] = at;
+    vec![
+        wp(t0, [x, y, 0.15], 1.0),
+        wp(t0 + 0.8, [x, y, z], 1.0),
+        wp(t0 + 1.0, [x, y, z], 1.0),
+        wp(t0 + 1.5, [x, y, z], 0.0),
+        wp(t0 + 2.1, [x, y, z], 0.0),
+        wp(t0 + 2.9, [x, y, 0.25], 0.0),
+    ]
+}
+
+/// Pointing down, the fingers closing along the world's y (the sign nearer the arm's natural
+/// one): across gym-aloha's peg and socket, which lie along x.
+fn top_down_across_y(base: &Isometry3<f64>, target_world: &Point3<f64>) -> UnitQuaternion<f64> {
+    let p = base.inverse_transform_point(target_world);
+    let yaw = p.y.atan2(p.x);
+    let natural = Vector3::new(-yaw.sin(), yaw.cos(), 0.0);
+    let y = base.rotation.inverse_transform_vector(&Vector3::y());
+    pointing_down_closing_along(if y.dot(&natural) >= 0.0 { y } else { -y })
 }
 
 /// The left gripper level, pointing along +x (towards the right arm), its fingers closing
@@ -299,8 +374,14 @@ fn arm_trajectory(
     };
     let first = *plan.waypoints.first().ok_or("no waypoints")?;
     let q0: [f64; 6] = std::array::from_fn(|i| start[i]);
-    let q_first = ik
-        .solve(&pose(first.pos), &q0)
+    // From the start pose, else from the start turned towards the target (a target near
+    // the base, off to the side, can leave damped least squares in a wrist limit).
+    let target = pose(first.pos);
+    let mut aimed = q0;
+    aimed[0] = target.translation.y.atan2(target.translation.x);
+    let q_first = [q0, aimed]
+        .iter()
+        .find_map(|seed| ik.solve(&target, seed))
         .ok_or_else(|| format!("no joint solution at {:?}", first.pos))?;
     let mut q = q_first;
     let mut out = Vec::with_capacity(steps);

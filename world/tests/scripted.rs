@@ -27,12 +27,12 @@ fn successes(physics: &mut Physics, task: Task) -> usize {
 }
 
 #[test]
-fn scripted_lift_and_transfer_cube_succeed_on_at_least_19_of_20_seeds() {
+fn every_scripted_task_succeeds_on_at_least_19_of_20_seeds() {
     let Some(python) = support::world_python() else {
         return;
     };
     let mut physics = Physics::spawn(&python).expect("physics");
-    for task in [Task::Lift, Task::TransferCube] {
+    for task in Task::ALL {
         let n = successes(&mut physics, task);
         assert!(n >= 19, "scripted {task} succeeded on {n} of 20 seeds");
     }
@@ -62,20 +62,4 @@ fn holding_the_start_pose_fails_every_task() {
             );
         }
     }
-}
-
-#[test]
-fn scripted_insertion_is_not_claimed() {
-    let Some(python) = support::world_python() else {
-        return;
-    };
-    let arm = ArmDescription::aloha_follower();
-    let plants = [
-        ArmPlant::new(&arm, 0).unwrap(),
-        ArmPlant::new(&arm, 8).unwrap(),
-    ];
-    let limits = joint_limits(&arm).unwrap();
-    let mut physics = Physics::spawn(&python).expect("physics");
-    let e = rollout(&mut physics, &plants, Task::Insertion, 0, limits, |_, _| {}).unwrap_err();
-    assert!(e.to_string().contains("no scripted policy yet"), "{e}");
 }
