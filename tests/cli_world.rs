@@ -6,23 +6,22 @@
 mod support;
 
 use std::path::PathBuf;
-use std::process::Command;
 
 use support::midmoe;
 
 fn world_python_or_skip() -> bool {
-    let python = std::env::var("MIDMOE_WORLD_PYTHON")
-        .unwrap_or_else(|_| "target/world-venv/bin/python".into());
-    let ok = Command::new(&python)
-        .args(["-c", "import mujoco, gym_aloha, dm_control"])
-        .output()
-        .is_ok_and(|o| o.status.success());
+    let python = midmoe_world::physics::choose_python(None);
+    let ok = midmoe_world::physics::has_world_packages(&python);
     assert!(
         ok || std::env::var_os("MIDMOE_REQUIRE_WORLD").is_none(),
-        "MIDMOE_REQUIRE_WORLD is set but {python} lacks mujoco, gym_aloha or dm_control"
+        "MIDMOE_REQUIRE_WORLD is set but {} lacks mujoco, gym_aloha or dm_control",
+        python.display()
     );
     if !ok {
-        eprintln!("SKIPPED: {python} lacks the world's packages (set MIDMOE_WORLD_PYTHON)");
+        eprintln!(
+            "SKIPPED: {} lacks the world's packages (set MIDMOE_WORLD_PYTHON)",
+            python.display()
+        );
     }
     ok
 }

@@ -152,6 +152,14 @@ pub fn choose_python(explicit: Option<&Path>) -> PathBuf {
     "python3".into()
 }
 
+/// Whether `python` imports what the physics child needs (mujoco, gym_aloha, dm_control).
+pub fn has_world_packages(python: &Path) -> bool {
+    Command::new(python)
+        .args(["-c", "import mujoco, gym_aloha, dm_control"])
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
 impl Physics {
     /// Starts the child with `python` and checks that it answers.
     pub fn spawn(python: &Path) -> Result<Self, WorldError> {

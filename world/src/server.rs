@@ -438,7 +438,6 @@ type Reply = Result<(Vec<u8>, Option<Vec<u8>>), String>;
 
 fn handle(req: &ClientRequest, tx: &Sender<Request>) -> Reply {
     let gone = || "the world has stopped".to_owned();
-    let json = |v: &dyn erased::Ser| v.to_json();
     match req.op.as_str() {
         "hello" => {
             let (r, rx) = mpsc::channel();
@@ -470,16 +469,9 @@ fn handle(req: &ClientRequest, tx: &Sender<Request>) -> Reply {
     }
 }
 
-mod erased {
-    /// JSON of any reply type (they all serialise infallibly).
-    pub trait Ser {
-        fn to_json(&self) -> Vec<u8>;
-    }
-    impl<T: serde::Serialize> Ser for T {
-        fn to_json(&self) -> Vec<u8> {
-            serde_json::to_vec(self).unwrap_or_default()
-        }
-    }
+/// A reply's JSON (every reply type serialises infallibly).
+fn json<T: Serialize>(v: &T) -> Vec<u8> {
+    serde_json::to_vec(v).unwrap_or_default()
 }
 
 /// The current episode's bookkeeping.

@@ -4,7 +4,6 @@
 #![allow(dead_code)]
 
 use std::path::PathBuf;
-use std::process::Command;
 
 use firmware_bridge::arm::ArmDescription;
 use firmware_bridge::sim::FaultRates;
@@ -17,11 +16,7 @@ use midmoe_world::task::Task;
 /// failure, never a skip.
 pub fn world_python() -> Option<PathBuf> {
     let python = choose_python(None);
-    let ok = Command::new(&python)
-        .args(["-c", "import mujoco, gym_aloha, dm_control"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if ok {
+    if midmoe_world::physics::has_world_packages(&python) {
         return Some(python);
     }
     assert!(
