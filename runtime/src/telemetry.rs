@@ -175,7 +175,9 @@ pub struct RunReport {
     pub encoder_ms: P3,
     /// One denoising step, ms.
     pub ddim_step_ms: P3,
-    /// Chunks taken by the control loop.
+    /// Chunks the policy published (one per inference).
+    pub chunks_published: u64,
+    /// Chunks taken by the control loop (fewer than published when two land between ticks).
     pub chunks: u64,
     /// Control ticks with no chunk covering the time (the arm holds).
     pub chunks_starved: u64,

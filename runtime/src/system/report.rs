@@ -33,6 +33,7 @@ pub(super) fn build_report(
         trunks_ms: ms(&policy.trunks_ns).into(),
         encoder_ms: ms(&policy.encoder_ns).into(),
         ddim_step_ms: ms(&policy.ddim_step_ns).into(),
+        chunks_published: policy.inferences,
         chunks: ctl.stats.chunks,
         chunks_starved: ctl.stats.starved,
         chunk_age_ms: ms(&ctl.stats.chunk_age_ns).into(),

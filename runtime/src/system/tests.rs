@@ -139,12 +139,14 @@ fn inline_experts_run_in_the_policy_thread() {
         sim.stop().unwrap();
     }
     assert!(report.chunks > 0);
+    assert!(report.chunks <= report.chunks_published);
     assert_eq!(report.experts.len(), experts);
     for (name, e) in &report.experts {
         assert!(e.runs > 0, "{name} never ran");
-        // One expert per policy cycle, in turn.
+        // One expert per policy cycle, in turn: counted against the policy's own cycles
+        // (the control loop adopts only the latest of two chunks landing between ticks).
         assert!(
-            e.runs <= report.chunks / experts as u64 + 2,
+            e.runs <= report.chunks_published / experts as u64 + 2,
             "{name}: {} runs",
             e.runs
         );
