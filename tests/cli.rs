@@ -519,10 +519,11 @@ fn inspect_and_bench_report_the_tiny_model() {
     let out = midmoe(&["inspect", "--model", "tiny"]);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{}", stderr(&out));
-    // The PyTorch reference's state dict holds 186 358 values (golden manifest).
+    // The PyTorch reference's state dict holds 186 414 values (golden manifest; 56 of
+    // them the normalisation statistics).
     assert!(
         text.lines()
-            .any(|l| l.starts_with("total") && l.ends_with("186358")),
+            .any(|l| l.starts_with("total") && l.ends_with("186414")),
         "{text}"
     );
     assert!(text.contains("arena bytes"), "{text}");

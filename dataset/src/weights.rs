@@ -83,7 +83,7 @@ impl Lambda {
 pub struct WeightsOptions {
     /// Directory of ALOHA-layout HDF5 episodes (*.hdf5, *.h5).
     pub dataset: PathBuf,
-    /// Built-in model (tiny, compact, paper) or a config TOML.
+    /// Built-in model (tiny, compact, paper, sim) or a config TOML.
     pub model: String,
     /// A safetensors checkpoint holding the experts (`experts.{j}.*`); `None`: the
     /// deterministic seeded weights.

@@ -17,8 +17,8 @@ use kernels::gpu::BackendPref;
 use models::config::ModelConfig;
 use models::geometry::{GeometryError, RigConfig};
 use models::metrics::MetricError;
+use models::policy::PolicyError;
 use models::policy::placement::PlacementError;
-use models::policy::{PolicyError, policy_spec};
 use models::weights::WeightSet;
 
 pub use report::{EvalReport, EvalTable, ExpertScore, Robustness, RunOutcome, write_json};
@@ -28,7 +28,7 @@ pub use runtime::success::DEFAULT_SUCCESS_RADIUS_M;
 /// the `midmoe eval` flags these options come from.
 #[derive(Debug, Clone)]
 pub struct EvalOptions {
-    /// Built-in model names (tiny, compact, paper) or config TOML paths, one row each.
+    /// Built-in model names (tiny, compact, paper, sim) or config TOML paths, one row each.
     pub models: Vec<String>,
     /// A safetensors checkpoint of the whole policy per model, in order; empty: the
     /// deterministic seeded weights.
@@ -325,15 +325,17 @@ fn model_setup(
             cameras,
         });
     }
-    let weights = match opts.weights.get(i) {
-        Some(path) => WeightSet::load(path).map_err(|e| EvalError::Model(e.to_string()))?,
-        None => {
-            let spec = policy_spec(&cfg).map_err(|e| EvalError::Model(e.to_string()))?;
-            WeightSet::deterministic(&spec)
-        }
-    };
+    let loaded = models::checkpoint::load(
+        Some(&opts.models[i]),
+        opts.weights.get(i).map(PathBuf::as_path),
+    )
+    .map_err(|e| EvalError::Model(with_sources(&e)))?;
+    let weights = loaded.weights;
     let weights_origin = match opts.weights.get(i) {
-        Some(path) => runtime::launch::WeightsOrigin::Checkpoint(path.clone()),
+        Some(path) if loaded.provenance.policy_trained() => {
+            runtime::launch::WeightsOrigin::Checkpoint(path.clone())
+        }
+        Some(path) => runtime::launch::WeightsOrigin::Untrained(path.clone()),
         None => runtime::launch::WeightsOrigin::Seeded,
     };
     let plots = opts.plots.as_ref().map(|dir| {
@@ -413,4 +415,16 @@ pub(crate) fn stream_seed(seed: u64, r: usize, stream: usize) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
+}
+
+/// An error and every `source()` under it, on one line.
+fn with_sources(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        text.push_str(": ");
+        text.push_str(&c.to_string());
+        cause = c.source();
+    }
+    text
 }

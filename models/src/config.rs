@@ -256,7 +256,7 @@ pub struct ModelConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     /// No built-in model has this name.
-    #[error("unknown built-in model {0:?} (built in: tiny, compact, paper)")]
+    #[error("unknown built-in model {0:?} (built in: tiny, compact, paper, sim)")]
     UnknownModel(String),
     /// The config file cannot be read.
     #[error("cannot read {path}")]
@@ -280,9 +280,13 @@ pub enum ConfigError {
     },
 }
 
+/// The model run when none is named: the embedded default of a compact robot computer.
+pub const DEFAULT_MODEL: &str = "compact";
+
 const TINY: &str = include_str!("../configs/tiny.toml");
 const COMPACT: &str = include_str!("../configs/compact.toml");
 const PAPER: &str = include_str!("../configs/paper.toml");
+const SIM: &str = include_str!("../configs/sim.toml");
 
 impl ModelConfig {
     /// A built-in config by name, or a TOML file when `name_or_path` is a path.
@@ -291,6 +295,7 @@ impl ModelConfig {
             "tiny" => Self::from_toml_str(TINY),
             "compact" => Self::from_toml_str(COMPACT),
             "paper" => Self::from_toml_str(PAPER),
+            "sim" => Self::from_toml_str(SIM),
             other if Path::new(other).exists() => Self::from_path(Path::new(other)),
             other => Err(ConfigError::UnknownModel(other.to_owned())),
         }
@@ -362,12 +367,7 @@ impl ModelConfig {
         }
         check_input("cameras", self.cameras.height, self.cameras.width)?;
         check_trunk("trunk", &self.trunk)?;
-        if self.experts.is_empty() {
-            return bad(
-                "experts",
-                "a Mid-Level MoE policy needs at least one expert".into(),
-            );
-        }
+        // No experts is allowed: the plain diffusion-policy baseline.
         for e in &self.experts {
             if e.camera >= self.cameras.count {
                 return bad(
@@ -447,6 +447,9 @@ mod tests {
         assert_eq!(paper.trunk.out_channels(), 2048);
         assert_eq!(paper.tokens_per_camera(), 15 * 20);
         assert_eq!(paper.transformer.encoder_layers, 12);
+        let sim = ModelConfig::load("sim").unwrap();
+        assert_eq!((sim.cameras.height, sim.cameras.width), (96, 128));
+        assert_eq!(sim.tokens_per_camera(), 3 * 4);
     }
 
     #[test]

@@ -68,13 +68,13 @@ mod tests {
     use super::*;
     use crate::policy::policy_spec;
 
-    /// The PyTorch reference's state dict of the tiny model holds 186 358 values.
+    /// The PyTorch reference's state dict of the tiny model holds 186 414 values (56 of them the normalisation statistics).
     #[test]
     fn the_tiny_models_parameters_and_plans() {
         let cfg = ModelConfig::load("tiny").unwrap();
         let spec = policy_spec(&cfg).unwrap();
         let params = parameters_per_module(&spec);
-        assert_eq!(params.values().sum::<usize>(), 186_358);
+        assert_eq!(params.values().sum::<usize>(), 186_414);
         assert!(params.contains_key("experts.0"), "{params:?}");
         let ws = WeightSet::deterministic(&spec);
         let costs = plan_costs(&cfg, &ws).unwrap();

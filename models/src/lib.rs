@@ -4,6 +4,7 @@
 #[cfg(feature = "gpu")]
 pub mod bench;
 pub mod calibration;
+pub mod checkpoint;
 pub mod config;
 pub mod ddim;
 pub mod exec;
@@ -15,6 +16,7 @@ pub mod geometry;
 pub mod inspect;
 pub mod metrics;
 pub mod modules;
+pub mod normalization;
 pub mod npy;
 pub mod plan;
 pub mod policy;

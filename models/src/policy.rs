@@ -20,6 +20,7 @@ use crate::config::ModelConfig;
 use crate::ddim::{DdimError, DdimLoop, DdimScheduler, LoopError, StepOptions};
 use crate::exec::{BackendKind, Executor, RunError};
 use crate::exec_cpu::{CpuExecutor, ExecError};
+use crate::normalization::Normalization;
 use crate::plan::{InputId, Plan, TensorId};
 use crate::transformer::{BuildError, WeightSource, ZeroWeights, timestep_sinusoid};
 use crate::weights::WeightSet;
@@ -83,6 +84,9 @@ pub enum PolicyError {
     #[cfg(feature = "gpu")]
     #[error("the DDIM loop on wgpu")]
     DeviceLoop(#[from] crate::exec_gpu::DenoiseLoopError),
+    /// The checkpoint's normalisation statistics are missing or unusable.
+    #[error(transparent)]
+    Normalization(#[from] crate::normalization::NormalizationError),
     /// The operation needs the policy on the CPU (the field names it).
     #[error("{0} needs the policy on the CPU (do it before moving the policy to the device)")]
     OnDevice(&'static str),
@@ -114,6 +118,10 @@ pub struct PolicyHead {
     camera_inputs: Vec<InputId>,
     expert_inputs: Vec<InputId>,
     qpos: InputId,
+    /// Measured joints in, actions out (the checkpoint's statistics).
+    normalization: Normalization,
+    /// The normalised joint positions, reused on every observation.
+    qpos_normalised: Vec<f32>,
     /// The step plan's inputs and output, set and read on every DDIM step.
     step_io: StepIo,
     scheduler: DdimScheduler,
@@ -178,6 +186,7 @@ impl PolicyHead {
             .map(|j| obs_input(&io::expert_embed(j)))
             .collect::<Result<Vec<_>, _>>()?;
         let qpos = obs_input(io::QPOS)?;
+        let normalization = Normalization::from_source(weights, dims.qpos, dims.action)?;
         let mut scheduler = DdimScheduler::new(cfg.diffusion.scheduler.clone())?;
         scheduler.set_timesteps(cfg.diffusion.inference_steps)?;
         kernels::cpu::parallel::join(|| {}, || {}); // start the kernel helper thread now
@@ -195,6 +204,8 @@ impl PolicyHead {
             camera_inputs,
             expert_inputs,
             qpos,
+            qpos_normalised: vec![0.0; dims.qpos],
+            normalization,
             ddim: DdimLoop::new(dims.chunk * dims.action),
             sinusoid: vec![0.0; dims.d],
             options: StepOptions::default(),
@@ -384,9 +395,21 @@ impl PolicyHead {
         Ok(self.obs.set_input_id(id, data)?)
     }
 
-    /// Sets the joint positions the observation is conditioned on.
+    /// Sets the measured joint positions the observation is conditioned on (normalised
+    /// here with the checkpoint's statistics).
     pub fn set_qpos(&mut self, qpos: &[f32]) -> Result<(), PolicyError> {
-        Ok(self.obs.set_input_id(self.qpos, qpos)?)
+        if qpos.len() != self.qpos_normalised.len() {
+            // The executor names the mismatch.
+            return Ok(self.obs.set_input_id(self.qpos, qpos)?);
+        }
+        self.qpos_normalised.copy_from_slice(qpos);
+        self.normalization.qpos.normalise(&mut self.qpos_normalised);
+        Ok(self.obs.set_input_id(self.qpos, &self.qpos_normalised)?)
+    }
+
+    /// The checkpoint's normalisation statistics.
+    pub fn normalization(&self) -> &Normalization {
+        &self.normalization
     }
 
     fn nth(what: &'static str, ids: &[InputId], index: usize) -> Result<InputId, PolicyError> {
@@ -469,7 +492,8 @@ impl PolicyHead {
     }
 
     /// The DDIM loop from `sample` (the initial noise, `[chunk, action]`), in place: after
-    /// it `sample` holds the actions. Needs [`observe`](Self::observe) first.
+    /// it `sample` holds the actions in joint units (de-normalised with the checkpoint's
+    /// statistics). Needs [`observe`](Self::observe) first.
     pub fn sample(&mut self, sample: &mut [f32]) -> Result<(), PolicyError> {
         self.sample_observed(sample, |_| {})
     }
@@ -494,6 +518,7 @@ impl PolicyHead {
                 });
             }
             sample.copy_from_slice(done);
+            self.normalization.action.denormalise(sample);
             after_step(self.scheduler.timesteps().len().saturating_sub(1));
             return Ok(());
         }
@@ -509,7 +534,9 @@ impl PolicyHead {
             .map_err(|e| match e {
                 LoopError::Ddim(e) => PolicyError::Ddim(e),
                 LoopError::Model { source, .. } => source,
-            })
+            })?;
+        self.normalization.action.denormalise(sample);
+        Ok(())
     }
 }
 
@@ -571,6 +598,7 @@ pub fn policy_spec(cfg: &ModelConfig) -> Result<Vec<crate::weights::TensorSpec>,
     plans::observation(&dims, &rec, plans::Cameras::Features)?;
     plans::denoise(&dims, &rec, true)?;
     spec.extend(rec.into_spec());
+    spec.extend(Normalization::spec(dims.qpos, dims.action));
     Ok(spec)
 }
 

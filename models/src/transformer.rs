@@ -77,13 +77,16 @@ impl WeightSource for Recorder {
     }
 }
 
-/// A source of zeros of any requested shape: plans for MAC counts and arena sizes.
+/// A source of zeros of any requested shape: plans for MAC counts and arena sizes. The
+/// normalisation scales are ones (the identity), so a head built on it runs.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ZeroWeights;
 
 impl WeightSource for ZeroWeights {
-    fn get(&self, _name: &str, shape: &[usize]) -> Result<Cow<'_, [f32]>, WeightError> {
-        Ok(Cow::Owned(vec![0.0; shape.iter().product()]))
+    fn get(&self, name: &str, shape: &[usize]) -> Result<Cow<'_, [f32]>, WeightError> {
+        let is_scale = name.starts_with("normalization.") && name.ends_with(".scale");
+        let v = if is_scale { 1.0 } else { 0.0 };
+        Ok(Cow::Owned(vec![v; shape.iter().product()]))
     }
 }
 

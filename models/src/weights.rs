@@ -138,6 +138,8 @@ pub struct WeightSet {
     /// Integer BatchNorm counters (`*.num_batches_tracked`): accepted, never used.
     counters: BTreeMap<String, Vec<usize>>,
     notes: Vec<String>,
+    /// The file's `__metadata__` (string keys and values; empty when it has none).
+    metadata: BTreeMap<String, String>,
 }
 
 fn is_counter(name: &str) -> bool {
@@ -166,6 +168,11 @@ impl WeightSet {
             reason: e.to_string(),
         })?;
         let mut set = Self::new();
+        if let Ok((_, meta)) = SafeTensors::read_metadata(bytes)
+            && let Some(m) = meta.metadata()
+        {
+            set.metadata = m.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        }
         for (name, view) in st.iter() {
             let shape = view.shape().to_vec();
             let raw = view.data();
@@ -295,6 +302,11 @@ impl WeightSet {
         &self.notes
     }
 
+    /// A value of the file's metadata (`__metadata__`), e.g. `midmoe.config`.
+    pub fn metadata(&self, key: &str) -> Option<&str> {
+        self.metadata.get(key).map(String::as_str)
+    }
+
     /// Marks every tensor under `prefix` as used (e.g. torchvision's `fc.` when only the
     /// trunk is built).
     pub fn ignore_prefix(&self, prefix: &str) {
@@ -398,7 +410,14 @@ impl WeightSet {
                     })
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let data = safetensors::serialize(views, None).map_err(|e| WeightError::Corrupt {
+        // The metadata (config, provenance) travels with the tensors.
+        let metadata = (!self.metadata.is_empty()).then(|| {
+            self.metadata
+                .iter()
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect::<std::collections::HashMap<_, _>>()
+        });
+        let data = safetensors::serialize(views, metadata).map_err(|e| WeightError::Corrupt {
             source_name: path.display().to_string(),
             reason: e.to_string(),
         })?;
@@ -552,6 +571,10 @@ pub enum ParamKind {
     LnWeight,
     /// LayerNorm bias: 0.1·s.
     LnBias,
+    /// Normalisation offset (`normalization.*.offset`): 0, the identity.
+    NormOffset,
+    /// Normalisation scale (`normalization.*.scale`): 1, the identity.
+    NormScale,
     /// Plain data (test inputs): s.
     Data,
 }
@@ -566,6 +589,13 @@ pub fn kind_from_name(name: &str, shape: &[usize]) -> Option<ParamKind> {
     } else {
         ""
     };
+    if parts[0] == "normalization" {
+        match last {
+            "offset" => return Some(ParamKind::NormOffset),
+            "scale" => return Some(ParamKind::NormScale),
+            _ => {}
+        }
+    }
     match last {
         "num_batches_tracked" => return Some(ParamKind::NumBatchesTracked),
         "running_mean" => return Some(ParamKind::RunningMean),
@@ -594,8 +624,10 @@ pub fn kind_from_name(name: &str, shape: &[usize]) -> Option<ParamKind> {
 /// The deterministic values of a tensor of this kind (row-major, f64 → f32 once).
 pub fn deterministic_tensor_of_kind(name: &str, shape: &[usize], kind: ParamKind) -> Vec<f32> {
     let n: usize = shape.iter().product();
-    if kind == ParamKind::NumBatchesTracked {
-        return vec![0.0; n];
+    match kind {
+        ParamKind::NumBatchesTracked | ParamKind::NormOffset => return vec![0.0; n],
+        ParamKind::NormScale => return vec![1.0; n],
+        _ => {}
     }
     let fan_in: usize = if shape.len() > 1 {
         shape[1..].iter().product()
@@ -615,6 +647,8 @@ pub fn deterministic_tensor_of_kind(name: &str, shape: &[usize], kind: ParamKind
                 ParamKind::BnWeight | ParamKind::RunningVar => 0.5 + u,
                 ParamKind::Embed => 0.02 * s,
                 ParamKind::LnWeight => 1.0 + 0.1 * s,
+                // Constant kinds returned above.
+                ParamKind::NormOffset | ParamKind::NormScale => u,
                 ParamKind::Data | ParamKind::NumBatchesTracked => s,
             };
             v as f32

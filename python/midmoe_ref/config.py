@@ -192,13 +192,45 @@ def _trunk_from(d: dict[str, Any] | None, default: TrunkConfig) -> TrunkConfig:
                        base_width=int(d.get("base_width", default.base_width)))
 
 
+def _diffusion_from(d: dict[str, Any]) -> DiffusionConfig:
+    """`[diffusion]` in either layout: this module's flat one, or the Rust configs'
+    (models/configs/*.toml: `inference_steps` plus diffusers' own argument names under
+    `[diffusion.scheduler]`). Arguments the reference does not model keep diffusers'
+    defaults on both sides and are refused here when set otherwise."""
+    if "scheduler" not in d:
+        return DiffusionConfig(**{**dataclasses.asdict(DiffusionConfig()), **d})
+    sch = dict(d["scheduler"])
+    # diffusers' DDIMScheduler defaults, which the Rust DdimConfig shares.
+    out = dict(train_steps=int(sch.pop("num_train_timesteps", 1000)),
+               inference_steps=int(d.get("inference_steps", DiffusionConfig.inference_steps)),
+               beta_start=float(sch.pop("beta_start", 0.0001)),
+               beta_end=float(sch.pop("beta_end", 0.02)),
+               beta_schedule=sch.pop("beta_schedule", "linear"),
+               prediction_type=sch.pop("prediction_type", "epsilon"),
+               clip_sample=bool(sch.pop("clip_sample", True)),
+               clip_sample_range=float(sch.pop("clip_sample_range", 1.0)),
+               set_alpha_to_one=bool(sch.pop("set_alpha_to_one", True)),
+               steps_offset=int(sch.pop("steps_offset", 0)),
+               timestep_spacing=sch.pop("timestep_spacing", "leading"),
+               eta=float(d.get("eta", 0.0)))
+    unmodelled = {k: v for k, v in sch.items()
+                  if (k, v) not in (("thresholding", False), ("rescale_betas_zero_snr", False))}
+    if unmodelled:
+        raise ValueError(f"diffusion.scheduler: arguments the reference does not model: "
+                         f"{sorted(unmodelled)}")
+    return DiffusionConfig(**out)
+
+
 def from_dict(d: dict[str, Any]) -> PolicyConfig:
+    """A config from this module's TOML layout or the Rust configs' (models/configs/*.toml:
+    the camera trunk under `[trunk]`, mean/std under `[cameras]`, `[diffusion.scheduler]`,
+    `int8` flags, which only the Rust side uses)."""
     base = PolicyConfig()
     cams = d.get("cameras", {})
     tr = d.get("transformer", {})
     act = d.get("action", {})
-    pre = d.get("preprocess", {})
-    camera_trunk = _trunk_from(cams.get("trunk"), base.camera_trunk)
+    pre = d.get("preprocess", {}) or {k: cams[k] for k in ("mean", "std") if k in cams}
+    camera_trunk = _trunk_from(cams.get("trunk", d.get("trunk")), base.camera_trunk)
     if "experts" in d:
         experts = [ExpertConfig(kind=e["kind"], camera=int(e.get("camera", 0)),
                                 height=int(e.get("height", cams.get("height", base.height))),
@@ -207,7 +239,7 @@ def from_dict(d: dict[str, Any]) -> PolicyConfig:
                    for e in d["experts"]]
     else:
         experts = base.experts
-    diff = DiffusionConfig(**{**dataclasses.asdict(DiffusionConfig()), **d.get("diffusion", {})})
+    diff = _diffusion_from(d.get("diffusion", {}))
     cfg = PolicyConfig(
         name=d.get("name", base.name),
         n_cameras=int(cams.get("count", base.n_cameras)),

@@ -23,6 +23,8 @@ weights without any file:
         embeddings (*_embed)    0.02 * s
         LayerNorm weight        1 + 0.1 * s
         LayerNorm bias          0.1 * s
+        normalisation offset    0  (normalization.{qpos,action}.offset: the identity
+        normalisation scale     1   transform, so untrained weights keep raw units)
         plain data ("input")    s
 
 The reference implementation uses Python ints masked to 64 bits (`splitmix64_values`); a
@@ -102,7 +104,8 @@ def uniform(name: str, n: int) -> np.ndarray:
 
 # Parameter kinds understood by `make_tensor`.
 KINDS = ("weight", "bias", "bn_weight", "bn_bias", "running_mean", "running_var",
-         "num_batches_tracked", "embed", "ln_weight", "ln_bias", "data", "data_uint8")
+         "num_batches_tracked", "embed", "ln_weight", "ln_bias", "norm_offset", "norm_scale",
+         "data", "data_uint8")
 
 
 def make_tensor_f64(name: str, shape: Sequence[int], kind: str) -> np.ndarray:
@@ -134,6 +137,8 @@ def make_tensor(name: str, shape: Sequence[int], kind: str) -> np.ndarray:
     shape = tuple(int(d) for d in shape)
     if kind == "num_batches_tracked":
         return np.zeros(shape, dtype=np.int64)
+    if kind in ("norm_offset", "norm_scale"):
+        return np.full(shape, 0.0 if kind == "norm_offset" else 1.0, dtype=np.float32)
     if kind == "data_uint8":
         # uint8 test images: floor(u * 256), u in [0,1) -> 0..255.
         n = int(np.prod(shape, dtype=np.int64))
@@ -152,10 +157,13 @@ def kind_from_name(name: str, shape: Sequence[int]) -> str:
         rank>=2 weight -> bias
       * rank-1 `weight`/`bias` of a module named `bn*` or `downsample.1` -> BatchNorm
       * rank-1 `weight`/`bias` of a module named `norm*` -> LayerNorm
+      * `normalization.*.offset` / `.scale` -> norm_offset / norm_scale
     """
     parts = name.split(".")
     last = parts[-1]
     module = parts[-2] if len(parts) >= 2 else ""
+    if parts[0] == "normalization" and last in ("offset", "scale"):
+        return "norm_" + last
     if last in ("num_batches_tracked", "running_mean", "running_var"):
         return last
     if last.endswith("_embed"):
@@ -197,6 +205,9 @@ def module_kinds(module) -> dict[str, str]:
         for pname, _ in m.named_parameters(recurse=False):
             if pname.endswith("_embed"):
                 kinds[prefix + pname] = "embed"
+        if type(m).__name__ == "Affine":
+            kinds[prefix + "offset"] = "norm_offset"
+            kinds[prefix + "scale"] = "norm_scale"
     return kinds
 
 

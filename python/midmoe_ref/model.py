@@ -281,6 +281,34 @@ def decode_head(kind: str, raw: torch.Tensor) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------------------
+# Normalisation (what a checkpoint's training set measured; identity when untrained)
+# --------------------------------------------------------------------------------------
+class Affine(nn.Module):
+    """x_normalised = (x - offset) / scale, per dimension; buffers, saved with the weights."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.register_buffer("offset", torch.zeros(dim))
+        self.register_buffer("scale", torch.ones(dim))
+
+    def normalise(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.offset) / self.scale
+
+    def denormalise(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.scale + self.offset
+
+
+class Normalization(nn.Module):
+    """Joint positions in, actions out: the network sees and predicts normalised values;
+    midmoe applies the same two transforms (models::normalization)."""
+
+    def __init__(self, qpos_dim: int, action_dim: int):
+        super().__init__()
+        self.qpos = Affine(qpos_dim)
+        self.action = Affine(action_dim)
+
+
+# --------------------------------------------------------------------------------------
 # The policy
 # --------------------------------------------------------------------------------------
 class Policy(nn.Module):
@@ -296,10 +324,13 @@ class Policy(nn.Module):
         self.camera_embed = nn.Parameter(torch.zeros(cfg.n_cameras, d))
         self.proprio = MLP2(cfg.qpos_dim, d)
         self.experts = nn.ModuleList(Expert(e, d) for e in cfg.experts)
-        self.expert_type_embed = nn.Parameter(torch.zeros(len(cfg.experts), d))
+        # No experts (the plain diffusion-policy baseline): no expert tokens, M = memory.
+        if cfg.experts:
+            self.expert_type_embed = nn.Parameter(torch.zeros(len(cfg.experts), d))
         self.encoder = Encoder(d, cfg.heads, cfg.ffn, cfg.encoder_layers)
-        if cfg.fusion == "moe":
+        if cfg.fusion == "moe" and cfg.experts:
             self.fusion = MoEFusion(d, cfg.heads)
+        self.normalization = Normalization(cfg.qpos_dim, cfg.action_dim)
         self.decoder = Decoder(d, cfg.heads, cfg.ffn, cfg.decoder_layers, cfg.chunk,
                                cfg.action_dim)
 
@@ -314,8 +345,11 @@ class Policy(nn.Module):
         return {"cameras": cams, "experts": exps}
 
     def encode_all(self, cam_inputs: Sequence[torch.Tensor], expert_inputs: Sequence[torch.Tensor],
-                   qpos: torch.Tensor) -> dict[str, Any]:
-        """cam_inputs / expert_inputs: preprocessed [B, 3, H, W]; qpos [B, 14]."""
+                   qpos: torch.Tensor, expert_pooled: Sequence[torch.Tensor] | None = None
+                   ) -> dict[str, Any]:
+        """cam_inputs / expert_inputs: preprocessed [B, 3, H, W]; qpos [B, 14] (normalised).
+        `expert_pooled` ([B, C] per expert, instead of `expert_inputs`): frozen experts'
+        pooled features computed once (training), so only their `embed` runs here."""
         cfg = self.cfg
         out: dict[str, Any] = {"cam_feature": [], "cam_tokens": [], "expert": []}
         tokens = [self.proprio(qpos)[:, None, :]]                    # [B, 1, d]
@@ -328,8 +362,11 @@ class Policy(nn.Module):
             out["cam_tokens"].append(tok)
             tokens.append(tok)
         e_tokens = []
-        for j, (expert, x) in enumerate(zip(self.experts, expert_inputs)):
-            r = expert.forward_all(x)
+        for j, expert in enumerate(self.experts):
+            if expert_pooled is None:
+                r = expert.forward_all(expert_inputs[j])
+            else:
+                r = {"embed": expert.embed(expert_pooled[j])}
             out["expert"].append(r)
             e_tokens.append(r["embed"] + self.expert_type_embed[j])
         e = torch.stack(e_tokens, dim=1) if e_tokens else None         # [B, k, d]
@@ -340,7 +377,9 @@ class Policy(nn.Module):
         out["encoder_input"] = x
         memory = self.encoder(x)
         out["memory"] = memory
-        if cfg.fusion == "moe":
+        if e is None:
+            m = memory
+        elif cfg.fusion == "moe":
             fz = self.fusion.forward_all(e, memory)
             out["fusion_z"], out["fusion_f"] = fz["z"], fz["f"]
             m = torch.cat([memory, fz["f"]], dim=1)
@@ -352,9 +391,11 @@ class Policy(nn.Module):
         return out
 
     def encode_frames(self, frames: Sequence[Any], qpos) -> dict[str, Any]:
-        """uint8 HWC frames (one per camera) + qpos [14] -> everything, batch 1."""
+        """uint8 HWC frames (one per camera) + measured qpos [14] (normalised here) ->
+        everything, batch 1."""
         pre = self.preprocess_frames(frames)
         qpos = torch.as_tensor(qpos, dtype=torch.float32).reshape(1, -1)
+        qpos = self.normalization.qpos.normalise(qpos)
         out = self.encode_all([x[None] for x in pre["cameras"]],
                               [x[None] for x in pre["experts"]], qpos)
         out["cam_pre"] = pre["cameras"]
@@ -376,6 +417,12 @@ class Policy(nn.Module):
             if record is not None:
                 record.append((int(t), eps, x))
         return x
+
+    def act(self, frames: Sequence[Any], qpos, noisy: torch.Tensor, scheduler) -> torch.Tensor:
+        """Frames + measured qpos -> one chunk of actions in joint units (de-normalised),
+        from the initial noise `noisy` [1, chunk, action_dim]: what midmoe computes."""
+        m = self.encode_frames(frames, qpos)["M"]
+        return self.normalization.action.denormalise(self.sample(m, noisy, scheduler))
 
 
 def make_scheduler(cfg: PolicyConfig):

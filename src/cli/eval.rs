@@ -16,7 +16,7 @@ use super::{Backend, CliError};
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// Built-in model (tiny, compact, paper) or a config TOML; repeat for one table row per
+    /// Built-in model (tiny, compact, paper, sim) or a config TOML; repeat for one table row per
     /// model (e.g. the three fusion variants).
     #[arg(long, default_value = "compact")]
     model: Vec<String>,

@@ -245,6 +245,9 @@ pub enum CliError {
     /// The model's config.
     #[error("model")]
     Model(#[from] models::config::ConfigError),
+    /// A model with its checkpoint.
+    #[error("checkpoint")]
+    Checkpoint(#[from] models::checkpoint::CheckpointError),
     /// Building or running the policy.
     #[error("policy")]
     Policy(#[from] models::policy::PolicyError),
@@ -297,18 +300,18 @@ pub enum CliError {
     },
 }
 
-/// A built-in model or config TOML, with the checkpoint at `weights` or, without one, the
-/// deterministic seeded weights.
+/// A built-in model or config TOML (`None`: the checkpoint's own, else the default), with
+/// the checkpoint at `weights` or, without one, the deterministic seeded weights; a
+/// checkpoint trained for another model is refused.
 fn load_model(
-    model: &str,
+    model: Option<&str>,
     weights: Option<&std::path::Path>,
-) -> Result<(models::config::ModelConfig, models::weights::WeightSet), CliError> {
-    let cfg = models::config::ModelConfig::load(model)?;
-    let ws = match weights {
-        Some(path) => models::weights::WeightSet::load(path)?,
-        None => models::weights::WeightSet::deterministic(&models::policy::policy_spec(&cfg)?),
-    };
-    Ok((cfg, ws))
+) -> Result<models::checkpoint::Loaded, CliError> {
+    let loaded = models::checkpoint::load(model, weights)?;
+    if let Some(line) = loaded.provenance.summary() {
+        eprintln!("{line}");
+    }
+    Ok(loaded)
 }
 
 pub fn dispatch(cli: Cli) -> Result<(), CliError> {

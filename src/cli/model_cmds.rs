@@ -36,9 +36,10 @@ impl Backend {
 /// The model and its weights, shared by the subcommands.
 #[derive(Debug, Clone, Args)]
 pub struct ModelArgs {
-    /// Built-in model (tiny, compact, paper) or a config TOML.
-    #[arg(long, default_value = "compact")]
-    model: String,
+    /// Built-in model (tiny, compact, paper, sim) or a config TOML [default: the one the
+    /// checkpoint was trained for, else compact].
+    #[arg(long)]
+    model: Option<String>,
     /// A safetensors checkpoint (default: deterministic seeded weights).
     #[arg(long, value_name = "FILE")]
     weights: Option<PathBuf>,
@@ -46,7 +47,8 @@ pub struct ModelArgs {
 
 impl ModelArgs {
     fn load(&self) -> Result<(ModelConfig, WeightSet), CliError> {
-        super::load_model(&self.model, self.weights.as_deref())
+        let loaded = super::load_model(self.model.as_deref(), self.weights.as_deref())?;
+        Ok((loaded.config, loaded.weights))
     }
 }
 

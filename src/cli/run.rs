@@ -30,7 +30,8 @@ use super::{Backend, CliError, FaultArgs};
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
-    /// Built-in model (tiny, compact, paper) or a config TOML [default: compact].
+    /// Built-in model (tiny, compact, paper, sim) or a config TOML [default: the one the
+    /// checkpoint was trained for, else compact].
     #[arg(long)]
     model: Option<String>,
     /// A safetensors checkpoint of the whole policy (default: deterministic seeded weights).
@@ -247,11 +248,7 @@ fn system_config(args: &RunArgs, file: Option<SystemConfig>) -> Result<SystemCon
 pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>), CliError> {
     let file = read_run_file(args.config.as_deref())?;
     let system = system_config(&args, file.run)?;
-    let model = args
-        .model
-        .clone()
-        .or(file.model)
-        .unwrap_or_else(|| "compact".into());
+    let model = args.model.clone().or(file.model);
     let weights = args.weights.clone().or(file.weights);
     let calibration_file = args.calibration.clone().or(file.calibration);
     let backend = match (args.backend, &file.backend) {
@@ -338,11 +335,14 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
         allow_untrained: args.allow_untrained || file.allow_untrained.unwrap_or(false),
         record: false,
     };
+    let loaded = super::load_model(model.as_deref(), weights.as_deref())?;
     let origin = match &weights {
-        Some(path) => WeightsOrigin::Checkpoint(path.clone()),
+        Some(path) if loaded.provenance.policy_trained() => WeightsOrigin::Checkpoint(path.clone()),
+        // A stage-1 export: trained experts in an untrained policy.
+        Some(path) => WeightsOrigin::Untrained(path.clone()),
         None => WeightsOrigin::Seeded,
     };
-    // Before anything is loaded or opened.
+    // Before any device is opened.
     launch_cfg.check_weights(&origin)?;
 
     // A lockstep world sets the run's clock: every thread on it, the world stepped at each
@@ -368,7 +368,7 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
             sys.expert_schedule = runtime::system::policy_thread::ExpertSchedule::Threads;
         }
     }
-    let (cfg, ws) = super::load_model(&model, weights.as_deref())?;
+    let (cfg, ws) = (loaded.config, loaded.weights);
     let sys = &launch_cfg.system;
     let clock: Arc<dyn Clock> = match &lockstep {
         Some(c) => Arc::new(c.clone()),

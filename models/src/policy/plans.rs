@@ -195,16 +195,22 @@ pub fn observation(
         tokens.push(tok);
     }
 
-    let embeds: Vec<TensorId> = (0..dims.experts)
-        .map(|j| net.b.input(&io::expert_embed(j), &[d]))
-        .collect();
-    let raw = net.concat("experts:embeds", &embeds, d)?;
-    let type_embed = net.weight("expert_type_embed", &[dims.experts, d])?;
-    let e = net.add("expert_tokens", raw, type_embed)?;
-    net.b.output("expert_tokens", e);
-    if dims.fusion == Fusion::Early {
-        tokens.push(e);
-    }
+    // No experts (the plain diffusion-policy baseline): no expert tokens, M = memory.
+    let e = if dims.experts == 0 {
+        None
+    } else {
+        let embeds: Vec<TensorId> = (0..dims.experts)
+            .map(|j| net.b.input(&io::expert_embed(j), &[d]))
+            .collect();
+        let raw = net.concat("experts:embeds", &embeds, d)?;
+        let type_embed = net.weight("expert_type_embed", &[dims.experts, d])?;
+        let e = net.add("expert_tokens", raw, type_embed)?;
+        net.b.output("expert_tokens", e);
+        if dims.fusion == Fusion::Early {
+            tokens.push(e);
+        }
+        Some(e)
+    };
 
     let rows = dims.encoder_tokens();
     let x = net.concat("encoder_input", &tokens, d)?;
@@ -212,8 +218,9 @@ pub fn observation(
     let memory = net.encoder(x, rows, d, dims.heads, dims.ffn, dims.encoder_layers)?;
     net.b.output(io::MEMORY, memory);
 
-    let m = match dims.fusion {
-        Fusion::Moe => {
+    let m = match (dims.fusion, e) {
+        (_, None) => memory,
+        (Fusion::Moe, Some(e)) => {
             let k = dims.experts;
             let z = net.self_attn_block("fusion", "norm1", e, k, d, dims.heads)?;
             let h = net.layer_norm("fusion.norm2", z, k, d)?;
@@ -223,8 +230,8 @@ pub fn observation(
             net.b.output("fusion_f", f);
             net.concat(io::M, &[memory, f], d)?
         }
-        Fusion::Concat => net.concat(io::M, &[memory, e], d)?,
-        Fusion::Early => memory,
+        (Fusion::Concat, Some(e)) => net.concat(io::M, &[memory, e], d)?,
+        (Fusion::Early, Some(_)) => memory,
     };
     net.b.output(io::M, m);
     kv_section(&mut net, dims, m)?;

@@ -36,6 +36,16 @@ pub enum WeightsOrigin {
     Checkpoint(std::path::PathBuf),
     /// Deterministic seeded weights: untrained, never for real hardware (unless allowed).
     Seeded,
+    /// A checkpoint whose policy was not trained (it says so: stage 1's export), treated
+    /// as [`Seeded`](Self::Seeded).
+    Untrained(std::path::PathBuf),
+}
+
+impl WeightsOrigin {
+    /// Seeded weights or an untrained checkpoint.
+    pub fn is_untrained(&self) -> bool {
+        !matches!(self, Self::Checkpoint(_))
+    }
 }
 
 /// Everything about a run that is not the policy or the cameras.
@@ -61,7 +71,7 @@ impl LaunchConfig {
     /// Refuses seeded weights on a serial or CAN bus unless allowed — before any device
     /// is opened. Simulated buses take any weights.
     pub fn check_weights(&self, weights: &WeightsOrigin) -> Result<(), LaunchError> {
-        if *weights == WeightsOrigin::Seeded
+        if weights.is_untrained()
             && !self.allow_untrained
             && let Some(bus) = self.buses.iter().find(|b| b.is_hardware())
         {
@@ -98,7 +108,7 @@ pub struct FinishedRun {
 pub enum LaunchError {
     /// Seeded weights on a hardware bus without `--allow-untrained`.
     #[error(
-        "refusing to drive real arms (a {} bus) without trained weights: the policy would run on seeded random weights and move the arms at random; give --weights FILE, or --allow-untrained (allow_untrained = true in --config) to run it anyway",
+        "refusing to drive real arms (a {} bus) without trained weights: the policy would run on seeded random weights (or a checkpoint that says its policy is untrained) and move the arms at random; give --weights FILE of a trained policy, or --allow-untrained (allow_untrained = true in --config) to run it anyway",
         .0.kind()
     )]
     Untrained(BusSpec),

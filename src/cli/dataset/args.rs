@@ -72,7 +72,7 @@ pub struct WeightsArgs {
     /// Directory of ALOHA-layout HDF5 episodes (*.hdf5, *.h5).
     #[arg(long, value_name = "DIR")]
     pub dataset: PathBuf,
-    /// Built-in model (tiny, compact, paper) or a config TOML.
+    /// Built-in model (tiny, compact, paper, sim) or a config TOML.
     #[arg(long, default_value = "compact")]
     pub model: String,
     /// A safetensors checkpoint holding the experts (`experts.{j}.*`); default: the

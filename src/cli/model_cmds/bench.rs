@@ -64,7 +64,7 @@ fn threads() -> usize {
 pub fn bench(args: BenchArgs) -> Result<(), CliError> {
     if args.system {
         return bench_system(&SystemBench {
-            model: &args.model.model,
+            model: args.model.model.as_deref(),
             weights: args.model.weights.as_deref(),
             backend: args.backend,
             duration_s: args.duration.unwrap_or(DEFAULT_DURATION_S),

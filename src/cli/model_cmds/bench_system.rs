@@ -25,7 +25,7 @@ pub const DEFAULT_DURATION_S: f64 = 10.0;
 
 /// What `bench --system` needs from `midmoe bench`'s arguments.
 pub struct SystemBench<'a> {
-    pub model: &'a str,
+    pub model: Option<&'a str>,
     pub weights: Option<&'a Path>,
     pub backend: Backend,
     pub duration_s: f64,
@@ -86,15 +86,17 @@ pub fn bench_system(b: &SystemBench<'_>) -> Result<(), CliError> {
     if let Some(p) = b.png {
         check_output("--png", p)?;
     }
-    let mut words: Vec<OsString> = vec![
-        "midmoe bench --system".into(),
-        "--model".into(),
-        b.model.into(),
+    let mut words: Vec<OsString> = vec!["midmoe bench --system".into()];
+    if let Some(m) = b.model {
+        words.push("--model".into());
+        words.push(m.into());
+    }
+    words.extend::<[OsString; 4]>([
         "--duration".into(),
         b.duration_s.to_string().into(),
         "--backend".into(),
         b.backend.word().into(),
-    ];
+    ]);
     if let Some(w) = b.weights {
         words.push("--weights".into());
         words.push(w.as_os_str().to_owned());
