@@ -28,7 +28,8 @@ pub use runtime::success::DEFAULT_SUCCESS_RADIUS_M;
 /// the `midmoe eval` flags these options come from.
 #[derive(Debug, Clone)]
 pub struct EvalOptions {
-    /// Built-in model names (tiny, compact, paper, sim) or config TOML paths, one row each.
+    /// Built-in model names (tiny, compact, paper, sim) or config TOML paths, one row each;
+    /// empty: one row per checkpoint with the config it carries (or the default model).
     pub models: Vec<String>,
     /// A safetensors checkpoint of the whole policy per model, in order; empty: the
     /// deterministic seeded weights.
@@ -242,7 +243,12 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalTable, EvalError> {
             why: format!("directory {} does not exist", dir.display()),
         });
     }
-    let models = opts.models.len();
+    // No --model: one row per checkpoint with the config it carries (or the default model).
+    let models = if opts.models.is_empty() {
+        opts.weights.len().max(1)
+    } else {
+        opts.models.len()
+    };
     for (what, got) in [
         ("weights", opts.weights.len()),
         ("label", opts.labels.len()),
@@ -251,11 +257,15 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalTable, EvalError> {
             return Err(EvalError::PerModel { what, got, models });
         }
     }
-    // Every config before any run, so a typo in the last model fails at once.
-    let cfgs = opts
-        .models
-        .iter()
-        .map(|m| ModelConfig::load(m).map_err(|e| EvalError::Model(e.to_string())))
+    // Every model and checkpoint before any run, so a typo in the last one fails at once.
+    let loaded = (0..models)
+        .map(|i| {
+            models::checkpoint::load(
+                opts.models.get(i).map(String::as_str),
+                opts.weights.get(i).map(PathBuf::as_path),
+            )
+            .map_err(|e| EvalError::Model(with_sources(&e)))
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let rig = match &opts.rig {
         Some(path) => {
@@ -279,13 +289,13 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalTable, EvalError> {
         }
     }
     let mut rows = Vec::with_capacity(models);
-    for (i, cfg) in cfgs.into_iter().enumerate() {
+    for (i, l) in loaded.into_iter().enumerate() {
         let label = opts
             .labels
             .get(i)
             .cloned()
-            .unwrap_or_else(|| cfg.name.clone());
-        let setup = model_setup(opts, cfg, i, label, &rig, lambda_depth)?;
+            .unwrap_or_else(|| l.config.name.clone());
+        let setup = model_setup(opts, l, i, label, &rig, lambda_depth)?;
         rows.push(match &opts.dataset {
             Some(path) => offline_mode(&setup, path, opts.stride)?,
             None => {
@@ -306,12 +316,13 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalTable, EvalError> {
 /// when several models share the table).
 fn model_setup(
     opts: &EvalOptions,
-    cfg: ModelConfig,
+    loaded: models::checkpoint::Loaded,
     i: usize,
     label: String,
     rig: &RigConfig,
     lambda_depth: f32,
 ) -> Result<EvalSetup, EvalError> {
+    let cfg = loaded.config;
     let cameras = runtime::observe::ALOHA_CAMERA_NAMES.len();
     if let Some((j, e)) = cfg
         .experts
@@ -325,11 +336,6 @@ fn model_setup(
             cameras,
         });
     }
-    let loaded = models::checkpoint::load(
-        Some(&opts.models[i]),
-        opts.weights.get(i).map(PathBuf::as_path),
-    )
-    .map_err(|e| EvalError::Model(with_sources(&e)))?;
     let weights = loaded.weights;
     let weights_origin = match opts.weights.get(i) {
         Some(path) if loaded.provenance.policy_trained() => {
@@ -339,7 +345,7 @@ fn model_setup(
         None => runtime::launch::WeightsOrigin::Seeded,
     };
     let plots = opts.plots.as_ref().map(|dir| {
-        if opts.models.len() > 1 {
+        if opts.models.len().max(opts.weights.len()) > 1 {
             dir.join(sanitise(&label))
         } else {
             dir.clone()

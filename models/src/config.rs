@@ -242,7 +242,8 @@ pub struct ModelConfig {
     pub cameras: CameraConfig,
     /// The trunk every camera runs.
     pub trunk: TrunkConfig,
-    /// The mid-level experts, in embedding order.
+    /// The mid-level experts, in embedding order (none: the plain diffusion policy).
+    #[serde(default)]
     pub experts: Vec<ExpertConfig>,
     /// Encoder and decoder sizes.
     pub transformer: TransformerConfig,

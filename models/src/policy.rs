@@ -300,7 +300,7 @@ impl PolicyHead {
         for (&id, e) in self.expert_inputs.iter().zip(expert_embeds) {
             self.obs.set_input_id(id, e)?;
         }
-        self.obs.set_input_id(self.qpos, qpos)?;
+        self.set_qpos(qpos)?;
         self.run_observation()
     }
 

@@ -307,6 +307,11 @@ impl WeightSet {
         self.metadata.get(key).map(String::as_str)
     }
 
+    /// Sets a metadata value, written by [`save`](Self::save).
+    pub fn set_metadata(&mut self, key: &str, value: &str) {
+        self.metadata.insert(key.to_owned(), value.to_owned());
+    }
+
     /// Marks every tensor under `prefix` as used (e.g. torchvision's `fc.` when only the
     /// trunk is built).
     pub fn ignore_prefix(&self, prefix: &str) {

@@ -93,7 +93,7 @@ def noise_loss(policy: Policy, d: Stage2Data, idx, gen, augment: bool, alphas: t
 
 def run(args, cfg, config_toml: str) -> dict:
     loop.seed_everything(args.seed, args.threads)
-    if args.no_experts:
+    if args.no_experts or args.state_only:
         cfg.experts = []
     names = data.episode_files(args.dataset)
     stems = [os.path.splitext(os.path.basename(n))[0] for n in names]

@@ -17,8 +17,9 @@ use super::{Backend, CliError};
 #[derive(Debug, Args)]
 pub struct EvalArgs {
     /// Built-in model (tiny, compact, paper, sim) or a config TOML; repeat for one table row per
-    /// model (e.g. the three fusion variants).
-    #[arg(long, default_value = "compact")]
+    /// model (e.g. the three fusion variants) [default: each checkpoint's own config, else
+    /// compact].
+    #[arg(long)]
     model: Vec<String>,
     /// A safetensors checkpoint of the whole policy, one per --model in order (default:
     /// deterministic seeded weights).

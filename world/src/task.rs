@@ -45,12 +45,12 @@ impl Task {
         }
     }
 
-    /// An episode's time limit in control steps at 50 Hz (ACT's 400 steps, 8 s, for the
-    /// gym-aloha tasks; lift needs half of that).
+    /// An episode's time limit in control steps at 50 Hz: ACT's 400 steps, 8 s, for every
+    /// task (the scripted lift first touches the cube at step 191 and holds it up at
+    /// ≈ 200, so a policy that imitates it needs more than 4 s).
     pub const fn time_limit_steps(self) -> u32 {
         match self {
-            Task::Lift => 200,
-            Task::TransferCube | Task::Insertion => 400,
+            Task::Lift | Task::TransferCube | Task::Insertion => 400,
         }
     }
 

@@ -80,13 +80,17 @@ impl Warmup {
             .map(|&e| format!("{:.1}", ms(e)))
             .collect();
         let reach = self.chunk_reach_ns(self.chosen);
+        let experts = if experts.is_empty() {
+            "none".to_owned()
+        } else {
+            format!("{} ms", experts.join(", "))
+        };
         let mut lines = vec![
             format!(
-                "warm-up: policy {:.1} ms alone, {:.1} ms beside the expert threads, {:.1} ms a cycle with one expert inline; experts alone {} ms",
+                "warm-up: policy {:.1} ms alone, {:.1} ms beside the expert threads, {:.1} ms a cycle with one expert inline; experts alone {experts}",
                 ms(self.policy_alone_ns),
                 ms(self.policy_beside_threads_ns),
                 ms(self.inline_cycle_ns),
-                experts.join(", ")
             ),
             format!(
                 "experts: {} ({}); chunks every ≤ {:.0} ms (2 × {:.0} ms policy + {:.0} ms camera period) against a {:.0} ms chunk",
