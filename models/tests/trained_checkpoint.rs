@@ -164,3 +164,36 @@ fn int8_experts_stay_close_to_f32_on_held_out_recorded_frames() {
         );
     }
 }
+
+/// On wgpu (lavapipe in CI) the trained policy gives the CPU's de-normalised actions: the
+/// statistics apply on the device path too.
+#[cfg(feature = "gpu")]
+#[test]
+fn the_trained_policy_on_wgpu_equals_the_cpu() {
+    let Some(ctx) = kernels::gpu::testing::shared_arc() else {
+        return;
+    };
+    let l = load("moe");
+    let cfg = all_f32(&l.config);
+    let mut cpu = Policy::new(&cfg, &l.weights, &[], 0).unwrap();
+    let mut gpu = Policy::new(&cfg, &l.weights, &[], 0)
+        .unwrap()
+        .to_gpu(ctx)
+        .unwrap();
+    let par = dir("moe").join("parity");
+    let sets = frame_sets(&npy(&par.join("frames.npy")));
+    let qpos = npy(&par.join("qpos.npy")).to_f32().unwrap();
+    let noise = npy(&par.join("noise.npy")).to_f32().unwrap();
+    let (q, n) = (qpos.len() / sets.len(), noise.len() / sets.len());
+    let set = &sets[1];
+    let (mut a, mut b) = (noise[n..2 * n].to_vec(), noise[n..2 * n].to_vec());
+    for (p, out) in [(&mut cpu, &mut a), (&mut gpu, &mut b)] {
+        p.observe(&views(set), &qpos[q..2 * q]).unwrap();
+        p.sample(out).unwrap();
+    }
+    let worst = a
+        .iter()
+        .zip(&b)
+        .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+    assert!(worst <= 1e-3, "worst |wgpu - cpu| = {worst} rad");
+}
