@@ -201,11 +201,13 @@ def _grasp_targets(ep, world, cam, arm, lab, npy) -> np.ndarray:
     H, W = ep.images.shape[2:4]
     poses = world["cameras"][cam]["pose"]                      # [T, 7] world_from_camera
     obj = next(iter(world["objects"].values()))[:, :3]         # [T, 3] the task's object
-    # The grasp point and orientation at tc: point 0 of the trace seen from tc - stride
-    # (same camera pose when the camera is fixed; a moving camera is not supported here).
+    # The grasp point and orientation at tc: point 0 of the trace seen from tc - stride,
+    # which is the camera frame at t only for a camera that does not move.
     src = tc - stride
-    if src < 0 or not np.allclose(poses[src], poses[tc], atol=1e-9):
-        return out
+    if not np.allclose(poses, poses[:1], atol=1e-9):
+        raise moving_camera_error(ep.name, cam)
+    if src < 0:
+        return out  # touched before one trace stride had passed: no grasp target
     u, v, z = depth[src, 0]
     x_px, y_px = u * W, v * H
     g_cam = np.array([(x_px - K[0, 2]) * z / K[0, 0], (y_px - K[1, 2]) * z / K[1, 1], z])
@@ -216,6 +218,11 @@ def _grasp_targets(ep, world, cam, arm, lab, npy) -> np.ndarray:
     out[:, 3:6] = g_cam[None, :] - c_cam
     out[:, 6:10] = q[None, :]
     return out
+
+
+def moving_camera_error(name: str, cam: str) -> DataError:
+    return DataError(f"{name}: {cam} moves; grasp targets are made for a fixed camera only "
+                     f"(give the grasp expert the overhead camera)")
 
 
 def attach_weights(ep: Episode, weights_dir: str) -> None:
