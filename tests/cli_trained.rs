@@ -54,6 +54,11 @@ fn the_moe_checkpoint_runs_on_simulated_arms() {
 }
 
 #[test]
+fn the_no_experts_checkpoint_runs_on_simulated_arms() {
+    runs_on_simulated_arms_with_its_own_config("no-experts", "sim-no-experts", 0);
+}
+
+#[test]
 fn a_checkpoint_refuses_another_model() {
     let ckpt = checkpoint("moe");
     let out = midmoe(&[

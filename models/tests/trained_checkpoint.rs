@@ -92,6 +92,11 @@ fn the_moe_checkpoint_loads_with_its_config_and_statistics() {
 }
 
 #[test]
+fn the_no_experts_checkpoint_loads_with_its_config_and_statistics() {
+    loads_with_its_config_and_statistics("no-experts", 0);
+}
+
+#[test]
 fn denormalised_actions_equal_pytorch_on_held_out_recorded_frames() {
     let l = load("moe");
     let cfg = all_f32(&l.config);
