@@ -629,10 +629,8 @@ pub fn kind_from_name(name: &str, shape: &[usize]) -> Option<ParamKind> {
 /// The deterministic values of a tensor of this kind (row-major, f64 → f32 once).
 pub fn deterministic_tensor_of_kind(name: &str, shape: &[usize], kind: ParamKind) -> Vec<f32> {
     let n: usize = shape.iter().product();
-    match kind {
-        ParamKind::NumBatchesTracked | ParamKind::NormOffset => return vec![0.0; n],
-        ParamKind::NormScale => return vec![1.0; n],
-        _ => {}
+    if kind == ParamKind::NumBatchesTracked {
+        return vec![0.0; n];
     }
     let fan_in: usize = if shape.len() > 1 {
         shape[1..].iter().product()
@@ -652,8 +650,9 @@ pub fn deterministic_tensor_of_kind(name: &str, shape: &[usize], kind: ParamKind
                 ParamKind::BnWeight | ParamKind::RunningVar => 0.5 + u,
                 ParamKind::Embed => 0.02 * s,
                 ParamKind::LnWeight => 1.0 + 0.1 * s,
-                // Constant kinds returned above.
-                ParamKind::NormOffset | ParamKind::NormScale => u,
+                // The identity transform.
+                ParamKind::NormOffset => 0.0,
+                ParamKind::NormScale => 1.0,
                 ParamKind::Data | ParamKind::NumBatchesTracked => s,
             };
             v as f32
