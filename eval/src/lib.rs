@@ -264,7 +264,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalTable, EvalError> {
                 opts.models.get(i).map(String::as_str),
                 opts.weights.get(i).map(PathBuf::as_path),
             )
-            .map_err(|e| EvalError::Model(with_sources(&e)))
+            .map_err(|e| EvalError::Model(models::with_sources(&e)))
         })
         .collect::<Result<Vec<_>, _>>()?;
     let rig = match &opts.rig {
@@ -421,16 +421,4 @@ pub(crate) fn stream_seed(seed: u64, r: usize, stream: usize) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
-}
-
-/// An error and every `source()` under it, on one line.
-fn with_sources(e: &dyn std::error::Error) -> String {
-    let mut text = e.to_string();
-    let mut cause = e.source();
-    while let Some(c) = cause {
-        text.push_str(": ");
-        text.push_str(&c.to_string());
-        cause = c.source();
-    }
-    text
 }

@@ -423,17 +423,7 @@ fn check_trunk(field: &'static str, t: &TrunkConfig) -> Result<(), ConfigError> 
 mod tests {
     use super::*;
 
-    /// The error and every `source()` under it, as the binary prints them.
-    fn with_sources(e: &dyn std::error::Error) -> String {
-        let mut text = e.to_string();
-        let mut cause = e.source();
-        while let Some(c) = cause {
-            text.push_str(": ");
-            text.push_str(&c.to_string());
-            cause = c.source();
-        }
-        text
-    }
+    use crate::with_sources;
 
     #[test]
     fn builtins_load_and_match_the_issue() {

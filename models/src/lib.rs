@@ -26,3 +26,16 @@ pub mod resnet;
 pub mod transformer;
 pub mod tuning;
 pub mod weights;
+
+/// An error and every `source()` under it, on one line (`a: b: c`): for messages that
+/// carry a whole chain as text.
+pub fn with_sources(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        text.push_str(": ");
+        text.push_str(&c.to_string());
+        cause = c.source();
+    }
+    text
+}
