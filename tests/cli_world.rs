@@ -160,3 +160,142 @@ fn a_lockstep_run_in_the_world_repeats_to_the_bit() {
         "--lockstep needs --world",
     );
 }
+
+fn json(path: &std::path::Path) -> serde_json::Value {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_slice(&bytes).unwrap()
+}
+
+/// CI's short closed-loop evaluation: the committed Mid-Level MoE checkpoint lifts the cube
+/// on two seeds it lifts with margin (by step 172 of the 400 allowed, in lockstep), and
+/// seeded untrained weights on the same world do not; an evaluation run again resumes from
+/// its per-episode results instead of running them again.
+#[test]
+fn the_trained_policy_lifts_the_cube_in_closed_loop_and_untrained_weights_do_not() {
+    if !world_python_or_skip() {
+        return;
+    }
+    let dir = scratch("eval");
+    let out = dir.join("out");
+    let table = dir.join("table.json");
+    let root = env!("CARGO_MANIFEST_DIR");
+    let moe = format!("{root}/checkpoints/sim-lift/moe/policy.safetensors");
+    let trained = |json_path: &std::path::Path| {
+        midmoe(&[
+            "eval",
+            "--world",
+            "lift",
+            "--episodes",
+            "2",
+            "--seed",
+            "1000006",
+            "--realisations",
+            "0",
+            "--weights",
+            &moe,
+            "--label",
+            "moe",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+            json_path.to_str().unwrap(),
+        ])
+    };
+    let run = trained(&table);
+    let text = String::from_utf8_lossy(&run.stdout).into_owned();
+    assert!(run.status.success(), "{text}{}", support::stderr(&run));
+    let row = &json(&table)["rows"][0];
+    let world = &row["world"];
+    assert_eq!(world["successes"], 2, "{world}");
+    assert_eq!(world["episodes"], 2);
+    for ep in world["per_episode"].as_array().unwrap() {
+        assert_eq!(ep["success"], true, "{ep}");
+        assert!(
+            ep["steps"].as_u64().unwrap() < 300,
+            "lifted with margin: {ep}"
+        );
+        let record = json(std::path::Path::new(ep["record"].as_str().unwrap()));
+        assert_eq!(record["success"], true);
+        assert_eq!(
+            record["commanded"].as_array().unwrap().len() as u64,
+            ep["steps"].as_u64().unwrap()
+        );
+        // The first chunk is the chunk × 14 actions the policy published first.
+        assert_eq!(ep["first_chunk"].as_array().unwrap().len(), 20 * 14, "{ep}");
+        assert!(ep["jerk_commanded"].as_f64().unwrap() > 0.0);
+    }
+    // SS from the episodes' expert outputs in the world's cameras.
+    for e in row["experts"].as_array().unwrap() {
+        assert!(e["samples"].as_u64().unwrap() > 0, "{e}");
+        assert!(e["ss"].as_f64().is_some_and(f64::is_finite), "{e}");
+    }
+    let interval = world["wilson95"].as_array().unwrap();
+    assert!(interval[0].as_f64().unwrap() > 0.3 && interval[1].as_f64().unwrap() == 1.0);
+    assert!(text.contains("success 2/2"), "{text}");
+
+    // Again into the same --out: read back, not run again (the files stay as they were).
+    let first = out.join("moe/clean/seed_1000006.json");
+    let written = std::fs::metadata(&first).unwrap().modified().unwrap();
+    let again = dir.join("again.json");
+    let run = trained(&again);
+    assert!(run.status.success(), "{}", support::stderr(&run));
+    assert_eq!(
+        std::fs::metadata(&first).unwrap().modified().unwrap(),
+        written
+    );
+    assert_eq!(
+        json(&again)["rows"][0]["world"]["per_episode"],
+        world["per_episode"]
+    );
+    // … but not into results of other settings.
+    let other = midmoe(&[
+        "eval",
+        "--world",
+        "lift",
+        "--episodes",
+        "1",
+        "--seed",
+        "1000006",
+        "--realisations",
+        "0",
+        "--weights",
+        &moe,
+        "--label",
+        "moe",
+        "--blend",
+        "none",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    support::assert_clean_failure(&other, "other settings");
+
+    // Seeded untrained weights on the same seed: the arms never lift it.
+    let untrained = dir.join("untrained.json");
+    let run = midmoe(&[
+        "eval",
+        "--world",
+        "lift",
+        "--episodes",
+        "1",
+        "--seed",
+        "1000006",
+        "--realisations",
+        "0",
+        "--model",
+        "sim",
+        "--label",
+        "untrained",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+        untrained.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", support::stderr(&run));
+    let world = &json(&untrained)["rows"][0]["world"];
+    assert_eq!(world["successes"], 0, "{world}");
+    let ep = &world["per_episode"][0];
+    assert_eq!(ep["end"], "time_limit", "{ep}");
+    // A failure leaves a picture: a PNG strip of the experts' camera.
+    let strip = std::fs::read(ep["strip"].as_str().unwrap()).unwrap();
+    assert_eq!(&strip[..8], b"\x89PNG\r\n\x1a\n");
+}

@@ -75,8 +75,15 @@ pub(crate) fn evaluate(
         if r == 0 {
             backend = placement.to_string();
             frames = recording.ticks.len() as u64;
-            let unscored =
-                score_recording(setup, &scorer, &recording, opts, &mut tallies, &mut plots)?;
+            let keep = if setup.plots.is_some() {
+                setup.plot_frames
+            } else {
+                0
+            };
+            let (unscored, scored) = score_recording(&scorer, &recording, &mut tallies, keep)?;
+            if let Some(dir) = &setup.plots {
+                plots = plot_scored(setup, opts, &tallies, &scored, dir)?;
+            }
             notes.push(format!(
                 "closed loop: {} ticks recorded in the unperturbed run; {unscored} expert outputs not scored (their τ runs past the run's end)",
                 recording.ticks.len()
@@ -107,7 +114,7 @@ pub(crate) fn evaluate(
             performance: "task_success",
             p0,
             perturbed,
-            ri,
+            ri: Some(ri),
         },
         frames,
         episodes: outcomes.len(),
@@ -115,6 +122,7 @@ pub(crate) fn evaluate(
         runs: outcomes,
         plots,
         notes,
+        world: None,
     })
 }
 
@@ -144,6 +152,7 @@ fn one_run(
         silence_after_s: None,
         allow_untrained: false,
         record: true,
+        stop: None,
     };
     launch_cfg.system.validate().map_err(LaunchError::from)?;
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
@@ -189,16 +198,28 @@ fn measured_ticks(ticks: &TickRecorder) -> Vec<Option<usize>> {
         .collect()
 }
 
-/// SS from a run's record (module docs); returns how many outputs were not scored because
-/// their horizon ran past the end.
-fn score_recording(
-    setup: &EvalSetup,
+/// An output scored, kept for a plot.
+pub(crate) struct Scored {
+    /// The tick its horizon starts at.
+    pub tick: usize,
+    /// Which expert (index into the tallies).
+    pub expert: usize,
+    /// When its frame was captured, run clock.
+    pub obs_ns: u64,
+    pub rep: models::representation::Representation,
+    pub traces: models::metrics::ArmTraces,
+    pub adherence: Option<f32>,
+}
+
+/// SS from a run's record (module docs) into `tallies`; returns how many outputs were not
+/// scored because their horizon ran past the end, and the first `keep` scored outputs of
+/// each expert (for plots).
+pub(crate) fn score_recording(
     scorer: &Scorer<'_>,
     rec: &Recording,
-    opts: &ClosedLoopOptions,
     tallies: &mut [ExpertTally],
-    plots: &mut Vec<std::path::PathBuf>,
-) -> Result<u64, EvalError> {
+    keep: usize,
+) -> Result<(u64, Vec<Scored>), EvalError> {
     let ticks = &rec.ticks;
     let len = ticks.len();
     let horizon = scorer.horizon();
@@ -211,14 +232,14 @@ fn score_recording(
             .flatten()
             .map_or(&[][..], |m| ticks.qpos(m))
     };
-    let (h, w) = opts.camera_size;
     let mut unscored = 0;
-    for (tally, outputs) in tallies.iter_mut().zip(&rec.experts) {
-        let mut plotted = 0;
+    let mut kept = Vec::new();
+    for (e, (tally, outputs)) in tallies.iter_mut().zip(&rec.experts).enumerate() {
+        let mut kept_here = 0;
         for i in 0..outputs.len() {
-            let Some(k) = outputs
+            let Some((obs, k)) = outputs
                 .obs_time_ns(i)
-                .and_then(|t| ticks.first_at_or_after(t))
+                .and_then(|t| Some((t, ticks.first_at_or_after(t)?)))
             else {
                 unscored += 1;
                 continue;
@@ -244,42 +265,64 @@ fn score_recording(
             };
             let traces = scorer.traces(tally.camera, qpos, len, k)?;
             let outcome = scorer.adherence(&rep, &traces);
-            if plotted < setup.plot_frames
-                && let Some(dir) = &setup.plots
-                && let Some(obs) = outputs.obs_time_ns(i)
-            {
-                // Synthetic frames are a pure function of (seed, camera, time): redraw it.
-                let mut cams = aloha_synthetic_cameras(h, w, setup.seed);
-                let cam = &mut cams[setup.cfg.experts[tally.index].camera];
-                let mut rgb = vec![0u8; cam.frame_len()];
-                cam.capture(obs, &mut rgb)
-                    .map_err(|e| EvalError::Model(format!("synthetic camera: {e}")))?;
-                let file = dir.join(format!(
-                    "closed_loop_k{k:04}_e{}_{}.png",
-                    tally.index,
-                    tally.kind.name()
-                ));
-                plot_expert(&PlotRequest {
-                    path: &file,
-                    rgb: &rgb,
-                    height: h,
-                    width: w,
-                    rep: &rep,
-                    traces: &traces,
-                    adherence: outcome.as_ref().ok().copied(),
-                    title: &format!(
-                        "closed loop tick {k} e{} {}",
-                        tally.index,
-                        tally.kind.name()
-                    ),
-                })?;
-                plots.push(file);
-                plotted += 1;
-            }
             tally.record(format_args!("output {i}"), &outcome);
+            if kept_here < keep {
+                kept.push(Scored {
+                    tick: k,
+                    expert: e,
+                    obs_ns: obs,
+                    adherence: outcome.as_ref().ok().copied(),
+                    rep,
+                    traces,
+                });
+                kept_here += 1;
+            }
         }
     }
-    Ok(unscored)
+    Ok((unscored, kept))
+}
+
+/// Plots of scored outputs on the run's synthetic frames (a pure function of (seed,
+/// camera, time): redrawn here).
+fn plot_scored(
+    setup: &EvalSetup,
+    opts: &ClosedLoopOptions,
+    tallies: &[ExpertTally],
+    scored: &[Scored],
+    dir: &std::path::Path,
+) -> Result<Vec<std::path::PathBuf>, EvalError> {
+    let (h, w) = opts.camera_size;
+    let mut files = Vec::new();
+    for s in scored {
+        let tally = &tallies[s.expert];
+        let mut cams = aloha_synthetic_cameras(h, w, setup.seed);
+        let cam = &mut cams[setup.cfg.experts[tally.index].camera];
+        let mut rgb = vec![0u8; cam.frame_len()];
+        cam.capture(s.obs_ns, &mut rgb)
+            .map_err(|e| EvalError::Model(format!("synthetic camera: {e}")))?;
+        let k = s.tick;
+        let file = dir.join(format!(
+            "closed_loop_k{k:04}_e{}_{}.png",
+            tally.index,
+            tally.kind.name()
+        ));
+        plot_expert(&PlotRequest {
+            path: &file,
+            rgb: &rgb,
+            height: h,
+            width: w,
+            rep: &s.rep,
+            traces: &s.traces,
+            adherence: s.adherence,
+            title: &format!(
+                "closed loop tick {k} e{} {}",
+                tally.index,
+                tally.kind.name()
+            ),
+        })?;
+        files.push(file);
+    }
+    Ok(files)
 }
 
 #[cfg(test)]

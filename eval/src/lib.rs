@@ -9,7 +9,9 @@ mod offline;
 mod plots;
 mod report;
 mod score;
+mod strip;
 mod success;
+mod world_loop;
 
 use std::path::PathBuf;
 
@@ -23,6 +25,10 @@ use models::weights::WeightSet;
 
 pub use report::{EvalReport, EvalTable, ExpertScore, Robustness, RunOutcome, write_json};
 pub use runtime::success::DEFAULT_SUCCESS_RADIUS_M;
+pub use success::wilson_interval;
+pub use world_loop::{
+    EpisodeResult, PerturbedRate, SMOOTHING_TAPS, WorldEval, WorldResult, rms_jerk,
+};
 
 /// What to evaluate and how: one table row per entry of `models`. The error messages name
 /// the `midmoe eval` flags these options come from.
@@ -72,6 +78,8 @@ pub struct EvalOptions {
     pub plot_frames: usize,
     /// The table's row labels, one per model; empty: the models' names.
     pub labels: Vec<String>,
+    /// Closed loop in the simulated world instead of the simulated bus.
+    pub world: Option<WorldEval>,
 }
 
 /// Why an evaluation could not run.
@@ -80,8 +88,8 @@ pub enum EvalError {
     /// σ is negative or not finite.
     #[error("--sigma must be a finite number ≥ 0, got {0}")]
     Sigma(f64),
-    /// No noise realisation asked for.
-    #[error("--realisations must be at least 1")]
+    /// No noise realisation asked for (outside the world).
+    #[error("--realisations must be at least 1 (0 only with --world: no perturbed episodes)")]
     NoRealisations,
     /// A count (named by its flag) that must be at least 1 is 0.
     #[error("--{0} must be at least 1")]
@@ -181,6 +189,9 @@ pub enum EvalError {
         /// What went wrong.
         why: String,
     },
+    /// The simulated world failed in the episode of this seed.
+    #[error("world, episode seed {0}")]
+    World(u64, #[source] Box<midmoe_world::WorldError>),
     /// Offline evaluation was asked of a build without the `hdf5` feature.
     #[error(
         "--dataset: this midmoe was built without HDF5 support (build with --features hdf5; needs libhdf5-dev)"
@@ -212,7 +223,8 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalTable, EvalError> {
     if !(opts.sigma.is_finite() && opts.sigma >= 0.0) {
         return Err(EvalError::Sigma(opts.sigma));
     }
-    if opts.realisations == 0 {
+    // In the world, no realisation means no perturbed episodes (and no RI).
+    if opts.realisations == 0 && opts.world.is_none() {
         return Err(EvalError::NoRealisations);
     }
     if opts.stride == 0 {
@@ -267,6 +279,13 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalTable, EvalError> {
             .map_err(|e| EvalError::Model(models::with_sources(&e)))
         })
         .collect::<Result<Vec<_>, _>>()?;
+    if let Some(w) = &opts.world {
+        for (l, path) in loaded.iter().zip(&w.calibration) {
+            if let Some(path) = path {
+                world_loop::load_calibration(path, &l.config.name)?;
+            }
+        }
+    }
     let rig = match &opts.rig {
         Some(path) => {
             let text = std::fs::read_to_string(path).map_err(|e| EvalError::Rig {
@@ -296,9 +315,10 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalTable, EvalError> {
             .cloned()
             .unwrap_or_else(|| l.config.name.clone());
         let setup = model_setup(opts, l, i, label, &rig, lambda_depth)?;
-        rows.push(match &opts.dataset {
-            Some(path) => offline_mode(&setup, path, opts.stride)?,
-            None => {
+        rows.push(match (&opts.dataset, &opts.world) {
+            (Some(path), _) => offline_mode(&setup, path, opts.stride)?,
+            (None, Some(w)) => world_loop::evaluate(&setup, w, i)?,
+            (None, None) => {
                 let options = closed_loop::ClosedLoopOptions {
                     duration_s: opts.duration_s,
                     camera_size: opts.camera_size,
@@ -322,7 +342,11 @@ fn model_setup(
     rig: &RigConfig,
     lambda_depth: f32,
 ) -> Result<EvalSetup, EvalError> {
-    let cfg = loaded.config;
+    let cfg = if opts.world.as_ref().is_some_and(|w| w.f32) {
+        loaded.config.in_f32()
+    } else {
+        loaded.config
+    };
     let cameras = runtime::observe::ALOHA_CAMERA_NAMES.len();
     if let Some((j, e)) = cfg
         .experts

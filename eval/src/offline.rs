@@ -376,7 +376,7 @@ impl<'s> Evaluator<'s> {
                 performance: "action_error",
                 p0,
                 perturbed,
-                ri,
+                ri: Some(ri),
             },
             frames: self.frames_scored,
             episodes,
@@ -384,6 +384,7 @@ impl<'s> Evaluator<'s> {
             runs: Vec::new(),
             plots: self.plots,
             notes,
+            world: None,
         })
     }
 }

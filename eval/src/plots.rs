@@ -8,6 +8,7 @@ use std::path::Path;
 
 use glam::Vec2;
 use midmoe_plot::{Canvas, PlotError};
+use models::geometry::PinholeCamera;
 use models::metrics::ArmTraces;
 use models::representation::{Direction, Representation};
 use nalgebra::Point3;
@@ -52,7 +53,7 @@ fn draw(req: &PlotRequest<'_>) -> Result<(), PlotError> {
     let mut c = Canvas::from_rgb(req.width as u32, req.height as u32, req.rgb, scale)?;
     let (w, h) = (c.width() as f32, c.height() as f32);
     let thick = (scale as f32 * 0.75).max(1.5);
-    draw_representation(&mut c, req.rep, req.traces, thick);
+    draw_representation(&mut c, req.rep, &req.traces.camera, thick);
     for tau in req.traces.projected() {
         let pts: Vec<(f32, f32)> = tau.iter().map(|p| to_canvas(p.uv, w, h)).collect();
         c.polyline(&pts, TAU_COLOUR, thick);
@@ -88,7 +89,13 @@ fn draw(req: &PlotRequest<'_>) -> Result<(), PlotError> {
     c.save_png(req.path)
 }
 
-fn draw_representation(c: &mut Canvas, rep: &Representation, traces: &ArmTraces, thick: f32) {
+/// `rep` (normalised image coordinates; 3D parts projected by `camera`) in orange.
+pub(crate) fn draw_representation(
+    c: &mut Canvas,
+    rep: &Representation,
+    camera: &PinholeCamera,
+    thick: f32,
+) {
     let (w, h) = (c.width() as f32, c.height() as f32);
     let px = |p: Vec2| to_canvas(p, w, h);
     let col = REPRESENTATION_COLOUR;
@@ -103,8 +110,7 @@ fn draw_representation(c: &mut Canvas, rep: &Representation, traces: &ArmTraces,
         }
         Representation::Grasp(g) => {
             let project = |v: glam::Vec3| {
-                traces
-                    .camera
+                camera
                     .project_camera(&Point3::new(f64::from(v.x), f64::from(v.y), f64::from(v.z)))
                     .ok()
                     .map(|p| px(p.uv))
@@ -132,7 +138,7 @@ fn draw_representation(c: &mut Canvas, rep: &Representation, traces: &ArmTraces,
         Representation::TracePose(t) => trace(c, &t.points, None, thick),
         Representation::TraceDepth(t) => trace(c, &t.points, Some(&t.depth), thick),
         Representation::BoundingBox3D(b) => {
-            let centre = traces.camera.project_camera(&Point3::new(
+            let centre = camera.project_camera(&Point3::new(
                 f64::from(b.center.x),
                 f64::from(b.center.y),
                 f64::from(b.center.z),

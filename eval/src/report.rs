@@ -43,8 +43,9 @@ pub struct Robustness {
     pub p0: f64,
     /// P_j(σ), one per realisation.
     pub perturbed: Vec<f64>,
-    /// RI(σ) = mean_j P_j / P_0.
-    pub ri: f64,
+    /// RI(σ) = mean_j P_j / P_0; null where it is not defined (a model without experts:
+    /// nothing to perturb).
+    pub ri: Option<f64>,
 }
 
 /// One model's row: its Sensitivity Scores, its Robustness Index and how they were made.
@@ -82,6 +83,9 @@ pub struct EvalReport {
     pub plots: Vec<PathBuf>,
     /// What to read the numbers with (how P was measured, what was left out).
     pub notes: Vec<String>,
+    /// `world` mode: the success rate, every episode, jerk and where the results are.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub world: Option<crate::world_loop::WorldResult>,
 }
 
 /// One closed-loop run.
@@ -214,6 +218,9 @@ impl EvalReport {
         for s in &self.skipped_episodes {
             let _ = writeln!(out, "  skipped: {s}");
         }
+        if let Some(w) = &self.world {
+            w.describe(out);
+        }
     }
 }
 
@@ -252,7 +259,11 @@ impl EvalTable {
                             .map_or("-".to_owned(), |(_, _, c)| c.clone()),
                     );
                 }
-                line.push(format!("{:.4}", row.robustness.ri));
+                line.push(
+                    row.robustness
+                        .ri
+                        .map_or_else(|| "n/a".to_owned(), |ri| format!("{ri:.4}")),
+                );
                 line
             })
             .collect();
@@ -342,7 +353,7 @@ mod tests {
                 performance: "action_error",
                 p0: 0.5,
                 perturbed: vec![0.5],
-                ri,
+                ri: Some(ri),
             },
             frames: 1,
             episodes: 1,
@@ -350,6 +361,7 @@ mod tests {
             runs: Vec::new(),
             plots: Vec::new(),
             notes: Vec::new(),
+            world: None,
         }
     }
 

@@ -5,7 +5,7 @@
 
 use glam::Vec2;
 use models::config::{ExpertConfig, RepresentationKind};
-use models::geometry::{Horizon, RigConfig};
+use models::geometry::{CameraModels, Horizon};
 /// Decodes an expert's raw head in normalised image coordinates (the metrics' units).
 pub(crate) use models::metrics::decode_normalised as decode;
 use models::metrics::{
@@ -19,15 +19,19 @@ use super::report::ExpertScore;
 
 /// Computes τ and adherence for the experts of one model.
 pub(crate) struct Scorer<'r> {
-    rig: &'r RigConfig,
+    models: CameraModels<'r>,
     horizon: Horizon,
     lambda_depth: f32,
 }
 
 impl<'r> Scorer<'r> {
-    pub fn new(rig: &'r RigConfig, horizon_stride: usize, lambda_depth: f32) -> Self {
+    pub fn new(
+        models: impl Into<CameraModels<'r>>,
+        horizon_stride: usize,
+        lambda_depth: f32,
+    ) -> Self {
         Self {
-            rig,
+            models: models.into(),
             horizon: Horizon {
                 points: models::config::TRACE_POINTS,
                 stride: horizon_stride,
@@ -50,7 +54,7 @@ impl<'r> Scorer<'r> {
         t: usize,
     ) -> Result<ArmTraces, EvalError> {
         Ok(ArmTraces::new(
-            self.rig,
+            self.models,
             camera,
             qpos,
             len,
@@ -106,6 +110,16 @@ impl ExpertTally {
     /// Counts a frame left out before it was measured; `why` says where and why.
     pub fn skip(&mut self, why: String) {
         self.tally.skip(why);
+    }
+
+    /// The adherence so far.
+    pub fn tally(&self) -> &AdherenceTally {
+        &self.tally
+    }
+
+    /// Adds another run's adherence of the same expert.
+    pub fn merge(&mut self, other: &AdherenceTally) {
+        self.tally.merge(other);
     }
 
     pub fn finish(&self) -> ExpertScore {

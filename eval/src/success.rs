@@ -50,3 +50,46 @@ pub(crate) fn judge(
         safety_interventions: report.safety_interventions,
     })
 }
+
+/// The 95% Wilson score interval of a success rate of `successes` in `n` trials (z = 1.96);
+/// `[0, 1]` for no trials.
+pub fn wilson_interval(successes: usize, n: usize) -> [f64; 2] {
+    const Z: f64 = 1.959_963_984_540_054;
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let (k, n) = (successes.min(n) as f64, n as f64);
+    let p = k / n;
+    let z2 = Z * Z;
+    let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
+    let half = Z / (1.0 + z2 / n) * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::wilson_interval;
+
+    #[test]
+    fn wilson_intervals_match_the_textbook_values() {
+        // statsmodels' proportion_confint(k, n, method="wilson").
+        let close =
+            |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).abs() < 1e-4 && (a[1] - b[1]).abs() < 1e-4;
+        assert!(
+            close(wilson_interval(40, 50), [0.669_6, 0.887_6]),
+            "{:?}",
+            wilson_interval(40, 50)
+        );
+        assert!(
+            close(wilson_interval(0, 10), [0.0, 0.277_5]),
+            "{:?}",
+            wilson_interval(0, 10)
+        );
+        assert!(
+            close(wilson_interval(10, 10), [0.722_5, 1.0]),
+            "{:?}",
+            wilson_interval(10, 10)
+        );
+        assert_eq!(wilson_interval(0, 0), [0.0, 1.0]);
+    }
+}

@@ -202,12 +202,7 @@ impl Provenance {
 
 /// `cfg` without its deployment choices (int8 flags), for comparison.
 fn as_trained(cfg: &ModelConfig) -> ModelConfig {
-    let mut c = cfg.clone();
-    c.cameras.int8_trunks = false;
-    for e in &mut c.experts {
-        e.int8 = false;
-    }
-    c
+    cfg.clone().in_f32()
 }
 
 #[cfg(test)]

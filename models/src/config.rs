@@ -290,6 +290,16 @@ const PAPER: &str = include_str!("../configs/paper.toml");
 const SIM: &str = include_str!("../configs/sim.toml");
 
 impl ModelConfig {
+    /// The same model with every part in f32: no int8 trunks, no int8 experts (the
+    /// deployment choice the weights do not depend on).
+    pub fn in_f32(mut self) -> Self {
+        self.cameras.int8_trunks = false;
+        for e in &mut self.experts {
+            e.int8 = false;
+        }
+        self
+    }
+
     /// A built-in config by name, or a TOML file when `name_or_path` is a path.
     pub fn load(name_or_path: &str) -> Result<Self, ConfigError> {
         match name_or_path {

@@ -138,6 +138,20 @@ impl Canvas {
         })
     }
 
+    /// Copies `src` onto this canvas with its top-left corner at `(x, y)`, clipped.
+    pub fn paste(&mut self, src: &Canvas, x: u32, y: u32) {
+        for row in 0..src.height {
+            let ty = y + row;
+            if ty >= self.height {
+                break;
+            }
+            let cols = src.width.min(self.width.saturating_sub(x)) as usize;
+            let from = row as usize * src.width as usize * 3;
+            let to = (ty as usize * self.width as usize + x as usize) * 3;
+            self.rgb[to..to + cols * 3].copy_from_slice(&src.rgb[from..from + cols * 3]);
+        }
+    }
+
     /// Width in pixels.
     pub fn width(&self) -> u32 {
         self.width

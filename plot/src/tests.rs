@@ -326,3 +326,16 @@ fn write_atomic_replaces_the_file_whole() {
     assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn paste_copies_a_canvas_into_place_and_clips_at_the_edges() {
+    let mut dst = Canvas::new(6, 4, BG);
+    let src = Canvas::new(3, 2, RED);
+    dst.paste(&src, 1, 1);
+    let want: Vec<(u32, u32)> = (1..=2).flat_map(|y| (1..=3).map(move |x| (x, y))).collect();
+    assert_eq!(lit(&dst), want);
+    // Past the right and bottom edges: only what fits.
+    let mut dst = Canvas::new(4, 3, BG);
+    dst.paste(&src, 2, 2);
+    assert_eq!(lit(&dst), vec![(2, 2), (3, 2)]);
+}

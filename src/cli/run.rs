@@ -81,7 +81,8 @@ pub struct RunArgs {
     /// is joined the same way.
     #[arg(long)]
     lockstep: bool,
-    /// Synthetic (and --world) camera size, HEIGHTxWIDTH [default: 480x640; --world 120x160].
+    /// Synthetic (and --world) camera size, HEIGHTxWIDTH [default: 480x640; --world: the
+    /// model's].
     #[arg(long, value_name = "HxW")]
     camera_size: Option<String>,
     /// Expert rate, Hz (0: as fast as frames come) [default: 5].
@@ -108,6 +109,11 @@ pub struct RunArgs {
     /// random weights (refused otherwise).
     #[arg(long)]
     allow_untrained: bool,
+    /// The default before the world: the compact model with seeded weights on two simulated
+    /// servo buses and synthetic cameras (what a bare `midmoe run` would otherwise replace
+    /// with the world).
+    #[arg(long, conflicts_with = "world")]
+    sim_bus: bool,
     /// Fault injection: expert J stops after S seconds, `J@S`.
     #[arg(long, value_name = "J@S")]
     stall_expert: Option<String>,
@@ -161,6 +167,39 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
         println!("report: {}", path.display());
     }
     Ok(())
+}
+
+/// The committed trained checkpoint a bare `midmoe run` drives the world with.
+pub const DEFAULT_CHECKPOINT: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/checkpoints/sim-lift/moe/policy.safetensors"
+);
+
+/// A bare `midmoe run` (no world, bus, camera, model, weights or config named, no
+/// `--sim-bus`) is the main job: *lift* in the world on the first evaluation seed, in
+/// lockstep, with the committed checkpoint and its int8 ranges, the run seeded like the
+/// world (as `midmoe eval --world` seeds its episodes).
+fn with_world_default(mut args: RunArgs) -> RunArgs {
+    let named = args.world.is_some()
+        || !args.bus.is_empty()
+        || args.camera.is_some()
+        || args.model.is_some()
+        || args.weights.is_some()
+        || args.config.is_some()
+        || args.sim_bus;
+    if named {
+        return args;
+    }
+    let seed = midmoe_world::task::Task::eval_seed(0);
+    args.world = Some(format!("lift:{seed}"));
+    args.lockstep = true;
+    let weights = PathBuf::from(DEFAULT_CHECKPOINT);
+    if args.calibration.is_none() {
+        args.calibration = Some(weights.with_extension("calibration.json"));
+    }
+    args.weights = Some(weights);
+    args.run_seed.get_or_insert(seed);
+    args
 }
 
 /// One line per simulated bus.
@@ -246,6 +285,7 @@ fn system_config(args: &RunArgs, file: Option<SystemConfig>) -> Result<SystemCon
 /// The whole run (`midmoe run` and `midmoe bench --system`): everything but printing the
 /// report and writing it; also where `--report` asked the JSON to go.
 pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>), CliError> {
+    let args = with_world_default(args);
     let file = read_run_file(args.config.as_deref())?;
     let system = system_config(&args, file.run)?;
     let model = args.model.clone().or(file.model);
@@ -261,9 +301,11 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
         Some(s) => Some(super::world::WorldSpec::parse(s)?),
         None => None,
     };
+    let loaded = super::load_model(model.as_deref(), weights.as_deref())?;
     let camera_size = match args.camera_size.as_ref().or(file.camera_size.as_ref()) {
         Some(s) => parse_camera_size(s).map_err(arg_err)?,
-        None if world_spec.is_some() => super::world::DEFAULT_CAMERA_SIZE,
+        // Rendered at the size the policy takes: nothing to resize, nothing wasted.
+        None if world_spec.is_some() => (loaded.config.cameras.height, loaded.config.cameras.width),
         None => (480, 640),
     };
     let arm = match args.arm.as_ref().or(file.arm.as_ref()) {
@@ -334,8 +376,11 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
         silence_after_s: args.silence_after,
         allow_untrained: args.allow_untrained || file.allow_untrained.unwrap_or(false),
         record: false,
+        // A world's run ends with its episode.
+        stop: world
+            .as_ref()
+            .map(midmoe_world::server::World::finished_flag),
     };
-    let loaded = super::load_model(model.as_deref(), weights.as_deref())?;
     let origin = match &weights {
         Some(path) if loaded.provenance.policy_trained() => WeightsOrigin::Checkpoint(path.clone()),
         // A stage-1 export: trained experts in an untrained policy.

@@ -93,26 +93,17 @@ impl WorldSpec {
         camera_size: (usize, usize),
         lockstep: bool,
     ) -> Result<World, CliError> {
-        let socket = std::env::temp_dir().join(format!("midmoe-world-{}.sock", std::process::id()));
-        let world = World::start(WorldConfig {
-            task: self.task,
-            seed: self.seed,
-            episodes: Some(1),
-            python: choose_python(None),
+        let world = World::start(WorldConfig::one_episode(
+            self.task,
+            self.seed,
+            arm,
             camera_size,
-            clock: if lockstep {
+            if lockstep {
                 ClockMode::Lockstep
             } else {
                 ClockMode::RealTime
             },
-            arm: arm.clone(),
-            bus_links: [None, None],
-            socket,
-            records: None,
-            faults: firmware_bridge::sim::FaultRates::NONE,
-            fault_seed: self.seed,
-            return_delay: 0,
-        })?;
+        ))?;
         println!(
             "world: {} seed {} (mujoco {}, gym-aloha {}), buses {} and {}",
             self.task,
@@ -190,6 +181,7 @@ pub fn run(args: WorldArgs) -> Result<(), CliError> {
         faults: args.faults.rates()?,
         fault_seed: args.seed,
         return_delay: 0,
+        snapshot_every_ns: None,
     };
     signal::install();
     let world = World::start(cfg)?;

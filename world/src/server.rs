@@ -97,6 +97,44 @@ pub struct WorldConfig {
     pub fault_seed: u64,
     /// Return Delay Time (9) of every servo, 2 µs units.
     pub return_delay: u8,
+    /// Lockstep: keep the first frame set rendered at or after every this many ns of each
+    /// episode, handed back in its [`EpisodeSummary::snapshots`] (`None`: none kept).
+    pub snapshot_every_ns: Option<u64>,
+}
+
+impl WorldConfig {
+    /// One episode of `task` from `seed` for a client in this process: no links, no
+    /// faults, no records, on a socket of its own in the temporary directory.
+    pub fn one_episode(
+        task: Task,
+        seed: u64,
+        arm: &ArmDescription,
+        camera_size: (usize, usize),
+        clock: ClockMode,
+    ) -> Self {
+        static NEXT: AtomicU64 = AtomicU64::new(0);
+        let socket = std::env::temp_dir().join(format!(
+            "midmoe-world-{}-{}.sock",
+            std::process::id(),
+            NEXT.fetch_add(1, Ordering::Relaxed)
+        ));
+        Self {
+            task,
+            seed,
+            episodes: Some(1),
+            python: crate::physics::choose_python(None),
+            camera_size,
+            clock,
+            arm: arm.clone(),
+            bus_links: [None, None],
+            socket,
+            records: None,
+            faults: FaultRates::NONE,
+            fault_seed: seed,
+            return_delay: 0,
+            snapshot_every_ns: None,
+        }
+    }
 }
 
 /// What `hello` answers.
@@ -183,6 +221,20 @@ pub struct EpisodeSummary {
     /// FNV-1a over the bits of its commanded and measured trajectories: two episodes with
     /// the same digest moved the same, to the bit.
     pub digest: u64,
+    /// Control periods it lasted.
+    pub steps: u32,
+    /// The frame sets kept ([`WorldConfig::snapshot_every_ns`]), in time order.
+    #[serde(skip)]
+    pub snapshots: Vec<FrameSnapshot>,
+}
+
+/// A frame set kept for a person to look at later.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameSnapshot {
+    /// Its header (time, size, the cameras' poses).
+    pub header: FramesHeader,
+    /// The four frames, HWC RGB, in the header's camera order.
+    pub pixels: Vec<u8>,
 }
 
 /// What the world did.
@@ -223,6 +275,7 @@ pub struct World {
     socket: PathBuf,
     bus_paths: Vec<PathBuf>,
     hello: Hello,
+    done: Arc<AtomicBool>,
 }
 
 impl World {
@@ -287,6 +340,7 @@ impl World {
             ClockMode::Lockstep => None,
         };
         sim.publish();
+        let done = Arc::clone(&sim.done);
         let sim_stop = Arc::clone(&stop);
         let sim = std::thread::Builder::new()
             .name("midmoe-world".into())
@@ -306,6 +360,7 @@ impl World {
             socket: cfg.socket,
             bus_paths,
             hello,
+            done,
         })
     }
 
@@ -327,6 +382,13 @@ impl World {
     /// The buses' run-time controls (faults, silence, hardware errors), left then right.
     pub fn bus_controls(&self) -> Vec<SimControl> {
         self.buses.iter().map(|b| b.control().clone()).collect()
+    }
+
+    /// Set when the world's last episode ends — in lockstep before the advance that ended
+    /// it returns, so a run that stops on it (`runtime::launch::LaunchConfig::stop`) stops
+    /// on the same tick every time.
+    pub fn finished_flag(&self) -> Arc<AtomicBool> {
+        Arc::clone(&self.done)
     }
 
     /// Whether the world has finished (its episodes are done, or it failed).
@@ -524,6 +586,11 @@ struct Sim {
     render_ns: Arc<AtomicU64>,
     slipped: u64,
     hello: Hello,
+    /// The current episode's kept frame sets, and when the next is due (world time).
+    snapshots: Vec<FrameSnapshot>,
+    next_snapshot_ns: u64,
+    /// Set once the episodes are done: [`World::finished_flag`].
+    done: Arc<AtomicBool>,
 }
 
 impl Sim {
@@ -558,6 +625,9 @@ impl Sim {
             render_ns: Arc::new(AtomicU64::new(0)),
             slipped: 0,
             hello,
+            snapshots: Vec::new(),
+            next_snapshot_ns: 0,
+            done: Arc::new(AtomicBool::new(false)),
         }
     }
 
@@ -783,13 +853,17 @@ impl Sim {
             end,
             record: path,
             digest: record.trajectory_digest(),
+            steps: ep.steps,
+            snapshots: std::mem::take(&mut self.snapshots),
         });
+        self.next_snapshot_ns = self.time_ns;
         let done = self
             .cfg
             .episodes
             .is_some_and(|n| self.summaries.len() as u32 >= n);
         if done || end == EpisodeEnd::Stopped {
             self.finished = true;
+            self.done.store(true, Ordering::Release);
             return Ok(());
         }
         let seed = record.seed + 1;
@@ -813,6 +887,15 @@ impl Sim {
             &mut self.pixels,
         )?;
         self.render_s += took;
+        if let Some(every) = self.cfg.snapshot_every_ns
+            && self.time_ns >= self.next_snapshot_ns
+        {
+            self.snapshots.push(FrameSnapshot {
+                header: frames.0.clone(),
+                pixels: frames.1.clone(),
+            });
+            self.next_snapshot_ns = self.time_ns + every.max(1);
+        }
         Ok(frames)
     }
 }

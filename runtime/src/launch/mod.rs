@@ -65,6 +65,9 @@ pub struct LaunchConfig {
     pub allow_untrained: bool,
     /// Record every tick's measured joints and every expert output.
     pub record: bool,
+    /// Ends the run early when set (the world's episode is over): the run's stop flag,
+    /// shared with whoever sets it. `None`: the run ends at its duration or on Ctrl-C.
+    pub stop: Option<Arc<AtomicBool>>,
 }
 
 impl LaunchConfig {
@@ -182,7 +185,7 @@ pub fn launch(
     cfg.system.validate()?;
     let sys = &cfg.system;
     signal::install();
-    let stop = Arc::new(AtomicBool::new(false));
+    let stop = cfg.stop.clone().unwrap_or_default();
     // Started before any arm is brought up: a watcher that cannot start leaves no arm on.
     let watcher = Watcher::start(Arc::clone(&stop), cfg.silence_after_s)?;
     let arms = arms::bring_up_arms(

@@ -142,16 +142,24 @@ pub fn lockstep_clock(
     }
     let client = Mutex::new(client);
     let warned = std::sync::atomic::AtomicBool::new(false);
+    let finished = std::sync::atomic::AtomicBool::new(false);
     Ok(Some(crate::lockstep::LockstepClock::with_advance_hook(
         hello.time_ns,
         Box::new(move |t| {
             let mut c = client.lock().unwrap_or_else(|e| e.into_inner());
-            // A world that is gone leaves the buses silent: the safety layer handles that;
-            // say it once here.
-            if let Err(e) = c.advance(t)
-                && !warned.swap(true, std::sync::atomic::Ordering::Relaxed)
-            {
-                eprintln!("warning: the world's clock channel at {t} ns: {e}");
+            // A world whose episodes are done stops: the run ends with it, nothing to say.
+            // One that is gone otherwise leaves the buses silent: the safety layer handles
+            // that; say it once here.
+            if finished.load(std::sync::atomic::Ordering::Relaxed) {
+                return;
+            }
+            match c.advance(t) {
+                Ok(a) => finished.store(a.finished, std::sync::atomic::Ordering::Relaxed),
+                Err(e) => {
+                    if !warned.swap(true, std::sync::atomic::Ordering::Relaxed) {
+                        eprintln!("warning: the world's clock channel at {t} ns: {e}");
+                    }
+                }
             }
         }),
     )))

@@ -73,6 +73,9 @@ pub struct SystemConfig {
     pub perturb_sigma: f32,
     /// Seed of the policy's DDIM noise and (one stream per expert) the robustness probe's.
     pub seed: u64,
+    /// Seed of the robustness probe's noise instead of `seed`, so that runs with the same
+    /// DDIM noise can differ in the probe's alone (`midmoe eval --world`'s realisations).
+    pub probe_seed: Option<u64>,
     /// SCHED_FIFO priority of the control and bus threads (None: leave SCHED_OTHER).
     pub fifo_priority: Option<u8>,
     /// CPU the control thread is pinned to (None: the last CPU).
@@ -137,6 +140,7 @@ impl Default for SystemConfig {
             camera_hz: 50.0,
             perturb_sigma: 0.0,
             seed: 0,
+            probe_seed: None,
             fifo_priority: Some(80),
             control_cpu: None,
             mlockall: true,

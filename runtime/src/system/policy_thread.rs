@@ -15,6 +15,7 @@ use models::policy::{ExpertRunner, Frame, ObservationStage, PolicyHead, preproce
 use serde::Deserialize;
 
 use super::messages::{ChunkMsg, ExpertOutput, FrameSet, JointStateMsg};
+use super::record::ChunkRecorder;
 use super::workers::ExpertStats;
 use crate::clock::Clock;
 use crate::latency::LatencyRecorder;
@@ -151,6 +152,8 @@ pub struct PolicyWorker {
     /// Emulated latency (lockstep): a chunk is published this long after its inference
     /// began.
     pub latency_ns: u64,
+    /// Records every chunk published (closed-loop eval); `None`: nothing recorded.
+    pub record: Option<ChunkRecorder>,
 }
 
 /// What the policy thread measured, handed back when it stops.
@@ -175,6 +178,8 @@ pub struct PolicyStats {
     pub masked: Vec<u64>,
     /// What the experts run inline measured (empty on [`ExpertSchedule::Threads`]).
     pub inline_experts: Vec<ExpertStats>,
+    /// The chunks recorded, if asked for.
+    pub record: Option<ChunkRecorder>,
 }
 
 impl PolicyWorker {
@@ -221,7 +226,9 @@ impl PolicyWorker {
                 .collect(),
             masked: vec![0; k],
             inline_experts: Vec::new(),
+            record: self.record.take(),
         };
+        let mut masked_now = vec![false; k];
         // Everything the loop touches, made once.
         let cams = self.cfg.cameras.count;
         let hw = 3 * self.cfg.cameras.height * self.cfg.cameras.width;
@@ -302,6 +309,7 @@ impl PolicyWorker {
                 if age != u64::MAX {
                     stats.staleness_ns[j].record(age);
                 }
+                masked_now[j] = age > max_age;
                 let embed: &[f32] = if age > max_age {
                     stats.masked[j] += 1;
                     &zeros
@@ -333,6 +341,7 @@ impl PolicyWorker {
                     if age != u64::MAX {
                         stats.staleness_ns[j].record(age);
                     }
+                    masked_now[j] = stale;
                     let embed: &[f32] = if stale {
                         stats.masked[j] += 1;
                         &zeros
@@ -396,6 +405,9 @@ impl PolicyWorker {
             out.seq = seq;
             out.obs_time_ns = obs_time;
             self.chunks.publish();
+            if let Some(r) = &mut stats.record {
+                r.record(obs_time, clock.now_ns(), &actions, &masked_now);
+            }
             stats.inferences += 1;
             published.store(stats.inferences, Ordering::Release);
             let took = clock.now_ns().saturating_sub(began);

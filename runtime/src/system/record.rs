@@ -172,8 +172,54 @@ impl ExpertRecorder {
     }
 }
 
-/// What a recorded run hands back: the ticks and every expert's outputs, in the model's
-/// expert order.
+/// Every chunk the policy published: its actions (de-normalised, row-major `[chunk,
+/// dim]`), its observation time, and which experts' embeddings it was computed with
+/// masked (too old or missing).
+#[derive(Debug, Clone)]
+pub struct ChunkRecorder {
+    /// The actions, as one output stream.
+    pub actions: ExpertRecorder,
+    experts: usize,
+    masked: Vec<bool>,
+}
+
+impl ChunkRecorder {
+    /// Room for `capacity` chunks of `len` values with `experts` experts.
+    pub fn new(len: usize, experts: usize, capacity: usize) -> Self {
+        Self {
+            actions: ExpertRecorder::new(len, capacity),
+            experts,
+            masked: Vec::with_capacity(capacity * experts),
+        }
+    }
+
+    /// Records one chunk. Never allocates.
+    pub fn record(
+        &mut self,
+        obs_time_ns: u64,
+        published_ns: u64,
+        actions: &[f32],
+        masked: &[bool],
+    ) {
+        let before = self.actions.len();
+        self.actions.record(obs_time_ns, published_ns, actions);
+        if self.actions.len() > before {
+            for j in 0..self.experts {
+                self.masked.push(masked.get(j).copied().unwrap_or(true));
+            }
+        }
+    }
+
+    /// Chunk `i`'s masked experts; empty past the end.
+    pub fn masked(&self, i: usize) -> &[bool] {
+        self.masked
+            .get(i * self.experts..(i + 1) * self.experts)
+            .unwrap_or(&[])
+    }
+}
+
+/// What a recorded run hands back: the ticks, every expert's outputs in the model's
+/// expert order, and every chunk.
 #[derive(Debug, Clone)]
 pub struct Recording {
     /// The control period, ns.
@@ -182,6 +228,8 @@ pub struct Recording {
     pub ticks: TickRecorder,
     /// Every expert's published outputs.
     pub experts: Vec<ExpertRecorder>,
+    /// Every chunk the policy published.
+    pub chunks: Option<ChunkRecorder>,
 }
 
 #[cfg(test)]

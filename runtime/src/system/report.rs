@@ -106,6 +106,7 @@ pub(super) fn build_report(
             .iter_mut()
             .filter_map(|e| e.record.take())
             .collect(),
+        chunks: j.policy.record.take(),
     });
     (report, recording)
 }

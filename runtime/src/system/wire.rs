@@ -6,7 +6,7 @@ use models::policy::PolicyParts;
 
 use super::messages::{CameraFrame, ChunkMsg, ExpertOutput, FrameSet, JointStateMsg};
 use super::policy_thread::{ExpertSchedule, InlineExpert, NanAfter, PolicyWorker};
-use super::record::ExpertRecorder;
+use super::record::{ChunkRecorder, ExpertRecorder};
 use super::workers::{CameraWorker, ExpertWorker, StallAfter};
 use super::{EmulatedLatency, ReadyArm, SystemConfig, SystemError, check};
 use crate::chunk::{ChunkPlayer, PlayerConfig};
@@ -115,7 +115,7 @@ pub(super) fn wire(
                 0
             },
             perturb_sigma: cfg.perturb_sigma,
-            seed: expert_seed(cfg.seed, j),
+            seed: expert_seed(cfg.probe_seed.unwrap_or(cfg.seed), j),
             stall: cfg
                 .stall_expert
                 .filter(|(e, _)| *e == j)
@@ -154,6 +154,14 @@ pub(super) fn wire(
         latency_ns: cfg
             .emulated_latency
             .map_or(0, |l| EmulatedLatency::ns(l.policy_ms)),
+        // A chunk needs a new frame set: at most one per camera frame.
+        record: record.then(|| {
+            ChunkRecorder::new(
+                model.action.chunk * dim,
+                model.experts.len(),
+                expert_capacity,
+            )
+        }),
     };
     let player = ChunkPlayer::new(PlayerConfig {
         dim,

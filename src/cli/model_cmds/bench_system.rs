@@ -86,7 +86,8 @@ pub fn bench_system(b: &SystemBench<'_>) -> Result<(), CliError> {
     if let Some(p) = b.png {
         check_output("--png", p)?;
     }
-    let mut words: Vec<OsString> = vec!["midmoe bench --system".into()];
+    // The system on the simulated servo bus, never the world.
+    let mut words: Vec<OsString> = vec!["midmoe bench --system".into(), "--sim-bus".into()];
     if let Some(m) = b.model {
         words.push("--model".into());
         words.push(m.into());

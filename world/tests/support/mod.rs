@@ -56,5 +56,6 @@ pub fn config(python: PathBuf, clock: ClockMode, dir: &std::path::Path, seed: u6
         faults: FaultRates::NONE,
         fault_seed: 0,
         return_delay: 0,
+        snapshot_every_ns: None,
     }
 }
