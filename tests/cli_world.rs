@@ -299,3 +299,20 @@ fn the_trained_policy_lifts_the_cube_in_closed_loop_and_untrained_weights_do_not
     let strip = std::fs::read(ep["strip"].as_str().unwrap()).unwrap();
     assert_eq!(&strip[..8], b"\x89PNG\r\n\x1a\n");
 }
+
+/// The README's main job: a bare `midmoe run` starts the world with *lift* and the
+/// committed checkpoint and ends with the cube lifted and the verdict printed.
+#[test]
+fn a_bare_run_lifts_the_cube_in_the_world_with_the_committed_checkpoint() {
+    if !world_python_or_skip() {
+        return;
+    }
+    let out = midmoe(&["run", "--no-realtime"]);
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{text}{}", support::stderr(&out));
+    assert!(text.contains("world: lift seed 1000000"), "{text}");
+    assert!(text.contains("model sim (4 experts"), "{text}");
+    assert!(text.contains("episode seed 1000000: success"), "{text}");
+    // The run ends with the episode, long before its 10 s.
+    assert!(text.contains("4.9 s at 50 Hz"), "{text}");
+}
