@@ -215,6 +215,8 @@ pub(crate) struct EvalSetup {
     pub plots: Option<PathBuf>,
     pub plot_frames: usize,
     pub backend: BackendPref,
+    /// Closed loop: the experts' rate, Hz (0: every camera frame).
+    pub expert_hz: f64,
 }
 
 /// Evaluates every model of `opts` in order (all options checked, all configs loaded,
@@ -329,7 +331,11 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalTable, EvalError> {
             }
         });
     }
-    Ok(EvalTable { rows })
+    let chart = match &opts.world {
+        Some(w) => Some(world_loop::chart(&rows, w)?),
+        None => None,
+    };
+    Ok(EvalTable { rows, chart })
 }
 
 /// The setup of model `i`: its weights, its plot directory (`plots`, or `plots/LABEL`
@@ -396,6 +402,7 @@ fn model_setup(
         plots,
         plot_frames: opts.plot_frames,
         backend: opts.backend,
+        expert_hz: opts.expert_hz,
     })
 }
 

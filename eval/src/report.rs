@@ -147,6 +147,9 @@ fn column_name(kind: &str) -> String {
 pub struct EvalTable {
     /// One row per model.
     pub rows: Vec<EvalReport>,
+    /// `world` mode: the PNG chart of the success rates.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub chart: Option<PathBuf>,
 }
 
 impl EvalReport {
@@ -385,6 +388,7 @@ mod tests {
                     0.86,
                 ),
             ],
+            chart: None,
         };
         let text = table.table();
         let lines: Vec<&str> = text.lines().collect();

@@ -254,8 +254,15 @@ struct RunSettings {
     camera_size: (usize, usize),
     #[serde(default)]
     f32: bool,
+    #[serde(default = "default_expert_hz")]
+    expert_hz: f64,
     sigma: f32,
     run: usize,
+}
+
+/// Settings written before expert rates were: the run's default.
+fn default_expert_hz() -> f64 {
+    SystemConfig::default().expert_hz
 }
 
 /// Evaluates one model in the world (module docs).
@@ -378,6 +385,42 @@ pub(crate) fn evaluate(
     })
 }
 
+/// `OUT/success.png`: every row's success rate and each realisation's, with their 95%
+/// Wilson intervals.
+pub(crate) fn chart(rows: &[EvalReport], w: &WorldEval) -> Result<PathBuf, EvalError> {
+    let mut bars = Vec::new();
+    for row in rows {
+        let Some(r) = &row.world else { continue };
+        bars.push(midmoe_plot::RateBar {
+            label: row.label.clone(),
+            rate: r.success_rate,
+            interval: r.wilson95,
+        });
+        for p in &r.perturbed {
+            bars.push(midmoe_plot::RateBar {
+                label: format!(
+                    "{} sigma={} r{}",
+                    row.label, row.robustness.sigma, p.realisation
+                ),
+                rate: p.success_rate,
+                interval: p.wilson95,
+            });
+        }
+    }
+    let path = w.out.join("success.png");
+    let title = format!(
+        "{} success, 95% Wilson intervals ({})",
+        w.task,
+        if w.real_time { "real time" } else { "lockstep" }
+    );
+    midmoe_plot::rate_chart_png(&path, &bars, &title).map_err(|e| EvalError::Output {
+        what: "--out",
+        path: path.clone(),
+        why: e.to_string(),
+    })?;
+    Ok(path)
+}
+
 /// The int8 input ranges at `path`, made for model `name`.
 pub(crate) fn load_calibration(
     path: &Path,
@@ -417,6 +460,7 @@ impl Context<'_> {
                 + RUN_MARGIN_S,
             perturb_sigma: sigma,
             seed: run_seed,
+            expert_hz: self.setup.expert_hz,
             ..SystemConfig::default()
         };
         if let Some(b) = self.w.blend {
@@ -451,6 +495,7 @@ impl Context<'_> {
             policy_latency_ms: self.policy_latency_ms(),
             camera_size: self.camera_size,
             f32: self.w.f32,
+            expert_hz: self.setup.expert_hz,
             sigma,
             run,
         }

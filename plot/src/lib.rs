@@ -1,6 +1,7 @@
 //! PNG plots for midmoe's reports: a small RGB raster with lines, rectangles, discs and a
 //! built-in bitmap font, plus a histogram ([`histogram_png`]) and a latency chart
-//! ([`latency_chart_png`]: p50 / p99 / max bars over log-ms histograms).
+//! ([`latency_chart_png`]: p50 / p99 / max bars over log-ms histograms) and a success-rate
+//! chart ([`rate_chart_png`]: bars with interval whiskers).
 //!
 //! Coordinates are pixels, `x` right and `y` down, and pixel `(i, j)` is centred on the integer
 //! point `(i, j)`: a horizontal line at `y = 2` lights row 2 only. Every drawing call clips to the
@@ -19,11 +20,13 @@
 mod font;
 mod histogram;
 mod latency;
+mod rates;
 #[cfg(test)]
 mod tests;
 
 pub use histogram::histogram_png;
 pub use latency::{LatencyRow, latency_chart_png};
+pub use rates::{RateBar, rate_chart_png};
 
 use std::fs::File;
 use std::io::Write;

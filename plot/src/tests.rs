@@ -339,3 +339,43 @@ fn paste_copies_a_canvas_into_place_and_clips_at_the_edges() {
     dst.paste(&src, 2, 2);
     assert_eq!(lit(&dst), vec![(2, 2), (3, 2)]);
 }
+
+#[test]
+fn rate_chart_draws_one_bar_per_rate_and_refuses_nan() {
+    let dir = scratch("rates");
+    let path = dir.join("rates.png");
+    let bars = [
+        RateBar {
+            label: "moe".into(),
+            rate: 0.5,
+            interval: [0.36, 0.64],
+        },
+        RateBar {
+            label: "no experts".into(),
+            rate: 0.0,
+            interval: [0.0, 0.07],
+        },
+    ];
+    rate_chart_png(&path, &bars, "lift success").unwrap();
+    let (w, h, rgb) = decode(&path);
+    assert_eq!(h, 400);
+    // The first bar's fill colour is there at half height; the second bar (0%) has none.
+    let px = |x: u32, y: u32| {
+        let i = ((y * w + x) * 3) as usize;
+        [rgb[i], rgb[i + 1], rgb[i + 2]]
+    };
+    let fill = [70, 110, 200];
+    let y_quarter = 320 - 70; // 25% of the 280 px axis above the bottom
+    assert_eq!(px(70 + 15 + 10, y_quarter), fill);
+    assert_ne!(px(70 + 15 + 90 + 10, y_quarter), fill);
+    let bad = [RateBar {
+        label: "x".into(),
+        rate: f64::NAN,
+        interval: [0.0, 1.0],
+    }];
+    assert!(matches!(
+        rate_chart_png(&dir.join("bad.png"), &bad, "t"),
+        Err(PlotError::NonFinite { .. })
+    ));
+    assert!(!dir.join("bad.png").exists());
+}

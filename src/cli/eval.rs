@@ -234,6 +234,9 @@ pub fn run(args: EvalArgs) -> Result<(), CliError> {
         midmoe_eval::write_json(path, &table)?;
         println!("json: {}", path.display());
     }
+    if let Some(chart) = &table.chart {
+        println!("chart: {}", chart.display());
+    }
     if let Some(dir) = &opts.plots {
         let n: usize = table.rows.iter().map(|r| r.plots.len()).sum();
         println!("plots: {n} in {}", dir.display());
