@@ -1,11 +1,11 @@
 //! The run recorder (`runtime::system::record`) keeps the control loop allocation-free: a
 //! recorded tick allocates nothing, and the record holds exactly the measured joints the
-//! ticks saw. The expert recorder likewise.
+//! ticks saw. The expert and chunk recorders likewise.
 
 use runtime::chunk::Blend;
 use runtime::system::loop_fixture::{TwoArmLoop, two_arm_loop};
 use runtime::system::messages::ArmCommandKind;
-use runtime::system::record::{ExpertRecorder, TickRecorder};
+use runtime::system::record::{ChunkRecorder, ExpertRecorder, TickRecorder};
 
 #[global_allocator]
 static GLOBAL: midmoe_alloc_count::CountingAllocator = midmoe_alloc_count::CountingAllocator;
@@ -93,4 +93,29 @@ fn recording_expert_outputs_allocates_nothing() {
     assert_eq!((rec.len(), rec.dropped()), (100, 50));
     assert_eq!(rec.head(99), &head[..]);
     assert_eq!(rec.latest_at(995), Some(99));
+}
+
+#[test]
+fn recording_chunks_allocates_nothing_and_keeps_each_chunks_masks() {
+    let (len, experts, capacity) = (20 * 14, 3, 40);
+    let mut rec = ChunkRecorder::new(len, experts, capacity);
+    let actions: Vec<f32> = (0..len).map(|i| i as f32 * 0.5).collect();
+    let allocations = midmoe_alloc_count::allocations_in(|| {
+        for k in 0..capacity + 5 {
+            let masked = [k == 0, false, k % 2 == 1];
+            rec.record(k as u64 * 100, k as u64 * 100 + 90, &actions, &masked);
+        }
+    });
+    assert_eq!(allocations, 0);
+    assert_eq!((rec.actions.len(), rec.actions.dropped()), (capacity, 5));
+    assert_eq!(rec.actions.head(0), &actions[..]);
+    assert_eq!(rec.actions.obs_time_ns(3), Some(300));
+    assert_eq!(rec.masked(0), &[true, false, false]);
+    assert_eq!(rec.masked(1), &[false, false, true]);
+    // Past the end, and a chunk of the wrong length is dropped with no masks kept.
+    assert!(rec.masked(capacity).is_empty());
+    let mut short = ChunkRecorder::new(len, experts, 2);
+    short.record(0, 0, &actions[..10], &[false; 3]);
+    assert_eq!((short.actions.len(), short.actions.dropped()), (0, 1));
+    assert!(short.masked(0).is_empty());
 }
