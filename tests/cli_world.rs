@@ -180,26 +180,36 @@ fn the_trained_policy_lifts_the_cube_in_closed_loop_and_untrained_weights_do_not
     let table = dir.join("table.json");
     let root = env!("CARGO_MANIFEST_DIR");
     let moe = format!("{root}/checkpoints/sim-lift/moe/policy.safetensors");
-    let trained = |json_path: &std::path::Path| {
-        midmoe(&[
+    // `eval --world lift` from seed 1000006 into `out`, clean episodes only, then `extra`.
+    let eval = |episodes: &str, extra: &[&str]| {
+        let mut args = vec![
             "eval",
             "--world",
             "lift",
             "--episodes",
-            "2",
+            episodes,
             "--seed",
             "1000006",
             "--realisations",
             "0",
-            "--weights",
-            &moe,
-            "--label",
-            "moe",
             "--out",
             out.to_str().unwrap(),
-            "--json",
-            json_path.to_str().unwrap(),
-        ])
+        ];
+        args.extend_from_slice(extra);
+        midmoe(&args)
+    };
+    let trained = |json_path: &std::path::Path| {
+        eval(
+            "2",
+            &[
+                "--weights",
+                &moe,
+                "--label",
+                "moe",
+                "--json",
+                json_path.to_str().unwrap(),
+            ],
+        )
     };
     let run = trained(&table);
     let text = String::from_utf8_lossy(&run.stdout).into_owned();
@@ -248,48 +258,25 @@ fn the_trained_policy_lifts_the_cube_in_closed_loop_and_untrained_weights_do_not
         world["per_episode"]
     );
     // … but not into results of other settings.
-    let other = midmoe(&[
-        "eval",
-        "--world",
-        "lift",
-        "--episodes",
+    let other = eval(
         "1",
-        "--seed",
-        "1000006",
-        "--realisations",
-        "0",
-        "--weights",
-        &moe,
-        "--label",
-        "moe",
-        "--blend",
-        "none",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+        &["--weights", &moe, "--label", "moe", "--blend", "none"],
+    );
     support::assert_clean_failure(&other, "other settings");
 
     // Seeded untrained weights on the same seed: the arms never lift it.
     let untrained = dir.join("untrained.json");
-    let run = midmoe(&[
-        "eval",
-        "--world",
-        "lift",
-        "--episodes",
+    let run = eval(
         "1",
-        "--seed",
-        "1000006",
-        "--realisations",
-        "0",
-        "--model",
-        "sim",
-        "--label",
-        "untrained",
-        "--out",
-        out.to_str().unwrap(),
-        "--json",
-        untrained.to_str().unwrap(),
-    ]);
+        &[
+            "--model",
+            "sim",
+            "--label",
+            "untrained",
+            "--json",
+            untrained.to_str().unwrap(),
+        ],
+    );
     assert!(run.status.success(), "{}", support::stderr(&run));
     let world = &json(&untrained)["rows"][0]["world"];
     assert_eq!(world["successes"], 0, "{world}");

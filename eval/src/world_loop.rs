@@ -108,6 +108,12 @@ pub struct EpisodeResult {
     pub safety_interventions: u64,
     /// Action chunks the policy published.
     pub chunks: u64,
+    /// Control ticks with no chunk to play (the arms held).
+    #[serde(default)]
+    pub starved_ticks: u64,
+    /// The policy's time per chunk, median, ms (the emulated latency in lockstep).
+    #[serde(default)]
+    pub policy_ms_p50: Option<f64>,
     /// Jerk of the commanded goal positions at the wire, rad/s³ (RMS over the arm joints).
     pub jerk_commanded: f64,
     /// Jerk of the measured positions after the smoothing filter, rad/s³.
@@ -149,6 +155,10 @@ pub struct WorldResult {
     pub blend: String,
     /// Lockstep: the emulated policy latency, ms.
     pub policy_latency_ms: Option<f64>,
+    /// The median over the episodes of each one's median policy time per chunk, ms.
+    pub policy_ms_p50: Option<f64>,
+    /// Control ticks with no chunk to play, summed over the episodes.
+    pub starved_ticks: u64,
     /// Unperturbed episodes and how many succeeded.
     pub episodes: usize,
     /// Successes among them.
@@ -181,7 +191,7 @@ impl WorldResult {
         use std::fmt::Write as _;
         let _ = writeln!(
             out,
-            "  {} {}: success {}/{} = {:.1}% (95% Wilson {:.1}–{:.1}%), blend {}, policy latency {}, jerk {:.1} rad/s³ commanded, {:.1} measured (smoothed); {:.1} s wall per episode, {:.0}% of it rendering",
+            "  {} {}: success {}/{} = {:.1}% (95% Wilson {:.1}–{:.1}%), blend {}, policy latency {}, {} starved ticks, jerk {:.1} rad/s³ commanded, {:.1} measured (smoothed); {:.1} s wall per episode, {:.0}% of it rendering",
             self.task,
             self.clock,
             self.successes,
@@ -190,8 +200,12 @@ impl WorldResult {
             100.0 * self.wilson95[0],
             100.0 * self.wilson95[1],
             self.blend,
-            self.policy_latency_ms
-                .map_or_else(|| "real".to_owned(), |ms| format!("{ms} ms emulated")),
+            match (self.policy_latency_ms, self.policy_ms_p50) {
+                (Some(ms), _) => format!("{ms} ms emulated"),
+                (None, Some(p50)) => format!("real, p50 {p50:.1} ms"),
+                (None, None) => "real".to_owned(),
+            },
+            self.starved_ticks,
             self.jerk_commanded,
             self.jerk_measured,
             self.mean_wall_s,
@@ -329,6 +343,8 @@ pub(crate) fn evaluate(
         clock: ctx.clock_name(),
         blend: ctx.blend_name(),
         policy_latency_ms: ctx.policy_latency_ms(),
+        policy_ms_p50: median(clean.iter().filter_map(|r| r.policy_ms_p50).collect()),
+        starved_ticks: clean.iter().map(|r| r.starved_ticks).sum(),
         episodes: n,
         successes,
         success_rate: p0,
@@ -704,6 +720,8 @@ impl Context<'_> {
             max_reward: ep.max_reward,
             safety_interventions: done.report.safety_interventions,
             chunks: done.report.chunks_published,
+            starved_ticks: done.report.chunks_starved,
+            policy_ms_p50: Some(done.report.policy_ms.p50),
             jerk_commanded: rms_jerk(&record.commanded, dt, 1),
             jerk_measured: rms_jerk(&record.measured, dt, SMOOTHING_TAPS),
             record: record_path,
@@ -825,6 +843,20 @@ pub fn rms_jerk(trajectory: &[[f64; 14]], dt: f64, taps: usize) -> f64 {
     (sum / count as f64).sqrt()
 }
 
+/// The median of `v` (the mean of the middle two for an even count); `None` when empty.
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    })
+}
+
 /// Writes JSON through a temporary file, so a reader never sees half of it.
 fn write_atomic<T: Serialize>(path: &Path, value: &T) -> Result<(), EvalError> {
     let err = |why: String| EvalError::Output {
@@ -867,6 +899,13 @@ fn progress(label: &str, run: usize, done: &[EpisodeResult], i: usize, n: usize)
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn medians_of_odd_even_and_empty_sets() {
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), Some(2.0));
+        assert_eq!(median(vec![4.0, 1.0, 2.0, 3.0]), Some(2.5));
+        assert_eq!(median(Vec::new()), None);
+    }
 
     #[test]
     fn a_constant_jerk_is_measured_and_grippers_are_left_out() {
