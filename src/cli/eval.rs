@@ -151,7 +151,14 @@ impl EvalArgs {
                     ));
                 }
                 let models = self.model.len().max(self.weights.len()).max(1);
+                if self.all_f32 && !self.calibration.is_empty() {
+                    return Err(CliError::Argument(
+                        "--calibration gives int8 ranges; --f32 runs no int8 part".into(),
+                    ));
+                }
                 let calibration = match self.calibration.len() {
+                    // Nothing is int8 in f32.
+                    _ if self.all_f32 => vec![None; models],
                     // `midmoe quantize`'s file beside each checkpoint, where there is one.
                     0 => (0..models)
                         .map(|i| {
