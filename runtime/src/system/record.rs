@@ -1,6 +1,7 @@
 //! Optional recording of a run, for measurements made after it (`midmoe eval`'s closed-loop
-//! Sensitivity Score): per control tick the measured joint positions, per expert every
-//! output it published (the raw head, the frame's capture time, the publish time).
+//! Sensitivity Score, the first chunk the PyTorch peer is compared on): per control tick the
+//! measured joint positions, per expert every output it published (the raw head, the
+//! frame's capture time, the publish time), and every chunk the policy published.
 //!
 //! Everything is preallocated when the run starts: a `record` call copies into buffers
 //! reserved for the whole run and never allocates, so a recorded run keeps the control
