@@ -67,7 +67,8 @@ pub struct EvalArgs {
     /// σ of the Robustness Index's Gaussian noise on every expert output (the seed: 0.1).
     #[arg(long, default_value_t = 0.1)]
     sigma: f64,
-    /// Noise realisations m of the Robustness Index.
+    /// Noise realisations m of the Robustness Index (--world: each reruns every episode
+    /// with the probe on; 0: clean episodes only, no RI).
     #[arg(long, default_value_t = 3)]
     realisations: usize,
     /// Seed of the noise (and of the DDIM initial noise and the simulated cameras); with

@@ -64,8 +64,9 @@ enum Command {
     /// Self-consistency weights and per-expert adherence for every frame of a dataset of
     /// HDF5 episodes, as .npy + summary.json + a histogram (needs --features hdf5).
     Weights(dataset::WeightsArgs),
-    /// The seed's sensitivity table: SS per expert and RI(σ) for one or more models, closed
-    /// loop on the simulated bus or offline over recorded episodes (--dataset).
+    /// The seed's sensitivity table: SS per expert and RI(σ) for one or more models, from
+    /// seeded episodes in the simulated world (--world TASK: P = success rate), closed loop
+    /// on the simulated bus, or offline over recorded episodes (--dataset).
     Eval(Box<eval::EvalArgs>),
 }
 
