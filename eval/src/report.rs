@@ -303,7 +303,8 @@ impl EvalTable {
     }
 }
 
-/// Writes the JSON whole or not at all: a temporary file renamed over the target.
+/// Writes the JSON whole or not at all (`midmoe_plot::write_atomic`: a temporary sibling
+/// renamed over the target).
 pub fn write_json(path: &Path, report: &EvalTable) -> Result<(), EvalError> {
     let err = |why: String| EvalError::Output {
         what: "--json",
@@ -311,15 +312,7 @@ pub fn write_json(path: &Path, report: &EvalTable) -> Result<(), EvalError> {
         why,
     };
     let json = serde_json::to_string_pretty(report).map_err(|e| err(e.to_string()))?;
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".partial");
-    let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, json)
-        .and_then(|()| std::fs::rename(&tmp, path))
-        .map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            err(e.to_string())
-        })
+    midmoe_plot::write_atomic(path, json.as_bytes()).map_err(|e| err(e.to_string()))
 }
 
 #[cfg(test)]

@@ -857,7 +857,7 @@ fn median(mut v: Vec<f64>) -> Option<f64> {
     })
 }
 
-/// Writes JSON through a temporary file, so a reader never sees half of it.
+/// Writes JSON whole or not at all (`midmoe_plot::write_atomic`).
 fn write_atomic<T: Serialize>(path: &Path, value: &T) -> Result<(), EvalError> {
     let err = |why: String| EvalError::Output {
         what: "--out",
@@ -865,13 +865,7 @@ fn write_atomic<T: Serialize>(path: &Path, value: &T) -> Result<(), EvalError> {
         why,
     };
     let text = serde_json::to_vec_pretty(value).map_err(|e| err(e.to_string()))?;
-    let partial = path.with_extension("json.partial");
-    std::fs::write(&partial, text)
-        .and_then(|()| std::fs::rename(&partial, path))
-        .map_err(|e| {
-            let _ = std::fs::remove_file(&partial);
-            err(e.to_string())
-        })
+    midmoe_plot::write_atomic(path, &text).map_err(|e| err(e.to_string()))
 }
 
 /// One progress line per episode on standard error: a bar, the count, the running rate.
