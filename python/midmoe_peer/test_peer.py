@@ -2,7 +2,8 @@
 
 Constants are checked against the Rust sources they restate (read from the repository), so
 a change on the Rust side fails here rather than silently making the peer a different robot.
-No test starts a world or runs an episode's worth of inference.
+No test starts a world or runs an episode's worth of inference. These need only numpy (CI
+runs them, scripts/test.sh); the model's split, which needs torch, is test_peer_torch.py.
 """
 from __future__ import annotations
 
@@ -368,32 +369,3 @@ def test_an_expert_older_than_the_bound_is_masked():
     masked_obs = [c for c in policy.calls if c[1] == [None, None]]
     assert masked_obs, "an expert run once a second must be masked past 500 ms"
     assert ep.masked_uses[0] == len(masked_obs)
-
-
-# -- the model's split ------------------------------------------------------------------------------
-def test_encode_with_embeds_is_encode_all_and_masking_is_zeros():
-    torch = pytest.importorskip("torch")
-    from midmoe_ref import Policy, init_module, tiny
-    from midmoe_peer.policy import encode_with_embeds
-
-    torch.set_num_threads(1)
-    cfg = tiny()
-    p = Policy(cfg).eval()
-    init_module(p)
-    rng = np.random.default_rng(0)
-    frames = [rng.integers(0, 255, (cfg.height, cfg.width, 3), dtype=np.uint8)
-              for _ in range(cfg.n_cameras)]
-    qpos = torch.zeros(1, cfg.qpos_dim)
-    with torch.no_grad():
-        pre = p.preprocess_frames(frames)
-        cams = [x[None] for x in pre["cameras"]]
-        exps = [x[None] for x in pre["experts"]]
-        ref = p.encode_all(cams, exps, qpos)
-        embeds = [r["embed"][0] for r in ref["expert"]]
-        assert torch.equal(encode_with_embeds(p, cams, embeds, qpos), ref["M"])
-        zeros = [torch.zeros(cfg.d_model)] * len(embeds)
-        masked = encode_with_embeds(p, cams, [None] * len(embeds), qpos)
-        assert torch.equal(masked, encode_with_embeds(p, cams, zeros, qpos))
-        assert not torch.equal(masked, ref["M"])
-        with pytest.raises(ValueError, match="expert embeddings"):
-            encode_with_embeds(p, cams, embeds[:1], qpos)

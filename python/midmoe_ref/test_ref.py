@@ -1,8 +1,9 @@
 """Self-checks of the PyTorch reference, from the repo root:
-    /work/venv-torch/bin/python -m pytest -p no:cacheprovider python/midmoe_ref -s -q
+    scripts/test-torch.sh        (or: PYTHONPATH=python python -m pytest -p no:cacheprovider python/midmoe_ref -s -q)
 (-s shows the init formula's first values for the Rust side)
 
-Needs torch/torchvision/diffusers (see scripts/golden/make_goldens.py); skipped without them.
+Needs torch/torchvision/diffusers/safetensors (python/requirements.txt). The parts that need
+only numpy (the init formula, the config) are test_ref_numpy.py, which CI runs.
 """
 from __future__ import annotations
 
@@ -11,25 +12,19 @@ import os
 
 import numpy as np
 import pytest
+import torch
+import torchvision
 
-torch = pytest.importorskip("torch")
-torchvision = pytest.importorskip("torchvision")
-
-from midmoe_ref import config as C  # noqa: E402
-from midmoe_ref.export import (expert_checkpoint, normalise_expert_names,  # noqa: E402
+from midmoe_ref import config as C
+from midmoe_ref.export import (expert_checkpoint, normalise_expert_names,
                                torchvision_trunk_state_dict)
-from midmoe_ref.init import (_uniform_numpy, deterministic_state_dict, first_values,  # noqa: E402
-                             fnv1a64, init_module, kind_from_name, make_tensor, module_kinds,
-                             splitmix64_values, uniform_python)
-from midmoe_ref.model import Policy, ResNetTrunk, decode_head, make_scheduler  # noqa: E402
-from midmoe_ref.preprocess import preprocess  # noqa: E402
+from midmoe_ref.init import (deterministic_state_dict, init_module, kind_from_name, make_tensor,
+                             module_kinds)
+from midmoe_ref.model import Policy, ResNetTrunk, decode_head, make_scheduler
+from midmoe_ref.preprocess import preprocess
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 GOLDEN = os.path.join(ROOT, "models", "tests", "golden")
-
-# make_tensor("conv1.weight", [4,3,7,7], "weight")[:4] as f32 bit patterns (the Rust side
-# checks the same numbers).
-CONV1_FIRST4_BITS = [0x3BF3A505, 0x3D25A5AC, 0xBDA12C28, 0x3D1F972E]
 
 
 def tiny_policy(fusion="moe"):
@@ -47,32 +42,7 @@ def frames_and_inputs(cfg):
     return frames, qpos, noisy
 
 
-# ---- init formula --------------------------------------------------------------------------
-def test_hash_and_stream_known_vectors():
-    assert fnv1a64("") == 0xCBF29CE484222325
-    assert fnv1a64("a") == 0xAF63DC4C8601EC8C
-    # SplitMix64 reference outputs for seed 0 (Vigna's splitmix64.c)
-    assert splitmix64_values(0, 3) == [0xE220A8397B1DCDAF, 0x6E789E6AA1B965F4, 0x06C45D188009454F]
-
-
-def test_conv1_first_values():
-    vals = first_values("conv1.weight", [4, 3, 7, 7], "weight")
-    print("\nconv1.weight [4,3,7,7] first 4:", [f"{v:.9g}" for v in vals],
-          "fnv1a64 = 0x%016x" % fnv1a64("conv1.weight"))
-    bits = np.array(vals, dtype=np.float32).view(np.uint32).tolist()
-    assert bits == CONV1_FIRST4_BITS
-    # the formula spelled out once more, independently
-    seed = fnv1a64("conv1.weight")
-    u = (splitmix64_values(seed, 1)[0] >> 11) * 2.0 ** -53
-    assert np.float32((2 * u - 1) / math.sqrt(147)) == np.float32(vals[0])
-
-
-def test_numpy_path_is_bit_identical():
-    for name in ("conv1.weight", "layer4.1.conv2.weight", "decoder.action_pos_embed", "x"):
-        for n in (1, 7, 5000):
-            assert np.array_equal(uniform_python(name, n), _uniform_numpy(name, n))
-
-
+# ---- init rules (the formula itself: test_ref_numpy.py) ---------------------------------
 def test_init_is_reproducible_and_rules_hold():
     a, b = tiny_policy(), tiny_policy()
     for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values()):
@@ -205,14 +175,7 @@ def test_preprocess_is_half_pixel_bilinear(hw):
     assert np.abs(got - (ref - mean) / std).max() < 1e-5
 
 
-# ---- config / export --------------------------------------------------------------------
-def test_toml_roundtrip(tmp_path):
-    cfg = C.tiny()
-    path = tmp_path / "c.toml"
-    path.write_text(C.to_toml(cfg))
-    assert C.load_toml(str(path)) == cfg
-
-
+# ---- export -----------------------------------------------------------------------------
 def test_expert_checkpoint_names():
     p = tiny_policy()
     ck = expert_checkpoint(p, 1)
@@ -223,7 +186,6 @@ def test_expert_checkpoint_names():
 
 
 # ---- the committed goldens agree with this code -----------------------------------------
-@pytest.mark.skipif(not os.path.isdir(os.path.join(GOLDEN, "tiny")), reason="no goldens")
 def test_committed_tiny_goldens():
     from safetensors.torch import load_file
 
@@ -246,7 +208,6 @@ def test_committed_tiny_goldens():
     close(final[0], "ddim_final_actions")
 
 
-@pytest.mark.skipif(not os.path.isdir(os.path.join(GOLDEN, "resnet18")), reason="no goldens")
 def test_committed_resnet18_goldens():
     tv = torchvision.models.resnet18().eval()
     init_module(tv)

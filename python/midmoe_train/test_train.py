@@ -1,13 +1,15 @@
-"""The trainer on a tiny synthetic dataset (seconds, CPU):
+"""The trainer on a tiny synthetic dataset (seconds, CPU): scripts/test-torch.sh, or
 
-    PYTHONPATH=python /work/venv-torch/bin/python -m pytest -q python/midmoe_train
+    MIDMOE_BIN=target/debug/midmoe PYTHONPATH=python target/torch-venv/bin/python -m pytest -q python/midmoe_train
 
-Needs torch, torchvision, diffusers, safetensors, h5py, tqdm, matplotlib (python/requirements.txt).
+Needs torch, torchvision, diffusers, safetensors, h5py, tqdm, matplotlib (python/requirements.txt),
+and for the smoke test's Rust half the `midmoe` binary, named by MIDMOE_BIN.
 """
 from __future__ import annotations
 
 import json
 import os
+import subprocess
 import types
 
 import numpy as np
@@ -223,3 +225,56 @@ def test_bad_inputs_are_named(dataset, tmp_path):
     # A weighted run without weights.
     with pytest.raises(data.DataError, match="--weights"):
         stage2.run(args(dataset, tmp_path / "o5", unweighted=False), cfg, text)
+
+
+def midmoe_bin() -> str:
+    path = os.environ.get("MIDMOE_BIN")
+    assert path, "MIDMOE_BIN must name the midmoe binary (scripts/test-torch.sh builds and sets it)"
+    assert os.access(path, os.X_OK), f"MIDMOE_BIN={path} is not an executable"
+    return path
+
+
+def test_smoke_a_short_training_run_learns_and_its_export_runs_in_midmoe_as_in_pytorch(dataset):
+    """A few steps of both stages on the tiny dataset: the loss falls, and `midmoe forward`
+    gives, from the exported checkpoint alone (its config is in it), PyTorch's actions."""
+    cfg, text = cfg_of(dataset.cfg)
+    s1 = stage1.run(args(dataset, dataset.root / "s1", steps=10), cfg, text)
+    cfg, text = cfg_of(dataset.cfg)
+    out = dataset.root / "s2"
+    r = stage2.run(args(dataset, out, experts=s1["checkpoint"], steps=30), cfg, text)
+    ls = losses(out)
+    assert len(ls) == 30 and np.mean(ls[-5:]) < np.mean(ls[:5]), ls
+
+    p = Policy(cfg)
+    p.load_state_dict(checkpoint.load_tensors(r["checkpoint"]), strict=True)
+    p.eval()
+    rng = np.random.default_rng(3)
+    frames = [rng.integers(0, 256, (H, W, 3), dtype=np.uint8) for _ in range(cfg.n_cameras)]
+    qpos = np.linspace(-0.2, 0.2, 14, dtype=np.float32)
+    noise = torch.randn(1, cfg.chunk, 14, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        want = p.act(frames, qpos, noise, make_scheduler(cfg))[0].numpy()
+
+    io = dataset.root / "io"
+    io.mkdir()
+    inputs = []
+    for i, f in enumerate(frames):
+        np.save(io / f"camera{i}.npy", f)
+        inputs.append(io / f"camera{i}.npy")
+    np.save(io / "qpos.npy", qpos)
+    np.save(io / "noise.npy", noise[0].numpy())
+    inputs += [io / "qpos.npy", io / "noise.npy"]
+    cmd = [midmoe_bin(), "forward", "--weights", r["checkpoint"], "--module", "policy"]
+    for path in inputs:
+        cmd += ["--input", str(path)]
+    cmd += ["--output", str(io / "actions.npy")]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    got = np.load(io / "actions.npy")
+    assert got.shape == want.shape == (cfg.chunk, 14)
+    # The actions move: a comparison of two constant chunks would prove little.
+    assert np.ptp(want) > 1e-3, want
+    # f32 both sides: ~1e-7 here; the committed trained checkpoint, a larger model, meets 1e-4
+    # (models/tests/trained_checkpoint.rs).
+    worst = float(np.abs(got - want).max())
+    assert worst <= 1e-5, f"worst |midmoe - PyTorch| = {worst}"
