@@ -70,6 +70,26 @@ cargo build -p firmware_bridge --no-default-features
 say "tests"
 cargo test --workspace --all-features
 
+# The Python suites (pytest, docs/testing.md). Those that need no torch run in the world's
+# venv (numpy, pytest); scripts/test-torch.sh lists those that do and runs them in its own
+# venv (torch's install adds ~2.5 min to a clean run), its smoke test on the binary just built.
+say "python tests without torch (pytest in target/world-venv)"
+mapfile -t torch_suites < <(scripts/test-torch.sh --list)
+no_torch=()
+for f in python/*/test_*.py; do
+  [[ " ${torch_suites[*]} " == *" $f "* ]] || no_torch+=("$f")
+done
+((${#no_torch[@]})) || { echo "no torch-free Python suites found under python/" >&2; exit 1; }
+"$MIDMOE_WORLD_PYTHON" -c 'import pytest' || { echo "pytest missing from target/world-venv (scripts/world-venv.sh installs it)" >&2; exit 1; }
+rc=0
+PYTHONPATH="$PWD/python" "$MIDMOE_WORLD_PYTHON" -m pytest -p no:cacheprovider -q "${no_torch[@]}" || rc=$?
+# pytest's 5: nothing collected. Never a pass: these suites hold tests.
+[ "$rc" != 5 ] || echo "pytest collected no tests from ${no_torch[*]}" >&2
+((rc == 0)) || exit "$rc"
+
+say "python tests with torch (scripts/test-torch.sh)"
+MIDMOE_BIN="$PWD/${CARGO_TARGET_DIR:-target}/debug/midmoe" scripts/test-torch.sh
+
 # Every kernel family on the lower ISA tiers the CI machine has (the unit tests compare the
 # kernels themselves tier by tier): the policy, the ResNets and int8 against their goldens
 # with AVX2 only, and on the portable path an aarch64 build would run.

@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # The simulated world's Python (MuJoCo, gym-aloha's scenes and rewards, dm-control which
 # gym_aloha's tasks import) in target/world-venv, pinned to the versions the world was
-# built and checked against, plus the EGL/Mesa libraries MuJoCo renders with headless.
+# built and checked against, plus the EGL/Mesa libraries MuJoCo renders with headless,
+# and pytest, which runs the Python suites that need no torch (scripts/test.sh).
 # Idempotent: does nothing when the venv already imports everything.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=target/world-venv
-pins=(mujoco==3.8.1 gym-aloha==0.1.5 dm-control==1.0.41 numpy==2.4.6)
+pins=(mujoco==3.8.1 gym-aloha==0.1.5 dm-control==1.0.41 numpy==2.4.6 pytest==9.2.0)
 
 need_pkgs=()
 for pkg in libegl1 libgl1-mesa-dri; do
@@ -20,10 +21,10 @@ if ((${#need_pkgs[@]})); then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_pkgs[@]}"
 fi
 
-if [ -x "$venv/bin/python" ] && "$venv/bin/python" -c 'import mujoco, gym_aloha, dm_control' 2>/dev/null; then
+if [ -x "$venv/bin/python" ] && "$venv/bin/python" -c 'import mujoco, gym_aloha, dm_control, pytest' 2>/dev/null; then
   exit 0
 fi
 echo "installing the world's Python packages into $venv: ${pins[*]}"
 python3 -m venv "$venv"
 "$venv/bin/pip" install -q --disable-pip-version-check "${pins[@]}"
-"$venv/bin/python" -c 'import mujoco, gym_aloha, dm_control; print("world venv: mujoco", mujoco.__version__)'
+"$venv/bin/python" -c 'import mujoco, gym_aloha, dm_control, pytest; print("world venv: mujoco", mujoco.__version__, "pytest", pytest.__version__)'
