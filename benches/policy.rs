@@ -9,48 +9,29 @@
 //! - the peer: the `gemm` crate's sgemm on 2 threads at a comparable size, so the policy's
 //!   rate is reported as a fraction of this machine's sgemm rate measured in the same run.
 //!
+//! The weights are the contract's deterministic ones (`WeightSet::deterministic`), as in
+//! every other bench.
+//!
 //! Run: `cargo bench --bench policy` (kernels use the caller plus one helper thread;
-//! `MIDMOE_THREADS=1` keeps them on one). Prints p50 / min over repeated runs after warm-up.
+//! `MIDMOE_THREADS=1` keeps them on one). Prints p50 / min over repeated runs after warm-up;
+//! `cargo bench --bench policy -- --test` (or `cargo test --bench policy`) runs each once.
 
-use std::borrow::Cow;
 use std::hint::black_box;
 use std::time::Instant;
 
 use models::config::ModelConfig;
 use models::policy::plans::{self, Dims};
 use models::policy::{Frame, Policy, PolicyHead, policy_spec};
-use models::transformer::{WeightError, WeightSource};
+use models::transformer::ZeroWeights;
 use models::weights::WeightSet;
 
-/// Seeded weights of the contract's scale (0.02·s for everything; timing does not care).
-struct Hashed;
-
-impl WeightSource for Hashed {
-    fn get(&self, name: &str, shape: &[usize]) -> Result<Cow<'_, [f32]>, WeightError> {
-        let mut z = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-            (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
-        });
-        let n: usize = shape.iter().product();
-        let fan_in = shape.iter().skip(1).product::<usize>().max(1) as f32;
-        let scale = if shape.len() >= 2 && !name.ends_with("embed") {
-            1.0 / fan_in.sqrt()
-        } else {
-            0.02
-        };
-        let ln_weight = shape.len() == 1 && name.contains("norm") && name.ends_with("weight");
-        Ok(Cow::Owned(
-            (0..n)
-                .map(|_| {
-                    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-                    let mut x = z;
-                    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-                    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-                    let s = ((x ^ (x >> 31)) >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0;
-                    if ln_weight { 1.0 + 0.1 * s } else { s * scale }
-                })
-                .collect(),
-        ))
-    }
+/// Criterion's convention, which this bench follows so that the suite's bench step
+/// (scripts/test.sh) runs it too: `cargo bench` passes `--bench`; `cargo test --benches`
+/// does not, and `cargo bench -- --test` asks for test mode. In test mode every timed
+/// body runs once and nothing is measured, so a bench that panics fails the run.
+fn test_mode() -> bool {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    args.iter().any(|a| a == "--test") || !args.iter().any(|a| a == "--bench")
 }
 
 struct Stats {
@@ -58,8 +39,13 @@ struct Stats {
     min: f64,
 }
 
-/// Times `f` (seconds): `warm` untimed calls, then at least `reps` calls and 1 s.
-fn time(warm: usize, reps: usize, mut f: impl FnMut()) -> Stats {
+/// Times `f` (seconds): `warm` untimed calls, then at least `reps` calls and 1 s. In test
+/// mode one untimed call, and no figures.
+fn time(test: bool, warm: usize, reps: usize, mut f: impl FnMut()) -> Option<Stats> {
+    if test {
+        f();
+        return None;
+    }
     for _ in 0..warm {
         f();
     }
@@ -71,13 +57,17 @@ fn time(warm: usize, reps: usize, mut f: impl FnMut()) -> Stats {
         t.push(s.elapsed().as_secs_f64());
     }
     t.sort_by(f64::total_cmp);
-    Stats {
+    Some(Stats {
         p50: t[t.len() / 2],
         min: t[0],
-    }
+    })
 }
 
-fn row(name: &str, s: &Stats, macs: usize) {
+fn row(name: &str, s: Option<&Stats>, macs: usize) {
+    let Some(s) = s else {
+        println!("{name:<34} ran once (test mode): ok");
+        return;
+    };
     let gflops = 2.0 * macs as f64 / s.p50 / 1e9;
     println!(
         "{name:<34} {:>9.3} ms {:>9.3} ms {:>8.2} GMAC {gflops:>7.1} GFLOP/s",
@@ -88,11 +78,11 @@ fn row(name: &str, s: &Stats, macs: usize) {
 }
 
 /// The peer: y = x·Wᵀ through `gemm` on 2 threads (m×k times k×n).
-fn sgemm_peer(m: usize, k: usize, n: usize) -> (Stats, usize) {
+fn sgemm_peer(test: bool, m: usize, k: usize, n: usize) -> (Option<Stats>, usize) {
     let x = vec![0.5f32; m * k];
     let w = vec![0.25f32; n * k];
     let mut y = vec![0.0f32; m * n];
-    let s = time(3, 10, || {
+    let s = time(test, 3, 10, || {
         // SAFETY: x is m×k (row stride k), w is n×k read as its transpose k×n, y is m×n;
         // all three are live, distinct allocations of exactly those sizes.
         unsafe {
@@ -124,9 +114,13 @@ fn sgemm_peer(m: usize, k: usize, n: usize) -> (Stats, usize) {
 }
 
 fn main() {
+    let test = test_mode();
     let cfg = ModelConfig::load("compact").expect("compact config");
     let dims = Dims::of(&cfg);
-    let mut head = PolicyHead::new(&cfg, &Hashed).expect("policy head");
+    // The contract's deterministic weights (models::weights: every kind its init formula,
+    // the normalisation the identity), for the head alone and for the whole policy.
+    let ws = WeightSet::deterministic(&policy_spec(&cfg).expect("spec"));
+    let mut head = PolicyHead::new(&cfg, &ws).expect("policy head");
     let feature = vec![0.3f32; dims.channels * dims.tokens_per_camera];
     let embed = vec![0.1f32; dims.d];
     let feats = vec![&feature[..]; dims.cameras];
@@ -148,34 +142,37 @@ fn main() {
         "{:<34} {:>12} {:>12} {:>13} {:>15}",
         "module", "p50", "min", "work", "rate (p50)"
     );
-    let s_obs = time(3, 20, || {
+    let s_obs = time(test, 3, 20, || {
         head.observe(&feats, &embeds, &qpos).expect("observe")
     });
-    row("observation (encoder + fusion + K/V)", &s_obs, obs_macs);
-    let s_step = time(5, 50, || {
+    row(
+        "observation (encoder + fusion + K/V)",
+        s_obs.as_ref(),
+        obs_macs,
+    );
+    let s_step = time(test, 5, 50, || {
         head.denoise_step(&noisy, 20, &mut out).expect("step")
     });
-    row("denoise step (cached K/V)", &s_step, step_macs);
+    row("denoise step (cached K/V)", s_step.as_ref(), step_macs);
     let mut sample = noisy.clone();
-    let s_loop = time(3, 20, || {
+    let s_loop = time(test, 3, 20, || {
         sample.copy_from_slice(&noisy);
         head.sample(&mut sample).expect("ddim");
     });
     row(
         &format!("DDIM loop ({steps} steps)"),
-        &s_loop,
+        s_loop.as_ref(),
         steps * step_macs,
     );
     let head_macs = obs_macs + steps * step_macs;
-    let s_head = time(3, 20, || {
+    let s_head = time(test, 3, 20, || {
         head.observe(&feats, &embeds, &qpos).expect("observe");
         sample.copy_from_slice(&noisy);
         head.sample(&mut sample).expect("ddim");
     });
-    row("observation + DDIM loop", &s_head, head_macs);
+    row("observation + DDIM loop", s_head.as_ref(), head_macs);
 
-    // The whole inference, deterministic weights (the contract's init formula).
-    let ws = WeightSet::deterministic(&policy_spec(&cfg).expect("spec"));
+    // The whole inference, from 480×640 frames.
     let (fh, fw) = (480, 640);
     let bytes: Vec<Vec<u8>> = (0..dims.cameras)
         .map(|i| {
@@ -199,7 +196,9 @@ fn main() {
     let obs_full_macs = policy.head().observation().plan().macs();
     let whole_macs = expert_macs + obs_full_macs + steps * step_macs;
     let mut actions = vec![0.0f32; dims.chunk * dims.action];
-    let s_obs_full = time(2, 10, || policy.observe(&frames, &qpos).expect("observe"));
+    let s_obs_full = time(test, 2, 10, || {
+        policy.observe(&frames, &qpos).expect("observe")
+    });
     println!(
         "(work: experts {:.2} GMAC, trunks + encoder + fusion + K/V {:.2} GMAC)",
         expert_macs as f64 / 1e9,
@@ -207,31 +206,35 @@ fn main() {
     );
     row(
         "observe: experts + trunks + encoder",
-        &s_obs_full,
+        s_obs_full.as_ref(),
         expert_macs + obs_full_macs,
     );
-    let s_whole = time(2, 10, || {
+    let s_whole = time(test, 2, 10, || {
         policy.infer(&frames, &qpos, &mut actions).expect("infer")
     });
-    row("whole inference", &s_whole, whole_macs);
+    row("whole inference", s_whole.as_ref(), whole_macs);
 
-    let uncached = plans::denoise(&dims, &Hashed, false)
+    // Work figures only: plans over zeros.
+    let uncached = plans::denoise(&dims, &ZeroWeights, false)
         .expect("uncached plan")
         .macs();
+    let kv = plans::kv_only(&dims, &ZeroWeights).expect("kv").macs();
     println!(
         "decoder work per observation: cached {:.3} GMAC vs {} uncached steps {:.3} GMAC",
-        (plans::kv_only(&dims, &Hashed).expect("kv").macs() + steps * step_macs) as f64 / 1e9,
+        (kv + steps * step_macs) as f64 / 1e9,
         cfg.diffusion.train_steps(),
         (cfg.diffusion.train_steps() * uncached) as f64 / 1e9
     );
 
     // The peer at the encoder FFN's shape scaled up to a few ms: 81·4 rows × 256 × 1024.
-    let (s_peer, peer_macs) = sgemm_peer(324, 1024, 1024);
-    row("peer: gemm sgemm 2 threads", &s_peer, peer_macs);
-    let peer_rate = 2.0 * peer_macs as f64 / s_peer.p50;
-    let head_rate = 2.0 * head_macs as f64 / s_head.p50;
-    println!(
-        "observation + DDIM reach {:.0}% of the same-run sgemm rate",
-        100.0 * head_rate / peer_rate
-    );
+    let (s_peer, peer_macs) = sgemm_peer(test, 324, 1024, 1024);
+    row("peer: gemm sgemm 2 threads", s_peer.as_ref(), peer_macs);
+    if let (Some(peer), Some(head)) = (&s_peer, &s_head) {
+        let peer_rate = 2.0 * peer_macs as f64 / peer.p50;
+        let head_rate = 2.0 * head_macs as f64 / head.p50;
+        println!(
+            "observation + DDIM reach {:.0}% of the same-run sgemm rate",
+            100.0 * head_rate / peer_rate
+        );
+    }
 }
