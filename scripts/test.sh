@@ -105,8 +105,11 @@ say "loom model checks (midmoe-sync)"
 RUSTFLAGS="--cfg loom" CARGO_TARGET_DIR=target/loom \
   cargo test -p midmoe-sync --release --test loom_triple_buffer
 
-# The benches build with the test build's dependencies (dev profile, already compiled
-# above) rather than a second optimised build of everything: this checks that they
-# compile and link; `cargo bench` measures with the bench profile.
-say "benches compile"
-cargo build --workspace --all-features --benches
+# Every bench, each benchmark run once (criterion's test mode: `cargo test` does not pass
+# `--bench`; benches/policy.rs, which has its own main, follows the same convention), so a
+# bench that panics fails here. Built with the test build's dependencies (dev profile,
+# already compiled above) rather than a second optimised build of everything: nothing is
+# measured; `cargo bench` measures with the bench profile. Only bench targets run: the
+# libs and bins say `bench = false`.
+say "benches, each once (cargo test --benches)"
+cargo test --workspace --all-features --benches
