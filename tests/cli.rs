@@ -186,6 +186,27 @@ impl ServedArms {
         }
     }
 
+    /// Waits until the run moves the arms: the control loop's goals reach both and every
+    /// servo holds torque. The deadline only bounds a broken run; a healthy one gets there
+    /// in seconds.
+    fn wait_until_moving(&mut self) {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+        loop {
+            self.drain();
+            let torque_on = self.torque().iter().flatten().all(|(_, on)| *on);
+            if torque_on && self.goal_writes.iter().all(|w| *w >= 2) {
+                return;
+            }
+            assert!(
+                std::time::Instant::now() < deadline,
+                "the run never moved the arms: {:?} goal writes, torque {:?}",
+                self.goal_writes,
+                self.torque()
+            );
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+    }
+
     /// Torque Enable of every servo of every arm, as the simulators hold it.
     fn torque(&self) -> Vec<Vec<(u8, bool)>> {
         self.sims
@@ -269,23 +290,7 @@ fn sigint_while_moving(keep_torque: bool) {
         .unwrap();
     let pid = child.id();
     let running = Running(Some(child));
-    // Moving: the control loop's goals reach both arms and every servo holds torque. The
-    // deadline only bounds a broken run; a healthy one gets there in seconds.
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
-    loop {
-        arms.drain();
-        let torque_on = arms.torque().iter().flatten().all(|(_, on)| *on);
-        if torque_on && arms.goal_writes.iter().all(|w| *w >= 2) {
-            break;
-        }
-        assert!(
-            std::time::Instant::now() < deadline,
-            "the run never moved the arms: {:?} goal writes, torque {:?}",
-            arms.goal_writes,
-            arms.torque()
-        );
-        std::thread::sleep(std::time::Duration::from_millis(100));
-    }
+    arms.wait_until_moving();
     // SAFETY: signalling our own child by its pid.
     unsafe { libc::kill(pid as libc::pid_t, libc::SIGINT) };
     // The run is 10 min long: still running 5 min after Ctrl-C, it ignored it.
@@ -719,32 +724,29 @@ fn run_refuses_bad_options() {
     );
 }
 
-/// Ctrl-C (SIGINT) ends a long run cleanly: success, the table, the report file.
+/// Ctrl-C (SIGINT) ends a long run cleanly: success, the table, the report file. Sent once
+/// the run moves the arms (an event, not a guess at how long start-up takes).
 #[test]
 fn run_stops_cleanly_on_sigint() {
+    let mut arms = ServedArms::new();
     let report = std::env::temp_dir().join(format!("midmoe-sigint-{}.json", std::process::id()));
-    let child = Command::new(env!("CARGO_BIN_EXE_midmoe"))
-        .args([
-            "run",
-            "--no-realtime",
-            "--model",
-            "tiny",
-            "--camera-size",
-            "96x128",
-            "--duration",
-            "60",
-        ])
-        .arg("--report")
-        .arg(&report)
+    let child = arms
+        .run_command("60", &["--report", report.to_str().unwrap()])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(std::time::Duration::from_secs(4));
+    let pid = child.id();
+    let running = Running(Some(child));
+    arms.wait_until_moving();
     // SAFETY: signalling our own child by its pid.
-    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
-    let out = child.wait_with_output().unwrap();
+    unsafe { libc::kill(pid as libc::pid_t, libc::SIGINT) };
+    let out = running.wait(
+        std::time::Duration::from_secs(300),
+        "midmoe run still running 5 min after Ctrl-C",
+    );
     assert!(out.status.success(), "{}", stderr(&out));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("ticks "));
     let r = report_of(&report);
     let ticks = r["ticks"].as_u64().unwrap();
     assert!(ticks > 0 && ticks < 3000, "stopped early: {ticks} ticks");

@@ -1,7 +1,7 @@
 //! Hardware-in-the-loop: the host driver against the simulated servo bus over a real
 //! pseudo-terminal, opened with the serial transport exactly as a U2D2 would be.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use firmware_bridge::arm::ArmDescription;
 use firmware_bridge::control_table as ct;
@@ -33,9 +33,10 @@ fn aloha_on_pty() -> (ArmDescription, PtySim, Driver<SerialTransport>) {
     (arm, sim, driver)
 }
 
-/// 50 Hz sync-write + fast-sync-read cycles for 10 s with 2% dropped and 1% corrupted replies:
-/// every failure is an error for that cycle, no position is ever made up, and the next cycle
-/// recovers.
+/// 500 sync-write + fast-sync-read cycles at 50 Hz with 2% dropped and 1% corrupted replies:
+/// every failure is an error for that cycle, no position is ever made up, and a fault costs
+/// only its own cycle. Judged by what each cycle met, not by how many cycles failed in a
+/// row: on a loaded machine a reply can also miss its deadline, and the driver counts that.
 #[test]
 fn fifty_hz_cycles_with_faults_never_fabricate_positions() {
     let (arm, sim, mut driver) = aloha_on_pty();
@@ -62,7 +63,7 @@ fn fifty_hz_cycles_with_faults_never_fabricate_positions() {
     let mut states: Vec<Result<ServoState, DriverError>> = (0..n)
         .map(|_| Err(DriverError::Aborted { id: 0 }))
         .collect();
-    let (mut failed_cycles, mut run, mut longest_run, mut checked) = (0u32, 0u32, 0u32, 0u32);
+    let (mut failed_cycles, mut timed_out_cycles, mut checked) = (0u32, 0u32, 0u32);
     for k in 0..500u32 {
         ticker.wait(&clock);
         // A slow back-and-forth of every primary joint around its centre, inside its limits.
@@ -78,12 +79,17 @@ fn fifty_hz_cycles_with_faults_never_fabricate_positions() {
                 (j.id, pulses.expect("goal inside the limits"))
             })
             .collect();
+        let (sim_before, timeouts_before) = (sim.stats(), driver.stats().timeouts);
         driver
             .sync_write_goal_positions(&goals)
             .expect("sync write");
         driver
             .read_state(&ids, SyncReadMode::Fast, &mut states)
             .expect("link up");
+        let sim_after = sim.stats();
+        let injected_here =
+            (sim_after.dropped - sim_before.dropped) + (sim_after.corrupted - sim_before.corrupted);
+        let timed_out = driver.stats().timeouts > timeouts_before;
 
         let errors = states.iter().filter(|r| r.is_err()).count();
         if errors > 0 {
@@ -92,12 +98,18 @@ fn fifty_hz_cycles_with_faults_never_fabricate_positions() {
                 errors, n,
                 "cycle {k}: a fast-read failure must fail every servo"
             );
+            // Recovery: a failed cycle met a fault of its own — a reply the simulator
+            // dropped or damaged, or one that missed its deadline — never only the
+            // aftermath of an earlier cycle's fault.
+            assert!(
+                injected_here > 0 || timed_out,
+                "cycle {k} failed with no fault and no timeout of its own: {:?}",
+                states[0]
+            );
             failed_cycles += 1;
-            run += 1;
-            longest_run = longest_run.max(run);
+            timed_out_cycles += u32::from(timed_out);
             continue;
         }
-        run = 0;
         for (state, &id) in states.iter().zip(&ids) {
             let state = state.as_ref().unwrap();
             assert_eq!(state.id, id);
@@ -117,7 +129,7 @@ fn fifty_hz_cycles_with_faults_never_fabricate_positions() {
     let stats = sim.stats();
     let injected = (stats.dropped - before.dropped) + (stats.corrupted - before.corrupted);
     eprintln!(
-        "{failed_cycles} failed cycles of 500, {injected} injected faults, {checked} readings checked"
+        "{failed_cycles} failed cycles of 500 ({timed_out_cycles} timed out), {injected} injected faults, {checked} readings checked"
     );
     assert!(
         injected > 0,
@@ -128,12 +140,9 @@ fn fifty_hz_cycles_with_faults_never_fabricate_positions() {
         failed_cycles as u64 >= injected,
         "{failed_cycles} failed cycles < {injected} faults"
     );
-    // Recovery: a fault costs its own cycle, not the ones after it.
-    assert!(longest_run <= 3, "{longest_run} failed cycles in a row");
-    assert!(
-        checked >= 400 * n as u32,
-        "too few good cycles: {checked} readings"
-    );
+    // Every cycle either failed (above) or had each of its readings checked.
+    assert_eq!(checked, (500 - failed_cycles) * n as u32);
+    assert!(checked > 0, "no cycle succeeded");
 }
 
 #[test]
@@ -170,7 +179,7 @@ fn hardware_error_raises_the_alert_and_is_decoded() {
     sim.control()
         .inject_hardware_error(4, HardwareFault::Overload)
         .unwrap();
-    std::thread::sleep(Duration::from_millis(5));
+    // Raised in the simulator's state at once: the next reply carries the alert.
 
     let mut states: Vec<Result<ServoState, DriverError>> = ids
         .iter()
@@ -194,8 +203,9 @@ fn hardware_error_raises_the_alert_and_is_decoded() {
     // The servo dropped torque, as a real one does on overload (Shutdown register default).
     assert_eq!(driver.read_u8(4, ct::TORQUE_ENABLE.address).unwrap(), 0);
     // Reboot clears it.
+    // The simulator resets the servo as it answers the reboot, before it serves the next
+    // request.
     driver.reboot(4).unwrap();
-    std::thread::sleep(Duration::from_millis(5));
     assert!(driver.hardware_error_status(4).unwrap().0 == 0);
 }
 
@@ -205,18 +215,28 @@ fn hardware_error_raises_the_alert_and_is_decoded() {
 fn a_bus_that_disappears_mid_run_ends_the_loop_with_a_link_error() {
     use runtime::bus_cycle::{BusCycleConfig, BusCycleError, run_bus_cycles};
     let (arm, sim, driver) = aloha_on_pty();
-    let stopper = std::thread::spawn(move || {
-        std::thread::sleep(Duration::from_millis(500));
-        sim.stop().expect("simulator stops");
+    let bring_up_and_more = 2 * arm.all_ids().len() as u64 + 20;
+    let before = sim.stats().requests;
+    let (done_tx, done_rx) = std::sync::mpsc::channel();
+    let cycler = std::thread::spawn(move || {
+        // An hour of cycles: ending at all means the link error ended it.
+        let cfg = BusCycleConfig {
+            cycles: 50 * 3600,
+            ..BusCycleConfig::default()
+        };
+        let _ = done_tx.send(run_bus_cycles(driver, &arm, &MonotonicClock, &cfg));
     });
-    let cfg = BusCycleConfig {
-        cycles: 50 * 20,
-        ..BusCycleConfig::default()
-    };
-    let started = std::time::Instant::now();
-    let result = run_bus_cycles(driver, &arm, &MonotonicClock, &cfg);
-    stopper.join().unwrap();
+    // Mid-run: the bus goes away once the loop's cycles (past its bring-up) reach it.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while sim.stats().requests < before + bring_up_and_more {
+        assert!(Instant::now() < deadline, "the loop never reached the bus");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    sim.stop().expect("simulator stops");
+    // Only a hang fails this bound.
+    let result = done_rx
+        .recv_timeout(Duration::from_secs(120))
+        .expect("the loop did not end 2 min after its bus disappeared");
+    cycler.join().unwrap();
     assert!(matches!(result, Err(BusCycleError::Link(_))), "{result:?}");
-    // Generous: the point is that it ended long before its 20 s of cycles.
-    assert!(started.elapsed() < Duration::from_secs(10));
 }

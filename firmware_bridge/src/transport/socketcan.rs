@@ -848,21 +848,60 @@ mod tests {
         );
     }
 
-    /// Against a real SocketCAN interface: `MIDMOE_VCAN=vcan0 cargo test -p firmware_bridge
-    /// --features socketcan vcan`, after `ip link add dev vcan0 type vcan && ip link set vcan0
-    /// mtu 72 up` (mtu 72 enables CAN FD). The bridge runs on a second socket on the same
-    /// interface.
+    /// A virtual CAN FD interface this test made (`ip link add … type vcan`), deleted on
+    /// drop.
+    struct Vcan(String);
+
+    impl Drop for Vcan {
+        fn drop(&mut self) {
+            let _ = std::process::Command::new("ip")
+                .args(["link", "delete", "dev", &self.0])
+                .status();
+        }
+    }
+
+    /// Runs `ip ARGS`: `Err` with the kernel's error when the kernel refused it (`ip`
+    /// exits 2 for that; 1 is a syntax error), a panic for anything else.
+    fn ip(args: &[&str]) -> Result<(), String> {
+        let out = std::process::Command::new("ip")
+            .args(args)
+            .output()
+            .expect("`ip` (iproute2) runs: the SocketCAN test needs it");
+        match out.status.code() {
+            Some(0) => Ok(()),
+            Some(2) => Err(String::from_utf8_lossy(&out.stderr).trim().to_owned()),
+            _ => panic!(
+                "ip {}: {} {}",
+                args.join(" "),
+                out.status,
+                String::from_utf8_lossy(&out.stderr)
+            ),
+        }
+    }
+
+    /// Against a real SocketCAN interface: a vcan interface of its own (`ip link add dev
+    /// mmvcanPID type vcan`, `mtu 72` for CAN FD, deleted afterwards), or the existing one
+    /// `MIDMOE_VCAN` names. The bridge runs on a second socket on the same interface. Where
+    /// the kernel refuses the interface (no vcan module, no permission), the one skip of the
+    /// suite: `SKIPPED: vcan_round_trip: <the kernel's error>`.
     #[test]
     fn vcan_round_trip() {
-        let Ok(interface) = std::env::var("MIDMOE_VCAN") else {
-            // Straight to stderr, not `eprintln!`: the test harness swallows captured output of
-            // a passing test, and a skip must not pass for a run.
-            use std::io::Write;
-            let _ = writeln!(
-                io::stderr(),
-                "SKIPPED: vcan_round_trip needs a CAN FD interface; set MIDMOE_VCAN=vcan0 to run it"
-            );
-            return;
+        let (interface, _made) = match std::env::var("MIDMOE_VCAN") {
+            Ok(name) => (name, None),
+            Err(_) => {
+                let name = format!("mmvcan{}", std::process::id() % 1_000_000);
+                if let Err(kernel) = ip(&["link", "add", "dev", &name, "type", "vcan"]) {
+                    // Straight to stderr, not `eprintln!`: the test harness swallows captured
+                    // output of a passing test, and a skip must not pass for a run.
+                    use std::io::Write;
+                    let _ = writeln!(io::stderr(), "SKIPPED: vcan_round_trip: {kernel}");
+                    return;
+                }
+                let made = Vcan(name.clone());
+                ip(&["link", "set", &name, "mtu", "72", "up"])
+                    .expect("a vcan interface takes mtu 72 (CAN FD)");
+                (name, Some(made))
+            }
         };
         let board = CanFdSocket::open(&interface).expect("open the bridge's socket");
         let stop = Arc::new(AtomicBool::new(false));
