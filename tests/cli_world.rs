@@ -287,14 +287,32 @@ fn the_trained_policy_lifts_the_cube_in_closed_loop_and_untrained_weights_do_not
     assert_eq!(&strip[..8], b"\x89PNG\r\n\x1a\n");
 }
 
+/// The committed trajectory digests (`scripts/golden/make_digests.py`, which checks all of
+/// them): the same motion to the bit, whatever the code around the run became.
+fn committed_digests() -> serde_json::Value {
+    json(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("checkpoints/sim-lift/digests.json"))
+}
+
+/// `midmoe ARGS` with the kernels' ISA pinned as the committed digests were made.
+fn midmoe_pinned(args: &[&str], isa: &str) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_midmoe"))
+        .args(args)
+        .env("MIDMOE_ISA", isa)
+        .output()
+        .expect("the binary runs")
+}
+
 /// The README's main job: a bare `midmoe run` starts the world with *lift* and the
-/// committed checkpoint and ends with the cube lifted and the verdict printed.
+/// committed checkpoint and ends with the cube lifted and the verdict printed, along the
+/// very trajectory committed for it.
 #[test]
 fn a_bare_run_lifts_the_cube_in_the_world_with_the_committed_checkpoint() {
     if !world_python_or_skip() {
         return;
     }
-    let out = midmoe(&["run", "--no-realtime"]);
+    let digests = committed_digests();
+    let isa = digests["isa"].as_str().unwrap();
+    let out = midmoe_pinned(&["run", "--no-realtime"], isa);
     let text = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(out.status.success(), "{text}{}", support::stderr(&out));
     assert!(text.contains("world: lift seed 1000000"), "{text}");
@@ -302,4 +320,49 @@ fn a_bare_run_lifts_the_cube_in_the_world_with_the_committed_checkpoint() {
     assert!(text.contains("episode seed 1000000: success"), "{text}");
     // The run ends with the episode, long before its 10 s.
     assert!(text.contains("4.9 s at 50 Hz"), "{text}");
+    let want = digests["bare_run"].as_str().unwrap();
+    assert!(
+        text.contains(&format!("trajectory {want}")),
+        "the bare run's trajectory moved from the committed {want}: {text}"
+    );
+}
+
+/// The no-experts baseline's first evaluation seed follows its committed trajectory too
+/// (the MoE's first seed is the bare run's).
+#[test]
+fn the_baseline_episode_repeats_its_committed_trajectory() {
+    if !world_python_or_skip() {
+        return;
+    }
+    let digests = committed_digests();
+    let isa = digests["isa"].as_str().unwrap();
+    let dir = scratch("digest");
+    let root = env!("CARGO_MANIFEST_DIR");
+    let weights = format!("{root}/checkpoints/sim-lift/no-experts/policy.safetensors");
+    let out = midmoe_pinned(
+        &[
+            "eval",
+            "--world",
+            "lift",
+            "--episodes",
+            "1",
+            "--seed",
+            "1000000",
+            "--realisations",
+            "0",
+            "--weights",
+            &weights,
+            "--label",
+            "no-experts",
+            "--out",
+            dir.to_str().unwrap(),
+        ],
+        isa,
+    );
+    assert!(out.status.success(), "{}", support::stderr(&out));
+    let ep = json(&dir.join("no-experts/clean/seed_1000000.json"));
+    assert_eq!(
+        ep["digest"], digests["lift"]["no-experts"]["1000000"],
+        "the baseline's trajectory on seed 1000000 moved: {ep}"
+    );
 }
