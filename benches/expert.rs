@@ -20,7 +20,7 @@ use models::config::ModelConfig;
 use models::exec_cpu::CpuExecutor;
 use models::expert::{expert_plan, expert_spec};
 use models::plan::{Op, Plan};
-use models::quant::{calibrate, quantize};
+use models::quant::calibrate;
 use models::weights::{WeightSet, deterministic_tensor};
 
 const STAGE_RUNS: usize = 100;
@@ -127,7 +127,7 @@ fn expert(c: &mut Criterion) {
     let how = std::env::var("MIDMOE_KERNELS").unwrap_or_else(|_| "measure".into());
     let selection =
         models::tuning::Selection::parse(&how).expect("MIDMOE_KERNELS: measure, fixed or a form");
-    models::tuning::set_selection(selection);
+    let tuning = models::tuning::KernelTuning::new(selection);
     let cfg = ModelConfig::load("compact").expect("built-in config");
     let mut e = cfg.experts[0];
     e.int8 = false;
@@ -142,7 +142,8 @@ fn expert(c: &mut Criterion) {
         })
         .collect();
     let cal = calibrate(&plan, &samples).expect("calibration");
-    let int8_plan = Arc::new(quantize(&plan, &cal, |_| true).expect("quantise"));
+    let int8_plan =
+        Arc::new(models::quant::quantize_tuned(&plan, &cal, |_| true, &tuning).expect("quantise"));
     eprintln!(
         "compact expert: {:.2} GMAC, arena {} KiB, weights {} MiB, isa {:?}, 1 thread {}",
         plan.macs() as f64 / 1e9,
@@ -154,7 +155,7 @@ fn expert(c: &mut Criterion) {
     eprintln!(
         "kernels ({how}, ISA {}): {}; int8 plan: {} of {} convs int8",
         kernels::cpu::isa::caps().tier(),
-        models::tuning::summary(&models::tuning::choices()),
+        models::tuning::summary(&tuning.choices()),
         int8_plan
             .ops
             .iter()
@@ -168,7 +169,7 @@ fn expert(c: &mut Criterion) {
     let mut g = c.benchmark_group("expert");
     g.sample_size(60);
     for (label, p) in [("f32", &plan), ("int8", &int8_plan)] {
-        let mut ex = CpuExecutor::new(Arc::clone(p));
+        let mut ex = CpuExecutor::tuned(Arc::clone(p), &tuning);
         ex.set_input("image", &image).expect("input");
         ex.run();
         print_stages(label, p, &mut ex);

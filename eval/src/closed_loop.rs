@@ -18,15 +18,12 @@
 //! predicate of [`success`](super::success).
 //!
 
-use std::sync::Arc;
-
 use firmware_bridge::arm::ArmDescription;
 use models::metrics::{TaskSuccessPerformance, robustness_index};
-use models::policy::placement::Placement;
-use runtime::clock::{Clock, MonotonicClock};
-use runtime::launch::policy::{Calibration, build_policy};
-use runtime::launch::{BusSpec, LaunchConfig, LaunchError, PlacedPolicy, SimOptions, launch};
-use runtime::observe::{Camera, aloha_synthetic_cameras};
+use models::tuning::{KernelPolicy, Selection};
+use runtime::launch::{BusSpec, SimOptions};
+use runtime::observe::{Camera, CameraSource, aloha_synthetic_cameras};
+use runtime::session::{PolicySource, Rig, RunSpec, Session, SessionError};
 use runtime::system::SystemConfig;
 use runtime::system::record::{Recording, TickRecorder};
 use runtime::telemetry::RunReport;
@@ -73,7 +70,7 @@ pub(crate) fn evaluate(
         p.add_episode(outcome.success);
         performance.push(p.value()?);
         if r == 0 {
-            backend = placement.to_string();
+            backend = placement;
             frames = recording.ticks.len() as u64;
             let keep = if setup.plots.is_some() {
                 setup.plot_frames
@@ -133,9 +130,10 @@ fn one_run(
     arm: &ArmDescription,
     seed: u64,
     sigma: f32,
-) -> Result<(RunReport, Recording, Placement), EvalError> {
-    let cfg = &setup.cfg;
-    let launch_cfg = LaunchConfig {
+) -> Result<(RunReport, Recording, String), EvalError> {
+    let (h, w) = opts.camera_size;
+    let spec = RunSpec {
+        arm: arm.clone(),
         system: SystemConfig {
             duration_s: opts.duration_s,
             perturb_sigma: sigma,
@@ -143,41 +141,46 @@ fn one_run(
             expert_hz: opts.expert_hz,
             ..SystemConfig::default()
         },
-        buses: vec![BusSpec::Sim, BusSpec::Sim],
-        arm: arm.clone(),
+        backend: setup.backend,
+        // The built-in rules: the kernels are not what is evaluated.
+        kernels: KernelPolicy {
+            selection: Some(Selection::Fixed),
+            file: None,
+        },
         sim: SimOptions {
             seed,
             ..SimOptions::default()
         },
-        silence_after_s: None,
-        allow_untrained: false,
         record: true,
-        stop: None,
+        ..RunSpec::new(
+            Rig::Devices {
+                buses: vec![BusSpec::Sim, BusSpec::Sim],
+                cameras: CameraSource::Synthetic,
+                camera_size: (h, w),
+            },
+            PolicySource {
+                cfg: setup.cfg.clone(),
+                weights: &setup.weights,
+                origin: setup.weights_origin.clone(),
+            },
+        )
     };
-    launch_cfg.system.validate().map_err(LaunchError::from)?;
-    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock);
-    let start = clock.now_ns();
-    let (h, w) = opts.camera_size;
-    let mut cameras: Vec<Box<dyn Camera>> = aloha_synthetic_cameras(h, w, seed)
-        .into_iter()
-        .map(|c| Box::new(c) as Box<dyn Camera>)
-        .collect();
-    // int8 experts: input ranges calibrated on frames of the run's own cameras.
-    let (policy, placement) = build_policy(
-        cfg,
-        &setup.weights,
-        Calibration::Cameras { start_ns: start },
-        &mut cameras,
-        seed,
-        setup.backend,
-    )?;
-    let placed = PlacedPolicy::new(policy, &placement, setup.weights_origin.clone());
-    let done = launch(&launch_cfg, placed, cameras, clock)?;
+    let session = Session::start(spec).map_err(session_err)?;
+    let placement = session.placement().to_owned();
+    let done = session.run().map_err(session_err)?.run;
     if done.interrupted {
         return Err(EvalError::Interrupted);
     }
     let recording = done.recording.ok_or(EvalError::NoRecord)?;
     Ok((done.report, recording, placement))
+}
+
+/// A session's error as a closed-loop run reports it.
+fn session_err(e: SessionError) -> EvalError {
+    match e {
+        SessionError::Launch(e) => EvalError::Launch(e),
+        other => EvalError::Model(models::with_sources(&other)),
+    }
 }
 
 /// How many ticks a point of τ may fall after the last complete joint read (the arms'

@@ -192,6 +192,9 @@ pub enum EvalError {
     /// The simulated world failed in the episode of this seed.
     #[error("world, episode seed {0}")]
     World(u64, #[source] Box<midmoe_world::WorldError>),
+    /// The run of the episode of this seed could not start (cameras, kernel choices).
+    #[error("episode seed {0}")]
+    Session(u64, #[source] Box<runtime::session::SessionError>),
     /// Offline evaluation was asked of a build without the `hdf5` feature.
     #[error(
         "--dataset: this midmoe was built without HDF5 support (build with --features hdf5; needs libhdf5-dev)"

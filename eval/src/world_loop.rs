@@ -23,22 +23,18 @@
 //! their representations drawn): an interrupted evaluation starts again where it stopped.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use firmware_bridge::arm::ArmDescription;
 use midmoe_world::cameras::pinhole;
 use midmoe_world::episode::EpisodeRecord;
 use midmoe_world::physics::CameraPose;
-use midmoe_world::server::{ClockMode, FrameSnapshot, FramesHeader, World, WorldConfig};
+use midmoe_world::server::{ClockMode, FrameSnapshot, FramesHeader, WorldConfig};
 use midmoe_world::task::Task;
 use models::geometry::{Bimanual, PoeArm, RecordedCamera, RecordedCameras};
 use models::metrics::{AdherenceTally, robustness_index};
+use models::tuning::{KernelPolicy, Selection};
 use runtime::chunk::Blend;
-use runtime::clock::{Clock, MonotonicClock};
-use runtime::launch::policy::{Calibration, build_policy};
-use runtime::launch::warmup::rehearse;
-use runtime::launch::{BusSpec, LaunchConfig, PlacedPolicy, SimOptions, launch};
-use runtime::observe::Camera;
+use runtime::session::{PolicySource, Rig, RunSpec, Session, SessionError};
 use runtime::system::SystemConfig;
 use runtime::system::policy_thread::ExpertSchedule;
 use serde::{Deserialize, Serialize};
@@ -74,6 +70,15 @@ pub struct WorldEval {
     pub calibration: Vec<Option<PathBuf>>,
     /// Every part of every model in f32 (no int8 experts or trunks).
     pub f32: bool,
+}
+
+/// A session's error as the episode of `seed` reports it.
+fn session_err(seed: u64, e: SessionError) -> EvalError {
+    match e {
+        SessionError::Launch(e) => EvalError::Launch(e),
+        SessionError::World(e) => EvalError::World(seed, Box::new(e)),
+        other => EvalError::Session(seed, Box::new(other)),
+    }
 }
 
 /// Taps of the centred moving average the measured positions are smoothed with before
@@ -606,71 +611,47 @@ impl Context<'_> {
         );
         wc.records = Some(dir.to_owned());
         wc.snapshot_every_ns = Some(SNAPSHOT_EVERY_NS);
-        let world = World::start(wc).map_err(|e| EvalError::World(seed, Box::new(e)))?;
-        let socket = world.socket().to_owned();
-        let camera_err = |e: runtime::observe::world::WorldCameraError| {
-            EvalError::Model(format!("world cameras: {}", models::with_sources(&e)))
+        let mut system = self.system(run_seed, sigma);
+        system.probe_seed = probe_seed;
+        let spec = RunSpec {
+            arm,
+            system,
+            calibration: self.calibration.cloned(),
+            backend: setup.backend,
+            // The built-in rules on either clock: the kernels are not what is evaluated.
+            kernels: KernelPolicy {
+                selection: Some(Selection::Fixed),
+                file: None,
+            },
+            record: true,
+            ..RunSpec::new(
+                Rig::World(Box::new(wc)),
+                PolicySource {
+                    cfg: setup.cfg.clone(),
+                    weights: &setup.weights,
+                    origin: setup.weights_origin.clone(),
+                },
+            )
         };
+        let session = Session::start(spec).map_err(|e| session_err(seed, e))?;
         // The cameras' poses as rendered (for τ in the experts' cameras).
+        let socket = session
+            .world_socket()
+            .ok_or_else(|| EvalError::Model(format!("world seed {seed}: no world")))?
+            .to_owned();
         let mut pixels = Vec::new();
         let header = midmoe_world::client::WorldClient::connect(&socket)
             .and_then(|mut c| c.frames(&mut pixels))
             .map_err(|e| EvalError::World(seed, Box::new(e)))?;
-        let lockstep = runtime::observe::world::lockstep_clock(&socket).map_err(camera_err)?;
-        let clock: Arc<dyn Clock> = match &lockstep {
-            Some(c) => Arc::new(c.clone()),
-            None => Arc::new(MonotonicClock),
-        };
-        let start = clock.now_ns();
-        let mut cameras: Vec<Box<dyn Camera>> =
-            runtime::observe::world::world_cameras(&socket, start)
-                .map_err(camera_err)?
-                .into_iter()
-                .map(|c| Box::new(c) as Box<dyn Camera>)
-                .collect();
-        let calibration = match self.calibration {
-            Some(f) => Calibration::File(f),
-            None => Calibration::Cameras { start_ns: start },
-        };
-        let (policy, placement) = build_policy(
-            &setup.cfg,
-            &setup.weights,
-            calibration,
-            &mut cameras,
-            run_seed,
-            setup.backend,
-        )?;
-        let mut placed = PlacedPolicy::new(policy, &placement, setup.weights_origin.clone());
-        let mut system = self.system(run_seed, sigma);
-        system.probe_seed = probe_seed;
-        if self.w.real_time {
-            let warm = rehearse(&mut placed.parts, &mut cameras, &system, clock.now_ns())?;
-            system.expert_schedule = warm.chosen;
-        }
-        let launch_cfg = LaunchConfig {
-            system,
-            buses: world
-                .bus_paths()
-                .iter()
-                .map(|p| BusSpec::World(p.clone()))
-                .collect(),
-            arm,
-            sim: SimOptions::default(),
-            silence_after_s: None,
-            allow_untrained: false,
-            record: true,
-            stop: Some(world.finished_flag()),
-        };
-        let done = launch(&launch_cfg, placed, cameras, clock)?;
-        let summary = world
-            .stop()
-            .map_err(|e| EvalError::World(seed, Box::new(e)))?;
+        let placement = session.placement().to_owned();
+        let end = session.run().map_err(|e| session_err(seed, e))?;
+        let (done, summary) = (end.run, end.world);
         if done.interrupted {
             return Err(EvalError::Interrupted);
         }
         let ep = summary
-            .episodes
-            .first()
+            .as_ref()
+            .and_then(|s| s.episodes.first())
             .ok_or_else(|| EvalError::Model(format!("world seed {seed}: no episode ended")))?;
         let record_path = ep
             .record
@@ -731,9 +712,11 @@ impl Context<'_> {
             first_chunk_obs_ns: first.and_then(|c| c.actions.obs_time_ns(0)),
             first_chunk_masked: first.map_or_else(Vec::new, |c| c.masked(0).to_vec()),
             adherence: tallies.iter().map(ExpertTally::tally).cloned().collect(),
-            backend: placement.to_string(),
+            backend: placement,
             wall_s: wall.elapsed().as_secs_f64(),
-            render_s: summary.mean_render_s * summary.frame_sets as f64,
+            render_s: summary
+                .as_ref()
+                .map_or(0.0, |s| s.mean_render_s * s.frame_sets as f64),
         })
     }
 }

@@ -14,12 +14,14 @@ use crate::config::ModelConfig;
 use crate::ddim::{DdimError, DdimLoop, DdimScheduler, LoopError, StepOptions};
 use crate::exec_cpu::{CpuExecutor, ExecError};
 use crate::exec_gpu::{DenoiseLoop, DenoiseLoopError, GpuExecutor};
+use crate::frame::Frame;
 use crate::modules::{ModulePlanError, expert_image, module_plan};
 use crate::plan::{Op, Plan};
 use crate::policy::plans::io;
-use crate::policy::{Frame, Policy, PolicyError};
+use crate::policy::{Int8Ranges, Policy, PolicyError};
 use crate::quant::{self, QuantError};
 use crate::transformer::timestep_sinusoid;
+use crate::tuning::KernelTuning;
 use crate::weights::{WeightSet, deterministic_tensor, deterministic_u8};
 
 /// Warm-up runs before the timed ones.
@@ -293,8 +295,13 @@ struct Ddim {
     noise: Vec<f32>,
 }
 
-fn time_cpu(m: &Module, ddim: &Ddim, runs: usize) -> Result<Quantiles, ModuleError> {
-    let mut ex = CpuExecutor::new(Arc::clone(&m.plan));
+fn time_cpu(
+    m: &Module,
+    ddim: &Ddim,
+    runs: usize,
+    tuning: &KernelTuning,
+) -> Result<Quantiles, ModuleError> {
+    let mut ex = CpuExecutor::tuned(Arc::clone(&m.plan), tuning);
     for (name, v) in &m.inputs {
         ex.set_input(name, v)?;
     }
@@ -375,6 +382,7 @@ fn modules(
     cfg: &ModelConfig,
     ws: &WeightSet,
     frames: &[Frame<'_>],
+    tuning: &KernelTuning,
 ) -> Result<Vec<Module>, BenchError> {
     let plan_of = |name: &str| module_plan(cfg, ws, name).map_err(BenchError::Plan);
     let deterministic = |plan: &Plan| -> Vec<(String, Vec<f32>)> {
@@ -395,11 +403,12 @@ fn modules(
                     source,
                 }
             })?;
-            let q =
-                quant::quantize(&plan, &cal, |_| true).map_err(|source| BenchError::Quantize {
+            let q = quant::quantize_tuned(&plan, &cal, |_| true, tuning).map_err(|source| {
+                BenchError::Quantize {
                     module: module.clone(),
                     source,
-                })?;
+                }
+            })?;
             out.push(Module {
                 name: module,
                 plan: Arc::new(q),
@@ -441,11 +450,13 @@ fn modules(
 /// encoder, the DDIM loop — one submit on wgpu — built on the CPU and moved to the device).
 /// On wgpu, a module that fails is timed on the CPU when [`BenchOptions::cpu_fallback`]
 /// says so (`on_fallback` is told the module and why first), and reported failed otherwise.
+/// The CPU's convolutions take their forms from `tuning`.
 pub fn bench(
     cfg: &ModelConfig,
     ws: &WeightSet,
     choice: &Choice,
     options: BenchOptions,
+    tuning: &KernelTuning,
     mut on_fallback: impl FnMut(&str, &ModuleError),
 ) -> Result<BenchReport, BenchError> {
     let runs = options.runs.max(1);
@@ -475,10 +486,12 @@ pub fn bench(
     };
     let on_cpu = |m: &Module| -> Result<ModuleRow, BenchError> {
         Ok(ModuleRow {
-            stats: Ok(time_cpu(m, &ddim, runs).map_err(|source| BenchError::Cpu {
-                module: m.name.clone(),
-                source,
-            })?),
+            stats: Ok(
+                time_cpu(m, &ddim, runs, tuning).map_err(|source| BenchError::Cpu {
+                    module: m.name.clone(),
+                    source,
+                })?,
+            ),
             name: m.name.clone(),
             backend: "cpu",
             per_kernel: None,
@@ -486,7 +499,7 @@ pub fn bench(
     };
 
     let mut rows = Vec::new();
-    for m in modules(cfg, ws, &frames)? {
+    for m in modules(cfg, ws, &frames, tuning)? {
         let row = match &ctx {
             None => on_cpu(&m)?,
             Some(ctx) => match time_gpu(ctx, &m, &ddim, runs, options.per_kernel) {
@@ -513,8 +526,11 @@ pub fn bench(
     }
     let qpos = vec![0.0f32; cfg.action.dim];
     let mut actions = vec![0f32; cfg.action.chunk * cfg.action.dim];
-    let cpu_policy =
-        || Policy::new(cfg, ws, std::slice::from_ref(&frames), 0).map_err(BenchError::Policy);
+    let calibration = std::slice::from_ref(&frames);
+    let cpu_policy = || {
+        Policy::build(cfg, ws, Int8Ranges::Frames(calibration), 0, tuning)
+            .map_err(BenchError::Policy)
+    };
     let placed = match &ctx {
         None => Ok((cpu_policy()?, "cpu")),
         Some(ctx) => match cpu_policy()?.to_gpu(ctx) {
@@ -607,7 +623,8 @@ mod tests {
             threads: 1,
         };
         let choice = Choice::Cpu(CpuReason::Requested);
-        let report = bench(&cfg, &ws, &choice, options, |m, e| {
+        let tuning = KernelTuning::fixed();
+        let report = bench(&cfg, &ws, &choice, options, &tuning, |m, e| {
             panic!("no fallback on the CPU: {m}: {e}")
         })
         .unwrap();

@@ -12,6 +12,7 @@ use kernels::cpu::conv::int8_packed::{self, Int8Kernel, PackedInt8Conv};
 use kernels::cpu::{attention, elementwise, layout, linear, norm, pool};
 
 use crate::plan::{InputId, Op, Plan, Storage, TensorId};
+use crate::tuning::KernelTuning;
 
 /// Why a run could not start.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -62,10 +63,16 @@ pub struct CpuExecutor {
 }
 
 impl CpuExecutor {
-    /// Allocates the arena, chooses each convolution's form ([`crate::tuning`]: timed on
+    /// [`tuned`](Self::tuned) by the built-in rules ([`KernelTuning::fixed`]): nothing
+    /// timed, the same forms on every run of this build on this CPU.
+    pub fn new(plan: Arc<Plan>) -> Self {
+        Self::tuned(plan, &KernelTuning::fixed())
+    }
+
+    /// Allocates the arena, chooses each convolution's form as `tuning` says (timed on
     /// this CPU under [`crate::tuning::Selection::Measure`]) and prepares the weights for it
     /// (int8 packing, Winograd transforms); no allocation happens on later runs.
-    pub fn new(plan: Arc<Plan>) -> Self {
+    pub fn tuned(plan: Arc<Plan>, tuning: &KernelTuning) -> Self {
         let arena = vec![0.0; plan.arena_len];
         // The kernels' helper thread starts before anything is timed.
         kernels::cpu::parallel::join(|| {}, || {});
@@ -75,7 +82,7 @@ impl CpuExecutor {
             .map(|op| match op {
                 Op::Conv2d { w, shape, .. } => match plan.tensor(*w).storage {
                     Storage::Weight { offset } => plan.weights.get(offset..).and_then(|w| {
-                        let form = crate::tuning::f32_form(shape, w);
+                        let form = tuning.f32_form(shape, w);
                         F32Conv::new(form, shape, w).or_else(|| {
                             F32Conv::new(kernels::cpu::conv::form::ConvForm::Packed, shape, w)
                         })
@@ -102,7 +109,7 @@ impl CpuExecutor {
                 Op::Conv2dInt8 { weights, shape, .. } => {
                     let q = plan.quantized.get(*weights)?;
                     let packed = PackedInt8Conv::new(shape, q).ok()?;
-                    Some((packed, crate::tuning::int8_kernel(shape, q)))
+                    Some((packed, tuning.int8_kernel(shape, q)))
                 }
                 _ => None,
             })

@@ -12,6 +12,7 @@ pub mod exec_cpu;
 #[cfg(feature = "gpu")]
 pub mod exec_gpu;
 pub mod expert;
+pub mod frame;
 pub mod geometry;
 pub mod inspect;
 pub mod metrics;

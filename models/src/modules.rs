@@ -8,8 +8,8 @@ use kernels::cpu::image::{ResizeShape, resize_normalize};
 
 use crate::config::{ExpertConfig, ModelConfig};
 use crate::expert::expert_plan;
+use crate::frame::Frame;
 use crate::plan::Plan;
-use crate::policy::Frame;
 use crate::policy::plans::{self, Cameras, Dims};
 use crate::weights::WeightSet;
 

@@ -12,7 +12,8 @@ pub mod full;
 pub mod placement;
 pub mod plans;
 
-pub use full::{ExpertRunner, Frame, Policy, PolicyParts, preprocess_camera};
+pub use crate::frame::Frame;
+pub use full::{ExpertRunner, Int8Ranges, Policy, PolicyParts, preprocess_camera};
 
 use std::sync::Arc;
 
@@ -23,6 +24,7 @@ use crate::exec_cpu::{CpuExecutor, ExecError};
 use crate::normalization::Normalization;
 use crate::plan::{InputId, Plan, TensorId};
 use crate::transformer::{BuildError, WeightSource, ZeroWeights, timestep_sinusoid};
+use crate::tuning::KernelTuning;
 use crate::weights::WeightSet;
 use plans::{Dims, io};
 
@@ -134,23 +136,39 @@ impl PolicyHead {
     /// Builds both plans from `weights` (camera inputs: feature maps), and `cfg`'s DDIM
     /// scheduler with its inference steps.
     pub fn new(cfg: &ModelConfig, weights: &dyn WeightSource) -> Result<Self, PolicyError> {
-        Self::build(cfg, weights, plans::Cameras::Features)
+        Self::build(
+            cfg,
+            weights,
+            plans::Cameras::Features,
+            &KernelTuning::fixed(),
+        )
     }
 
     /// As [`new`](Self::new), with the camera trunks of `ws` inside the observation plan
     /// (camera inputs: preprocessed images `camera{i}.image`).
     pub fn with_trunks(cfg: &ModelConfig, ws: &WeightSet) -> Result<Self, PolicyError> {
-        Self::build(cfg, ws, plans::Cameras::Trunks { cfg, ws })
+        Self::with_trunks_tuned(cfg, ws, &KernelTuning::fixed())
+    }
+
+    /// As [`with_trunks`](Self::with_trunks), the convolutions' forms chosen by `tuning`.
+    pub fn with_trunks_tuned(
+        cfg: &ModelConfig,
+        ws: &WeightSet,
+        tuning: &KernelTuning,
+    ) -> Result<Self, PolicyError> {
+        Self::build(cfg, ws, plans::Cameras::Trunks { cfg, ws }, tuning)
     }
 
     fn build(
         cfg: &ModelConfig,
         weights: &dyn WeightSource,
         cameras: plans::Cameras<'_>,
+        tuning: &KernelTuning,
     ) -> Result<Self, PolicyError> {
         let dims = Dims::of(cfg);
-        let obs = CpuExecutor::new(Arc::new(plans::observation(&dims, weights, cameras)?));
-        let step = CpuExecutor::new(Arc::new(plans::denoise(&dims, weights, true)?));
+        let obs = plans::observation(&dims, weights, cameras)?;
+        let obs = CpuExecutor::tuned(Arc::new(obs), tuning);
+        let step = CpuExecutor::tuned(Arc::new(plans::denoise(&dims, weights, true)?), tuning);
         let (obs, step) = (Executor::Cpu(obs), Executor::Cpu(step));
         let camera_name = match cameras {
             plans::Cameras::Features => io::camera_feature,
@@ -353,13 +371,23 @@ impl PolicyHead {
         &mut self,
         cal: &crate::quant::Calibration,
     ) -> Result<(), PolicyError> {
+        self.apply_trunk_calibration_tuned(cal, &KernelTuning::fixed())
+    }
+
+    /// As [`apply_trunk_calibration`](Self::apply_trunk_calibration), the forms (and
+    /// whether int8 pays) chosen by `tuning`.
+    pub fn apply_trunk_calibration_tuned(
+        &mut self,
+        cal: &crate::quant::Calibration,
+        tuning: &KernelTuning,
+    ) -> Result<(), PolicyError> {
         if self.obs.backend() != BackendKind::Cpu {
             return Err(PolicyError::OnDevice("quantising the camera trunks"));
         }
-        let q = crate::quant::quantize(self.obs.plan(), cal, Self::is_trunk_weight)
+        let q = crate::quant::quantize_tuned(self.obs.plan(), cal, Self::is_trunk_weight, tuning)
             .map_err(PolicyError::Quant)?;
         // Same tensors and outputs, int8 ops in place of the trunks' f32 convolutions.
-        self.obs = Executor::Cpu(CpuExecutor::new(Arc::new(q)));
+        self.obs = Executor::Cpu(CpuExecutor::tuned(Arc::new(q), tuning));
         Ok(())
     }
 

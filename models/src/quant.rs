@@ -10,10 +10,11 @@ use kernels::cpu::conv::int8::{self, ActivationQuant, QuantizedWeights};
 use crate::config::ModelConfig;
 use crate::exec_cpu::{CpuExecutor, ExecError};
 use crate::expert::expert_plan;
+use crate::frame::Frame;
 use crate::modules::expert_image;
 use crate::plan::{Op, Plan, TensorDesc};
-use crate::policy::Frame;
 use crate::representation::Representation;
+use crate::tuning::KernelTuning;
 use crate::weights::WeightSet;
 
 /// Observed input range of each op (`None` for ops that are not convolutions).
@@ -78,6 +79,17 @@ pub fn quantize(
     cal: &Calibration,
     select: impl Fn(&TensorDesc) -> bool,
 ) -> Result<Plan, QuantError> {
+    quantize_tuned(plan, cal, select, &KernelTuning::fixed())
+}
+
+/// As [`quantize`], each selected convolution kept f32 where `tuning` finds that int8
+/// does not pay on this CPU ([`KernelTuning::int8_pays`]).
+pub fn quantize_tuned(
+    plan: &Plan,
+    cal: &Calibration,
+    select: impl Fn(&TensorDesc) -> bool,
+    tuning: &KernelTuning,
+) -> Result<Plan, QuantError> {
     if cal.ranges.len() != plan.ops.len() {
         return Err(QuantError::Mismatch {
             got: cal.ranges.len(),
@@ -113,7 +125,7 @@ pub fn quantize(
         let weights = &plan.weights[offset..offset + desc.len()];
         let q = QuantizedWeights::quantize(weights, shape.out_c, shape.in_c * shape.kh * shape.kw);
         // Marked int8, but int8 only where it pays on this CPU (always, unless measuring).
-        if !crate::tuning::int8_pays(&shape, weights, &q) {
+        if !tuning.int8_pays(&shape, weights, &q) {
             continue;
         }
         out.scratch_u8_len = out

@@ -1,12 +1,13 @@
 //! Kernel choice by measurement: which implementation ([`ConvForm`]) each convolution runs.
 //!
-//! When a CPU executor is built, each convolution asks here for its form. Under
+//! When a CPU executor is built, each convolution asks the run's [`KernelTuning`] (a value
+//! the run owns, never process state) for its form. Under
 //! [`Selection::Measure`] every form this CPU runs is timed on the op's real shape and
 //! weights, with the kernels' usual two-way split, rounds interleaved so that a noisy
 //! neighbour hits every candidate alike, and the fastest median wins; the result is kept
-//! per shape for the process, so the four experts' identical layers are timed once. The
+//! per shape in that tuning, so the four experts' identical layers are timed once. The
 //! same pass decides, for a convolution the config marks int8, whether int8 pays: it is
-//! quantised only where its best int8 form beats the best f32 one ([`int8_pays`]).
+//! quantised only where its best int8 form beats the best f32 one ([`KernelTuning::int8_pays`]).
 //!
 //! f32 forms agree to rounding and int8 forms bit for bit, so the choice among int8 forms
 //! never changes a number; choosing f32 for a layer marked int8 does (it is more exact).
@@ -18,7 +19,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use kernels::cpu::Activation;
 use kernels::cpu::conv::Conv2dShape;
@@ -135,116 +136,153 @@ pub struct Choice {
     pub source: Source,
 }
 
-struct Table {
+/// The kernel choices of one run: how its convolutions pick their form
+/// ([`Selection`]), and every choice made or loaded so far, kept per shape so identical
+/// layers (the experts' alike) are timed once. A value the run owns and hands to each
+/// executor it builds — never process state — so two runs side by side never see each
+/// other's choices and a lockstep run repeats whatever ran before it.
+#[derive(Debug)]
+pub struct KernelTuning {
     selection: Selection,
-    choices: BTreeMap<ConvKey, Choice>,
+    /// Only executor construction touches it (never a run), so a lock is fine here; it
+    /// lets one tuning serve executors built on several threads.
+    choices: Mutex<BTreeMap<ConvKey, Choice>>,
 }
 
-/// Only executor construction touches it (never a run), so a lock is fine here.
-static TABLE: Mutex<Table> = Mutex::new(Table {
-    selection: Selection::Fixed,
-    choices: BTreeMap::new(),
-});
-
-fn table() -> std::sync::MutexGuard<'static, Table> {
-    TABLE.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-/// Sets how executors built from now on choose (choices already made are kept, except
-/// that a new selection forgets the ones it would not have made: fixed and forced ones).
-pub fn set_selection(selection: Selection) {
-    let mut t = table();
-    t.selection = selection;
-    t.choices
-        .retain(|_, c| matches!(c.source, Source::Measured | Source::Loaded));
-}
-
-/// How executors choose now.
-pub fn selection() -> Selection {
-    table().selection
-}
-
-/// Every choice made or loaded so far, by shape.
-pub fn choices() -> Vec<Choice> {
-    table().choices.values().cloned().collect()
-}
-
-/// Forgets every choice (tests; a new tuning file).
-pub fn clear() {
-    table().choices.clear();
-}
-
-/// The f32 form for a convolution with weights `w`.
-pub fn f32_form(s: &Conv2dShape, w: &[f32]) -> ConvForm {
-    let key = ConvKey::new(s, false);
-    let sel = selection();
-    if let Some(c) = table().choices.get(&key) {
-        return c.form;
-    }
-    let choice = match sel {
-        Selection::Fixed => fixed(key, ConvForm::fixed_f32(s)),
-        Selection::Force(f) if !f.is_int8() && f.runs(s) => Choice {
-            key,
-            form: f,
-            timings_us: Vec::new(),
-            source: Source::Forced,
-        },
-        Selection::Force(_) => fixed(key, ConvForm::fixed_f32(s)),
-        Selection::Measure => measure(key, &ConvForm::f32_candidates(s), w, None),
-    };
-    let form = choice.form;
-    table().choices.insert(key, choice);
-    form
-}
-
-/// The int8 kernel for a convolution quantised as `q`.
-pub fn int8_kernel(s: &Conv2dShape, q: &QuantizedWeights) -> Int8Kernel {
-    let key = ConvKey::new(s, true);
-    let sel = selection();
-    if let Some(c) = table().choices.get(&key)
-        && let ConvForm::Int8(k) = c.form
-    {
-        return k;
-    }
-    let choice = match sel {
-        Selection::Force(ConvForm::Int8(k)) if k.runs_here() => Choice {
-            key,
-            form: ConvForm::Int8(k),
-            timings_us: Vec::new(),
-            source: Source::Forced,
-        },
-        Selection::Measure => measure(key, &ConvForm::int8_candidates(s), &[], Some(q)),
-        _ => fixed(key, ConvForm::Int8(Int8Kernel::detect())),
-    };
-    let form = choice.form;
-    table().choices.insert(key, choice);
-    match form {
-        ConvForm::Int8(k) => k,
-        _ => Int8Kernel::detect(),
+impl Default for KernelTuning {
+    fn default() -> Self {
+        Self::fixed()
     }
 }
 
-/// Whether a convolution the config marks int8 should run int8: always under
-/// [`Selection::Fixed`]; under [`Selection::Measure`] only where its fastest int8 form beats
-/// its fastest f32 form on this CPU (both measured here: on `w`, and on `q`, its int8
-/// quantisation).
-pub fn int8_pays(s: &Conv2dShape, w: &[f32], q: &QuantizedWeights) -> bool {
-    match selection() {
-        Selection::Fixed => true,
-        Selection::Force(f) => f.is_int8(),
-        Selection::Measure => {
-            let best = |int8: bool| {
-                table()
-                    .choices
-                    .get(&ConvKey::new(s, int8))
-                    .and_then(|c| c.timings_us.iter().find(|t| t.0 == c.form).map(|t| t.1))
-            };
-            f32_form(s, w);
-            int8_kernel(s, q);
-            match (best(true), best(false)) {
-                (Some(i), Some(f)) => i < f,
-                // A loaded choice without timings: int8 as the config says.
-                _ => true,
+impl KernelTuning {
+    /// Choices made as `selection` says, none made yet.
+    pub const fn new(selection: Selection) -> Self {
+        Self {
+            selection,
+            choices: Mutex::new(BTreeMap::new()),
+        }
+    }
+
+    /// The built-in rules, nothing timed: the library default (tests and replays stay
+    /// deterministic).
+    pub const fn fixed() -> Self {
+        Self::new(Selection::Fixed)
+    }
+
+    /// Measured choices as a tuning file holds them (replacing any made so far); shapes
+    /// the file does not name are chosen as `selection` says.
+    pub fn with_file(selection: Selection, file: &TuningFile) -> Self {
+        let tuning = Self::new(selection);
+        {
+            let mut t = tuning.table();
+            for c in &file.choices {
+                let key = ConvKey::from_array(c.shape, c.int8);
+                let Some(form) = ConvForm::from_name(&c.form) else {
+                    continue;
+                };
+                let timings_us = c
+                    .timings_us
+                    .iter()
+                    .filter_map(|(n, us)| ConvForm::from_name(n).map(|f| (f, *us)))
+                    .collect();
+                t.insert(
+                    key,
+                    Choice {
+                        key,
+                        form,
+                        timings_us,
+                        source: Source::Loaded,
+                    },
+                );
+            }
+        }
+        tuning
+    }
+
+    fn table(&self) -> std::sync::MutexGuard<'_, BTreeMap<ConvKey, Choice>> {
+        self.choices.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// How executors built with it choose.
+    pub const fn selection(&self) -> Selection {
+        self.selection
+    }
+
+    /// Every choice made or loaded so far, by shape.
+    pub fn choices(&self) -> Vec<Choice> {
+        self.table().values().cloned().collect()
+    }
+
+    /// The f32 form for a convolution with weights `w`.
+    pub fn f32_form(&self, s: &Conv2dShape, w: &[f32]) -> ConvForm {
+        let key = ConvKey::new(s, false);
+        if let Some(c) = self.table().get(&key) {
+            return c.form;
+        }
+        let choice = match self.selection {
+            Selection::Fixed => fixed(key, ConvForm::fixed_f32(s)),
+            Selection::Force(f) if !f.is_int8() && f.runs(s) => Choice {
+                key,
+                form: f,
+                timings_us: Vec::new(),
+                source: Source::Forced,
+            },
+            Selection::Force(_) => fixed(key, ConvForm::fixed_f32(s)),
+            Selection::Measure => measure(key, &ConvForm::f32_candidates(s), w, None),
+        };
+        let form = choice.form;
+        self.table().insert(key, choice);
+        form
+    }
+
+    /// The int8 kernel for a convolution quantised as `q`.
+    pub fn int8_kernel(&self, s: &Conv2dShape, q: &QuantizedWeights) -> Int8Kernel {
+        let key = ConvKey::new(s, true);
+        if let Some(c) = self.table().get(&key)
+            && let ConvForm::Int8(k) = c.form
+        {
+            return k;
+        }
+        let choice = match self.selection {
+            Selection::Force(ConvForm::Int8(k)) if k.runs_here() => Choice {
+                key,
+                form: ConvForm::Int8(k),
+                timings_us: Vec::new(),
+                source: Source::Forced,
+            },
+            Selection::Measure => measure(key, &ConvForm::int8_candidates(s), &[], Some(q)),
+            _ => fixed(key, ConvForm::Int8(Int8Kernel::detect())),
+        };
+        let form = choice.form;
+        self.table().insert(key, choice);
+        match form {
+            ConvForm::Int8(k) => k,
+            _ => Int8Kernel::detect(),
+        }
+    }
+
+    /// Whether a convolution the config marks int8 should run int8: always under
+    /// [`Selection::Fixed`]; under [`Selection::Measure`] only where its fastest int8 form
+    /// beats its fastest f32 form on this CPU (both measured here: on `w`, and on `q`, its
+    /// int8 quantisation).
+    pub fn int8_pays(&self, s: &Conv2dShape, w: &[f32], q: &QuantizedWeights) -> bool {
+        match self.selection {
+            Selection::Fixed => true,
+            Selection::Force(f) => f.is_int8(),
+            Selection::Measure => {
+                let best = |int8: bool| {
+                    self.table()
+                        .get(&ConvKey::new(s, int8))
+                        .and_then(|c| c.timings_us.iter().find(|t| t.0 == c.form).map(|t| t.1))
+                };
+                self.f32_form(s, w);
+                self.int8_kernel(s, q);
+                match (best(true), best(false)) {
+                    (Some(i), Some(f)) => i < f,
+                    // A loaded choice without timings: int8 as the config says.
+                    _ => true,
+                }
             }
         }
     }
@@ -259,7 +297,7 @@ fn fixed(key: ConvKey, form: ConvForm) -> Choice {
     }
 }
 
-/// Times every candidate (even a single one: [`int8_pays`] compares across precisions) on
+/// Times every candidate (even a single one: [`KernelTuning::int8_pays`] compares across precisions) on
 /// `key`'s shape: one warm-up call and one timed call each, then rounds that run each
 /// candidate within 3× of the fastest once in turn, for about 20 ms per candidate (3 to 15
 /// rounds); the lowest median wins.
@@ -483,9 +521,10 @@ pub enum TuningFileError {
 }
 
 impl TuningFile {
-    /// The choices made so far (measured or loaded), for `key`.
-    pub fn current(key: TuningKey) -> Self {
-        let choices = choices()
+    /// The choices `tuning` made so far (measured or loaded), for `key`.
+    pub fn current(key: TuningKey, tuning: &KernelTuning) -> Self {
+        let choices = tuning
+            .choices()
             .into_iter()
             .filter(|c| matches!(c.source, Source::Measured | Source::Loaded))
             .map(|c| {
@@ -564,32 +603,6 @@ impl TuningFile {
         Ok(file)
     }
 
-    /// Makes the file's choices the process's (replacing any made so far).
-    pub fn apply(&self) {
-        let mut t = table();
-        t.choices.clear();
-        for c in &self.choices {
-            let key = ConvKey::from_array(c.shape, c.int8);
-            let Some(form) = ConvForm::from_name(&c.form) else {
-                continue;
-            };
-            let timings_us = c
-                .timings_us
-                .iter()
-                .filter_map(|(n, us)| ConvForm::from_name(n).map(|f| (f, *us)))
-                .collect();
-            t.choices.insert(
-                key,
-                Choice {
-                    key,
-                    form,
-                    timings_us,
-                    source: Source::Loaded,
-                },
-            );
-        }
-    }
-
     /// The choices in the file.
     pub fn len(&self) -> usize {
         self.choices.len()
@@ -637,4 +650,96 @@ pub fn summary(choices: &[Choice]) -> String {
         .map(|(f, n)| format!("{f} ×{n}"))
         .collect::<Vec<_>>()
         .join(", ")
+}
+
+/// How a run's kernels are chosen: a selection (`None`: the run's default) and a tuning
+/// file to read the choices from, or to write them to once measured.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct KernelPolicy {
+    /// How convolutions pick their form; `None`: the default the run names in
+    /// [`begin`](Self::begin).
+    pub selection: Option<Selection>,
+    /// Choices read from this file if it exists (refused if made for another build, CPU,
+    /// ISA or model), else measured and written there.
+    pub file: Option<PathBuf>,
+}
+
+impl KernelPolicy {
+    /// The choices of one run of the model described by `config_text` (its configuration,
+    /// fingerprinted for the file's key), `default` where no selection was given; begun
+    /// before any executor is built.
+    pub fn begin(
+        &self,
+        config_text: &str,
+        default: Selection,
+    ) -> Result<KernelSession, TuningFileError> {
+        let selection = self.selection.unwrap_or(default);
+        let key = TuningKey::here(fingerprint(config_text));
+        let (tuning, loaded) = match &self.file {
+            Some(path) if path.exists() => (
+                KernelTuning::with_file(selection, &TuningFile::load(path, &key)?),
+                true,
+            ),
+            _ => (KernelTuning::new(selection), false),
+        };
+        Ok(KernelSession {
+            tuning,
+            key,
+            // Only measured choices are worth a file.
+            save_to: self
+                .file
+                .clone()
+                .filter(|_| !loaded && selection == Selection::Measure),
+            loaded,
+            began: Instant::now(),
+        })
+    }
+}
+
+/// The kernel choices of one run in progress: its [`KernelTuning`], and where they go.
+#[derive(Debug)]
+pub struct KernelSession {
+    tuning: KernelTuning,
+    key: TuningKey,
+    save_to: Option<PathBuf>,
+    loaded: bool,
+    began: Instant,
+}
+
+impl KernelSession {
+    /// The choices every executor of the run is built with.
+    pub fn tuning(&self) -> &KernelTuning {
+        &self.tuning
+    }
+
+    /// Writes the tuning file if the choices were measured now; the one-line summary to
+    /// print (how they were made, the ISA tier, each form's count, the build time).
+    pub fn finish(&self) -> Result<String, TuningFileError> {
+        let choices = self.tuning.choices();
+        if let Some(path) = &self.save_to {
+            TuningFile::current(self.key.clone(), &self.tuning).save(path)?;
+        }
+        let how = match self.tuning.selection() {
+            Selection::Fixed => "fixed rules".to_owned(),
+            Selection::Measure if self.loaded => "from the tuning file".to_owned(),
+            Selection::Measure => "measured".to_owned(),
+            Selection::Force(f) => format!("forced {}", f.name()),
+        };
+        Ok(format!(
+            "kernels ({how}, ISA {}): {} conv shapes: {}; model built in {:.2} s{}",
+            kernels::cpu::isa::caps().tier(),
+            choices.len(),
+            summary(&choices),
+            self.elapsed().as_secs_f64(),
+            match &self.save_to {
+                Some(p) => format!("; choices written to {}", p.display()),
+                None => String::new(),
+            }
+        ))
+    }
+
+    /// Time since the choices began.
+    pub fn elapsed(&self) -> Duration {
+        self.began.elapsed()
+    }
 }

@@ -2,7 +2,7 @@
 //! computes the same convolution (f32 forms to the reference's tolerance, int8 forms bit for
 //! bit), measuring picks the fastest of those this CPU runs, int8 is kept only where it
 //! pays, and a tuning file round-trips and is refused, by name, for another CPU, ISA, build
-//! or plan. One test: the selection is process-wide, so the steps run in order.
+//! or plan. Each step builds with a tuning value of its own: nothing is process-wide.
 
 use std::sync::Arc;
 
@@ -13,7 +13,9 @@ use kernels::cpu::conv::int8_packed::Int8Kernel;
 use kernels::cpu::conv::reference::reference_conv2d;
 use models::exec_cpu::CpuExecutor;
 use models::plan::{Op, Plan, PlanBuilder};
-use models::tuning::{self, ConvKey, Selection, Source, TuningFile, TuningFileError, TuningKey};
+use models::tuning::{
+    self, ConvKey, KernelTuning, Selection, Source, TuningFile, TuningFileError, TuningKey,
+};
 
 const SHAPE: Conv2dShape = Conv2dShape {
     in_c: 16,
@@ -62,16 +64,16 @@ fn conv_plan() -> Arc<Plan> {
     Arc::new(b.finish())
 }
 
-fn run(plan: &Arc<Plan>, x: &[f32]) -> Vec<f32> {
-    let mut ex = CpuExecutor::new(Arc::clone(plan));
+fn run(plan: &Arc<Plan>, x: &[f32], tuning: &KernelTuning) -> Vec<f32> {
+    let mut ex = CpuExecutor::tuned(Arc::clone(plan), tuning);
     ex.set_input("x", x).unwrap();
     ex.run();
     ex.output("y").unwrap().to_vec()
 }
 
-fn quantized(plan: &Arc<Plan>, x: &[f32]) -> Arc<Plan> {
+fn quantized(plan: &Arc<Plan>, x: &[f32], tuning: &KernelTuning) -> Arc<Plan> {
     let cal = models::quant::calibrate(plan, &[vec![("x".to_owned(), x.to_vec())]]).unwrap();
-    Arc::new(models::quant::quantize(plan, &cal, |_| true).unwrap())
+    Arc::new(models::quant::quantize_tuned(plan, &cal, |_| true, tuning).unwrap())
 }
 
 fn int8_ops(plan: &Plan) -> usize {
@@ -81,8 +83,8 @@ fn int8_ops(plan: &Plan) -> usize {
         .count()
 }
 
-fn choice(key: ConvKey) -> tuning::Choice {
-    tuning::choices()
+fn choice(t: &KernelTuning, key: ConvKey) -> tuning::Choice {
+    t.choices()
         .into_iter()
         .find(|c| c.key == key)
         .unwrap_or_else(|| panic!("no choice for {}", key.label()))
@@ -113,9 +115,8 @@ fn kernel_choice_by_measurement() {
     let f32_forms = ConvForm::f32_candidates(&s);
     assert!(f32_forms.contains(&ConvForm::Packed) && f32_forms.contains(&ConvForm::Winograd));
     for &form in &f32_forms {
-        tuning::clear();
-        tuning::set_selection(Selection::Force(form));
-        let got = run(&plan, &x);
+        let forced = KernelTuning::new(Selection::Force(form));
+        let got = run(&plan, &x, &forced);
         let err = got
             .iter()
             .zip(&want)
@@ -125,15 +126,14 @@ fn kernel_choice_by_measurement() {
             "{}: error {err} (scale {scale})",
             form.name()
         );
-        let c = choice(f32_key);
+        let c = choice(&forced, f32_key);
         assert_eq!((c.form, c.source), (form, Source::Forced));
     }
 
     // Measuring times every candidate and keeps the fastest median.
-    tuning::clear();
-    tuning::set_selection(Selection::Measure);
-    run(&plan, &x);
-    let c = choice(f32_key);
+    let measuring = KernelTuning::new(Selection::Measure);
+    run(&plan, &x, &measuring);
+    let c = choice(&measuring, f32_key);
     assert_eq!(c.source, Source::Measured);
     let timed: Vec<ConvForm> = c.timings_us.iter().map(|t| t.0).collect();
     assert_eq!(timed, f32_forms, "every candidate is timed");
@@ -148,33 +148,36 @@ fn kernel_choice_by_measurement() {
     // int8: the built-in rules quantise what the config marks; every int8 kernel gives the
     // same bits; an f32 form forced keeps the layer f32; measuring keeps int8 only where
     // its best time beats f32's.
-    tuning::clear();
-    tuning::set_selection(Selection::Fixed);
-    let q = quantized(&plan, &x);
+    let fixed = KernelTuning::fixed();
+    let q = quantized(&plan, &x, &fixed);
     assert_eq!(int8_ops(&q), 1);
-    let int8_out = run(&q, &x);
+    let int8_out = run(&q, &x, &fixed);
     for k in Int8Kernel::available() {
-        tuning::clear();
-        tuning::set_selection(Selection::Force(ConvForm::Int8(k)));
+        let forced = KernelTuning::new(Selection::Force(ConvForm::Int8(k)));
         assert_eq!(
-            run(&q, &x),
+            run(&q, &x, &forced),
             int8_out,
             "{} differs from the fixed choice",
             k.name()
         );
-        assert_eq!(choice(int8_key).form, ConvForm::Int8(k));
+        assert_eq!(choice(&forced, int8_key).form, ConvForm::Int8(k));
     }
-    tuning::set_selection(Selection::Force(ConvForm::Packed));
+    let f32_forced = KernelTuning::new(Selection::Force(ConvForm::Packed));
     assert_eq!(
-        int8_ops(&quantized(&plan, &x)),
+        int8_ops(&quantized(&plan, &x, &f32_forced)),
         0,
         "f32 forced: nothing quantised"
     );
-    tuning::clear();
-    tuning::set_selection(Selection::Measure);
-    let measured = quantized(&plan, &x);
+    // Each tuning keeps its own choices: the forced ones above never reached `fixed`.
+    assert_eq!(choice(&fixed, int8_key).source, Source::Fixed);
+    assert!(
+        fixed.choices().iter().all(|c| c.source == Source::Fixed),
+        "another tuning's choices leaked into this one"
+    );
+    let measuring = KernelTuning::new(Selection::Measure);
+    let measured = quantized(&plan, &x, &measuring);
     let best = |key| {
-        let c = choice(key);
+        let c = choice(&measuring, key);
         c.timings_us.iter().find(|t| t.0 == c.form).unwrap().1
     };
     let (int8_us, f32_us) = (best(int8_key), best(f32_key));
@@ -189,13 +192,13 @@ fn kernel_choice_by_measurement() {
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("tuning.json");
     let key = TuningKey::here(tuning::fingerprint("conv_plan"));
-    TuningFile::current(key.clone()).save(&path).unwrap();
-    let made = tuning::choices();
-    tuning::clear();
+    TuningFile::current(key.clone(), &measuring)
+        .save(&path)
+        .unwrap();
+    let made = measuring.choices();
     let file = TuningFile::load(&path, &key).unwrap();
     assert_eq!(file.len(), made.len());
-    file.apply();
-    let loaded = tuning::choices();
+    let loaded = KernelTuning::with_file(Selection::Measure, &file).choices();
     assert_eq!(loaded.len(), made.len());
     for (l, m) in loaded.iter().zip(&made) {
         assert_eq!((l.key, l.form, l.source), (m.key, m.form, Source::Loaded));
@@ -244,5 +247,4 @@ fn kernel_choice_by_measurement() {
     std::fs::write(&path, "{").unwrap();
     assert!(matches!(refused(key), TuningFileError::Parse { .. }));
     std::fs::remove_dir_all(&dir).unwrap();
-    tuning::set_selection(Selection::Fixed);
 }

@@ -11,6 +11,7 @@ pub mod lockstep;
 pub mod observe;
 pub mod rt;
 pub mod safety;
+pub mod session;
 /// The lock-free handoffs (the `midmoe-sync` crate, model-checked with loom on its own).
 pub use midmoe_sync as sync;
 pub mod success;

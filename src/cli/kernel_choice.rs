@@ -1,12 +1,10 @@
 //! `--kernels` and `--tuning`: how the CPU convolutions choose their form
-//! ([`models::tuning`]), shared by `run`, `bench` and `inspect`.
+//! ([`models::tuning::KernelPolicy`]), shared by `run`, `bench` and `inspect`.
 
 use std::path::PathBuf;
-use std::time::Instant;
 
 use clap::Args;
-use models::config::ModelConfig;
-use models::tuning::{self, Selection, TuningFile, TuningKey};
+use models::tuning::{KernelPolicy, Selection};
 
 use super::CliError;
 
@@ -25,70 +23,20 @@ pub struct KernelArgs {
     pub tuning: Option<PathBuf>,
 }
 
-/// The choices in force for one command, begun before any executor is built.
-pub struct KernelSession {
-    selection: Selection,
-    key: TuningKey,
-    save_to: Option<PathBuf>,
-    loaded: bool,
-    began: Instant,
-}
-
 impl KernelArgs {
-    /// Sets the selection (`default` where `--kernels` is not given) and loads `--tuning`.
-    pub fn begin(&self, cfg: &ModelConfig, default: &str) -> Result<KernelSession, CliError> {
-        let word = self.kernels.as_deref().unwrap_or(default);
-        let selection = Selection::parse(word).ok_or_else(|| {
-            CliError::Argument(format!(
-                "--kernels {word:?}: expected measure, fixed or a form's name"
-            ))
-        })?;
-        tuning::set_selection(selection);
-        let key = TuningKey::here(tuning::fingerprint(&format!("{cfg:?}")));
-        let mut loaded = false;
-        if let Some(path) = &self.tuning
-            && path.exists()
-        {
-            TuningFile::load(path, &key)?.apply();
-            loaded = true;
-        }
-        Ok(KernelSession {
-            selection,
-            key,
-            // Only measured choices are worth a file.
-            save_to: self
-                .tuning
-                .clone()
-                .filter(|_| !loaded && selection == Selection::Measure),
-            loaded,
-            began: Instant::now(),
-        })
-    }
-}
-
-impl KernelSession {
-    /// Writes `--tuning` if it was measured now; the one-line summary to print.
-    pub fn finish(self) -> Result<String, CliError> {
-        let choices = tuning::choices();
-        if let Some(path) = &self.save_to {
-            TuningFile::current(self.key).save(path)?;
-        }
-        let how = match self.selection {
-            Selection::Fixed => "fixed rules".to_owned(),
-            Selection::Measure if self.loaded => "from the tuning file".to_owned(),
-            Selection::Measure => "measured".to_owned(),
-            Selection::Force(f) => format!("forced {}", f.name()),
+    /// The kernel policy the flags name (no selection: the command's default).
+    pub fn policy(&self) -> Result<KernelPolicy, CliError> {
+        let selection = match &self.kernels {
+            Some(word) => Some(Selection::parse(word).ok_or_else(|| {
+                CliError::Argument(format!(
+                    "--kernels {word:?}: expected measure, fixed or a form's name"
+                ))
+            })?),
+            None => None,
         };
-        Ok(format!(
-            "kernels ({how}, ISA {}): {} conv shapes: {}; model built in {:.2} s{}",
-            kernels::cpu::isa::caps().tier(),
-            choices.len(),
-            tuning::summary(&choices),
-            self.began.elapsed().as_secs_f64(),
-            match &self.save_to {
-                Some(p) => format!("; choices written to {}", p.display()),
-                None => String::new(),
-            }
-        ))
+        Ok(KernelPolicy {
+            selection,
+            file: self.tuning.clone(),
+        })
     }
 }

@@ -91,12 +91,6 @@ impl Backend {
         }
     }
 
-    /// The word `--backend` takes for it.
-    pub(crate) fn word(self) -> String {
-        self.to_possible_value()
-            .map_or_else(String::new, |v| v.get_name().to_owned())
-    }
-
     /// The backend a word names, as `--backend` parses it.
     pub(crate) fn from_word(s: &str) -> Result<Self, CliError> {
         <Self as ValueEnum>::from_str(s, false)
@@ -273,6 +267,9 @@ pub enum CliError {
     /// A run of the whole system.
     #[error(transparent)]
     Launch(#[from] runtime::launch::LaunchError),
+    /// Starting or running a session of the whole system.
+    #[error(transparent)]
+    Session(#[from] runtime::session::SessionError),
     /// A `--bus` spec.
     #[error("--bus")]
     Bus(#[source] runtime::launch::arms::BadBusSpec),

@@ -14,8 +14,9 @@ use models::inspect::{parameters_per_module, plan_costs};
 use models::modules::module_plan;
 use models::npy::NpyArray;
 use models::policy::placement::place_policy;
-use models::policy::{Frame, Policy, policy_spec};
+use models::policy::{Frame, Int8Ranges, Policy, policy_spec};
 use models::quant::measure_int8_expert;
+use models::tuning::Selection;
 use models::weights::WeightSet;
 
 use super::kernel_choice::KernelArgs;
@@ -101,13 +102,16 @@ pub fn inspect(args: InspectArgs) -> Result<(), CliError> {
         flops * 1e-9
     );
     if args.kernels.kernels.is_some() || args.kernels.tuning.is_some() {
-        let session = args.kernels.begin(&cfg, "measure")?;
+        let session = args
+            .kernels
+            .policy()?
+            .begin(&format!("{cfg:?}"), Selection::Measure)?;
         let frames = frames_or_synthetic(&[], 0..1, cfg.cameras.count)?;
         let views: Vec<Vec<Frame<'_>>> = frames.iter().map(frame_views).collect();
-        Policy::new(&cfg, &ws, &views, 0)?;
+        Policy::build(&cfg, &ws, Int8Ranges::Frames(&views), 0, session.tuning())?;
         println!();
         println!("{}", session.finish()?);
-        for line in models::tuning::describe(&models::tuning::choices()) {
+        for line in models::tuning::describe(&session.tuning().choices()) {
             println!("  {line}");
         }
     }

@@ -5,21 +5,16 @@
 //! with `--report FILE` the JSON report.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
 use clap::Args;
 use firmware_bridge::arm::ArmDescription;
 use firmware_bridge::sim::SimStats;
 use models::calibration::CalibrationFile;
+use models::checkpoint::Loaded;
 use runtime::chunk::Blend;
-use runtime::clock::{Clock, MonotonicClock};
-use runtime::launch::policy::{Calibration, build_policy};
-use runtime::launch::warmup::rehearse;
-use runtime::launch::{
-    BusSpec, FinishedRun, LaunchConfig, PlacedPolicy, SimOptions, WeightsOrigin, launch,
-};
-use runtime::observe::synthetic::aloha_synthetic_cameras;
-use runtime::observe::{Camera, CameraSource, parse_camera_size};
+use runtime::launch::{BusSpec, SimOptions, WeightsOrigin};
+use runtime::observe::{CameraSource, parse_camera_size};
+use runtime::session::{PolicySource, Rig, RunSpec, Session, SessionEnd};
 use runtime::system::SystemConfig;
 use runtime::system::policy_thread::OnStale;
 use serde::Deserialize;
@@ -157,7 +152,8 @@ fn arg_err(e: impl std::fmt::Display) -> CliError {
 }
 
 pub fn run(args: RunArgs) -> Result<(), CliError> {
-    let (done, report_path) = run_report(args)?;
+    let (end, report_path) = run_report(args)?;
+    let done = end.run;
     print!("{}", done.report.table());
     for stats in &done.sims {
         println!("{}", sim_summary(stats));
@@ -168,6 +164,9 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
     }
     Ok(())
 }
+
+/// The synthetic cameras' frame size (height, width) when none is given: ALOHA's cameras.
+pub const SYNTHETIC_CAMERA_SIZE: (usize, usize) = (480, 640);
 
 /// The committed trained checkpoint a bare `midmoe run` drives the world with.
 pub const DEFAULT_CHECKPOINT: &str = concat!(
@@ -282,14 +281,38 @@ fn system_config(args: &RunArgs, file: Option<SystemConfig>) -> Result<SystemCon
     Ok(sys)
 }
 
-/// The whole run (`midmoe run` and `midmoe bench --system`): everything but printing the
-/// report and writing it; also where `--report` asked the JSON to go.
-pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>), CliError> {
+/// The whole run (`midmoe run` and `midmoe bench --system`): the flags and `--config`
+/// merged into one [`RunSpec`], the session started (its start-up lines printed) and run;
+/// also where `--report` asked the JSON to go.
+pub(super) fn run_report(args: RunArgs) -> Result<(SessionEnd, Option<PathBuf>), CliError> {
     let args = with_world_default(args);
     let file = read_run_file(args.config.as_deref())?;
+    let model = args.model.clone().or_else(|| file.model.clone());
+    let weights = args.weights.clone().or_else(|| file.weights.clone());
+    let loaded = super::load_model(model.as_deref(), weights.as_deref())?;
+    let (spec, report_path) = run_spec(args, file, weights, &loaded)?;
+    let session = Session::start(spec)?;
+    for line in session.notes() {
+        println!("{line}");
+    }
+    let end = session.run()?;
+    if let Some(summary) = &end.world {
+        for line in super::world::summary_lines(summary) {
+            println!("{line}");
+        }
+    }
+    Ok((end, report_path))
+}
+
+/// The run the flags and `--config` declare for the model `loaded` (from `weights`), and
+/// where `--report` goes.
+fn run_spec(
+    args: RunArgs,
+    file: RunFile,
+    weights: Option<PathBuf>,
+    loaded: &Loaded,
+) -> Result<(RunSpec<'_>, Option<PathBuf>), CliError> {
     let system = system_config(&args, file.run)?;
-    let model = args.model.clone().or(file.model);
-    let weights = args.weights.clone().or(file.weights);
     let calibration_file = args.calibration.clone().or(file.calibration);
     let backend = match (args.backend, &file.backend) {
         (Some(b), _) => b,
@@ -301,12 +324,11 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
         Some(s) => Some(super::world::WorldSpec::parse(s)?),
         None => None,
     };
-    let loaded = super::load_model(model.as_deref(), weights.as_deref())?;
     let camera_size = match args.camera_size.as_ref().or(file.camera_size.as_ref()) {
         Some(s) => parse_camera_size(s).map_err(arg_err)?,
         // Rendered at the size the policy takes: nothing to resize, nothing wasted.
         None if world_spec.is_some() => (loaded.config.cameras.height, loaded.config.cameras.width),
-        None => (480, 640),
+        None => SYNTHETIC_CAMERA_SIZE,
     };
     let arm = match args.arm.as_ref().or(file.arm.as_ref()) {
         Some(p) => ArmDescription::from_path(p).map_err(CliError::Arm)?,
@@ -318,43 +340,31 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
         ([], None) => vec!["sim".to_owned(), "sim".to_owned()],
         (b, _) => b.to_vec(),
     };
-    // The world brings its own buses and cameras: naming others as well is a mistake.
-    let world = match &world_spec {
-        Some(spec) => {
-            if !args.bus.is_empty() || camera_word.is_some() {
-                return Err(CliError::Argument(
-                    "--world brings its own buses and cameras: drop --bus and --camera".into(),
-                ));
-            }
-            Some(spec.start_in_process(&arm, camera_size, args.lockstep)?)
+    let rig = match &world_spec {
+        // The world brings its own buses and cameras: naming others as well is a mistake.
+        Some(_) if !args.bus.is_empty() || camera_word.is_some() => {
+            return Err(CliError::Argument(
+                "--world brings its own buses and cameras: drop --bus and --camera".into(),
+            ));
         }
+        Some(spec) => Rig::World(Box::new(spec.config(&arm, camera_size, args.lockstep))),
         None if args.lockstep => {
             return Err(CliError::Argument(
                 "--lockstep needs --world (or a lockstep `midmoe world` behind --camera world:SOCKET, which is joined without it)".into(),
             ));
         }
-        None => None,
-    };
-    let (bus_words, camera) = match &world {
-        Some(w) => (
-            w.bus_paths()
+        None => Rig::Devices {
+            buses: bus_words
                 .iter()
-                .map(|p| format!("world:{}", p.display()))
-                .collect(),
-            CameraSource::World(w.socket().to_owned()),
-        ),
-        None => (
-            bus_words,
-            match camera_word {
+                .map(|s| s.parse::<BusSpec>().map_err(CliError::Bus))
+                .collect::<Result<Vec<_>, _>>()?,
+            cameras: match camera_word {
                 Some(s) => s.parse::<CameraSource>().map_err(arg_err)?,
                 None => CameraSource::Synthetic,
             },
-        ),
+            camera_size,
+        },
     };
-    let buses = bus_words
-        .iter()
-        .map(|s| s.parse::<BusSpec>().map_err(CliError::Bus))
-        .collect::<Result<Vec<_>, _>>()?;
     if let Some(p) = &report_path
         && let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty())
         && !dir.is_dir()
@@ -365,10 +375,24 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
             dir.display()
         )));
     }
-    let launch_cfg = LaunchConfig {
-        system,
-        buses,
+    let origin = match &weights {
+        Some(path) if loaded.provenance.policy_trained() => WeightsOrigin::Checkpoint(path.clone()),
+        // A stage-1 export: trained experts in an untrained policy.
+        Some(path) => WeightsOrigin::Untrained(path.clone()),
+        None => WeightsOrigin::Seeded,
+    };
+    let calibration = match &calibration_file {
+        Some(path) => {
+            Some(CalibrationFile::load(path, &loaded.config.name).map_err(CliError::Calibration)?)
+        }
+        None => None,
+    };
+    let spec = RunSpec {
         arm,
+        system,
+        calibration,
+        backend: backend.pref(),
+        kernels: args.kernels.policy()?,
         sim: SimOptions {
             faults: args.faults.rates()?,
             seed: args.faults.seed,
@@ -376,160 +400,14 @@ pub(super) fn run_report(args: RunArgs) -> Result<(FinishedRun, Option<PathBuf>)
         silence_after_s: args.silence_after,
         allow_untrained: args.allow_untrained || file.allow_untrained.unwrap_or(false),
         record: false,
-        // A world's run ends with its episode.
-        stop: world
-            .as_ref()
-            .map(midmoe_world::server::World::finished_flag),
+        ..RunSpec::new(
+            rig,
+            PolicySource {
+                cfg: loaded.config.clone(),
+                weights: &loaded.weights,
+                origin,
+            },
+        )
     };
-    let origin = match &weights {
-        Some(path) if loaded.provenance.policy_trained() => WeightsOrigin::Checkpoint(path.clone()),
-        // A stage-1 export: trained experts in an untrained policy.
-        Some(path) => WeightsOrigin::Untrained(path.clone()),
-        None => WeightsOrigin::Seeded,
-    };
-    // Before any device is opened.
-    launch_cfg.check_weights(&origin)?;
-
-    // A lockstep world sets the run's clock: every thread on it, the world stepped at each
-    // advance.
-    let lockstep = match &camera {
-        CameraSource::World(socket) => {
-            runtime::observe::world::lockstep_clock(socket).map_err(|e| {
-                CliError::Argument(format!(
-                    "--camera world:{}: {e}: {}",
-                    socket.display(),
-                    e.source
-                ))
-            })?
-        }
-        _ => None,
-    };
-    let mut launch_cfg = launch_cfg;
-    if lockstep.is_some() {
-        let sys = &mut launch_cfg.system;
-        sys.emulated_latency.get_or_insert_with(Default::default);
-        // The warm-up's choice is a wall-clock measurement: not in a run that must repeat.
-        if sys.expert_schedule == runtime::system::policy_thread::ExpertSchedule::Auto {
-            sys.expert_schedule = runtime::system::policy_thread::ExpertSchedule::Threads;
-        }
-    }
-    let (cfg, ws) = (loaded.config, loaded.weights);
-    let sys = &launch_cfg.system;
-    let clock: Arc<dyn Clock> = match &lockstep {
-        Some(c) => Arc::new(c.clone()),
-        None => Arc::new(MonotonicClock),
-    };
-    let start = clock.now_ns();
-    let mut cameras = open_cameras(&camera, camera_size, sys.seed, start)?;
-    let file = match &calibration_file {
-        Some(path) => Some(CalibrationFile::load(path, &cfg.name).map_err(CliError::Calibration)?),
-        None => None,
-    };
-    // int8 plans without a file: input ranges calibrated on frames from the same cameras
-    // at start-up.
-    let calibration = match &file {
-        Some(file) => Calibration::File(file),
-        None => Calibration::Cameras { start_ns: start },
-    };
-    let kernels = args.kernels.begin(
-        &cfg,
-        if lockstep.is_some() {
-            "fixed"
-        } else {
-            "measure"
-        },
-    )?;
-    let (policy, placement) = build_policy(
-        &cfg,
-        &ws,
-        calibration,
-        &mut cameras,
-        sys.seed,
-        backend.pref(),
-    )?;
-    println!(
-        "model {} ({} experts, {} cameras {}x{}), backend {placement}, {} arms, {} s at {} Hz, blend {:?}",
-        cfg.name,
-        cfg.experts.len(),
-        cameras.len(),
-        cameras[0].height(),
-        cameras[0].width(),
-        launch_cfg.buses.len(),
-        sys.duration_s,
-        sys.rate_hz,
-        sys.blend
-    );
-    println!("{}", kernels.finish()?);
-    let mut placed = PlacedPolicy::new(policy, &placement, origin);
-    if lockstep.is_some() {
-        println!(
-            "lockstep: experts on {:?}, emulated latency {:?}",
-            launch_cfg.system.expert_schedule, launch_cfg.system.emulated_latency
-        );
-    } else {
-        let warm = rehearse(
-            &mut placed.parts,
-            &mut cameras,
-            &launch_cfg.system,
-            clock.now_ns(),
-        )?;
-        for line in warm.describe() {
-            println!("{line}");
-        }
-        launch_cfg.system.expert_schedule = warm.chosen;
-    }
-    let done = launch(&launch_cfg, placed, cameras, clock)?;
-    if let Some(w) = world {
-        for line in super::world::summary_lines(&w.stop().map_err(CliError::World)?) {
-            println!("{line}");
-        }
-    }
-    Ok((done, report_path))
-}
-
-fn open_cameras(
-    source: &CameraSource,
-    (h, w): (usize, usize),
-    seed: u64,
-    start: u64,
-) -> Result<Vec<Box<dyn Camera>>, CliError> {
-    match source {
-        CameraSource::Synthetic => Ok(aloha_synthetic_cameras(h, w, seed)
-            .into_iter()
-            .map(|c| Box::new(c) as Box<dyn Camera>)
-            .collect()),
-        CameraSource::Replay(path) => open_replay(path, start),
-        CameraSource::World(socket) => Ok(runtime::observe::world::world_cameras(socket, start)
-            .map_err(|e| {
-                CliError::Argument(format!(
-                    "--camera world:{}: {e}: {}",
-                    socket.display(),
-                    e.source
-                ))
-            })?
-            .into_iter()
-            .map(|c| Box::new(c) as Box<dyn Camera>)
-            .collect()),
-    }
-}
-
-#[cfg(feature = "hdf5")]
-fn open_replay(path: &Path, start: u64) -> Result<Vec<Box<dyn Camera>>, CliError> {
-    use runtime::observe::replay::{Episode, ReplayCamera};
-    let ep = Arc::new(
-        Episode::open(path)
-            .map_err(|e| CliError::Argument(format!("--camera replay:{}: {e}", path.display())))?,
-    );
-    Ok(ReplayCamera::all(&ep, start)
-        .into_iter()
-        .map(|c| Box::new(c) as Box<dyn Camera>)
-        .collect())
-}
-
-#[cfg(not(feature = "hdf5"))]
-fn open_replay(path: &Path, _start: u64) -> Result<Vec<Box<dyn Camera>>, CliError> {
-    Err(CliError::Argument(format!(
-        "--camera replay:{}: this midmoe was built without HDF5 support (build with --features hdf5; needs libhdf5-dev)",
-        path.display()
-    )))
+    Ok((spec, report_path))
 }

@@ -85,15 +85,15 @@ impl WorldSpec {
         Ok(Self { task, seed })
     }
 
-    /// A world of one episode in this process, on a socket of its own: real time, or on
-    /// the run's lockstep clock.
-    pub fn start_in_process(
+    /// The config of a world of one episode in this process, on a socket of its own: real
+    /// time, or on the run's lockstep clock.
+    pub fn config(
         &self,
         arm: &ArmDescription,
         camera_size: (usize, usize),
         lockstep: bool,
-    ) -> Result<World, CliError> {
-        let world = World::start(WorldConfig::one_episode(
+    ) -> WorldConfig {
+        WorldConfig::one_episode(
             self.task,
             self.seed,
             arm,
@@ -103,17 +103,7 @@ impl WorldSpec {
             } else {
                 ClockMode::RealTime
             },
-        ))?;
-        println!(
-            "world: {} seed {} (mujoco {}, gym-aloha {}), buses {} and {}",
-            self.task,
-            self.seed,
-            world.hello().versions.mujoco,
-            world.hello().versions.gym_aloha,
-            world.bus_paths()[0].display(),
-            world.bus_paths()[1].display()
-        );
-        Ok(world)
+        )
     }
 }
 

@@ -13,21 +13,12 @@ use crate::ddim::{GaussianNoise, NoiseSource};
 use crate::exec::{BackendKind, Executor, RunError};
 use crate::exec_cpu::CpuExecutor;
 use crate::expert;
+use crate::frame::Frame;
 use crate::plan::{InputId, TensorId};
 use crate::quant;
 use crate::transformer::BuildError;
+use crate::tuning::KernelTuning;
 use crate::weights::WeightSet;
-
-/// One camera frame: `height × width × 3` RGB bytes, row-major (HWC).
-#[derive(Debug, Clone, Copy)]
-pub struct Frame<'a> {
-    /// `height · width · 3` bytes, R, G, B per pixel.
-    pub data: &'a [u8],
-    /// Rows, pixels.
-    pub height: usize,
-    /// Columns, pixels.
-    pub width: usize,
-}
 
 /// One expert as an expert thread runs it: preprocessing + its plan, buffers owned.
 pub struct ExpertRunner {
@@ -129,7 +120,7 @@ pub struct Policy {
 
 /// Where the int8 plans' input ranges come from.
 #[derive(Clone, Copy)]
-enum Int8Ranges<'a, 'f> {
+pub enum Int8Ranges<'a, 'f> {
     /// Measured on these observations (one frame per camera each); none: every plan f32.
     Frames(&'a [Vec<Frame<'f>>]),
     /// Read from a calibration file.
@@ -149,7 +140,13 @@ impl Policy {
         calibration: &[Vec<Frame<'_>>],
         seed: u64,
     ) -> Result<Self, PolicyError> {
-        Self::build(cfg, ws, Int8Ranges::Frames(calibration), seed)
+        Self::build(
+            cfg,
+            ws,
+            Int8Ranges::Frames(calibration),
+            seed,
+            &KernelTuning::fixed(),
+        )
     }
 
     /// Like [`new`](Self::new), the int8 plans' input ranges read from a calibration file
@@ -160,14 +157,24 @@ impl Policy {
         file: &CalibrationFile,
         seed: u64,
     ) -> Result<Self, PolicyError> {
-        Self::build(cfg, ws, Int8Ranges::File(file), seed)
+        Self::build(
+            cfg,
+            ws,
+            Int8Ranges::File(file),
+            seed,
+            &KernelTuning::fixed(),
+        )
     }
 
-    fn build(
+    /// Builds every plan as [`new`](Self::new) and
+    /// [`with_calibration_file`](Self::with_calibration_file) do, each convolution's form
+    /// (and whether an int8-marked one pays) chosen by `tuning`, the run's kernel choices.
+    pub fn build(
         cfg: &ModelConfig,
         ws: &WeightSet,
         ranges: Int8Ranges<'_, '_>,
         seed: u64,
+        tuning: &KernelTuning,
     ) -> Result<Self, PolicyError> {
         let d = cfg.transformer.d_model;
         // Frames to measure on, the sample count the ranges come from, whether to quantise.
@@ -201,10 +208,11 @@ impl Policy {
                     }
                 };
                 used.insert(PlanCalibration::measured(&entry, &plan, &cal, &all));
-                let q = quant::quantize(&plan, &cal, all).map_err(PolicyError::Quant)?;
+                let q =
+                    quant::quantize_tuned(&plan, &cal, all, tuning).map_err(PolicyError::Quant)?;
                 plan = Arc::new(q);
             }
-            let exec = Executor::Cpu(CpuExecutor::new(plan));
+            let exec = Executor::Cpu(CpuExecutor::tuned(plan, tuning));
             let output = |name: &str| {
                 exec.plan()
                     .output(name)
@@ -228,7 +236,7 @@ impl Policy {
                 std: cfg.cameras.std,
             });
         }
-        let mut head = PolicyHead::with_trunks(cfg, ws)?;
+        let mut head = PolicyHead::with_trunks_tuned(cfg, ws, tuning)?;
         if cfg.cameras.int8_trunks && quantising {
             let trunks = |d: &crate::plan::TensorDesc| PolicyHead::is_trunk_weight(d);
             let cal = match ranges {
@@ -258,7 +266,7 @@ impl Policy {
                 &cal,
                 &trunks,
             ));
-            head.apply_trunk_calibration(&cal)?;
+            head.apply_trunk_calibration_tuned(&cal, tuning)?;
         }
         if let Int8Ranges::File(file) = ranges
             && let Some(p) = file.plans.iter().find(|p| used.plan(&p.name).is_err())

@@ -6,7 +6,8 @@ use kernels::gpu::BackendPref;
 use models::calibration::CalibrationFile;
 use models::config::ModelConfig;
 use models::policy::placement::{Placement, place_policy};
-use models::policy::{Frame, Policy};
+use models::policy::{Frame, Int8Ranges, Policy};
+use models::tuning::KernelTuning;
 use models::weights::WeightSet;
 
 use super::{LaunchError, PlacedPolicy, WeightsOrigin};
@@ -72,7 +73,8 @@ fn calibration_frames(
         .collect()
 }
 
-/// Builds the policy of `cfg` with weights `ws` and places it as `pref` says.
+/// Builds the policy of `cfg` with weights `ws`, its convolutions' forms chosen by
+/// `tuning`, and places it as `pref` says.
 pub fn build_policy(
     cfg: &ModelConfig,
     ws: &WeightSet,
@@ -80,17 +82,19 @@ pub fn build_policy(
     cameras: &mut [Box<dyn Camera>],
     seed: u64,
     pref: BackendPref,
+    tuning: &KernelTuning,
 ) -> Result<(Policy, Placement), LaunchError> {
     let sets = match calibration {
         Calibration::File(_) => Vec::new(),
         Calibration::Cameras { start_ns } => calibration_frames(cameras, start_ns)?,
     };
-    let build = || match calibration {
-        Calibration::File(file) => Policy::with_calibration_file(cfg, ws, file, seed),
-        Calibration::Cameras { .. } => {
-            let views: Vec<Vec<Frame<'_>>> = sets.iter().map(frame_views).collect();
-            Policy::new(cfg, ws, &views, seed)
-        }
+    let views: Vec<Vec<Frame<'_>>> = sets.iter().map(frame_views).collect();
+    let build = || {
+        let ranges = match calibration {
+            Calibration::File(file) => Int8Ranges::File(file),
+            Calibration::Cameras { .. } => Int8Ranges::Frames(&views),
+        };
+        Policy::build(cfg, ws, ranges, seed, tuning)
     };
     place_policy(pref, build).map_err(LaunchError::Policy)
 }

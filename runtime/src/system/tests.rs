@@ -30,8 +30,17 @@ fn tiny() -> (PolicyParts, Vec<Box<dyn Camera>>) {
         .map(|c| Box::new(c) as Box<dyn Camera>)
         .collect();
     let calibration = Calibration::Cameras { start_ns: 0 };
-    let (policy, _) =
-        build_policy(&cfg, &ws, calibration, &mut cameras, 1, BackendPref::Cpu).unwrap();
+    let tuning = models::tuning::KernelTuning::fixed();
+    let (policy, _) = build_policy(
+        &cfg,
+        &ws,
+        calibration,
+        &mut cameras,
+        1,
+        BackendPref::Cpu,
+        &tuning,
+    )
+    .unwrap();
     (policy.into_parts(), cameras)
 }
 

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use clap::Args;
 use midmoe_plot::{LatencyRow, latency_chart_png};
 use models::bench::{BenchOptions, BenchReport};
+use models::tuning::Selection;
 
 use super::bench_system::{DEFAULT_DURATION_S, SystemBench, bench_system, check_output};
 use super::{Backend, ModelArgs};
@@ -82,7 +83,10 @@ pub fn bench(args: BenchArgs) -> Result<(), CliError> {
     let choice = args.backend.choose()?;
     println!("backend: {choice}");
     let (cfg, ws) = args.model.load()?;
-    let kernels = args.kernels.begin(&cfg, "measure")?;
+    let kernels = args
+        .kernels
+        .policy()?
+        .begin(&format!("{cfg:?}"), Selection::Measure)?;
     let options = BenchOptions {
         runs: args.runs,
         per_kernel: args.per_kernel,
@@ -90,12 +94,13 @@ pub fn bench(args: BenchArgs) -> Result<(), CliError> {
         cpu_fallback: args.backend == Backend::Auto,
         threads: threads(),
     };
-    let report = models::bench::bench(&cfg, &ws, &choice, options, |module, e| {
+    let on_fallback = |module: &str, e: &models::bench::ModuleError| {
         eprintln!("{module}: on wgpu: {e}; timing it on the CPU instead");
-    })
-    .map_err(CliError::Bench)?;
+    };
+    let report = models::bench::bench(&cfg, &ws, &choice, options, kernels.tuning(), on_fallback)
+        .map_err(CliError::Bench)?;
     println!("{}", kernels.finish()?);
-    for line in models::tuning::describe(&models::tuning::choices()) {
+    for line in models::tuning::describe(&kernels.tuning().choices()) {
         println!("  {line}");
     }
     print_report(&args, &report)?;

@@ -8,17 +8,19 @@
 //! threads stop, so the hot path never grows a buffer), so the PNG is a p50/p99/max bar
 //! chart per component rather than a histogram.
 
-use std::ffi::OsString;
 use std::path::Path;
 
-use clap::Parser;
 use midmoe_plot::{LatencyRow, latency_chart_png};
+use runtime::launch::{BusSpec, WeightsOrigin};
+use runtime::observe::CameraSource;
+use runtime::session::{PolicySource, Rig, RunSpec, Session};
+use runtime::system::SystemConfig;
 use runtime::telemetry::Component;
 
 use crate::cli::Backend;
 use crate::cli::CliError;
 use crate::cli::output::{png_result, write_json};
-use crate::cli::run::{RunArgs, run_report};
+use crate::cli::run::SYNTHETIC_CAMERA_SIZE;
 
 /// The default length of a system run, seconds.
 pub const DEFAULT_DURATION_S: f64 = 10.0;
@@ -32,14 +34,6 @@ pub struct SystemBench<'a> {
     pub json: Option<&'a Path>,
     pub png: Option<&'a Path>,
     pub threads: usize,
-}
-
-/// `midmoe run`'s own arguments, parsed from the words `bench --system` passes on, so the
-/// system runs exactly as `midmoe run` runs it.
-#[derive(Debug, Parser)]
-struct RunCommandLine {
-    #[command(flatten)]
-    run: RunArgs,
 }
 
 /// Refuses a duration a run cannot have, naming the flag.
@@ -86,26 +80,38 @@ pub fn bench_system(b: &SystemBench<'_>) -> Result<(), CliError> {
     if let Some(p) = b.png {
         check_output("--png", p)?;
     }
-    // The system on the simulated servo bus, never the world.
-    let mut words: Vec<OsString> = vec!["midmoe bench --system".into(), "--sim-bus".into()];
-    if let Some(m) = b.model {
-        words.push("--model".into());
-        words.push(m.into());
+    // The system on the simulated servo bus, never the world: `midmoe run --sim-bus`.
+    let loaded = crate::cli::load_model(b.model, b.weights)?;
+    let origin = match b.weights {
+        Some(path) if loaded.provenance.policy_trained() => {
+            WeightsOrigin::Checkpoint(path.to_owned())
+        }
+        Some(path) => WeightsOrigin::Untrained(path.to_owned()),
+        None => WeightsOrigin::Seeded,
+    };
+    let rig = Rig::Devices {
+        buses: vec![BusSpec::Sim, BusSpec::Sim],
+        cameras: CameraSource::Synthetic,
+        camera_size: SYNTHETIC_CAMERA_SIZE,
+    };
+    let policy = PolicySource {
+        cfg: loaded.config,
+        weights: &loaded.weights,
+        origin,
+    };
+    let spec = RunSpec {
+        system: SystemConfig {
+            duration_s: b.duration_s,
+            ..SystemConfig::default()
+        },
+        backend: b.backend.pref(),
+        ..RunSpec::new(rig, policy)
+    };
+    let session = Session::start(spec)?;
+    for line in session.notes() {
+        println!("{line}");
     }
-    words.extend::<[OsString; 4]>([
-        "--duration".into(),
-        b.duration_s.to_string().into(),
-        "--backend".into(),
-        b.backend.word().into(),
-    ]);
-    if let Some(w) = b.weights {
-        words.push("--weights".into());
-        words.push(w.as_os_str().to_owned());
-    }
-    let run = RunCommandLine::try_parse_from(words)
-        .map_err(|e| CliError::Argument(format!("bench --system: {e}")))?
-        .run;
-    let report = run_report(run)?.0.report;
+    let report = session.run()?.run.report;
     let rows = report.components();
     println!(
         "system bench: model {}, backend {}, {} CPU threads, {:.1} s at {} Hz: {} ticks ({} missed), {} chunks",
