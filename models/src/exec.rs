@@ -55,6 +55,22 @@ impl From<CpuExecutor> for Executor {
 }
 
 impl Executor {
+    /// `plan` on the backend `choice` names: the CPU (built by the fixed kernel rules) or
+    /// the wgpu device (pipelines and bind groups built once, here).
+    #[cfg(feature = "gpu")]
+    pub fn on(
+        choice: &kernels::gpu::Choice,
+        plan: std::sync::Arc<Plan>,
+    ) -> Result<Self, kernels::gpu::GpuError> {
+        match choice {
+            kernels::gpu::Choice::Cpu(_) => Ok(Self::Cpu(CpuExecutor::new(plan))),
+            kernels::gpu::Choice::Wgpu(ctx) => Ok(Self::Gpu(Box::new(GpuExecutor::new(
+                std::sync::Arc::clone(ctx),
+                plan,
+            )?))),
+        }
+    }
+
     /// The backend it runs on.
     pub fn backend(&self) -> BackendKind {
         match self {

@@ -12,3 +12,18 @@ pub struct Frame<'a> {
     /// Columns, pixels.
     pub width: usize,
 }
+
+/// One frame per camera, each owning its bytes `(RGB, height, width)`: what a capture or a
+/// `.npy` file gives before the models borrow it as [`Frame`]s.
+pub type FrameSet = Vec<(Vec<u8>, usize, usize)>;
+
+/// The frames of a set, as the models take them.
+pub fn frame_views(set: &[(Vec<u8>, usize, usize)]) -> Vec<Frame<'_>> {
+    set.iter()
+        .map(|(data, height, width)| Frame {
+            data,
+            height: *height,
+            width: *width,
+        })
+        .collect()
+}

@@ -8,8 +8,8 @@ use clap::Args;
 use kernels::gpu::Choice;
 use models::calibration::CalibrationFile;
 use models::config::ModelConfig;
-use models::exec_cpu::CpuExecutor;
-use models::exec_gpu::GpuExecutor;
+use models::exec::Executor;
+use models::frame::{FrameSet, frame_views};
 use models::inspect::{parameters_per_module, plan_costs};
 use models::modules::module_plan;
 use models::npy::NpyArray;
@@ -107,7 +107,7 @@ pub fn inspect(args: InspectArgs) -> Result<(), CliError> {
             .policy()?
             .begin(&format!("{cfg:?}"), Selection::Measure)?;
         let frames = frames_or_synthetic(&[], 0..1, cfg.cameras.count)?;
-        let views: Vec<Vec<Frame<'_>>> = frames.iter().map(frame_views).collect();
+        let views: Vec<Vec<Frame<'_>>> = frames.iter().map(|set| frame_views(set)).collect();
         Policy::build(&cfg, &ws, Int8Ranges::Frames(&views), 0, session.tuning())?;
         println!();
         println!("{}", session.finish()?);
@@ -189,33 +189,21 @@ pub fn forward(args: ForwardArgs) -> Result<(), CliError> {
         eprintln!("backend: {choice}");
     }
     let input_err = |e: models::exec_cpu::ExecError| CliError::Argument(e.to_string());
-    let outputs: Vec<Vec<f32>> = match choice {
-        Choice::Wgpu(ctx) => {
-            let gpu_err = |e: kernels::gpu::GpuError| {
-                CliError::Argument(format!("{} on wgpu: {e}", args.module))
-            };
-            let mut ex = GpuExecutor::new(ctx, Arc::clone(&plan)).map_err(gpu_err)?;
-            for (name, values) in &inputs {
-                ex.set_input(name, values).map_err(input_err)?;
-            }
-            ex.run().map_err(gpu_err)?;
-            plan.outputs
-                .iter()
-                .map(|(_, id)| ex.output_id(*id).unwrap_or(&[]).to_vec())
-                .collect()
-        }
-        Choice::Cpu(_) => {
-            let mut ex = CpuExecutor::new(Arc::clone(&plan));
-            for (name, values) in &inputs {
-                ex.set_input(name, values).map_err(input_err)?;
-            }
-            ex.run();
-            plan.outputs
-                .iter()
-                .map(|(_, id)| ex.tensor(*id).to_vec())
-                .collect()
-        }
+    let backend = match choice {
+        Choice::Wgpu(_) => "wgpu",
+        Choice::Cpu(_) => "cpu",
     };
+    let device_err = |e: String| CliError::Argument(format!("{} on {backend}: {e}", args.module));
+    let mut ex = Executor::on(&choice, Arc::clone(&plan)).map_err(|e| device_err(e.to_string()))?;
+    for (name, values) in &inputs {
+        ex.set_input(name, values).map_err(input_err)?;
+    }
+    ex.run().map_err(|e| device_err(models::with_sources(&e)))?;
+    let outputs: Vec<Vec<f32>> = plan
+        .outputs
+        .iter()
+        .map(|(_, id)| ex.output_id(*id).unwrap_or(&[]).to_vec())
+        .collect();
     for (((name, id), values), path) in plan.outputs.iter().zip(&outputs).zip(&args.outputs) {
         let shape = plan.tensor(*id).shape.clone();
         NpyArray::from_f32(&shape, values)
@@ -326,9 +314,6 @@ pub struct QuantizeArgs {
     out: Option<PathBuf>,
 }
 
-/// One observation: a uint8 HWC frame per camera.
-type FrameSet = Vec<(Vec<u8>, usize, usize)>;
-
 /// Observations from .npy files — `[H, W, 3]` (the same frame for every camera) or
 /// `[cameras, H, W, 3]` (one per camera) — or built-in synthetic ones.
 fn frames_or_synthetic(
@@ -371,24 +356,14 @@ fn frames_or_synthetic(
         .collect()
 }
 
-fn frame_views(set: &FrameSet) -> Vec<Frame<'_>> {
-    set.iter()
-        .map(|(data, h, w)| Frame {
-            data,
-            height: *h,
-            width: *w,
-        })
-        .collect()
-}
-
 /// Calibrates the int8 experts and reports their accuracy against f32.
 pub fn quantize(args: QuantizeArgs) -> Result<(), CliError> {
     let (cfg, ws) = args.model.load()?;
     let cameras = cfg.cameras.count;
     let calib = frames_or_synthetic(&args.calibration, 0..4, cameras)?;
     let held = frames_or_synthetic(&args.held_out, 100..102, cameras)?;
-    let calib_views: Vec<Vec<Frame<'_>>> = calib.iter().map(frame_views).collect();
-    let held_views: Vec<Vec<Frame<'_>>> = held.iter().map(frame_views).collect();
+    let calib_views: Vec<Vec<Frame<'_>>> = calib.iter().map(|set| frame_views(set)).collect();
+    let held_views: Vec<Vec<Frame<'_>>> = held.iter().map(|set| frame_views(set)).collect();
     println!(
         "{:<10} {:>6} {:>14} {:>14} {:>10} {:>10}",
         "expert", "convs", "f32 bytes", "int8 bytes", "cosine", "max err"

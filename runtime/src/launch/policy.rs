@@ -5,8 +5,9 @@
 use kernels::gpu::BackendPref;
 use models::calibration::CalibrationFile;
 use models::config::ModelConfig;
+use models::frame::{Frame, FrameSet, frame_views};
 use models::policy::placement::{Placement, place_policy};
-use models::policy::{Frame, Int8Ranges, Policy};
+use models::policy::{Int8Ranges, Policy};
 use models::tuning::KernelTuning;
 use models::weights::WeightSet;
 
@@ -30,9 +31,6 @@ pub enum Calibration<'a> {
     },
 }
 
-/// One frame per camera: RGB bytes, height, width.
-pub(super) type FrameSet = Vec<(Vec<u8>, usize, usize)>;
-
 /// One frame from every camera at `time_ns` (camera time).
 pub(super) fn capture_set(
     cameras: &mut [Box<dyn Camera>],
@@ -48,17 +46,6 @@ pub(super) fn capture_set(
                     source,
                 })?;
             Ok((buf, c.height(), c.width()))
-        })
-        .collect()
-}
-
-/// The frames of a set, as the models take them.
-pub(super) fn frame_views(set: &FrameSet) -> Vec<Frame<'_>> {
-    set.iter()
-        .map(|(data, height, width)| Frame {
-            data,
-            height: *height,
-            width: *width,
         })
         .collect()
 }
@@ -88,7 +75,7 @@ pub fn build_policy(
         Calibration::File(_) => Vec::new(),
         Calibration::Cameras { start_ns } => calibration_frames(cameras, start_ns)?,
     };
-    let views: Vec<Vec<Frame<'_>>> = sets.iter().map(frame_views).collect();
+    let views: Vec<Vec<Frame<'_>>> = sets.iter().map(|set| frame_views(set)).collect();
     let build = || {
         let ranges = match calibration {
             Calibration::File(file) => Int8Ranges::File(file),

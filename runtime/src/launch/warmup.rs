@@ -14,8 +14,10 @@ use std::time::{Duration, Instant};
 
 use models::policy::{PolicyParts, preprocess_camera};
 
+use models::frame::frame_views;
+
 use super::LaunchError;
-use super::policy::{capture_set, frame_views};
+use super::policy::capture_set;
 use crate::observe::Camera;
 use crate::system::SystemConfig;
 use crate::system::policy_thread::ExpertSchedule;
