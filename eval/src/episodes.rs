@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use super::EvalError;
+use super::error::EvalError;
 
 /// The episodes of `path`: every `*.hdf5` / `*.h5` in the directory in natural name order
 /// (`episode_2` before `episode_10`), or `path` itself when it is a file.

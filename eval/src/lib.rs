@@ -1,34 +1,37 @@
 #![doc = include_str!("../README.md")]
 #![warn(missing_docs)]
 
+// Bottom up: `error` and `setup` are the leaves; `world_result` < `report` < `score` <
+// `plots` < `strip`; `success` over `report`; the three modes over them; this file, which
+// checks the options and picks the mode, on top. No module imports from one above it.
 mod closed_loop;
 #[cfg(feature = "hdf5")]
 mod episodes;
+mod error;
 #[cfg(feature = "hdf5")]
 mod offline;
 mod plots;
 mod report;
 mod score;
+mod setup;
 mod strip;
 mod success;
 mod world_loop;
+mod world_result;
 
 use std::path::PathBuf;
 
 use kernels::gpu::BackendPref;
-use models::config::ModelConfig;
-use models::geometry::{GeometryError, RigConfig};
-use models::metrics::MetricError;
-use models::policy::PolicyError;
-use models::policy::placement::PlacementError;
-use models::weights::WeightSet;
+use models::geometry::RigConfig;
 
+use setup::{EvalSetup, sanitise};
+
+pub use error::EvalError;
 pub use report::{EvalReport, EvalTable, ExpertScore, Robustness, RunOutcome, write_json};
 pub use runtime::success::DEFAULT_SUCCESS_RADIUS_M;
 pub use success::wilson_interval;
-pub use world_loop::{
-    EpisodeResult, PerturbedRate, SMOOTHING_TAPS, WorldEval, WorldResult, rms_jerk,
-};
+pub use world_loop::{SMOOTHING_TAPS, WorldEval, rms_jerk};
+pub use world_result::{EpisodeResult, PerturbedRate, WorldResult};
 
 /// What to evaluate and how: one table row per entry of `models`. The error messages name
 /// the `midmoe eval` flags these options come from.
@@ -80,146 +83,6 @@ pub struct EvalOptions {
     pub labels: Vec<String>,
     /// Closed loop in the simulated world instead of the simulated bus.
     pub world: Option<WorldEval>,
-}
-
-/// Why an evaluation could not run.
-#[derive(Debug, thiserror::Error)]
-pub enum EvalError {
-    /// σ is negative or not finite.
-    #[error("--sigma must be a finite number ≥ 0, got {0}")]
-    Sigma(f64),
-    /// No noise realisation asked for (outside the world).
-    #[error("--realisations must be at least 1 (0 only with --world: no perturbed episodes)")]
-    NoRealisations,
-    /// A count (named by its flag) that must be at least 1 is 0.
-    #[error("--{0} must be at least 1")]
-    ZeroCount(&'static str),
-    /// The closed-loop run length is not a positive number of seconds.
-    #[error("--duration must be a positive number of seconds, got {0}")]
-    Duration(f64),
-    /// The success radius is not a positive number of metres.
-    #[error("--success-radius must be a positive number of metres, got {0}")]
-    Radius(f64),
-    /// λ is negative or not finite.
-    #[error("--lambda-depth must be finite and ≥ 0, got {0}")]
-    LambdaDepth(f32),
-    /// The dataset is missing or holds no usable episode.
-    #[error("--dataset {path}: {why}")]
-    Dataset {
-        /// The dataset given.
-        path: PathBuf,
-        /// What is wrong with it.
-        why: String,
-    },
-    /// The rig file cannot be read or parsed.
-    #[error("--rig {path}: {why}")]
-    Rig {
-        /// The rig file given.
-        path: PathBuf,
-        /// What is wrong with it.
-        why: String,
-    },
-    /// An expert looks at a camera the rig does not have.
-    #[error(
-        "the model's expert {expert} looks at camera {camera}; the rig names cameras 0..{cameras}"
-    )]
-    ExpertCamera {
-        /// The expert's index.
-        expert: usize,
-        /// The camera it looks at.
-        camera: usize,
-        /// How many cameras the rig names.
-        cameras: usize,
-    },
-    /// The model, its weights or its inputs do not fit.
-    #[error("{0}")]
-    Model(String),
-    /// The policy could not be placed on the backend.
-    #[error("policy")]
-    Placement(#[from] PlacementError<PolicyError>),
-    /// A per-model option is given neither zero times nor once per model.
-    #[error("--{what}: {got} given for {models} --model(s); give none or one per model")]
-    PerModel {
-        /// The option, by its flag.
-        what: &'static str,
-        /// How many were given.
-        got: usize,
-        /// How many models there are.
-        models: usize,
-    },
-    /// Projecting τ into a camera failed.
-    #[error("geometry")]
-    Geometry(#[from] GeometryError),
-    /// A metric (P, RI) could not be computed.
-    #[error("metric")]
-    Metric(#[from] MetricError),
-    /// A recorded episode could not be read.
-    #[error("episode {path}: {why}")]
-    Episode {
-        /// The episode file.
-        path: PathBuf,
-        /// What went wrong.
-        why: String,
-    },
-    /// Closed-loop run `run` (0: unperturbed, j: realisation j) failed.
-    #[error("run {run}")]
-    Run {
-        /// Which run.
-        run: usize,
-        /// Why it failed.
-        #[source]
-        source: Box<EvalError>,
-    },
-    /// The runtime could not be launched.
-    #[error(transparent)]
-    Launch(#[from] runtime::launch::LaunchError),
-    /// A closed-loop run was interrupted.
-    #[error("interrupted (Ctrl-C)")]
-    Interrupted,
-    /// A closed-loop run returned no record to score.
-    #[error("the run returned no record")]
-    NoRecord,
-    /// An output (`--json`, `--plots`, a plot) could not be written.
-    #[error("{what} {path}: {why}")]
-    Output {
-        /// Which output, by its flag.
-        what: &'static str,
-        /// Where it was to go.
-        path: PathBuf,
-        /// What went wrong.
-        why: String,
-    },
-    /// The simulated world failed in the episode of this seed.
-    #[error("world, episode seed {0}")]
-    World(u64, #[source] Box<midmoe_world::WorldError>),
-    /// The run of the episode of this seed could not start (cameras, kernel choices).
-    #[error("episode seed {0}")]
-    Session(u64, #[source] Box<runtime::session::SessionError>),
-    /// Offline evaluation was asked of a build without the `hdf5` feature.
-    #[error(
-        "--dataset: this midmoe was built without HDF5 support (build with --features hdf5; needs libhdf5-dev)"
-    )]
-    NoHdf5,
-}
-
-/// The validated options of one model, both modes share.
-pub(crate) struct EvalSetup {
-    pub cfg: ModelConfig,
-    pub weights: WeightSet,
-    /// Where `weights` came from.
-    pub weights_origin: runtime::launch::WeightsOrigin,
-    pub rig: RigConfig,
-    pub sigma: f32,
-    pub realisations: usize,
-    pub seed: u64,
-    pub horizon_stride: usize,
-    pub lambda_depth: f32,
-    pub label: String,
-    pub plots: Option<PathBuf>,
-    pub plot_frames: usize,
-    pub backend: BackendPref,
-    /// Closed loop: the experts' rate, Hz (0: every camera frame).
-    pub expert_hz: f64,
 }
 
 /// Evaluates every model of `opts` in order (all options checked, all configs loaded,
@@ -409,25 +272,6 @@ fn model_setup(
     })
 }
 
-/// A label as a directory name: letters, digits, `-`, `_` and `.`; anything else `_`.
-fn sanitise(label: &str) -> String {
-    let s: String = label
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || "-_.".contains(c) {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect();
-    if s.is_empty() || s.chars().all(|c| c == '.') {
-        "model".to_owned()
-    } else {
-        s
-    }
-}
-
 #[cfg(feature = "hdf5")]
 fn offline_mode(
     setup: &EvalSetup,
@@ -444,15 +288,4 @@ fn offline_mode(
     _stride: usize,
 ) -> Result<EvalReport, EvalError> {
     Err(EvalError::NoHdf5)
-}
-
-/// The seed of noise stream `stream` of realisation `r` (0 = unperturbed): independent
-/// streams from one user seed (SplitMix64's finaliser over the three).
-pub(crate) fn stream_seed(seed: u64, r: usize, stream: usize) -> u64 {
-    let mut z = seed
-        ^ (r as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        ^ (stream as u64).wrapping_mul(0xD1B5_4A32_D192_ED03);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
 }

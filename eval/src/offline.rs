@@ -28,10 +28,11 @@ use runtime::observe::Episode;
 use runtime::system::workers::perturb;
 
 use super::episodes::{list_episodes, plot_indices};
+use super::error::EvalError;
 use super::plots::{PlotRequest, plot_expert};
 use super::report::{EvalReport, Robustness};
 use super::score::{ExpertTally, Scorer, decode};
-use super::{EvalError, EvalSetup, stream_seed};
+use super::setup::{EvalSetup, stream_seed};
 
 /// Everything one policy evaluation pass holds.
 struct Evaluator<'s> {

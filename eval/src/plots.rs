@@ -13,8 +13,7 @@ use models::metrics::ArmTraces;
 use models::representation::{Direction, Representation};
 use nalgebra::Point3;
 
-use super::EvalError;
-use super::score::to_canvas;
+use super::error::EvalError;
 
 pub(crate) const REPRESENTATION_COLOUR: [u8; 3] = [255, 140, 0];
 pub(crate) const TAU_COLOUR: [u8; 3] = [0, 220, 255];
@@ -87,6 +86,11 @@ fn draw(req: &PlotRequest<'_>) -> Result<(), PlotError> {
     let x_adh = x_tau + Canvas::text_width("tau  ", text_scale) as f32;
     c.text(x_adh, h - band + 3.0, &legend, TEXT_COLOUR, text_scale);
     c.save_png(req.path)
+}
+
+/// A normalised point in a `w × h` canvas's pixels.
+pub(crate) fn to_canvas(p: Vec2, w: f32, h: f32) -> (f32, f32) {
+    (p.x * w, p.y * h)
 }
 
 /// `rep` (normalised image coordinates; 3D parts projected by `camera`) in orange.

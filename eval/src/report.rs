@@ -5,7 +5,8 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::EvalError;
+use super::error::EvalError;
+use super::world_result::WorldResult;
 
 /// One expert's Sensitivity Score.
 #[derive(Debug, Clone, Serialize)]
@@ -85,7 +86,7 @@ pub struct EvalReport {
     pub notes: Vec<String>,
     /// `world` mode: the success rate, every episode, jerk and where the results are.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub world: Option<crate::world_loop::WorldResult>,
+    pub world: Option<WorldResult>,
 }
 
 /// One closed-loop run.

@@ -8,7 +8,7 @@ use midmoe_plot::{Canvas, PlotError};
 use models::geometry::PinholeCamera;
 use models::representation::Representation;
 
-use super::EvalError;
+use super::error::EvalError;
 use super::plots::draw_representation;
 
 /// One panel of a strip.

@@ -14,11 +14,12 @@ use runtime::success::SuccessCriteria;
 use runtime::system::record::Recording;
 use runtime::telemetry::RunReport;
 
-use super::closed_loop::ClosedLoopOptions;
+use super::error::EvalError;
 use super::report::RunOutcome;
-use super::{EvalError, EvalSetup};
+use super::setup::EvalSetup;
 
-/// The task-success predicate for one run.
+/// The task-success predicate for one run: the end effectors within `radius_m` of their
+/// start.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn judge(
     run: usize,
@@ -28,7 +29,7 @@ pub(crate) fn judge(
     rec: &Recording,
     arm: &ArmDescription,
     setup: &EvalSetup,
-    opts: &ClosedLoopOptions,
+    radius_m: f64,
 ) -> Result<RunOutcome, EvalError> {
     let limits = aloha_limits(arm, ALOHA_MAX_STEP_RAD, ALOHA_GRIPPER_MAX_STEP)
         .map_err(|e| EvalError::Model(format!("arm limits: {e}")))?;
@@ -36,7 +37,7 @@ pub(crate) fn judge(
     let criteria = SuccessCriteria {
         limits: &limits,
         arms: &arms,
-        radius_m: opts.success_radius_m,
+        radius_m,
     };
     let verdict = runtime::success::judge(report, &rec.ticks, &criteria)?;
     Ok(RunOutcome {
