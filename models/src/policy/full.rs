@@ -10,7 +10,7 @@ use super::{PolicyError, PolicyHead};
 use crate::calibration::{self, CalibrationFile, CalibrationFileError, PlanCalibration};
 use crate::config::ModelConfig;
 use crate::ddim::{GaussianNoise, NoiseSource};
-use crate::exec::{BackendKind, Executor, RunError};
+use crate::exec::{BackendKind, Executor};
 use crate::exec_cpu::CpuExecutor;
 use crate::expert;
 use crate::frame::Frame;
@@ -77,8 +77,8 @@ impl ExpertRunner {
     #[cfg(feature = "gpu")]
     pub fn to_gpu(self, ctx: &Arc<kernels::gpu::GpuContext>) -> Result<Self, PolicyError> {
         let plan = self.exec.shared_plan();
-        let gpu =
-            crate::exec_gpu::GpuExecutor::new(Arc::clone(ctx), plan).map_err(RunError::from)?;
+        let gpu = crate::exec_gpu::GpuExecutor::new(Arc::clone(ctx), plan)
+            .map_err(crate::exec::RunError::from)?;
         Ok(Self {
             exec: Executor::Gpu(Box::new(gpu)),
             ..self
