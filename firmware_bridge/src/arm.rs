@@ -1,5 +1,6 @@
 //! The arm description: which servo drives which joint, in which direction, within which
-//! limits — read from a TOML file, with the ALOHA follower (ViperX-300 6DOF) built in.
+//! limits — read from a TOML file (a rig's `[arm]` table, `midmoe_rig`), with the ALOHA
+//! follower (ViperX-300 6DOF) of the compiled-in rigs built in.
 //!
 //! Conventions:
 //! - A joint angle in radians is `(pulses − 2048) · 2π/4096 + offset_radians`.
@@ -47,12 +48,6 @@ pub struct GripperMapping {
 }
 
 impl GripperMapping {
-    /// The ALOHA follower (FOLLOWER_GRIPPER_JOINT_CLOSE / _OPEN in the ALOHA code).
-    pub const ALOHA_FOLLOWER: Self = Self {
-        closed_radians: 0.6197,
-        open_radians: 1.6214,
-    };
-
     /// The angle for `normalized` in `0..=1`; `None` outside (or NaN).
     pub fn normalized_to_radians(&self, normalized: f64) -> Option<f64> {
         if !(0.0..=1.0).contains(&normalized) {
@@ -260,57 +255,28 @@ impl ArmDescription {
         Ok(arm)
     }
 
-    /// The ALOHA follower arm: a ViperX-300 6DOF, servos per the Interbotix aloha_vx300s
-    /// motor config, joint limits from the vx300s URDF (to 5 decimals, rounded inwards) except
-    /// where the URDF limit would be a Goal Position past the servo's position limit; there
-    /// the limit is that position limit. Equal to `arms/aloha_follower.toml`.
-    #[rustfmt::skip]
+    /// The ALOHA follower arm (a ViperX-300 6DOF): the `[arm]` of the compiled-in rig
+    /// `aloha-bench` (`rig/aloha-bench.toml`, where every number's source is given;
+    /// `aloha-sim` holds the same arm, a test checks).
     pub fn aloha_follower() -> Self {
-        use OperatingMode::{CurrentBasedPosition, Position};
-        use ServoModel::{Xm430W350, Xm540W270};
-        let joint = |name: &str, id, model, reverse, radians: (f64, f64), pulses: (i32, i32)| Joint {
-            name: name.to_owned(),
-            id,
-            model,
-            reverse,
-            operating_mode: Position,
-            min_radians: radians.0,
-            max_radians: radians.1,
-            offset_radians: 0.0,
-            min_position_limit: pulses.0,
-            max_position_limit: pulses.1,
-            gripper: None,
-        };
-        let shadow = |joint: &str, id| Shadow { joint: joint.to_owned(), id, model: Xm540W270, reverse: false };
-        // The URDF's ±(π − 1e-5), except that +π would be pulse 4096: the top is 4095.
-        let full_turn = (-3.14158, 3.14005);
-        let whole_range = (0, 4095);
-        let gripper_closed_open = (GripperMapping::ALOHA_FOLLOWER.closed_radians, GripperMapping::ALOHA_FOLLOWER.open_radians);
-        ArmDescription {
-            name: "aloha_follower".to_owned(),
-            baud_rate: 1_000_000,
-            joints: vec![
-                //    name           ID  model      reverse  radians               pulses
-                joint("waist",        1, Xm540W270, false, full_turn,            whole_range),
-                // URDF −106°..72°.
-                joint("shoulder",     2, Xm540W270, true,  (-1.85004, 1.25663),  (841, 2867)),
-                // URDF −101°..92°, but 92° would be pulse 3095: the top is 3094 (91.93°).
-                joint("elbow",        4, Xm540W270, true,  (-1.76278, 1.60454),  (898, 3094)),
-                joint("forearm_roll", 6, Xm540W270, false, full_turn,            whole_range),
-                // URDF −107°..128°.
-                joint("wrist_angle",  7, Xm540W270, true,  (-1.8675, 2.23402),   (830, 3504)),
-                joint("wrist_rotate", 8, Xm430W350, false, full_turn,            whole_range),
-                Joint {
-                    operating_mode: CurrentBasedPosition,
-                    gripper: Some(GripperMapping::ALOHA_FOLLOWER),
-                    ..joint("gripper", 9, Xm430W350, false, gripper_closed_open, whole_range)
-                },
-            ],
-            shadows: vec![shadow("shoulder", 3), shadow("elbow", 5)],
-        }
+        Self::from_rig(midmoe_rig::Rig::aloha_bench())
+            .expect("the compiled-in rig's arm is valid (tested)")
     }
 
-    /// Parses and validates a TOML arm description (format: `arms/aloha_follower.toml`).
+    /// The arm a rig describes: its `[arm]` table (the format of
+    /// [`ArmDescription::from_toml_str`]).
+    pub fn from_rig(rig: &midmoe_rig::Rig) -> Result<Self, ArmError> {
+        #[derive(Deserialize)]
+        struct RigArm {
+            arm: ArmFile,
+        }
+        let text = rig.text();
+        let file: RigArm = toml::from_str(text).map_err(|error| toml_error(text, &error))?;
+        file.arm.into_description()
+    }
+
+    /// Parses and validates a TOML arm description (the format of a rig's `[arm]` table, e.g.
+    /// `rig/aloha-bench.toml`, as a file of its own).
     pub fn from_toml_str(text: &str) -> Result<Self, ArmError> {
         let file: ArmFile = toml::from_str(text).map_err(|error| toml_error(text, &error))?;
         file.into_description()
@@ -1019,8 +985,6 @@ impl ShadowFile {
 mod tests {
     use super::*;
 
-    const EXAMPLE_FILE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/arms/aloha_follower.toml");
-
     fn aloha_toml() -> String {
         ArmDescription::aloha_follower()
             .to_toml_string()
@@ -1243,7 +1207,7 @@ mod tests {
                 "{bad}"
             );
         }
-        let mapping = GripperMapping::ALOHA_FOLLOWER;
+        let mapping = gripper.gripper.unwrap();
         assert_eq!(mapping.normalized_to_radians(0.0), Some(0.6197));
         assert_eq!(mapping.normalized_to_radians(1.0), Some(1.6214));
         assert_eq!(mapping.radians_to_normalized(1.6214), 1.0);
@@ -1283,9 +1247,21 @@ mod tests {
     }
 
     #[test]
-    fn committed_example_equals_builtin_default() {
-        let from_file = ArmDescription::from_path(EXAMPLE_FILE).unwrap();
-        assert_eq!(from_file, ArmDescription::aloha_follower());
+    fn every_built_in_rig_has_the_follower_arm() {
+        for (name, _) in midmoe_rig::BUILT_IN {
+            let rig = midmoe_rig::Rig::built_in(name).unwrap();
+            assert_eq!(
+                ArmDescription::from_rig(&rig).unwrap(),
+                ArmDescription::aloha_follower(),
+                "{name}"
+            );
+        }
+        // An arm file of its own reads the same as the rig's table.
+        let text = ArmDescription::aloha_follower().to_toml_string().unwrap();
+        assert_eq!(
+            ArmDescription::from_toml_str(&text).unwrap(),
+            ArmDescription::aloha_follower()
+        );
     }
 
     #[test]

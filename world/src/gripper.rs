@@ -44,11 +44,13 @@ pub struct GripperChain {
 }
 
 impl GripperChain {
-    /// The ALOHA follower's servo on gym-aloha's fingers.
-    pub const ALOHA: Self = Self {
-        servo: GripperMapping::ALOHA_FOLLOWER,
-        finger: FingerMapping::GYM_ALOHA,
-    };
+    /// `servo` (an arm description's gripper mapping) on gym-aloha's fingers.
+    pub const fn on_gym_aloha(servo: GripperMapping) -> Self {
+        Self {
+            servo,
+            finger: FingerMapping::GYM_ALOHA,
+        }
+    }
 
     /// The finger position a servo angle drives, m.
     pub fn servo_to_finger(&self, radians: f64) -> f64 {
@@ -76,7 +78,8 @@ mod tests {
 
     #[test]
     fn the_chain_maps_ends_to_ends_and_back() {
-        let c = GripperChain::ALOHA;
+        let arm = firmware_bridge::arm::ArmDescription::aloha_follower();
+        let c = GripperChain::on_gym_aloha(arm.joint("gripper").unwrap().gripper.unwrap());
         assert!((c.servo_to_finger(0.6197) - 0.01844).abs() < 1e-12);
         assert!((c.servo_to_finger(1.6214) - 0.058).abs() < 1e-12);
         assert!((c.finger_to_servo(0.01844) - 0.6197).abs() < 1e-12);

@@ -21,15 +21,27 @@ use crate::WorldError;
 use crate::gripper::GripperChain;
 use crate::physics::{ACTUATORS, PhysicsState};
 
-/// gym-aloha's joints per arm, in its order (the fingers follow).
-pub const ARM_JOINTS: [&str; 6] = [
-    "waist",
-    "shoulder",
-    "elbow",
-    "forearm_roll",
-    "wrist_angle",
-    "wrist_rotate",
-];
+/// The scene's joints per arm before its two fingers.
+pub const SCENE_ARM_JOINTS: usize = 6;
+
+/// The indices in `arm` of the joints that drive the scene's six arm joints, in the
+/// scene's order: the description's joints other than the gripper, in command order (the
+/// rig's arm and gym-aloha's scene list them alike).
+pub fn scene_joints(arm: &ArmDescription) -> Result<[usize; SCENE_ARM_JOINTS], WorldError> {
+    let indices: Vec<usize> = (0..arm.joints().len())
+        .filter(|&i| arm.joints()[i].gripper.is_none())
+        .collect();
+    indices
+        .try_into()
+        .map_err(|found: Vec<usize>| WorldError::ArmMismatch {
+            arm: arm.name().to_owned(),
+            what: format!(
+                "{} joints besides the gripper; the scene's arm has {SCENE_ARM_JOINTS}",
+                found.len()
+            ),
+        })
+}
+
 /// Actuators (and arm qpos) per arm: six joints, two fingers.
 pub const PER_ARM: usize = 8;
 
@@ -82,10 +94,7 @@ impl ArmPlant {
             ids.into_iter().map(|(_, id)| id).collect()
         };
         let mut joints = Vec::new();
-        for (actuator, name) in ARM_JOINTS.iter().enumerate() {
-            let joint = arm
-                .joint_index(name)
-                .ok_or_else(|| mismatch(format!("no joint {name:?}")))?;
+        for (actuator, joint) in scene_joints(arm)?.into_iter().enumerate() {
             let model = arm.joints()[joint].model;
             joints.push(PlantJoint {
                 joint,
@@ -120,10 +129,7 @@ impl ArmPlant {
             arm: arm.clone(),
             first,
             joints,
-            gripper: GripperChain {
-                servo,
-                ..GripperChain::ALOHA
-            },
+            gripper: GripperChain::on_gym_aloha(servo),
         })
     }
 

@@ -28,21 +28,30 @@ pub const START_JOINTS: [f64; 6] = [0.0, -0.96, 1.16, 0.0, -0.3, 0.0];
 /// gym-aloha's start finger position, m.
 pub const START_FINGER_M: f64 = 0.02239;
 
-/// The scene's right arm base in the world: (0.469, 0.5, 0), turned about z by the
-/// scene's `euler="0 0 3.1416"` (7 µrad past π; tests/geometry.rs checks it against
-/// MuJoCo's body).
-// Not π: the scene's own number.
-#[allow(clippy::approx_constant)]
+/// The scene's right arm base in the world: the `aloha-sim` rig's (tests/geometry.rs checks
+/// it against MuJoCo's body).
 pub fn right_base() -> Isometry3<f64> {
-    Isometry3::from_parts(
-        Translation3::new(0.469, 0.5, 0.0),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 3.1416),
-    )
+    sim_base("right")
 }
 
-/// The scene's left arm base in the world: (−0.469, 0.5, 0).
+/// The scene's left arm base in the world: the `aloha-sim` rig's.
 pub fn left_base() -> Isometry3<f64> {
-    Isometry3::translation(-0.469, 0.5, 0.0)
+    sim_base("left")
+}
+
+/// The base of the `aloha-sim` rig's arm `name` (both are in the compiled-in file, which
+/// a test reads).
+fn sim_base(name: &str) -> Isometry3<f64> {
+    let rig = midmoe_rig::Rig::aloha_sim();
+    let base = rig
+        .arm(name)
+        .expect("the compiled-in aloha-sim rig has a left and a right arm (tested)")
+        .base;
+    let [x, y, z] = base.position;
+    Isometry3::from_parts(
+        Translation3::new(x, y, z),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), base.yaw.radians()),
+    )
 }
 
 /// One waypoint: where the end effector is, how open the gripper is (normalised) and when.
@@ -453,15 +462,10 @@ mod tests {
 pub fn joint_limits(
     arm: &firmware_bridge::arm::ArmDescription,
 ) -> Result<[(f64, f64); 6], WorldError> {
-    let mut limits = [(0.0, 0.0); 6];
-    for (l, name) in limits.iter_mut().zip(crate::plant::ARM_JOINTS) {
-        let j = arm.joint(name).map_err(|e| WorldError::ArmMismatch {
-            arm: arm.name().to_owned(),
-            what: e.to_string(),
-        })?;
-        *l = (j.min_radians, j.max_radians);
-    }
-    Ok(limits)
+    Ok(crate::plant::scene_joints(arm)?.map(|i| {
+        let j = &arm.joints()[i];
+        (j.min_radians, j.max_radians)
+    }))
 }
 
 /// How a rollout ended.

@@ -45,13 +45,16 @@ impl Task {
         }
     }
 
-    /// An episode's time limit in control steps at 50 Hz: ACT's 400 steps, 8 s, for every
-    /// task (the scripted lift first touches the cube at step 191 and holds it up at
-    /// ≈ 200, so a policy that imitates it needs more than 4 s).
-    pub const fn time_limit_steps(self) -> u32 {
-        match self {
-            Task::Lift | Task::TransferCube | Task::Insertion => 400,
-        }
+    /// An episode's time limit in control ticks: the `aloha-sim` rig's `episode_steps` for
+    /// the task (`rig/aloha-sim.toml`, which gives the reason for its number).
+    pub fn time_limit_steps(self) -> u32 {
+        self.time_limit_steps_in(midmoe_rig::Rig::aloha_sim())
+            .expect("the compiled-in aloha-sim rig limits every task (tested)")
+    }
+
+    /// An episode's time limit in control ticks on `rig`.
+    pub fn time_limit_steps_in(self, rig: &midmoe_rig::Rig) -> Result<u32, midmoe_rig::RigError> {
+        rig.episode_steps_of(self.name())
     }
 
     /// The `i`-th evaluation seed.
@@ -95,5 +98,17 @@ mod tests {
         assert!(e.to_string().contains("\"stack\""), "{e}");
         assert!(Task::is_eval_seed(Task::eval_seed(0)));
         assert!(!Task::is_eval_seed(49));
+    }
+
+    #[test]
+    fn the_simulated_rig_limits_every_task_and_no_other() {
+        let rig = midmoe_rig::Rig::aloha_sim();
+        for t in Task::ALL {
+            assert!(t.time_limit_steps() > 0, "{t}");
+        }
+        let named: Vec<&str> = rig.episode_steps().keys().map(String::as_str).collect();
+        let mut tasks: Vec<&str> = Task::ALL.iter().map(|t| t.name()).collect();
+        tasks.sort_unstable();
+        assert_eq!(named, tasks);
     }
 }
