@@ -223,6 +223,74 @@ impl ServedArms {
     }
 }
 
+impl ServedArms {
+    /// Every Torque Enable write that reached the arms since the last call, per arm:
+    /// `(servo id, on)` in order.
+    fn torque_writes(&self) -> Vec<Vec<(u8, bool)>> {
+        self.sims
+            .iter()
+            .map(|sim| {
+                let mut writes = Vec::new();
+                for request in sim.control().take_requests() {
+                    wire::each_torque_enable(request.instruction, &request.params, |id, on| {
+                        writes.push((id, on))
+                    });
+                }
+                writes
+            })
+            .collect()
+    }
+}
+
+/// A run its configuration refuses is refused before any arm is torqued: a 14-joint model
+/// on one arm, a gripper step bound that is not a number, a safety layer that would stop
+/// at zero failed reads. Each exits with an error naming the problem, and no Torque Enable
+/// = 1 ever reaches a servo (decoded at the wire).
+#[test]
+fn a_refused_configuration_never_torques_an_arm() {
+    let cases: [(&str, usize, &str); 3] = [
+        ("", 1, "the model's actions have 14 values"),
+        ("[run]\ngripper_max_step = nan\n", 2, "arm left"),
+        ("[run.safety]\nmax_failed_reads = 0\n", 2, "arm left"),
+    ];
+    for (config, buses, needle) in cases {
+        let arms = ServedArms::new();
+        let path = temp_file("refused.toml", config);
+        let mut command = Command::new(env!("CARGO_BIN_EXE_midmoe"));
+        command.args([
+            "run",
+            "--no-realtime",
+            "--model",
+            "tiny",
+            "--camera-size",
+            "48x64",
+            "--duration",
+            "2",
+            "--allow-untrained",
+            "--config",
+            path.to_str().unwrap(),
+        ]);
+        for sim in &arms.sims[..buses] {
+            command
+                .arg("--bus")
+                .arg(format!("serial:{}", sim.client_path().display()));
+        }
+        let out = command.output().unwrap();
+        assert_clean_failure(&out, needle);
+        arms.settle();
+        let writes = arms.torque_writes();
+        assert!(
+            writes.iter().flatten().all(|(_, on)| !on),
+            "{config:?}: torque went on before the run was refused: {writes:?}"
+        );
+        assert!(
+            arms.torque().iter().flatten().all(|(_, on)| !on),
+            "{config:?}: a servo holds torque after the refusal: {:?}",
+            arms.torque()
+        );
+    }
+}
+
 /// A child process that is killed if the test fails before it ends.
 struct Running(Option<std::process::Child>);
 

@@ -183,6 +183,13 @@ pub fn launch(
 ) -> Result<FinishedRun, LaunchError> {
     cfg.check_weights(&policy.weights)?;
     cfg.system.validate()?;
+    // Everything the run would refuse, refused before any arm is torqued.
+    let names: Vec<String> = (0..cfg.buses.len())
+        .map(|i| arms::arm_name(i, cfg.buses.len()))
+        .collect();
+    let described: Vec<(&str, &ArmDescription)> =
+        names.iter().map(|n| (n.as_str(), &cfg.arm)).collect();
+    crate::system::preflight(&cfg.system, &policy.parts.cfg, &cameras, &described)?;
     let sys = &cfg.system;
     signal::install();
     let stop = cfg.stop.clone().unwrap_or_default();

@@ -119,6 +119,21 @@ pub struct ArmBus<T: Transport> {
     goals: [(u8, i32); MAX_JOINTS],
     torque_off_sent: bool,
     torque_off_at_exit: bool,
+    /// The run's own exit was reached (where `--keep-torque` may leave torque on).
+    run_ended: bool,
+}
+
+impl<T: Transport> Drop for ArmBus<T> {
+    /// Every way out after torque-on passes here: an arm dropped before its run ended (a
+    /// run refused after bring-up, an error return, a bus thread that panicked) goes limp
+    /// rather than holding torque with nothing commanding it, and a run that ended turns
+    /// torque off as configured if its own attempt failed. Best effort: a dead link can
+    /// take nothing more.
+    fn drop(&mut self) {
+        if !self.torque_off_sent && (self.torque_off_at_exit || !self.run_ended) {
+            self.torque_off_sent = self.torque_off().is_ok();
+        }
+    }
 }
 
 impl<T: Transport> ArmBus<T> {
@@ -155,6 +170,7 @@ impl<T: Transport> ArmBus<T> {
             goals: [(0, 0); MAX_JOINTS],
             torque_off_sent: false,
             torque_off_at_exit,
+            run_ended: false,
         };
         let mut first = ArmStateMsg::new(n);
         retry(|| {
@@ -444,7 +460,8 @@ pub fn run_bus<T: Transport>(
     stats.bus_errors = last_errors + d.timeouts + d.parse_errors;
     stats.retries = d.retries;
     if bus.torque_off_at_exit && !bus.torque_off_sent {
-        let _ = bus.torque_off();
+        bus.torque_off_sent = bus.torque_off().is_ok();
     }
+    bus.run_ended = true;
     stats
 }

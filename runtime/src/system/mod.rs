@@ -23,6 +23,7 @@ mod tests;
 mod threads;
 pub(crate) use threads::EXPERT_NICE;
 mod wire;
+pub use wire::preflight;
 pub mod workers;
 
 use std::sync::Arc;

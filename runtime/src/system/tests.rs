@@ -205,3 +205,53 @@ fn the_rehearsal_measures_and_chooses() {
     let w = crate::launch::warmup::rehearse(&mut parts, &mut cameras, &forced, 0).unwrap();
     assert_eq!(w.chosen, policy_thread::ExpertSchedule::Threads);
 }
+
+/// Every way out after torque-on turns torque off: arms brought up and then dropped
+/// without a run (a run refused after bring-up, an error return) go limp — even with
+/// `torque_off_at_exit` off, which only a run that ended may honour.
+#[test]
+fn arms_dropped_before_their_run_ended_turn_torque_off() {
+    for torque_off_at_exit in [true, false] {
+        let arms = bring_up_arms(
+            &[BusSpec::Sim, BusSpec::Sim],
+            &ArmDescription::aloha_follower(),
+            &SimOptions::default(),
+            torque_off_at_exit,
+            None,
+        )
+        .unwrap();
+        let torque = |arms: &crate::launch::arms::Arms| -> Vec<bool> {
+            arms.sims
+                .iter()
+                .flat_map(|s| {
+                    s.control().with_bus(|b| {
+                        b.servos()
+                            .iter()
+                            .map(|s| s.torque_enabled())
+                            .collect::<Vec<_>>()
+                    })
+                })
+                .collect()
+        };
+        // The simulator serves in order, the Torque Enable write is never answered: wait
+        // for it to land.
+        let wait = |arms: &crate::launch::arms::Arms, on: bool| {
+            let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+            while torque(arms).iter().any(|t| *t != on) {
+                assert!(
+                    std::time::Instant::now() < deadline,
+                    "torque_off_at_exit {torque_off_at_exit}: torque never became {on}"
+                );
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+        };
+        wait(&arms, true);
+        let crate::launch::arms::Arms { ready, sims } = arms;
+        drop(ready);
+        let arms = crate::launch::arms::Arms {
+            ready: Vec::new(),
+            sims,
+        };
+        wait(&arms, false);
+    }
+}

@@ -1,7 +1,8 @@
 //! Wiring: every buffer between the threads and every thread's state, allocated and checked
 //! before any thread starts (a bad option or limit is an error, never a half-started run).
 
-use firmware_bridge::arm::MAX_JOINTS;
+use firmware_bridge::arm::{ArmDescription, MAX_JOINTS};
+use models::config::ModelConfig;
 use models::policy::PolicyParts;
 
 use super::messages::{CameraFrame, ChunkMsg, ExpertOutput, FrameSet, JointStateMsg};
@@ -42,16 +43,17 @@ pub(super) struct Wiring {
     pub bus_rt: RtRequest,
 }
 
-/// Checks the run against the model and allocates everything it needs.
-pub(super) fn wire(
+/// Every check [`wire`] makes that needs no arm on its bus — the options, the cameras
+/// against the model, the arms' joints against its action width, each arm's safety limits
+/// — so that a run refused is refused before any arm is torqued. `arms`: each arm's name
+/// and description, in bus order.
+pub fn preflight(
     cfg: &SystemConfig,
-    parts: PolicyParts,
-    cameras: Vec<Box<dyn Camera>>,
-    arms: Vec<ReadyArm>,
-    record: bool,
-) -> Result<Wiring, SystemError> {
+    model: &ModelConfig,
+    cameras: &[Box<dyn Camera>],
+    arms: &[(&str, &ArmDescription)],
+) -> Result<(), SystemError> {
     check(cfg)?;
-    let model = &parts.cfg;
     if cameras.len() != model.cameras.count {
         return Err(SystemError::Count {
             what: "cameras",
@@ -68,10 +70,47 @@ pub(super) fn wire(
         });
     }
     let dim = model.action.dim;
-    let joints: usize = arms.iter().map(|a| a.bus.arm().joints().len()).sum();
+    let joints: usize = arms.iter().map(|(_, a)| a.joints().len()).sum();
     if joints != dim || dim > 2 * MAX_JOINTS {
         return Err(SystemError::ActionWidth { joints, dim });
     }
+    for (name, arm) in arms {
+        safety_of(cfg, name, arm)?;
+    }
+    Ok(())
+}
+
+/// Arm `name`'s safety state machine under `cfg`'s limits.
+fn safety_of(
+    cfg: &SystemConfig,
+    name: &str,
+    arm: &ArmDescription,
+) -> Result<ArmSafety, SystemError> {
+    let err = |source| SystemError::Safety {
+        arm: name.to_owned(),
+        source,
+    };
+    let limits =
+        aloha_limits(arm, cfg.max_step_deg.to_radians(), cfg.gripper_max_step).map_err(err)?;
+    ArmSafety::new(&limits, cfg.safety).map_err(err)
+}
+
+/// Checks the run against the model ([`preflight`]) and allocates everything it needs.
+pub(super) fn wire(
+    cfg: &SystemConfig,
+    parts: PolicyParts,
+    cameras: Vec<Box<dyn Camera>>,
+    arms: Vec<ReadyArm>,
+    record: bool,
+) -> Result<Wiring, SystemError> {
+    let named: Vec<(&str, &ArmDescription)> = arms
+        .iter()
+        .map(|a| (a.name.as_str(), a.bus.arm()))
+        .collect();
+    preflight(cfg, &parts.cfg, &cameras, &named)?;
+    let model = &parts.cfg;
+    let (h, w) = cameras.first().map_or((0, 0), |c| (c.height(), c.width()));
+    let dim = model.action.dim;
     let period_ns = (1e9 / cfg.rate_hz) as u64;
     let ticks = (cfg.duration_s * cfg.rate_hz).round().max(1.0) as u64;
     let capacity = (ticks as usize + 16).min(1 << 20);
@@ -186,17 +225,7 @@ pub(super) fn wire(
     let arms = arms
         .into_iter()
         .map(|arm| {
-            let err = |source| SystemError::Safety {
-                arm: arm.name.clone(),
-                source,
-            };
-            let limits = aloha_limits(
-                arm.bus.arm(),
-                cfg.max_step_deg.to_radians(),
-                cfg.gripper_max_step,
-            )
-            .map_err(err)?;
-            let safety = ArmSafety::new(&limits, cfg.safety).map_err(err)?;
+            let safety = safety_of(cfg, &arm.name, arm.bus.arm())?;
             Ok((arm, safety))
         })
         .collect::<Result<Vec<_>, SystemError>>()?;
