@@ -2,7 +2,7 @@
 """Goldens of a trained checkpoint: PyTorch's de-normalised actions on recorded frames, and
 the frames midmoe calibrates its int8 plans on.
 
-    PYTHONPATH=python /work/venv-torch/bin/python scripts/golden/make_checkpoint_goldens.py \\
+    PYTHONPATH=python target/torch-venv/bin/python scripts/golden/make_checkpoint_goldens.py \\
         --checkpoint checkpoints/sim-lift/moe/policy.safetensors --dataset DEMOS
 
 Writes beside the checkpoint:

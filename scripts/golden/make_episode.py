@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Writes the tiny ALOHA-layout episodes runtime/tests/observe.rs replays.
 
-Regenerate (h5py + numpy; e.g. the venv at /work/venv-torch, `pip install h5py` if missing):
+Regenerate (h5py + numpy; e.g. the venv at target/torch-venv, `pip install h5py` if missing):
 
-    /work/venv-torch/bin/python scripts/golden/make_episode.py runtime/tests/data
+    target/torch-venv/bin/python scripts/golden/make_episode.py runtime/tests/data
 
 Good episode, aloha_tiny.hdf5 (T = 20, cameras cam_high, cam_low, cam_left_wrist,
 cam_right_wrist, index c = 0..3, frames 48x64, gzip-compressed chunks of one frame):

@@ -4,9 +4,9 @@ deterministic inputs with deterministic weights (models/ARCHITECTURE.md).
 
 Environment (outside the repo; ~5.6 GB, torch from PyPI is the CUDA build and runs on CPU):
 
-    python3 -m venv /work/venv-torch
-    /work/venv-torch/bin/pip install torch torchvision safetensors numpy diffusers pytest
-    /work/venv-torch/bin/python scripts/golden/make_goldens.py          # from the repo root
+    python3 -m venv target/torch-venv
+    target/torch-venv/bin/pip install torch torchvision safetensors numpy diffusers pytest
+    target/torch-venv/bin/python scripts/golden/make_goldens.py          # from the repo root
 
 Versions used for the committed files: Python 3.11.7, torch 2.15.0+cu132 (run on CPU),
 torchvision 0.29.2, diffusers 0.43.0, safetensors 0.8.0, numpy 2.4.6 (the exact versions are
