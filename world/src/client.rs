@@ -114,15 +114,6 @@ impl WorldClient {
     /// Allocates nothing once the connection's buffer has grown: the run's threads call it
     /// on every advance of the clock.
     pub fn advance(&mut self, to_ns: u64) -> Result<Advanced, WorldError> {
-        #[derive(Deserialize)]
-        struct Reply<'a> {
-            #[serde(borrow, default)]
-            error: Option<&'a str>,
-            time_ns: Option<u64>,
-            seed: Option<u64>,
-            episodes_done: Option<u32>,
-            finished: Option<bool>,
-        }
         use std::io::Write as _;
         let mut request = [0u8; 64];
         let mut w = &mut request[..];
@@ -134,10 +125,10 @@ impl WorldClient {
                 "the world closed the connection".into(),
             ));
         }
-        let reply: Reply<'_> =
+        let reply: AdvanceReply<'_> =
             serde_json::from_slice(&self.buf).map_err(|e| WorldError::Protocol(e.to_string()))?;
         if let Some(e) = reply.error {
-            return Err(WorldError::Physics(e.to_owned()));
+            return Err(WorldError::Physics(e.into_owned()));
         }
         match (
             reply.time_ns,
@@ -161,6 +152,19 @@ impl WorldClient {
     pub fn end_episode(&mut self) -> Result<Advanced, WorldError> {
         self.call(serde_json::json!({"op": "end_episode"}))
     }
+}
+
+/// The world's reply to `advance`.
+#[derive(Deserialize)]
+struct AdvanceReply<'a> {
+    // Borrowed where it can be, owned where the child escaped it (a newline, a quote): an
+    // error reply parses whatever the child sends.
+    #[serde(borrow, default)]
+    error: Option<std::borrow::Cow<'a, str>>,
+    time_ns: Option<u64>,
+    seed: Option<u64>,
+    episodes_done: Option<u32>,
+    finished: Option<bool>,
 }
 
 /// A reply as `T`, or the world's `{"error": ...}` as an error.
@@ -226,5 +230,22 @@ mod tests {
         assert_eq!(top_level_u64(header, b"height"), None);
         assert_eq!(top_level_u64(br#"{"error":"x"}"#, b"seq"), None);
         assert_eq!(top_level_u64(br#"{"seq":-1}"#, b"seq"), None);
+    }
+
+    /// A physics child's error with a newline or a quote in it arrives escaped: it parses,
+    /// and says what the child said (it did not, borrowed: "expected a borrowed string").
+    #[test]
+    fn an_escaped_error_reply_parses() {
+        let text = br#"{"error":"Traceback:\n  File \"physics_server.py\"\nValueError: bad"}"#;
+        let reply: AdvanceReply<'_> = serde_json::from_slice(text).unwrap();
+        assert_eq!(
+            reply.error.as_deref(),
+            Some("Traceback:\n  File \"physics_server.py\"\nValueError: bad")
+        );
+        let plain: AdvanceReply<'_> =
+            serde_json::from_slice(br#"{"time_ns":1,"seed":2,"episodes_done":0,"finished":false}"#)
+                .unwrap();
+        assert!(plain.error.is_none());
+        assert_eq!(plain.time_ns, Some(1));
     }
 }
