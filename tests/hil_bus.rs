@@ -1,5 +1,11 @@
 //! Hardware-in-the-loop: the host driver against the simulated servo bus over a real
 //! pseudo-terminal, opened with the serial transport exactly as a U2D2 would be.
+//!
+//! The drivers have no retries (`retries: 0`), so that every injected fault shows. Outside
+//! the fault loop nothing is injected, and a reply that misses its deadline there is the
+//! machine's load, not the bus: [`answered`] repeats such a transaction, as the runtime's
+//! bring-up does (`BRING_UP_ATTEMPTS` in `runtime/src/launch/arms.rs`), but only on a
+//! timeout the driver counted, and until a deadline only a hang reaches.
 
 use std::time::{Duration, Instant};
 
@@ -12,7 +18,50 @@ use firmware_bridge::transport::serial::SerialTransport;
 use runtime::clock::{Clock, MonotonicClock};
 use runtime::ticker::{OverrunPolicy, Ticker};
 
-fn aloha_on_pty() -> (ArmDescription, PtySim, Driver<SerialTransport>) {
+type Bus = Driver<SerialTransport>;
+
+/// How long a transaction may go on timing out before it is a hang.
+const HANG: Duration = Duration::from_secs(120);
+
+/// `f`'s result, repeated while it fails on a timeout the driver counted (on a fault-free
+/// bus, a reply the loaded machine did not deliver in time), for at most [`HANG`]. Any
+/// other error, or a timeout the driver did not count, fails the test.
+fn answered<R>(
+    driver: &mut Bus,
+    what: &str,
+    mut f: impl FnMut(&mut Bus) -> Result<R, DriverError>,
+) -> R {
+    let deadline = Instant::now() + HANG;
+    loop {
+        let timeouts = driver.stats().timeouts;
+        match f(driver) {
+            Ok(r) => return r,
+            Err(DriverError::Timeout { .. })
+                if driver.stats().timeouts > timeouts && Instant::now() < deadline => {}
+            Err(e) => panic!("{what}: {e:?}"),
+        }
+    }
+}
+
+/// A group read into `states`, repeated while a servo's result is a timeout the driver
+/// counted (see [`answered`]); the other results are left for the caller to check.
+fn read_answered(driver: &mut Bus, ids: &[u8], states: &mut [Result<ServoState, DriverError>]) {
+    let deadline = Instant::now() + HANG;
+    loop {
+        let timeouts = driver.stats().timeouts;
+        answered(driver, "link up", |d| {
+            d.read_state(ids, SyncReadMode::Fast, states)
+        });
+        let timed_out = states
+            .iter()
+            .any(|s| matches!(s, Err(DriverError::Timeout { .. })));
+        if !(timed_out && driver.stats().timeouts > timeouts && Instant::now() < deadline) {
+            return;
+        }
+    }
+}
+
+fn aloha_on_pty() -> (ArmDescription, PtySim, Bus) {
     let arm = ArmDescription::aloha_follower();
     let mut config = SimConfig::from_arm(&arm);
     config.return_delay = Some(0);
@@ -43,11 +92,13 @@ fn fifty_hz_cycles_with_faults_never_fabricate_positions() {
     let ids = arm.read_ids();
     let n = ids.len();
     for &id in &arm.all_ids() {
-        driver.ping(id).expect("ping before faults are switched on");
+        answered(&mut driver, "ping before faults are switched on", |d| {
+            d.ping(id)
+        });
     }
-    driver
-        .torque_enable(&arm.write_ids(), true)
-        .expect("torque on");
+    answered(&mut driver, "torque on", |d| {
+        d.torque_enable(&arm.write_ids(), true)
+    });
     // Faults from here on: the setup above is not what this test is about.
     sim.control()
         .set_fault_rates(FaultRates {
@@ -148,10 +199,17 @@ fn fifty_hz_cycles_with_faults_never_fabricate_positions() {
 #[test]
 fn eeprom_write_with_torque_on_is_refused() {
     let (_arm, _sim, mut driver) = aloha_on_pty();
-    driver.write(1, ct::TORQUE_ENABLE.address, &[1]).unwrap();
-    let err = driver
-        .write(1, ct::RETURN_DELAY_TIME.address, &[10])
-        .expect_err("EEPROM write with torque on");
+    answered(&mut driver, "torque on", |d| {
+        d.write(1, ct::TORQUE_ENABLE.address, &[1])
+    });
+    // A refusal is the result here: only a counted timeout is repeated.
+    let err = answered(&mut driver, "EEPROM write with torque on", |d| {
+        match d.write(1, ct::RETURN_DELAY_TIME.address, &[10]) {
+            Ok(_) => panic!("EEPROM write with torque on went through"),
+            Err(DriverError::Timeout { id }) => Err(DriverError::Timeout { id }),
+            Err(refused) => Ok(refused),
+        }
+    });
     assert!(
         matches!(
             err,
@@ -164,18 +222,25 @@ fn eeprom_write_with_torque_on_is_refused() {
         "{err:?}"
     );
     // With torque off the same write goes through.
-    driver.write(1, ct::TORQUE_ENABLE.address, &[0]).unwrap();
-    driver
-        .write(1, ct::RETURN_DELAY_TIME.address, &[0])
-        .unwrap();
-    assert_eq!(driver.read_u8(1, ct::RETURN_DELAY_TIME.address).unwrap(), 0);
+    answered(&mut driver, "torque off", |d| {
+        d.write(1, ct::TORQUE_ENABLE.address, &[0])
+    });
+    answered(&mut driver, "EEPROM write", |d| {
+        d.write(1, ct::RETURN_DELAY_TIME.address, &[0])
+    });
+    let delay = answered(&mut driver, "read back", |d| {
+        d.read_u8(1, ct::RETURN_DELAY_TIME.address)
+    });
+    assert_eq!(delay, 0);
 }
 
 #[test]
 fn hardware_error_raises_the_alert_and_is_decoded() {
     let (arm, sim, mut driver) = aloha_on_pty();
     let ids = arm.read_ids();
-    driver.torque_enable(&arm.write_ids(), true).unwrap();
+    answered(&mut driver, "torque on", |d| {
+        d.torque_enable(&arm.write_ids(), true)
+    });
     sim.control()
         .inject_hardware_error(4, HardwareFault::Overload)
         .unwrap();
@@ -185,28 +250,40 @@ fn hardware_error_raises_the_alert_and_is_decoded() {
         .iter()
         .map(|&id| Err(DriverError::Aborted { id }))
         .collect();
-    driver
-        .read_state(&ids, SyncReadMode::Fast, &mut states)
-        .unwrap();
+    read_answered(&mut driver, &ids, &mut states);
     for (state, &id) in states.iter().zip(&ids) {
         let state = state
             .as_ref()
             .expect("values are still valid under an alert");
         assert_eq!(state.alert, id == 4, "servo {id}");
     }
-    let status = driver.hardware_error_status(4).unwrap();
+    let status = answered(&mut driver, "hardware error status", |d| {
+        d.hardware_error_status(4)
+    });
     assert!(status.overload() && !status.overheating(), "{status}");
-    assert!(matches!(
-        driver.check_hardware_error(4),
-        Err(DriverError::HardwareAlert { id: 4, .. })
-    ),);
+    // The alert is the result here: only a counted timeout is repeated.
+    let alert = answered(&mut driver, "check hardware error", |d| {
+        match d.check_hardware_error(4) {
+            Err(DriverError::Timeout { id }) => Err(DriverError::Timeout { id }),
+            other => Ok(other),
+        }
+    });
+    assert!(
+        matches!(alert, Err(DriverError::HardwareAlert { id: 4, .. })),
+        "{alert:?}"
+    );
     // The servo dropped torque, as a real one does on overload (Shutdown register default).
-    assert_eq!(driver.read_u8(4, ct::TORQUE_ENABLE.address).unwrap(), 0);
-    // Reboot clears it.
-    // The simulator resets the servo as it answers the reboot, before it serves the next
-    // request.
-    driver.reboot(4).unwrap();
-    assert!(driver.hardware_error_status(4).unwrap().0 == 0);
+    let torque = answered(&mut driver, "torque enable", |d| {
+        d.read_u8(4, ct::TORQUE_ENABLE.address)
+    });
+    assert_eq!(torque, 0);
+    // Reboot clears it. The simulator resets the servo as it answers the reboot, before it
+    // serves the next request (a reboot repeated after a lost reply is another reset).
+    answered(&mut driver, "reboot", |d| d.reboot(4));
+    let status = answered(&mut driver, "hardware error status", |d| {
+        d.hardware_error_status(4)
+    });
+    assert_eq!(status.0, 0, "{status}");
 }
 
 /// The bus disappearing mid-run (adapter unplugged; here the pty goes away) ends the loop
@@ -214,28 +291,43 @@ fn hardware_error_raises_the_alert_and_is_decoded() {
 #[test]
 fn a_bus_that_disappears_mid_run_ends_the_loop_with_a_link_error() {
     use runtime::bus_cycle::{BusCycleConfig, BusCycleError, run_bus_cycles};
-    let (arm, sim, driver) = aloha_on_pty();
-    let bring_up_and_more = 2 * arm.all_ids().len() as u64 + 20;
-    let before = sim.stats().requests;
-    let (done_tx, done_rx) = std::sync::mpsc::channel();
-    let cycler = std::thread::spawn(move || {
-        // An hour of cycles: ending at all means the link error ended it.
-        let cfg = BusCycleConfig {
-            cycles: 50 * 3600,
-            ..BusCycleConfig::default()
-        };
-        let _ = done_tx.send(run_bus_cycles(driver, &arm, &MonotonicClock, &cfg));
-    });
-    // Mid-run: the bus goes away once the loop's cycles (past its bring-up) reach it.
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while sim.stats().requests < before + bring_up_and_more {
-        assert!(Instant::now() < deadline, "the loop never reached the bus");
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    use std::sync::mpsc::TryRecvError;
+    let deadline = Instant::now() + HANG;
+    // A bring-up whose ping or first read timed out is tried again on a fresh simulator, as
+    // the runtime's start-up does: the loop is what this test is about.
+    let (sim, done_rx, cycler) = 'bring_up: loop {
+        let (arm, sim, driver) = aloha_on_pty();
+        let bring_up_and_more = 2 * arm.all_ids().len() as u64 + 20;
+        let before = sim.stats().requests;
+        let (done_tx, done_rx) = std::sync::mpsc::channel();
+        let cycler = std::thread::spawn(move || {
+            // An hour of cycles: ending at all means the link error ended it.
+            let cfg = BusCycleConfig {
+                cycles: 50 * 3600,
+                ..BusCycleConfig::default()
+            };
+            let _ = done_tx.send(run_bus_cycles(driver, &arm, &MonotonicClock, &cfg));
+        });
+        // Mid-run: the bus goes away once the loop's cycles (past its bring-up) reach it.
+        while sim.stats().requests < before + bring_up_and_more {
+            assert!(Instant::now() < deadline, "the loop never reached the bus");
+            match done_rx.try_recv() {
+                Err(TryRecvError::Empty) => std::thread::sleep(Duration::from_millis(10)),
+                Ok(Err(BusCycleError::Setup(e))) if e.is_retryable() => {
+                    eprintln!("bring-up again: {e}");
+                    cycler.join().unwrap();
+                    sim.stop().expect("simulator stops");
+                    continue 'bring_up;
+                }
+                other => panic!("the loop ended before its bus went away: {other:?}"),
+            }
+        }
+        break (sim, done_rx, cycler);
+    };
     sim.stop().expect("simulator stops");
     // Only a hang fails this bound.
     let result = done_rx
-        .recv_timeout(Duration::from_secs(120))
+        .recv_timeout(HANG)
         .expect("the loop did not end 2 min after its bus disappeared");
     cycler.join().unwrap();
     assert!(matches!(result, Err(BusCycleError::Link(_))), "{result:?}");

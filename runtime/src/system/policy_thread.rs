@@ -55,7 +55,8 @@ impl Default for StalenessConfig {
 }
 
 /// Fault injection for tests and demos: from `after_ns` (relative to start) every chunk
-/// the policy publishes carries a NaN.
+/// the policy publishes carries a NaN, in the first value of every step (the first arm's
+/// first joint), so whichever step is played, that arm's target is not finite.
 #[derive(Debug, Clone, Copy)]
 pub struct NanAfter {
     /// Time after the run's start, ns on the injected clock.
@@ -395,7 +396,12 @@ impl PolicyWorker {
             if let Some(n) = self.nan_after
                 && clock.now_ns().saturating_sub(start_ns) >= n.after_ns
             {
-                actions[0] = f32::NAN;
+                // In every step, not only the first: a late chunk starts at a later step
+                // (the ones whose time passed are never played), and its target must still
+                // carry the NaN.
+                for first in actions.iter_mut().step_by(qdim) {
+                    *first = f32::NAN;
+                }
             }
             // Lockstep: the chunk is out once the policy's latency has passed.
             clock.sleep_until(began + self.latency_ns);
