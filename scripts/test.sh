@@ -67,6 +67,13 @@ cargo clippy --workspace --all-targets --all-features -- -D warnings
 say "no_std build of the firmware_bridge core"
 cargo build -p firmware_bridge --no-default-features
 
+say "the world takes models without the GPU backend"
+world_tree=$(cargo tree -p midmoe-world -e normal --all-features)
+if grep -q wgpu <<<"$world_tree"; then
+  echo "midmoe-world reaches wgpu: a dependency asks for models' or kernels' gpu" >&2
+  exit 1
+fi
+
 say "tests"
 cargo test --workspace --all-features
 
@@ -82,7 +89,9 @@ done
 ((${#no_torch[@]})) || { echo "no torch-free Python suites found under python/" >&2; exit 1; }
 "$MIDMOE_WORLD_PYTHON" -c 'import pytest' || { echo "pytest missing from target/world-venv (scripts/world-venv.sh installs it)" >&2; exit 1; }
 rc=0
-PYTHONPATH="$PWD/python" "$MIDMOE_WORLD_PYTHON" -m pytest -p no:cacheprovider -q "${no_torch[@]}" || rc=$?
+# MIDMOE_BIN: the peer's tests compare their reading of the rig with `midmoe rig`'s.
+MIDMOE_BIN="$PWD/${CARGO_TARGET_DIR:-target}/debug/midmoe" \
+  PYTHONPATH="$PWD/python" "$MIDMOE_WORLD_PYTHON" -m pytest -p no:cacheprovider -q "${no_torch[@]}" || rc=$?
 # pytest's 5: nothing collected. Never a pass: these suites hold tests.
 [ "$rc" != 5 ] || echo "pytest collected no tests from ${no_torch[*]}" >&2
 ((rc == 0)) || exit "$rc"

@@ -248,8 +248,9 @@ pub fn read_json(path: &Path) -> Result<serde_json::Value, DatasetError> {
 }
 
 /// The camera models and arm bases a simulator recorded with the episode at `path`
-/// (`/world/cameras/<cam>/{intrinsics, world_from_camera}`, `/world/arm_bases`; written by
-/// `midmoe demos`), for the cameras named; `Ok(None)` for an episode without them (a real
+/// (`midmoe_episode::world_cameras`: `/world/cameras/<cam>/{intrinsics, world_from_camera}`,
+/// `/world/arm_bases`; written by `midmoe demos`), for the cameras named, as
+/// `models::geometry`'s; `Ok(None)` for an episode without them (a real
 /// robot's), which then takes the rig. A `/world` group that is there but incomplete is an
 /// error naming what is missing.
 #[cfg(feature = "hdf5")]
@@ -260,62 +261,41 @@ pub fn recorded_cameras(
     use models::geometry::{Bimanual, PinholeCamera, PoeArm, RecordedCamera, RecordedCameras};
     use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
-    let file = hdf5::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    if file.group("world").is_err() {
+    let Some(world) = midmoe_episode::world_cameras(path, names)? else {
         return Ok(None);
-    }
-    let read = |name: &str, want: &[usize]| -> Result<Vec<f64>, String> {
-        let d = file
-            .dataset(name)
-            .map_err(|_| format!("/{name} is missing"))?;
-        let shape = d.shape();
-        if want.iter().zip(&shape).any(|(w, s)| *w != 0 && w != s) || shape.len() != want.len() {
-            return Err(format!("/{name} has shape {shape:?}, want {want:?}"));
-        }
-        d.read_raw::<f64>().map_err(|e| format!("/{name}: {e}"))
     };
-    let pose = |p: &[f64]| {
+    let pose = |p: &[f64; 7]| {
         Isometry3::from_parts(
             Translation3::new(p[0], p[1], p[2]),
             UnitQuaternion::from_quaternion(Quaternion::new(p[3], p[4], p[5], p[6])),
         )
     };
-    let bases = read("world/arm_bases", &[2, 7])?;
     let arms = Bimanual {
         arm: PoeArm::vx300s(),
-        left_base: pose(&bases[..7]),
-        right_base: pose(&bases[7..]),
+        left_base: pose(&world.arm_bases[0]),
+        right_base: pose(&world.arm_bases[1]),
     };
-    let mut cameras = Vec::new();
-    for &name in names {
-        let images = file
-            .dataset(&format!("observations/images/{name}"))
-            .map_err(|_| format!("/observations/images/{name} is missing"))?
-            .shape();
-        let (h, w) = match images[..] {
-            [_, h, w, 3] => (h, w),
-            _ => return Err(format!("/observations/images/{name} has shape {images:?}")),
-        };
-        let k = read(&format!("world/cameras/{name}/intrinsics"), &[3, 3])?;
-        let poses = read(&format!("world/cameras/{name}/world_from_camera"), &[0, 7])?;
-        let frames = poses
-            .chunks_exact(7)
-            .map(|p| PinholeCamera {
-                name: name.to_owned(),
-                width: w as u32,
-                height: h as u32,
-                fx: k[0],
-                fy: k[4],
-                cx: k[2],
-                cy: k[5],
-                world_from_camera: pose(p),
-            })
-            .collect();
-        cameras.push(RecordedCamera {
-            name: name.to_owned(),
-            frames,
-        });
-    }
+    let cameras = world
+        .cameras
+        .into_iter()
+        .map(|c| RecordedCamera {
+            frames: c
+                .world_from_camera
+                .iter()
+                .map(|p| PinholeCamera {
+                    name: c.name.clone(),
+                    width: c.width as u32,
+                    height: c.height as u32,
+                    fx: c.intrinsics[0],
+                    fy: c.intrinsics[4],
+                    cx: c.intrinsics[2],
+                    cy: c.intrinsics[5],
+                    world_from_camera: pose(p),
+                })
+                .collect(),
+            name: c.name,
+        })
+        .collect();
     Ok(Some(RecordedCameras { arms, cameras }))
 }
 

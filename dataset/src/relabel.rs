@@ -64,7 +64,7 @@ mod imp {
     use std::path::Path;
 
     use models::geometry::{ArmSide, CameraModels, Horizon, RigConfig, TracePoint, achieved_trace};
-    use runtime::observe::replay::Episode;
+    use midmoe_episode::Episode;
     use serde_json::json;
 
     use super::*;
@@ -74,7 +74,7 @@ mod imp {
     #[derive(Debug, thiserror::Error)]
     enum EpisodeError {
         #[error(transparent)]
-        Replay(#[from] runtime::observe::replay::ReplayError),
+        Replay(#[from] midmoe_episode::ReplayError),
         #[error("frame {t}: {source}")]
         Geometry {
             t: usize,

@@ -41,9 +41,9 @@
 //! 1 (from the per-episode maxima in episode.json). It is cheap and always rerun, so a
 //! different `--lambda` reuses pass 1. One run per `OUT` at a time.
 //!
-//! Memory: the experts, one episode's qpos and actions (what `runtime`'s `Episode` holds),
-//! one frame per camera, the episode's `[T, n_experts]` adherence, and 8 bytes per frame of
-//! the whole dataset (every weight, for the histogram and the quantiles).
+//! Memory: the experts, one episode's qpos and actions (what `midmoe_episode::Episode`
+//! holds), one frame per camera, the episode's `[T, n_experts]` adherence, and 8 bytes per
+//! frame of the whole dataset (every weight, for the histogram and the quantiles).
 
 use std::path::PathBuf;
 

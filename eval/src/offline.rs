@@ -19,12 +19,12 @@
 
 use std::path::{Path, PathBuf};
 
+use midmoe_episode::Episode;
 use models::ddim::{GaussianNoise, NoiseSource};
 use models::metrics::{ActionErrorPerformance, Unmeasurable, robustness_index};
 use models::policy::placement::place_policy;
 use models::policy::plans::io;
 use models::policy::{Frame, Policy, PolicyParts, preprocess_camera};
-use runtime::observe::Episode;
 use runtime::system::workers::perturb;
 
 use super::episodes::{list_episodes, plot_indices};

@@ -1,12 +1,14 @@
 //! The four cameras the world renders: the scene's cameras under ALOHA's names, in the order
-//! the policy takes them (`runtime::observe::ALOHA_CAMERA_NAMES`).
+//! the policy takes them (`midmoe_episode::CAMERA_NAMES`).
+
+use midmoe_episode::CAMERA_NAMES;
 
 /// (scene camera, ALOHA name), in the policy's order.
 pub const CAMERAS: [(&str, &str); 4] = [
-    ("top", "cam_high"),
-    ("angle", "cam_low"),
-    ("left_wrist", "cam_left_wrist"),
-    ("right_wrist", "cam_right_wrist"),
+    ("top", CAMERA_NAMES[0]),
+    ("angle", CAMERA_NAMES[1]),
+    ("left_wrist", CAMERA_NAMES[2]),
+    ("right_wrist", CAMERA_NAMES[3]),
 ];
 
 /// The scene cameras, in the policy's order.

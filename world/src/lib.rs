@@ -8,7 +8,8 @@
 //! - [`task`]: tasks, success rules, seeds; [`episode`]: the per-episode JSON record.
 //! - [`scripted`]: inverse-kinematics demonstrations; [`server`]: the world process.
 //! - `record` (feature `hdf5`): scripted demonstrations as ALOHA HDF5 episodes with the
-//!   simulator's ground truth (camera poses, object poses and 2D boxes, gripper contacts).
+//!   simulator's ground truth (camera poses, object poses and 2D boxes, gripper contacts),
+//!   written through `midmoe_episode`, which holds the layout.
 //! - [`wire`]: the one message framing (docs/world.md documents the protocols).
 
 #![warn(missing_docs)]
@@ -87,14 +88,9 @@ pub enum WorldError {
     /// Other I/O.
     #[error("world I/O")]
     Io(#[source] std::io::Error),
-    /// Writing an HDF5 episode failed.
+    /// Writing an HDF5 episode failed (what was being done, naming the path; the HDF5
+    /// library's error as its cause).
     #[cfg(feature = "hdf5")]
-    #[error("{what}")]
-    Hdf5 {
-        /// What was being done, naming the path.
-        what: String,
-        /// The HDF5 library's error.
-        #[source]
-        source: hdf5::Error,
-    },
+    #[error(transparent)]
+    Episode(#[from] midmoe_episode::WriteError),
 }

@@ -2,32 +2,8 @@
 //! needs from a simulator: camera poses and intrinsics, object poses, the objects'
 //! ground-truth 2D boxes in every camera and the grippers' contacts.
 //!
-//! Layout (T time steps, H×W frames; `runtime::observe::replay` reads the ALOHA part):
-//!
-//! ```text
-//! /observations/qpos                     f64 [T, 14]  left 6 joints, gripper, right 6, gripper
-//! /observations/qvel                     f64 [T, 14]  grippers as gym-aloha normalises them
-//! /action                                f64 [T, 14]  grippers normalised (0 closed … 1 open)
-//! /observations/images/<cam>             u8  [T, H, W, 3]  gzip, one frame per chunk
-//! /world/cameras/<cam>/position          f64 [T, 3]   cam_xpos, m
-//! /world/cameras/<cam>/xmat              f64 [T, 9]   cam_xmat, row-major, axes as columns
-//! /world/cameras/<cam>/intrinsics        f64 [3, 3]   attribute fovy_deg
-//! /world/cameras/<cam>/world_from_camera f64 [T, 7]   the OpenCV camera (x right, y down,
-//!                                                     looking along +z): position, quaternion wxyz
-//! /world/arm_bases                       f64 [2, 7]   left, right: position, quaternion wxyz
-//! /world/objects/<body>                  f64 [T, 7]   position, quaternion wxyz
-//! /world/boxes/<cam>                     f64 [T, 4]   u_min, v_min, u_max, v_max (NaN: unseen)
-//! /world/contacts                        u8  [T, 2]   left, right finger touches an object
-//! ```
-//!
-//! `<cam>` are ALOHA's camera names ([`crate::cameras::CAMERAS`]). Time convention, ALOHA's
-//! (ACT's `record_sim_episodes`): at index t the observations — qpos, qvel, images and
-//! everything under `/world` but `arm_bases` — are the state *before* action t, action t is
-//! the command sent after observing it (held for one 50 Hz step), and the state it leads to
-//! is observation t + 1. Observation 0 is the state after the reset; the state after the
-//! last action is not stored.
-//!
-//! Pixel convention: see [`CAMERA_CONVENTION`] (also a root attribute).
+//! The layout, its time and pixel conventions (root attributes too) and the writer are
+//! `midmoe_episode`'s, the one place every reader of these files also takes them from.
 //!
 //! The demonstration is played twice: once physics only, to learn whether it succeeds (a
 //! failed one is neither rendered nor written), then again from the same reset with the same
@@ -38,7 +14,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use hdf5::types::VarLenUnicode;
+use midmoe_episode::{Attributes, CameraSeries, EpisodeWriter, WorldSeries};
 use nalgebra::Isometry3;
 
 use crate::WorldError;
@@ -48,32 +24,10 @@ use crate::plant::ArmPlant;
 use crate::scripted::{left_base, right_base, rollout};
 use crate::task::Task;
 
-/// The root attribute `camera_convention`.
-pub const CAMERA_CONVENTION: &str = "MuJoCo cameras. /world/cameras/<cam>/position is \
-cam_xpos (m); xmat is cam_xmat, row-major, whose columns are the camera's x (right), y (up) \
-and z axes in world coordinates: the camera looks along -z. A world point p is at \
-c = xmat^T (p - position) in the camera frame. Pixels: u right, v down, row 0 at the top, \
-integer coordinates at pixel centres (the image spans -0.5..W-0.5 by -0.5..H-0.5); \
-u = cx + f c.x / (-c.z), v = cy - f c.y / (-c.z) with f = (H/2) / tan(fovy/2), \
-cx = (W-1)/2, cy = (H-1)/2 (dm_control's Camera.matrix); intrinsics is that K for the frame \
-(c.x, -c.y, -c.z). Boxes are the projections of the objects' corners, cut at 1 mm in front \
-of the camera and clipped to the image; NaN when nothing of the object is in front of the \
-camera or its box misses the image.";
-
-/// The root attribute `time_convention`.
-pub const TIME_CONVENTION: &str = "Index t: observations (qpos, qvel, images, /world \
-cameras, objects, boxes, contacts) are the state before action t; action t is the command \
-sent after observing it and held for one 50 Hz control step (10 physics steps of 2 ms); the \
-state it leads to is observation t+1. Observation 0 is the reset state; the state after the \
-last action is not stored (ACT's record_sim_episodes).";
-
 /// How close in front of a camera the boxes cut the objects, m. Not the renderer's near
 /// plane (MuJoCo's `znear`, which the physics child does not report): a box is the geometric
 /// truth of where the object lies in the view.
 pub const BOX_NEAR_M: f64 = 1e-3;
-
-/// gzip level of the image chunks (h5py's default for `compression="gzip"`).
-pub const GZIP_LEVEL: u8 = 4;
 
 /// How far the second pass may drift from the first before recording is refused, rad or m.
 const RETRACE_TOLERANCE: f64 = 1e-9;
@@ -268,35 +222,12 @@ struct Series {
     contacts: Vec<u8>,
 }
 
-fn h5(what: impl FnOnce() -> String) -> impl FnOnce(hdf5::Error) -> WorldError {
-    move |source| WorldError::Hdf5 {
-        what: what(),
-        source,
-    }
-}
-
 impl Recorder<'_> {
     fn write(&self, physics: &mut Physics, path: &Path) -> Result<(), WorldError> {
         let (h, w) = (self.height, self.width);
         let t_len = self.ctrls.len();
-        let file =
-            hdf5::File::create(path).map_err(h5(|| format!("cannot create {}", path.display())))?;
-        let err = |what: &str| {
-            let what = format!("{}: {what}", path.display());
-            h5(move || what)
-        };
-        let mut images = Vec::with_capacity(CAMERAS.len());
-        for (_, aloha) in CAMERAS {
-            let name = format!("observations/images/{aloha}");
-            let ds = file
-                .new_dataset::<u8>()
-                .shape([t_len, h, w, 3])
-                .chunk([1, h, w, 3])
-                .deflate(GZIP_LEVEL)
-                .create(name.as_str())
-                .map_err(err(&format!("cannot create /{name}")))?;
-            images.push(ds);
-        }
+        let names = CAMERAS.map(|(_, aloha)| aloha);
+        let writer = EpisodeWriter::create(path, &names, t_len, h, w)?;
 
         let scene = crate::cameras::scene_names();
         let (mut state, _) = physics.reset(self.task, self.seed)?;
@@ -313,14 +244,11 @@ impl Recorder<'_> {
         let frame = h * w * 3;
         for (t, ctrl) in self.ctrls.iter().enumerate() {
             let rendered = physics.render(h, w, &scene, &mut pixels)?;
-            for (c, ds) in images.iter().enumerate() {
-                let view = ndarray::ArrayView4::from_shape(
-                    (1, h, w, 3),
-                    &pixels[c * frame..(c + 1) * frame],
-                )
-                .map_err(|e| WorldError::Protocol(format!("frame shape: {e}")))?;
-                ds.write_slice(view, (t..t + 1, .., .., ..))
-                    .map_err(err(&format!("cannot write frame {t} of {}", CAMERAS[c].1)))?;
+            for c in 0..CAMERAS.len() {
+                let rgb = pixels.get(c * frame..(c + 1) * frame).ok_or_else(|| {
+                    WorldError::Protocol(format!("{} bytes rendered for 4 frames", pixels.len()))
+                })?;
+                writer.write_frame(c, t, rgb)?;
             }
             self.observe(&mut series, &state, &rendered.cameras, boxed, ctrl)?;
             if t + 1 < t_len {
@@ -328,13 +256,39 @@ impl Recorder<'_> {
                 self.check_retrace(t, &state)?;
             }
         }
-        drop(images);
-        self.write_series(&file, &series, t_len)
-            .map_err(err("cannot write the episode's series"))?;
-        self.write_attributes(&file, physics)
-            .map_err(err("cannot write the episode's attributes"))?;
-        file.flush().map_err(err("cannot flush"))?;
-        file.close().map_err(err("cannot close"))?;
+        let s = &series;
+        let cameras: Vec<CameraSeries<'_>> = (0..CAMERAS.len())
+            .map(|c| CameraSeries {
+                position: &s.cam_pos[c],
+                xmat: &s.cam_xmat[c],
+                world_from_camera: &s.cam_opencv[c],
+                intrinsics: intrinsics(s.fovy[c], h, w),
+                fovy_deg: s.fovy[c],
+                boxes: &s.boxes[c],
+            })
+            .collect();
+        let world = WorldSeries {
+            qpos: &s.qpos,
+            qvel: &s.qvel,
+            action: &s.action,
+            cameras: &cameras,
+            boxed_object: boxed_objects(self.task).first().map(|(body, _)| *body),
+            arm_bases: [pose7(&left_base()), pose7(&right_base())],
+            objects: &s.objects,
+            contacts: &s.contacts,
+        };
+        let v = physics.versions();
+        let attributes = Attributes {
+            task: self.task.name(),
+            seed: self.seed,
+            truncated: self.truncated,
+            demo_steps: self.demo_steps as u64,
+            control_period_s: crate::physics::CONTROL_PERIOD_NS as f64 * 1e-9,
+            mujoco: &v.mujoco,
+            gym_aloha: &v.gym_aloha,
+            assets_sha256: &v.assets_sha256,
+        };
+        writer.finish(&world, &attributes)?;
         Ok(())
     }
 
@@ -413,88 +367,6 @@ impl Recorder<'_> {
         }
         Ok(())
     }
-
-    fn write_series(&self, file: &hdf5::File, s: &Series, t_len: usize) -> hdf5::Result<()> {
-        let f64s = |name: &str, shape: &[usize], data: &[f64]| -> hdf5::Result<()> {
-            file.new_dataset::<f64>()
-                .shape(shape)
-                .create(name)?
-                .write_raw(data)
-        };
-        let joints = 2 * 7;
-        f64s("observations/qpos", &[t_len, joints], &s.qpos)?;
-        f64s("observations/qvel", &[t_len, joints], &s.qvel)?;
-        f64s("action", &[t_len, joints], &s.action)?;
-        for (c, (_, aloha)) in CAMERAS.iter().enumerate() {
-            let g = format!("world/cameras/{aloha}");
-            f64s(&format!("{g}/position"), &[t_len, 3], &s.cam_pos[c])?;
-            f64s(&format!("{g}/xmat"), &[t_len, 9], &s.cam_xmat[c])?;
-            f64s(
-                &format!("{g}/world_from_camera"),
-                &[t_len, 7],
-                &s.cam_opencv[c],
-            )?;
-            let k = intrinsics(s.fovy[c], self.height, self.width);
-            f64s(&format!("{g}/intrinsics"), &[3, 3], k.as_flattened())?;
-            file.group(&g)?
-                .new_attr::<f64>()
-                .create("fovy_deg")?
-                .write_scalar(&s.fovy[c])?;
-            f64s(&format!("world/boxes/{aloha}"), &[t_len, 4], &s.boxes[c])?;
-        }
-        if let Some((body, _)) = boxed_objects(self.task).first() {
-            file.group("world/boxes")?
-                .new_attr::<VarLenUnicode>()
-                .create("object")?
-                .write_scalar(&unicode(body)?)?;
-        }
-        let bases = [pose7(&left_base()), pose7(&right_base())];
-        f64s("world/arm_bases", &[2, 7], bases.as_flattened())?;
-        for (body, poses) in &s.objects {
-            f64s(&format!("world/objects/{body}"), &[t_len, 7], poses)?;
-        }
-        file.new_dataset::<u8>()
-            .shape([t_len, 2])
-            .create("world/contacts")?
-            .write_raw(&s.contacts)?;
-        Ok(())
-    }
-
-    fn write_attributes(&self, file: &hdf5::File, physics: &Physics) -> hdf5::Result<()> {
-        let v = physics.versions();
-        for (name, value) in [
-            ("task", self.task.name()),
-            ("mujoco", &v.mujoco),
-            ("gym_aloha", &v.gym_aloha),
-            ("assets_sha256", &v.assets_sha256),
-            ("camera_convention", CAMERA_CONVENTION),
-            ("time_convention", TIME_CONVENTION),
-        ] {
-            file.new_attr::<VarLenUnicode>()
-                .create(name)?
-                .write_scalar(&unicode(value)?)?;
-        }
-        file.new_attr::<u64>()
-            .create("seed")?
-            .write_scalar(&self.seed)?;
-        // ALOHA's simulated episodes carry `sim`; h5py reads this as numpy's True.
-        file.new_attr::<bool>().create("sim")?.write_scalar(&true)?;
-        file.new_attr::<bool>()
-            .create("truncated")?
-            .write_scalar(&self.truncated)?;
-        file.new_attr::<u64>()
-            .create("demo_steps")?
-            .write_scalar(&(self.demo_steps as u64))?;
-        file.new_attr::<f64>()
-            .create("control_period_s")?
-            .write_scalar(&(crate::physics::CONTROL_PERIOD_NS as f64 * 1e-9))?;
-        Ok(())
-    }
-}
-
-fn unicode(s: &str) -> hdf5::Result<VarLenUnicode> {
-    s.parse::<VarLenUnicode>()
-        .map_err(|e| hdf5::Error::Internal(format!("attribute text {s:?}: {e}")))
 }
 
 /// Position, then quaternion (w, x, y, z).

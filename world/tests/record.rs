@@ -1,11 +1,12 @@
-//! Recording scripted demonstrations as ALOHA HDF5 episodes, read back with the runtime's
-//! replay reader. Needs the Python world (mujoco, gym-aloha): without it the tests print
+//! Recording scripted demonstrations as ALOHA HDF5 episodes, read back with the episodes'
+//! reader (`midmoe_episode`). Needs the Python world (mujoco, gym-aloha): without it the tests print
 //! SKIPPED and pass, unless MIDMOE_REQUIRE_WORLD=1, where they fail.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use firmware_bridge::arm::ArmDescription;
+use midmoe_episode::Episode;
 use midmoe_world::WorldError;
 use midmoe_world::cameras::project;
 use midmoe_world::gripper::FingerMapping;
@@ -14,7 +15,6 @@ use midmoe_world::plant::ArmPlant;
 use midmoe_world::record::record_demo;
 use midmoe_world::scripted::{START_FINGER_M, START_JOINTS, joint_limits};
 use midmoe_world::task::Task;
-use runtime::observe::replay::Episode;
 
 const H: usize = 48;
 const W: usize = 64;

@@ -8,7 +8,7 @@ use std::path::Path;
 use models::geometry::GeometryError;
 use models::metrics::{self, AdherenceTally, EpisodeMeasure, EpisodePass, FrameExperts};
 use models::representation::{Representation, RepresentationError};
-use runtime::observe::replay::{Episode, ReplayError};
+use midmoe_episode::{Episode, ReplayError};
 use serde::{Deserialize, Serialize};
 
 use crate::episodes::{self, EpisodeFile, StagedDir};

@@ -3,12 +3,10 @@
 //! [`SimClock`](crate::clock::SimClock) sees the same frames every run.
 //!
 //! - [`synthetic`]: deterministic moving shapes, a pure function of (seed, camera, time).
-//! - `replay` (cargo feature `hdf5`): frames, joint positions and actions of a recorded
-//!   episode in the ALOHA HDF5 layout.
+//! - `replay` (cargo feature `hdf5`): the frames of a recorded episode (`midmoe-episode`
+//!   reads the ALOHA HDF5 layout).
 //! - [`world`]: the simulated world's rendered cameras, over its socket.
 
-#[cfg(feature = "hdf5")]
-mod frame_reader;
 #[cfg(feature = "hdf5")]
 pub mod replay;
 pub mod synthetic;
@@ -18,9 +16,8 @@ pub mod world;
 pub use replay::{Episode, ReplayCamera, ReplayError};
 pub use synthetic::{SyntheticCamera, aloha_synthetic_cameras};
 
-/// The four ALOHA cameras, in the order the policy takes them.
-pub const ALOHA_CAMERA_NAMES: [&str; 4] =
-    ["cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"];
+/// The four ALOHA cameras, in the order the policy takes them (the episode layout's).
+pub const ALOHA_CAMERA_NAMES: [&str; 4] = midmoe_episode::CAMERA_NAMES;
 /// ALOHA's camera frame size (rows, columns).
 pub const ALOHA_HEIGHT: usize = 480;
 /// ALOHA's camera frame width, columns (see [`ALOHA_HEIGHT`]).
