@@ -9,8 +9,8 @@
 //! fail the radius clause — the predicate is for trained checkpoints (`--weights`).
 
 use firmware_bridge::arm::ArmDescription;
-use runtime::safety::{ALOHA_GRIPPER_MAX_STEP, ALOHA_MAX_STEP_RAD, aloha_limits};
 use runtime::success::SuccessCriteria;
+use runtime::system::SystemConfig;
 use runtime::system::record::Recording;
 use runtime::telemetry::RunReport;
 
@@ -31,7 +31,9 @@ pub(crate) fn judge(
     setup: &EvalSetup,
     radius_m: f64,
 ) -> Result<RunOutcome, EvalError> {
-    let limits = aloha_limits(arm, ALOHA_MAX_STEP_RAD, ALOHA_GRIPPER_MAX_STEP)
+    // The step bound the runs command within (the rig's, through the run's defaults).
+    let limits = SystemConfig::default()
+        .arm_limits(arm)
         .map_err(|e| EvalError::Model(format!("arm limits: {e}")))?;
     let arms = setup.rig.bimanual();
     let criteria = SuccessCriteria {

@@ -37,7 +37,7 @@ from typing import Callable, Generator
 
 import numpy as np
 
-from .joints import ARM_NAMES, JOINTS_PER_ARM, aloha_limits
+from .joints import ARM_NAMES, JOINTS_PER_ARM, RIG, aloha_limits
 from .noise import GaussianNoise
 from .playback import ArmSafety, ChunkPlayer
 
@@ -48,7 +48,7 @@ MS = 1_000_000
 class RunConfig:
     """The runtime's `SystemConfig` defaults that a lockstep world evaluation runs with."""
 
-    rate_hz: float = 50.0
+    rate_hz: float = RIG.control_rate_hz
     camera_hz: float = 50.0
     expert_hz: float = 5.0
     camera_latency_ns: int = 5 * MS

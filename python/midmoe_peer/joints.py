@@ -1,10 +1,10 @@
 """The ALOHA follower arm as the Rust runtime drives it, restated for the peer.
 
-These are facts of `firmware_bridge::arm::ArmDescription::aloha_follower` and
-`world/src/gripper.rs`, not a second design: the peer must turn pulses into radians and
-goals into pulses exactly as the Rust bus thread does, or its qpos (the policy's input) and
-its Goal Positions would differ from the runtime's by a rounding. `test_peer.py` reads the
-constants back out of the Rust sources so that a change there fails here.
+The joints, servos, limits, gripper mapping, arms and step bound come from the rig file the
+Rust side compiles in (`rig/aloha-sim.toml`, through `midmoe_rig`); the conversions are
+firmware_bridge's and `world/src/gripper.rs`'s, restated: the peer must turn pulses into
+radians and goals into pulses exactly as the Rust bus thread does, or its qpos (the policy's
+input) and its Goal Positions would differ from the runtime's by a rounding.
 
 - A joint angle is `(pulses - 2048) * 2*pi/4096` (offset 0 on every ALOHA joint); the servo
   applies `reverse` (Drive Mode) itself, so there is no sign flip on the host.
@@ -18,6 +18,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+import midmoe_rig
 
 CENTER_PULSE = 2048
 PULSES_PER_REVOLUTION = 4096
@@ -33,10 +35,10 @@ ADDR_PRESENT_POSITION = 132
 
 @dataclass(frozen=True)
 class GripperMapping:
-    """Servo angle at command 0 (closed) and 1 (open), rad (`GripperMapping::ALOHA_FOLLOWER`)."""
+    """Servo angle at command 0 (closed) and 1 (open), rad (the arm's `[arm.joint.gripper]`)."""
 
-    closed_radians: float = 0.6197
-    open_radians: float = 1.6214
+    closed_radians: float
+    open_radians: float
 
     def normalized_to_radians(self, normalized: float) -> float | None:
         """The angle for a command in 0..=1, None outside (or NaN): the bus refuses it."""
@@ -65,7 +67,6 @@ class FingerMapping:
         return (finger_m - self.closed_m) / (self.open_m - self.closed_m)
 
 
-ALOHA_GRIPPER = GripperMapping()
 GYM_ALOHA_FINGER = FingerMapping()
 
 
@@ -110,30 +111,35 @@ def round_half_away(x: float) -> int:
     return int(x + 0.5) if x >= 0.0 else -int(-x + 0.5)
 
 
-_FULL_TURN = (-3.14158, 3.14005)
+RIG = midmoe_rig.load(midmoe_rig.ALOHA_SIM)
+
+
+def _joint(j: dict) -> Joint:
+    if j.get("offset_radians", 0.0) != 0.0:
+        raise ValueError(f"joint {j['name']}: the peer converts without calibration offsets")
+    g = j.get("gripper")
+    gripper = GripperMapping(g["closed_radians"], g["open_radians"]) if g else None
+    return Joint(j["name"], j["id"], j["min_radians"], j["max_radians"],
+                 j.get("min_position_limit", 0), j.get("max_position_limit", 4095),
+                 position_mode=j.get("operating_mode", "position") == "position",
+                 gripper=gripper)
+
 
 #: The follower's joints in command order (the policy's per-arm order).
-ALOHA_JOINTS: tuple[Joint, ...] = (
-    Joint("waist", 1, *_FULL_TURN, 0, 4095),
-    Joint("shoulder", 2, -1.85004, 1.25663, 841, 2867),
-    Joint("elbow", 4, -1.76278, 1.60454, 898, 3094),
-    Joint("forearm_roll", 6, *_FULL_TURN, 0, 4095),
-    Joint("wrist_angle", 7, -1.8675, 2.23402, 830, 3504),
-    Joint("wrist_rotate", 8, *_FULL_TURN, 0, 4095),
-    Joint("gripper", 9, ALOHA_GRIPPER.closed_radians, ALOHA_GRIPPER.open_radians, 0, 4095,
-          position_mode=False, gripper=ALOHA_GRIPPER),
-)
-#: Shadows (3 on the shoulder, 5 on the elbow) follow their primary through the Secondary
-#: ID: pinged at bring-up, never written or read.
-ALOHA_SHADOW_IDS = (3, 5)
-ALL_IDS = tuple(range(1, 10))
+ALOHA_JOINTS: tuple[Joint, ...] = tuple(_joint(j) for j in RIG.arm["joint"])
+ALOHA_GRIPPER: GripperMapping = next(j.gripper for j in ALOHA_JOINTS if j.gripper)
+#: Shadows (on the shoulder and the elbow) follow their primary through the Secondary ID:
+#: pinged at bring-up, never written or read.
+ALOHA_SHADOW_IDS = tuple(s["id"] for s in RIG.arm.get("shadow", []))
+ALL_IDS = tuple(sorted(tuple(j.id for j in ALOHA_JOINTS) + ALOHA_SHADOW_IDS))
 PRIMARY_IDS = tuple(j.id for j in ALOHA_JOINTS)
-ARM_NAMES = ("left", "right")
+ARM_NAMES = RIG.arm_names
 JOINTS_PER_ARM = len(ALOHA_JOINTS)
 
-#: The runtime's per-tick bound: 5 degrees as `f32::to_radians` computes it, 0.1 gripper.
-MAX_STEP_RAD = np.float32(5.0) * (np.float32(math.pi) / np.float32(180.0))
-GRIPPER_MAX_STEP = np.float32(0.1)
+#: The runtime's per-tick bound: the rig's degrees as `f32::to_radians` computes it, and the
+#: gripper's.
+MAX_STEP_RAD = np.float32(RIG.step_bound_joint_deg) * (np.float32(math.pi) / np.float32(180.0))
+GRIPPER_MAX_STEP = np.float32(RIG.step_bound_gripper)
 
 
 @dataclass(frozen=True)

@@ -20,10 +20,9 @@ import numpy as np
 from .episode import Episode, Probe, ProbeMismatch, RunConfig
 from .stats import intervals_overlap, wilson_interval
 from .world import DEFAULT_WORLD_BIN, ArmBus, WorldProcess, WorldSocket, WorldError
-from .joints import ARM_NAMES
+from .joints import ARM_NAMES, RIG
 
-TASKS = ("lift", "transfer_cube", "insertion")
-TIME_LIMIT_STEPS = {"lift": 400, "transfer_cube": 400, "insertion": 400}
+TASKS = tuple(RIG.episode_steps)
 FIRST_CHUNK_TOLERANCE = 1e-3
 
 
@@ -51,7 +50,7 @@ def episode_in_world(policy, task: str, seed: int, run_seed: int, records: Path,
                              f"{policy.cfg.n_cameras}")
         buses = [ArmBus(name, dev) for name, dev in zip(ARM_NAMES, world.buses)]
         initial = [b.bring_up() for b in buses]
-        cfg = RunConfig(duration_ns=(TIME_LIMIT_STEPS[task] * 20 + 2000) * 1_000_000)
+        cfg = RunConfig(duration_ns=RIG.episode_steps[task] * RIG.period_ns + 2000 * 1_000_000)
         ep = Episode(policy, sock, buses, initial, run_seed, cfg, probe)
         ep.run(hello["time_ns"])
     finally:

@@ -1,22 +1,28 @@
 """Tests of the peer's pure parts (PYTHONPATH=python python -m pytest -q python/midmoe_peer).
 
-Constants are checked against the Rust sources they restate (read from the repository), so
-a change on the Rust side fails here rather than silently making the peer a different robot.
+The rig (joints, servos, limits, step bound) is read from the same file as the Rust side and
+checked against what `midmoe rig` (MIDMOE_BIN) says it read; the other constants are checked
+against the Rust sources they restate, so a change on the Rust side fails here rather than
+silently making the peer a different robot.
 No test starts a world or runs an episode's worth of inference. These need only numpy (CI
 runs them, scripts/test.sh); the model's split, which needs torch, is test_peer_torch.py.
 """
 from __future__ import annotations
 
+import json
 import math
-import re
+import os
+import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from midmoe_peer.episode import Episode, Lockstep, RunConfig, MS
-from midmoe_peer.joints import (ALOHA_GRIPPER, ALOHA_JOINTS, ALOHA_SHADOW_IDS, GYM_ALOHA_FINGER,
-                                MAX_STEP_RAD, RADIANS_PER_PULSE, aloha_limits, round_half_away)
+import midmoe_rig
+from midmoe_peer.joints import (ALL_IDS, ALOHA_GRIPPER, ALOHA_JOINTS, ALOHA_SHADOW_IDS, ARM_NAMES,
+                                GRIPPER_MAX_STEP, GYM_ALOHA_FINGER, MAX_STEP_RAD,
+                                RADIANS_PER_PULSE, aloha_limits, round_half_away)
 from midmoe_peer.noise import GaussianNoise
 from midmoe_peer.playback import ArmSafety, ChunkPlayer, rate_limit
 from midmoe_peer.stats import intervals_overlap, wilson_interval
@@ -81,11 +87,8 @@ def test_wilson_interval_matches_the_textbook_values():
 
 
 # -- joints and gripper ------------------------------------------------------------------------
-def test_gripper_and_finger_constants_are_the_rust_ones():
-    arm = rust("firmware_bridge/src/arm.rs")
+def test_finger_constants_are_the_rust_ones():
     grip = rust("world/src/gripper.rs")
-    assert f"closed_radians: {ALOHA_GRIPPER.closed_radians}," in arm
-    assert f"open_radians: {ALOHA_GRIPPER.open_radians}," in arm
     assert f"closed_m: {GYM_ALOHA_FINGER.closed_m}," in grip
     assert f"open_m: {GYM_ALOHA_FINGER.open_m}," in grip
 
@@ -109,25 +112,49 @@ def test_the_gripper_chain_maps_ends_to_ends_as_gripper_rs_tests():
     assert ALOHA_GRIPPER.normalized_to_radians(float("nan")) is None
 
 
-def test_the_joint_table_is_aloha_follower():
-    src = rust("firmware_bridge/src/arm.rs")
-    body = src[src.index("pub fn aloha_follower()"):src.index("pub fn from_toml_str")]
-    full = re.search(r"let full_turn = \(([-\d.]+), ([-\d.]+)\)", body).groups()
-    rows = re.findall(r'joint\("(\w+)",\s+(\d+),\s+\w+,\s+(?:true|false),\s+'
-                      r'(full_turn|gripper_closed_open|\(([-\d.]+),\s*([-\d.]+)\)),\s+'
-                      r'(whole_range|\((\d+),\s*(\d+)\))\)', body)
-    assert [r[0] for r in rows] == [j.name for j in ALOHA_JOINTS]
-    for (name, jid, rad, lo, hi, pul, plo, phi), j in zip(rows, ALOHA_JOINTS):
-        assert int(jid) == j.id, name
-        if rad == "full_turn":
-            lo, hi = full
-        elif rad == "gripper_closed_open":
-            lo, hi = ALOHA_GRIPPER.closed_radians, ALOHA_GRIPPER.open_radians
-        assert (float(lo), float(hi)) == (j.min_radians, j.max_radians), name
-        plo, phi = (0, 4095) if pul == "whole_range" else (int(plo), int(phi))
-        assert (plo, phi) == (j.min_pulse, j.max_pulse), name
-    shadows = re.findall(r'shadow\("(\w+)", (\d+)\)', body)
-    assert tuple(int(i) for _, i in shadows) == ALOHA_SHADOW_IDS
+def midmoe_rig_json(spec: str) -> dict:
+    """What the Rust side read from the rig (`midmoe rig --rig SPEC`)."""
+    path = os.environ.get("MIDMOE_BIN")
+    assert path, "MIDMOE_BIN must name the midmoe binary (scripts/test.sh sets it)"
+    assert os.access(path, os.X_OK), f"MIDMOE_BIN={path} is not an executable"
+    out = subprocess.run([path, "rig", "--rig", spec], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout)
+
+
+@pytest.mark.parametrize("spec", midmoe_rig.BUILT_IN)
+def test_python_reads_each_rig_as_the_rust_side_does(spec):
+    rust_rig, rig = midmoe_rig_json(spec), midmoe_rig.load(spec)
+    assert rust_rig["name"] == rig.name == spec
+    assert rust_rig["control_rate_hz"] == rig.control_rate_hz
+    assert rust_rig["period_ns"] == rig.period_ns
+    assert rust_rig["episode_steps"] == rig.episode_steps
+    assert [a["name"] for a in rust_rig["arms"]] == list(rig.arm_names)
+    assert [c["name"] for c in rust_rig["cameras"]] == list(rig.camera_names)
+    assert [c["carried_by"] for c in rust_rig["cameras"]] == [c["carried_by"] for c in rig.cameras]
+    bound = rust_rig["step_bound"]
+    assert (bound["joint_deg"], bound["gripper"]) == (rig.step_bound_joint_deg,
+                                                       F32(rig.step_bound_gripper))
+
+
+def test_the_peer_s_arm_is_the_rust_side_s():
+    rust_rig = midmoe_rig_json(midmoe_rig.ALOHA_SIM)
+    arm = rust_rig["arm"]
+    assert [j["name"] for j in arm["joints"]] == [j.name for j in ALOHA_JOINTS]
+    for r, j in zip(arm["joints"], ALOHA_JOINTS):
+        assert r["id"] == j.id, j.name
+        assert (r["min_radians"], r["max_radians"]) == (j.min_radians, j.max_radians), j.name
+        assert (r["min_position_limit"], r["max_position_limit"]) == (j.min_pulse, j.max_pulse)
+        assert (r["operating_mode"] == "position") == j.position_mode, j.name
+        assert r["offset_radians"] == 0.0, j.name
+        g = r["gripper"]
+        assert (g and (g["closed_radians"], g["open_radians"])) == (
+            j.gripper and (j.gripper.closed_radians, j.gripper.open_radians)), j.name
+    assert tuple(s["id"] for s in arm["shadows"]) == ALOHA_SHADOW_IDS
+    assert tuple(arm["all_ids"]) == ALL_IDS
+    assert tuple(a["name"] for a in rust_rig["arms"]) == ARM_NAMES
+    # The runtime's per-tick bound, as it computes it (f32).
+    assert F32(rust_rig["step_bound"]["joint_rad"]) == MAX_STEP_RAD
+    assert F32(rust_rig["step_bound"]["gripper"]) == GRIPPER_MAX_STEP
 
 
 def test_pulses_and_radians_convert_as_the_bus_does():

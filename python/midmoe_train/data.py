@@ -26,9 +26,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# ALOHA's camera order, as the policy's cameras 0..3 take them.
-CAMERAS = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
-ARMS = ("left", "right")
+import midmoe_rig
+
+# The simulated rig's cameras and arms in the policy's order (its cameras 0..3 take them).
+_RIG = midmoe_rig.load(midmoe_rig.ALOHA_SIM)
+CAMERAS = _RIG.camera_names
+ARMS = _RIG.arm_names
 
 
 class DataError(ValueError):

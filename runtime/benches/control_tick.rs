@@ -14,9 +14,8 @@ use std::hint::black_box;
 use criterion::{Criterion, criterion_group, criterion_main};
 use firmware_bridge::arm::ArmDescription;
 use runtime::chunk::{Blend, ChunkPlayer, PlayerConfig};
-use runtime::safety::{
-    ALOHA_GRIPPER_MAX_STEP, ALOHA_MAX_STEP_RAD, ArmRead, ArmSafety, SafetyConfig, aloha_limits,
-};
+use runtime::safety::{ArmRead, ArmSafety, SafetyConfig};
+use runtime::system::SystemConfig;
 
 const STEP: u64 = 20_000_000;
 const DIM: usize = 14;
@@ -50,12 +49,9 @@ fn sample(c: &mut Criterion) {
 }
 
 fn step(c: &mut Criterion) {
-    let limits = aloha_limits(
-        &ArmDescription::aloha_follower(),
-        ALOHA_MAX_STEP_RAD,
-        ALOHA_GRIPPER_MAX_STEP,
-    )
-    .unwrap();
+    let limits = SystemConfig::default()
+        .arm_limits(&ArmDescription::aloha_follower())
+        .unwrap();
     let mut arm = ArmSafety::new(&limits, SafetyConfig::default()).unwrap();
     let measured = [0.0f32; 7];
     let far = [9.0f32, -9.0, 9.0, -9.0, 9.0, -9.0, 9.0];

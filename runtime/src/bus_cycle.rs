@@ -19,7 +19,7 @@ use crate::ticker::{OverrunPolicy, Ticker};
 /// What to run.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BusCycleConfig {
-    /// Cycles per second (ALOHA: 50).
+    /// Cycles per second (default: the `aloha-bench` rig's control rate).
     pub rate_hz: f64,
     /// How many cycles.
     pub cycles: u64,
@@ -34,7 +34,7 @@ pub struct BusCycleConfig {
 impl Default for BusCycleConfig {
     fn default() -> Self {
         Self {
-            rate_hz: 50.0,
+            rate_hz: midmoe_rig::Rig::aloha_bench().control_rate_hz(),
             cycles: 500,
             mode: SyncReadMode::Fast,
             amplitude: 0.1,

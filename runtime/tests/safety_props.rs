@@ -7,10 +7,8 @@ use proptest::prelude::*;
 use proptest::test_runner::{Config, TestCaseError, TestRunner};
 
 use firmware_bridge::arm::ArmDescription;
-use runtime::safety::{
-    ALOHA_GRIPPER_MAX_STEP, ALOHA_MAX_STEP_RAD, ArmRead, ArmSafety, Command, JointLimit,
-    SafetyConfig, aloha_limits,
-};
+use runtime::safety::{ArmRead, ArmSafety, Command, JointLimit, SafetyConfig};
+use runtime::system::SystemConfig;
 
 const MS: u64 = 1_000_000;
 
@@ -230,12 +228,9 @@ fn run_case(
 
 #[test]
 fn every_write_is_within_limits_and_rate_and_only_when_allowed() {
-    let limits = aloha_limits(
-        &ArmDescription::aloha_follower(),
-        ALOHA_MAX_STEP_RAD,
-        ALOHA_GRIPPER_MAX_STEP,
-    )
-    .unwrap();
+    let limits = SystemConfig::default()
+        .arm_limits(&ArmDescription::aloha_follower())
+        .unwrap();
     let joints = limits.len();
     let strategy = (
         config(),

@@ -25,8 +25,8 @@ pub struct BusCycleArgs {
     /// Seconds to run.
     #[arg(long, default_value_t = 10.0)]
     seconds: f64,
-    /// Control rate, Hz.
-    #[arg(long, default_value_t = 50.0)]
+    /// Control rate, Hz (default: the aloha-bench rig's).
+    #[arg(long, default_value_t = midmoe_rig::Rig::aloha_bench().control_rate_hz())]
     rate_hz: f64,
     /// How the state is read each cycle.
     #[arg(long, value_enum, default_value_t = ReadMode::Fast)]

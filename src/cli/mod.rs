@@ -7,6 +7,7 @@ mod eval;
 mod kernel_choice;
 mod model_cmds;
 mod output;
+mod rig;
 mod run;
 mod scan;
 mod schedule;
@@ -48,6 +49,9 @@ enum Command {
     Demos(demos::DemosArgs),
     /// Ping every servo on a bus and list what answers.
     Scan(scan::ScanArgs),
+    /// The rig description (arms, joints, servos, bases, cameras, control rate, step bound,
+    /// episode limits) as this binary reads it, as JSON.
+    Rig(rig::RigArgs),
     /// The DDIM timesteps and alphas_cumprod the runtime will use.
     Schedule(schedule::ScheduleArgs),
     /// Parameters per module, FLOPs per inference and arena bytes of a model.
@@ -219,6 +223,8 @@ pub enum CliError {
     /// The arm description.
     #[error("arm description")]
     Arm(#[from] ArmError),
+    #[error("rig description")]
+    Rig(#[from] midmoe_rig::RigError),
     /// The simulated servo bus.
     #[error("simulator")]
     Sim(#[from] SimError),
@@ -322,6 +328,7 @@ pub fn dispatch(cli: Cli) -> Result<(), CliError> {
         Command::World(args) => world::run(args),
         Command::Demos(args) => demos::run(args),
         Command::Scan(args) => scan::run(args),
+        Command::Rig(args) => rig::run(args),
         Command::Schedule(args) => schedule::run(args),
         Command::Inspect(args) => model_cmds::inspect(args),
         Command::Forward(args) => model_cmds::forward(args),

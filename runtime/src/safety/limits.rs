@@ -7,11 +7,6 @@ use serde::Deserialize;
 
 use super::SafetyError;
 
-/// LeRobot's ALOHA `max_relative_target`: 5° per step.
-pub const ALOHA_MAX_STEP_RAD: f32 = 5.0 * std::f32::consts::PI / 180.0;
-/// Gripper travel per tick in normalised units: fully open ↔ closed in 10 ticks (200 ms).
-pub const ALOHA_GRIPPER_MAX_STEP: f32 = 0.1;
-
 /// Where one joint may be commanded, in action units (radians; normalised for a gripper).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 pub struct JointLimit {

@@ -37,9 +37,7 @@ mod limits;
 use firmware_bridge::arm::MAX_JOINTS;
 
 pub use intervention::{ArmMode, Intervention, InterventionCounts};
-pub use limits::{
-    ALOHA_GRIPPER_MAX_STEP, ALOHA_MAX_STEP_RAD, JointLimit, SafetyConfig, aloha_limits,
-};
+pub use limits::{JointLimit, SafetyConfig, aloha_limits};
 
 /// Why limits or a config were refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]

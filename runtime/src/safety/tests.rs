@@ -333,17 +333,18 @@ fn rate_limit_holds_exactly_in_f32() {
 
 #[test]
 fn aloha_limits_come_from_the_arm_description() {
-    let limits = aloha_limits(
-        &ArmDescription::aloha_follower(),
-        ALOHA_MAX_STEP_RAD,
-        ALOHA_GRIPPER_MAX_STEP,
-    )
-    .unwrap();
+    let step = 5f32.to_radians();
+    let limits = aloha_limits(&ArmDescription::aloha_follower(), step, 0.1).unwrap();
     assert_eq!(limits.len(), 7);
-    assert_eq!(limits[1], limit(-1.85004, 1.25663, ALOHA_MAX_STEP_RAD));
-    assert!((ALOHA_MAX_STEP_RAD - 5f32.to_radians()).abs() < 1e-7);
+    assert_eq!(limits[1], limit(-1.85004, 1.25663, step));
     assert_eq!(limits[6], limit(0.0, 1.0, 0.1));
-    assert!(limits[..6].iter().all(|l| l.max_step == ALOHA_MAX_STEP_RAD));
+    assert!(limits[..6].iter().all(|l| l.max_step == step));
+    // A run's limits: the rig's step bound (5°, gripper 0.1) through its config.
+    let run = crate::system::SystemConfig::default();
+    assert_eq!(
+        run.arm_limits(&ArmDescription::aloha_follower()).unwrap(),
+        limits
+    );
     assert_eq!(
         aloha_limits(&ArmDescription::aloha_follower(), 0.0, 0.1).err(),
         Some(SafetyError::BadLimit { joint: 0 })

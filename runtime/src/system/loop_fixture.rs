@@ -7,7 +7,7 @@ use midmoe_sync::triple_buffer::{Reader, Writer, triple_buffer};
 use super::control::{ArmPort, ControlLoop};
 use super::messages::{ArmCommandMsg, ArmStateMsg, ChunkMsg, JointStateMsg, ReadStatus};
 use crate::chunk::{Blend, ChunkPlayer, PlayerConfig};
-use crate::safety::{ArmSafety, JointLimit, SafetyConfig, aloha_limits};
+use crate::safety::{ArmSafety, JointLimit, SafetyConfig};
 
 /// One fake bus: the commands the loop sends, the state it reads, and that state's value.
 pub type FakeBus = (Reader<ArmCommandMsg>, Writer<ArmStateMsg>, ArmStateMsg);
@@ -36,7 +36,9 @@ pub struct TwoArmLoop {
 /// `capacity` samples. 5° (gripper 0.1) per-tick bound, ALOHA follower limits.
 pub fn two_arm_loop(period_ns: u64, blend: Blend, capacity: usize) -> TwoArmLoop {
     let arm = firmware_bridge::arm::ArmDescription::aloha_follower();
-    let limits = aloha_limits(&arm, 5f32.to_radians(), 0.1).expect("the built-in arm's limits");
+    let limits = crate::system::SystemConfig::default()
+        .arm_limits(&arm)
+        .expect("the built-in arm's limits");
     let n = limits.len();
     let (dim, chunk_len) = (2 * n, 10);
     let mut buses = Vec::new();

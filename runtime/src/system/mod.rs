@@ -29,6 +29,7 @@ pub mod workers;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
+use firmware_bridge::arm::ArmDescription;
 use firmware_bridge::transport::Transport;
 use models::policy::PolicyParts;
 use serde::Deserialize;
@@ -36,7 +37,7 @@ use serde::Deserialize;
 use crate::chunk::Blend;
 use crate::clock::Clock;
 use crate::observe::Camera;
-use crate::safety::SafetyConfig;
+use crate::safety::{JointLimit, SafetyConfig, SafetyError, aloha_limits};
 use crate::telemetry::RunReport;
 use bus::ArmBus;
 use messages::ArmStateMsg;
@@ -47,7 +48,7 @@ use record::Recording;
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SystemConfig {
-    /// Control rate, Hz (ALOHA: 50).
+    /// Control rate, Hz (default: the `aloha-sim` rig's).
     pub rate_hz: f64,
     /// How long the control loop runs, seconds (rounded to whole ticks, at least one).
     pub duration_s: f64,
@@ -55,9 +56,10 @@ pub struct SystemConfig {
     pub blend: Blend,
     /// Each arm's safety layer: watchdog, faults, hold and torque-off policy.
     pub safety: SafetyConfig,
-    /// Per-tick bound on each joint's command change, degrees (LeRobot ALOHA: 5).
+    /// Per-tick bound on each joint's command change, degrees (default: the `aloha-sim`
+    /// rig's step bound).
     pub max_step_deg: f32,
-    /// Per-tick bound on the gripper command change (normalised units).
+    /// Per-tick bound on the gripper command change, normalised units (default: the rig's).
     pub gripper_max_step: f32,
     /// When the policy treats an expert output as too old, and what it does then.
     pub staleness: StalenessConfig,
@@ -120,6 +122,14 @@ impl Default for EmulatedLatency {
     }
 }
 
+impl SystemConfig {
+    /// The safety layer's limits for `arm` under this config's step bound (degrees through
+    /// `f32::to_radians`): what a run commands within, and what a judge of its ticks checks.
+    pub fn arm_limits(&self, arm: &ArmDescription) -> Result<Vec<JointLimit>, SafetyError> {
+        aloha_limits(arm, self.max_step_deg.to_radians(), self.gripper_max_step)
+    }
+}
+
 impl EmulatedLatency {
     fn ns(ms: f64) -> u64 {
         (ms.max(0.0) * 1e6) as u64
@@ -128,13 +138,14 @@ impl EmulatedLatency {
 
 impl Default for SystemConfig {
     fn default() -> Self {
+        let rig = midmoe_rig::Rig::aloha_sim();
         Self {
-            rate_hz: 50.0,
+            rate_hz: rig.control_rate_hz(),
             duration_s: 10.0,
             blend: Blend::default(),
             safety: SafetyConfig::default(),
-            max_step_deg: 5.0,
-            gripper_max_step: 0.1,
+            max_step_deg: rig.step_bound().joint_deg,
+            gripper_max_step: rig.step_bound().gripper,
             staleness: StalenessConfig::default(),
             expert_hz: 5.0,
             expert_schedule: ExpertSchedule::Auto,
