@@ -67,6 +67,13 @@ cargo clippy --workspace --all-targets --all-features -- -D warnings
 say "no_std build of the firmware_bridge core"
 cargo build -p firmware_bridge --no-default-features
 
+say "the world takes models without the GPU backend"
+world_tree=$(cargo tree -p midmoe-world -e normal --all-features)
+if grep -q wgpu <<<"$world_tree"; then
+  echo "midmoe-world reaches wgpu: a dependency asks for models' or kernels' gpu" >&2
+  exit 1
+fi
+
 say "tests"
 cargo test --workspace --all-features
 
