@@ -776,6 +776,66 @@ fn run_refuses_bad_options() {
         &midmoe(&["run", "--model", "tiny", "--rate", "0"]),
         "rate_hz",
     );
+    // Absurd rates are refused with the range, before anything runs: one tick of 0.02 Hz
+    // would sleep 50 s with torque on, 1e9 Hz would overrun its duration by minutes.
+    for rate in ["0.02", "1e-9", "1e9", "100000"] {
+        assert_clean_failure(
+            &midmoe(&["run", "--model", "tiny", "--rate", rate, "--sim-bus"]),
+            "is outside 1–1000 Hz",
+        );
+    }
+    assert_clean_failure(
+        &midmoe(&["bus-cycle", "--rate-hz", "1e300", "--seconds", "1"]),
+        "is outside 1–1000 Hz",
+    );
+    // Fault injection and blends that name nothing real.
+    assert_clean_failure(
+        &midmoe(&[
+            "run",
+            "--model",
+            "tiny",
+            "--sim-bus",
+            "--stall-expert",
+            "9@1",
+        ]),
+        "stall_expert 9: the model has",
+    );
+    assert_clean_failure(
+        &midmoe(&["run", "--model", "tiny", "--sim-bus", "--nan-after=-1"]),
+        "nan_after_s -1",
+    );
+    assert_clean_failure(
+        &midmoe(&[
+            "run",
+            "--model",
+            "tiny",
+            "--sim-bus",
+            "--blend",
+            "crossfade:0",
+        ]),
+        "ticks ≥ 1",
+    );
+    // A world of no episodes, records into a file.
+    assert_clean_failure(&midmoe(&["world", "--episodes", "0"]), "--episodes 0");
+    let file = temp_file("records-file", "");
+    assert_clean_failure(
+        &midmoe(&["world", "--records", file.to_str().unwrap()]),
+        "not a directory",
+    );
+    // Durations a clock cannot count are errors, not panics.
+    for command in ["servo-sim", "world"] {
+        assert_clean_failure(
+            &midmoe(&[command, "--duration-s", "1e300"]),
+            "too long for the clock",
+        );
+    }
+    for command in ["servo-sim", "world", "bus-cycle"] {
+        assert_clean_failure(&midmoe(&[command, "--late-by-ms", "1e300"]), "--late-by-ms");
+    }
+    assert_clean_failure(
+        &midmoe(&["run", "--model", "tiny", "--late-by-ms", "1e300"]),
+        "--late-by-ms",
+    );
     assert_clean_failure(&midmoe(&["run", "--camera-size", "10"]), "HEIGHTxWIDTH");
     let bad = temp_file(
         "bad_run.toml",

@@ -81,7 +81,7 @@ pub enum BusCycleError {
     #[error("the bus link failed")]
     Link(#[source] TransportError),
     /// The rate is not a positive finite number.
-    #[error("rate must be positive and finite, got {0} Hz")]
+    #[error("rate {0} Hz is outside {lo}–{hi} Hz (the control loop's range)", lo = crate::system::RATE_RANGE_HZ.start(), hi = crate::system::RATE_RANGE_HZ.end())]
     BadRate(f64),
 }
 
@@ -112,7 +112,7 @@ pub fn run_bus_cycles<T: Transport, C: Clock + ?Sized>(
     clock: &C,
     cfg: &BusCycleConfig,
 ) -> Result<BusCycleReport, BusCycleError> {
-    if !(cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0) {
+    if !(cfg.rate_hz.is_finite() && crate::system::RATE_RANGE_HZ.contains(&cfg.rate_hz)) {
         return Err(BusCycleError::BadRate(cfg.rate_hz));
     }
     let (mut bus, mut state) =

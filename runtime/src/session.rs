@@ -294,11 +294,18 @@ impl Session {
             system.blend
         ));
         notes.push(kernel_line(&kernel_session)?);
+        if origin.is_untrained() {
+            notes.push(
+                "warning: untrained weights (seeded, or a checkpoint whose policy was not trained): the arms move at random; --weights CHECKPOINT runs a trained policy"
+                    .to_owned(),
+            );
+        }
         let mut placed = PlacedPolicy::new(built, &placement, origin);
         if lockstep.is_some() {
+            let lat = system.emulated_latency.unwrap_or_default();
             notes.push(format!(
-                "lockstep: experts on {:?}, emulated latency {:?}",
-                system.expert_schedule, system.emulated_latency
+                "lockstep: experts on {:?}, emulated latency camera {} ms, expert {} ms, policy {} ms",
+                system.expert_schedule, lat.camera_ms, lat.expert_ms, lat.policy_ms
             ));
         } else {
             let warm = rehearse(&mut placed.parts, &mut cameras, &system, clock.now_ns())?;

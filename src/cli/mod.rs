@@ -119,18 +119,29 @@ impl ArmArgs {
     }
 }
 
-/// When a `--duration-s` that long from now ends (`None`: never); refused unless ≥ 0.
+/// When a `--duration-s` that long from now ends (`None`: never); refused unless ≥ 0 and
+/// within what the clock can count.
 fn deadline_after(duration_s: Option<f64>) -> Result<Option<std::time::Instant>, CliError> {
     match duration_s {
-        Some(s) if s.is_finite() && s >= 0.0 => Ok(Some(
-            std::time::Instant::now() + std::time::Duration::from_secs_f64(s),
-        )),
+        Some(s) if s.is_finite() && s >= 0.0 => std::time::Duration::try_from_secs_f64(s)
+            .ok()
+            .and_then(|d| std::time::Instant::now().checked_add(d))
+            .map(Some)
+            .ok_or_else(|| {
+                CliError::Argument(format!(
+                    "--duration-s {s}: too long for the clock (leave it out to run until Ctrl-C)"
+                ))
+            }),
         Some(s) => Err(CliError::Argument(format!(
             "--duration-s must be ≥ 0, got {s}"
         ))),
         None => Ok(None),
     }
 }
+
+/// The longest `--late-by-ms` a simulated late reply may take: later than any read timeout
+/// it is a lost reply, which `--drop-rate` injects.
+const MAX_LATE_BY_MS: f64 = 60_000.0;
 
 /// Fault injection for the simulator.
 #[derive(Debug, Clone, Args)]
@@ -167,9 +178,9 @@ struct FaultRateArgs {
 
 impl FaultRateArgs {
     fn rates(&self) -> Result<FaultRates, CliError> {
-        if !(self.late_by_ms.is_finite() && self.late_by_ms >= 0.0) {
+        if !(self.late_by_ms.is_finite() && (0.0..=MAX_LATE_BY_MS).contains(&self.late_by_ms)) {
             return Err(CliError::Argument(format!(
-                "--late-by-ms must be a non-negative number, got {}",
+                "--late-by-ms must be within 0–{MAX_LATE_BY_MS} (a later reply is a lost one: --drop-rate), got {}",
                 self.late_by_ms
             )));
         }

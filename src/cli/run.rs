@@ -8,7 +8,6 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 use firmware_bridge::arm::ArmDescription;
-use firmware_bridge::sim::SimStats;
 use models::calibration::CalibrationFile;
 use models::checkpoint::Loaded;
 use runtime::chunk::Blend;
@@ -156,7 +155,7 @@ pub fn run(args: RunArgs) -> Result<(), CliError> {
     let done = end.run;
     print!("{}", done.report.table());
     for stats in &done.sims {
-        println!("{}", sim_summary(stats));
+        println!("simulated bus: {stats}");
     }
     if let Some(path) = report_path {
         write_json("--report", &path, &done.report)?;
@@ -199,14 +198,6 @@ fn with_world_default(mut args: RunArgs) -> RunArgs {
     args.weights = Some(weights);
     args.run_seed.get_or_insert(seed);
     args
-}
-
-/// One line per simulated bus.
-fn sim_summary(s: &SimStats) -> String {
-    format!(
-        "simulated bus: {} requests, {} replies, {} dropped, {} corrupted, {} late",
-        s.requests, s.replies, s.dropped, s.corrupted, s.late
-    )
 }
 
 /// Reads `--config FILE`.

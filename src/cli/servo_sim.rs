@@ -62,6 +62,6 @@ pub fn run(args: ServoSimArgs) -> Result<(), CliError> {
         std::thread::sleep(Duration::from_millis(50));
     }
     let stats = sim.stop().map_err(|e| CliError::Sim(e.into()))?;
-    eprintln!("{stats:#?}");
+    eprintln!("simulated bus: {stats}");
     Ok(())
 }

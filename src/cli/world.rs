@@ -155,6 +155,13 @@ pub fn run(args: WorldArgs) -> Result<(), CliError> {
     };
     // Checked now, counted once the world is up (starting its children takes seconds).
     super::deadline_after(args.duration_s)?;
+    if args.episodes == Some(0) {
+        return Err(CliError::Argument(
+            "--episodes 0: a world runs at least one episode (leave it out to run until Ctrl-C)"
+                .into(),
+        ));
+    }
+
     let cfg = WorldConfig {
         task,
         seed: args.seed,

@@ -287,7 +287,11 @@ impl World {
         {
             return Err(WorldError::File {
                 what: format!("episode records directory {}", dir.display()),
-                source: std::io::ErrorKind::NotFound.into(),
+                source: std::io::Error::other(if dir.exists() {
+                    "not a directory (each episode's record is written into it)"
+                } else {
+                    "no such directory (each episode's record is written into it)"
+                }),
             });
         }
         let plants = [

@@ -63,6 +63,26 @@ pub struct SimStats {
     pub io_errors: u64,
 }
 
+impl core::fmt::Display for SimStats {
+    /// `12 requests, 11 replies, 1 dropped, 0 corrupted, 0 late, 0 bad packets, …`: what
+    /// `midmoe run` and `midmoe servo-sim` print when a simulated bus stops.
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(
+            f,
+            "{} requests, {} replies, {} dropped, {} corrupted, {} late, {} bad packets, {} truncated, {} garbage bytes, {} I/O errors",
+            self.requests,
+            self.replies,
+            self.dropped,
+            self.corrupted,
+            self.late,
+            self.bad_packets,
+            self.truncated,
+            self.garbage_bytes,
+            self.io_errors
+        )
+    }
+}
+
 #[derive(Debug, Default)]
 struct Counters {
     requests: AtomicU64,

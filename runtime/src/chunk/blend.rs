@@ -46,7 +46,7 @@ pub enum ParseBlendError {
     #[error("unknown blend mode (expected none, ensemble or crossfade)")]
     UnknownMode,
     /// A mode with a missing, extra or unreadable parameter.
-    #[error("bad blend parameter (ensemble:<finite m>, crossfade:<ticks>; none takes none)")]
+    #[error("bad blend parameter (ensemble:<finite m>, crossfade:<ticks ≥ 1>; none takes none)")]
     BadParameter,
 }
 
@@ -69,10 +69,13 @@ impl FromStr for Blend {
             ("crossfade", None) => Ok(Blend::CrossFade {
                 ticks: DEFAULT_CROSSFADE_TICKS,
             }),
+            // A cross-fade of no ticks is `none`: said so rather than accepted as a fade.
             ("crossfade", Some(p)) => p
                 .parse()
+                .ok()
+                .filter(|&ticks| ticks > 0)
                 .map(|ticks| Blend::CrossFade { ticks })
-                .map_err(|_| ParseBlendError::BadParameter),
+                .ok_or(ParseBlendError::BadParameter),
             _ => Err(ParseBlendError::UnknownMode),
         }
     }
@@ -120,7 +123,10 @@ impl TryFrom<BlendRepr> for Blend {
                 Ok(Blend::Ensemble { m })
             }
             BlendRepr::Table(BlendTable::Ensemble { .. }) => Err(ParseBlendError::BadParameter),
-            BlendRepr::Table(BlendTable::CrossFade { ticks }) => Ok(Blend::CrossFade { ticks }),
+            BlendRepr::Table(BlendTable::CrossFade { ticks }) if ticks > 0 => {
+                Ok(Blend::CrossFade { ticks })
+            }
+            BlendRepr::Table(BlendTable::CrossFade { .. }) => Err(ParseBlendError::BadParameter),
         }
     }
 }
@@ -128,6 +134,17 @@ impl TryFrom<BlendRepr> for Blend {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_cross_fade_of_no_ticks_is_refused() {
+        assert_eq!(
+            "crossfade:0".parse::<Blend>(),
+            Err(ParseBlendError::BadParameter)
+        );
+        let table = BlendRepr::Table(BlendTable::CrossFade { ticks: 0 });
+        assert_eq!(Blend::try_from(table), Err(ParseBlendError::BadParameter));
+        assert_eq!("crossfade:1".parse(), Ok(Blend::CrossFade { ticks: 1 }));
+    }
 
     #[test]
     fn parses_the_cli_names_with_defaults_and_parameters() {

@@ -251,35 +251,71 @@ impl SystemConfig {
     }
 }
 
+/// The control rates a run may have, Hz: at least a tick a second (the watchdog and the
+/// per-tick step bound are counted in ticks: a slower loop holds a stale goal for seconds,
+/// and one sleep would outlast a Ctrl-C), at most one per millisecond (a bus cycle of two
+/// X-series arms at 1 Mbps takes about that).
+pub const RATE_RANGE_HZ: std::ops::RangeInclusive<f64> = 1.0..=1000.0;
+/// The longest run, seconds (30 days): the report's recorders are sized at the start.
+pub const MAX_DURATION_S: f64 = 30.0 * 86_400.0;
+/// The fastest camera or expert rate, Hz.
+pub const MAX_SENSOR_HZ: f64 = 1000.0;
+
 fn check(cfg: &SystemConfig) -> Result<(), SystemError> {
-    let bad = |what: &str| Err(SystemError::Config(what.to_owned()));
-    if !(cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0) {
-        return bad("rate_hz must be positive and finite");
+    let bad = |what: String| Err(SystemError::Config(what));
+    if !(cfg.rate_hz.is_finite() && RATE_RANGE_HZ.contains(&cfg.rate_hz)) {
+        return bad(format!(
+            "rate_hz {} is outside {}–{} Hz (at least a tick a second for the watchdog and the per-tick bound, at most one per bus cycle)",
+            cfg.rate_hz,
+            RATE_RANGE_HZ.start(),
+            RATE_RANGE_HZ.end()
+        ));
     }
-    if !(cfg.duration_s.is_finite() && cfg.duration_s > 0.0) {
-        return bad("duration_s must be positive and finite");
+    if !(cfg.duration_s.is_finite() && cfg.duration_s > 0.0 && cfg.duration_s <= MAX_DURATION_S) {
+        return bad(format!(
+            "duration_s {} must be positive and at most {MAX_DURATION_S} s (30 days)",
+            cfg.duration_s
+        ));
     }
-    if !(cfg.camera_hz.is_finite() && cfg.camera_hz > 0.0) {
-        return bad("camera_hz must be positive and finite");
+    if !(cfg.camera_hz.is_finite() && cfg.camera_hz > 0.0 && cfg.camera_hz <= MAX_SENSOR_HZ) {
+        return bad(format!(
+            "camera_hz {} must be positive and at most {MAX_SENSOR_HZ}",
+            cfg.camera_hz
+        ));
     }
-    if !(cfg.expert_hz.is_finite() && cfg.expert_hz >= 0.0) {
-        return bad("expert_hz must be ≥ 0 and finite");
+    if !(cfg.expert_hz.is_finite() && cfg.expert_hz >= 0.0 && cfg.expert_hz <= MAX_SENSOR_HZ) {
+        return bad(format!(
+            "expert_hz {} must be within 0–{MAX_SENSOR_HZ} (0: every camera frame)",
+            cfg.expert_hz
+        ));
     }
     if !(cfg.perturb_sigma.is_finite() && cfg.perturb_sigma >= 0.0) {
-        return bad("perturb_sigma must be ≥ 0 and finite");
+        return bad("perturb_sigma must be ≥ 0 and finite".to_owned());
+    }
+    if let Some(s) = cfg.nan_after_s.filter(|s| !(s.is_finite() && *s >= 0.0)) {
+        return bad(format!("nan_after_s {s} must be ≥ 0 and finite"));
+    }
+    if let Some((j, s)) = cfg
+        .stall_expert
+        .filter(|(_, s)| !(s.is_finite() && *s >= 0.0))
+    {
+        return bad(format!(
+            "stall_expert {j}@{s}: the time must be ≥ 0 and finite"
+        ));
     }
     if cfg.expert_schedule == ExpertSchedule::Inline
         && (cfg.perturb_sigma > 0.0 || cfg.stall_expert.is_some())
     {
         return bad(
-            "expert_schedule inline runs no robustness probe or stalled expert: use threads",
+            "expert_schedule inline runs no robustness probe or stalled expert: use threads"
+                .to_owned(),
         );
     }
     if !(cfg.max_step_deg.is_finite() && cfg.max_step_deg > 0.0) {
-        return bad("max_step_deg must be positive and finite");
+        return bad("max_step_deg must be positive and finite".to_owned());
     }
     if !(cfg.staleness.max_age_ms.is_finite() && cfg.staleness.max_age_ms >= 0.0) {
-        return bad("staleness.max_age_ms must be ≥ 0 and finite");
+        return bad("staleness.max_age_ms must be ≥ 0 and finite".to_owned());
     }
     Ok(())
 }

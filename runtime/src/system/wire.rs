@@ -54,6 +54,13 @@ pub fn preflight(
     arms: &[(&str, &ArmDescription)],
 ) -> Result<(), SystemError> {
     check(cfg)?;
+    if let Some((j, _)) = cfg.stall_expert.filter(|(j, _)| *j >= model.experts.len()) {
+        return Err(SystemError::Config(format!(
+            "stall_expert {j}: the model has {} experts (0–{})",
+            model.experts.len(),
+            model.experts.len().saturating_sub(1)
+        )));
+    }
     if cameras.len() != model.cameras.count {
         return Err(SystemError::Count {
             what: "cameras",
