@@ -63,8 +63,8 @@ mod imp {
 mod imp {
     use std::path::Path;
 
-    use models::geometry::{ArmSide, CameraModels, Horizon, RigConfig, TracePoint, achieved_trace};
     use midmoe_episode::Episode;
+    use models::geometry::{ArmSide, CameraModels, Horizon, RigConfig, TracePoint, achieved_trace};
     use serde_json::json;
 
     use super::*;

@@ -5,10 +5,10 @@
 use std::ops::ControlFlow;
 use std::path::Path;
 
+use midmoe_episode::{Episode, ReplayError};
 use models::geometry::GeometryError;
 use models::metrics::{self, AdherenceTally, EpisodeMeasure, EpisodePass, FrameExperts};
 use models::representation::{Representation, RepresentationError};
-use midmoe_episode::{Episode, ReplayError};
 use serde::{Deserialize, Serialize};
 
 use crate::episodes::{self, EpisodeFile, StagedDir};
