@@ -220,7 +220,16 @@ impl NpyArray {
                     .map_err(|_| NpyError::Header(format!("bad dimension {s:?}")))
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let want = shape.iter().product::<usize>() * dtype.size();
+        // Checked: a header may name a shape whose size no memory holds (it would wrap).
+        let want = shape
+            .iter()
+            .try_fold(dtype.size(), |n, &d| n.checked_mul(d))
+            .ok_or_else(|| {
+                NpyError::Header(format!(
+                    "shape {shape:?} is larger than any memory ({} bytes an element)",
+                    dtype.size()
+                ))
+            })?;
         if data.len() != want {
             return Err(NpyError::DataLength {
                 shape,
@@ -346,5 +355,27 @@ mod tests {
             NpyArray::parse(&f64_file),
             Err(NpyError::Dtype(_))
         ));
+    }
+
+    /// A header naming a shape whose size overflows is refused, never wrapped into a small
+    /// shape that then runs (`[4611686018427387905, 12288]` f32 is 0 bytes, wrapped).
+    #[test]
+    fn a_shape_larger_than_memory_is_refused() {
+        for shape in [
+            "(4611686018427387905, 12288)",
+            "(4, 4611686018427387905, 1, 3)",
+        ] {
+            let header =
+                format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape}, }}\n");
+            let mut file = Vec::new();
+            file.extend_from_slice(b"\x93NUMPY\x01\x00");
+            file.extend_from_slice(&(header.len() as u16).to_le_bytes());
+            file.extend_from_slice(header.as_bytes());
+            let err = NpyArray::parse(&file).unwrap_err();
+            assert!(
+                matches!(&err, NpyError::Header(m) if m.contains("larger than any memory")),
+                "{shape}: {err}"
+            );
+        }
     }
 }

@@ -222,7 +222,8 @@ impl WeightSet {
         shape: &[usize],
         data: Vec<f32>,
     ) -> Result<(), WeightError> {
-        if data.len() != shape.iter().product::<usize>() {
+        // Checked: a shape from a file may overflow (it would wrap to a small length).
+        if shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)) != Some(data.len()) {
             return Err(WeightError::Shape {
                 name: name.to_owned(),
                 expected: shape.to_vec(),

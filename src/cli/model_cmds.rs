@@ -342,6 +342,11 @@ fn frames_or_synthetic(
                 .to_u8()
                 .map_err(|e| CliError::Argument(format!("{}: {e}", p.display())))?;
             match a.shape.as_slice() {
+                [h, w, 3] | [_, h, w, 3] if *h == 0 || *w == 0 => Err(CliError::Argument(format!(
+                    "{}: shape {:?}: a frame needs at least one pixel",
+                    p.display(),
+                    a.shape
+                ))),
                 [h, w, 3] => Ok(vec![(bytes.to_vec(), *h, *w); cameras]),
                 [c, h, w, 3] if *c == cameras => Ok(bytes
                     .chunks_exact(h * w * 3)
