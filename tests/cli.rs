@@ -768,6 +768,45 @@ fn run_writes_the_report_from_a_config_file() {
     assert!(r["chunks"].as_u64().unwrap() > 5);
 }
 
+/// Frames without pixels and arrays larger than memory are refused by name, never run.
+#[test]
+fn model_commands_refuse_empty_frames_and_overflowing_shapes() {
+    let npy = |name: &str, descr: &str, shape: &str| {
+        let header =
+            format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}\n");
+        let mut file = b"\x93NUMPY\x01\x00".to_vec();
+        file.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        file.extend_from_slice(header.as_bytes());
+        let path = temp_file(name, "");
+        std::fs::write(&path, file).unwrap();
+        path
+    };
+    let empty = npy("empty_frame.npy", "|u1", "(0, 0, 3)");
+    assert_clean_failure(
+        &midmoe(&[
+            "quantize",
+            "--model",
+            "tiny",
+            "--calibration",
+            empty.to_str().unwrap(),
+        ]),
+        "a frame needs at least one pixel",
+    );
+    let huge = npy("huge.npy", "<f4", "(4611686018427387905, 12288)");
+    assert_clean_failure(
+        &midmoe(&[
+            "forward",
+            "--model",
+            "tiny",
+            "--module",
+            "expert0",
+            "--input",
+            huge.to_str().unwrap(),
+        ]),
+        "larger than any memory",
+    );
+}
+
 #[test]
 fn run_refuses_bad_options() {
     assert_clean_failure(&midmoe(&["run", "--bus", "usb:/dev/x"]), "--bus");
