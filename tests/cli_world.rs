@@ -119,6 +119,28 @@ fn demos_refuse_bad_input_by_name_before_starting_the_world() {
     );
 }
 
+/// The world simulates a rig whose cameras name the scene's; the bench's do not, and an
+/// unknown rig is named.
+#[test]
+fn the_world_refuses_a_rig_it_cannot_simulate_before_starting() {
+    support::assert_clean_failure(
+        &midmoe(&["world", "--rig", "aloha-bench", "--episodes", "1"]),
+        "rig aloha-bench: camera \"cam_high\" names no scene camera",
+    );
+    support::assert_clean_failure(
+        &midmoe(&["run", "--world", "lift", "--rig", "aloha-bench"]),
+        "names no scene camera",
+    );
+    support::assert_clean_failure(
+        &midmoe(&["world", "--rig", "aloha-moon"]),
+        "unknown rig \"aloha-moon\"",
+    );
+    support::assert_clean_failure(
+        &midmoe(&["run", "--rig", "aloha-moon"]),
+        "unknown rig \"aloha-moon\"",
+    );
+}
+
 /// The episode line a `midmoe run --world lift:3 --lockstep` prints: its verdict and its
 /// trajectory's digest.
 fn lockstep_episode_line() -> String {
@@ -263,6 +285,45 @@ fn the_trained_policy_lifts_the_cube_in_closed_loop_and_untrained_weights_do_not
         &["--weights", &moe, "--label", "moe", "--blend", "none"],
     );
     support::assert_clean_failure(&other, "other settings");
+    // Weights are known by content: the same checkpoint (and int8 ranges) under another
+    // path reads the results back; other weights under the first path are refused by name.
+    let copy = dir.join("copy.safetensors");
+    std::fs::copy(&moe, &copy).unwrap();
+    std::fs::copy(
+        std::path::Path::new(&moe).with_extension("calibration.json"),
+        copy.with_extension("calibration.json"),
+    )
+    .unwrap();
+    let by_copy = dir.join("by-copy.json");
+    let run = eval(
+        "2",
+        &[
+            "--weights",
+            copy.to_str().unwrap(),
+            "--label",
+            "moe",
+            "--json",
+            by_copy.to_str().unwrap(),
+        ],
+    );
+    assert!(run.status.success(), "{}", support::stderr(&run));
+    assert_eq!(
+        std::fs::metadata(&first).unwrap().modified().unwrap(),
+        written,
+        "the same weights by another path ran the episodes again"
+    );
+    let baseline = format!("{root}/checkpoints/sim-lift/no-experts/policy.safetensors");
+    std::fs::copy(&baseline, &copy).unwrap();
+    let other = eval(
+        "1",
+        &["--weights", copy.to_str().unwrap(), "--label", "moe"],
+    );
+    support::assert_clean_failure(&other, "weights:");
+    // A result file is counted only for the seed it is of.
+    let second = out.join("moe/clean/seed_1000007.json");
+    std::fs::copy(&second, &first).unwrap();
+    let swapped = trained(&dir.join("swapped.json"));
+    support::assert_clean_failure(&swapped, "holds the result of world seed 1000007");
 
     // Seeded untrained weights on the same seed: the arms never lift it.
     let untrained = dir.join("untrained.json");
@@ -315,6 +376,7 @@ fn a_bare_run_lifts_the_cube_in_the_world_with_the_committed_checkpoint() {
     let out = midmoe_pinned(&["run", "--no-realtime"], isa);
     let text = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(out.status.success(), "{text}{}", support::stderr(&out));
+    assert!(text.starts_with("rig aloha-sim (built in)\n"), "{text}");
     assert!(text.contains("world: lift seed 1000000"), "{text}");
     assert!(text.contains("model sim (4 experts"), "{text}");
     assert!(text.contains("episode seed 1000000: success"), "{text}");

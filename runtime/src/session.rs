@@ -68,6 +68,9 @@ pub struct PolicySource<'w> {
 pub struct RunSpec<'w> {
     /// Where the arms and cameras are.
     pub rig: Rig,
+    /// The robot description the run is on (a rig file: `aloha-sim`, `aloha-bench` or a
+    /// path); an in-process world simulates this rig (its cameras and time limits).
+    pub robot: midmoe_rig::Rig,
     /// Every arm's description.
     pub arm: ArmDescription,
     /// The run-time options (rate, duration, blend, safety, staleness, faults, rt).
@@ -94,11 +97,13 @@ pub struct RunSpec<'w> {
 
 impl<'w> RunSpec<'w> {
     /// A spec with the defaults of everything but where the run happens and what drives
-    /// it: the built-in ALOHA follower arm, [`SystemConfig::default`], the CPU, kernels by
-    /// the run's clock, int8 ranges calibrated at start-up, nothing recorded.
+    /// it: the `aloha-sim` rig, the built-in ALOHA follower arm, [`SystemConfig::default`],
+    /// the CPU, kernels by the run's clock, int8 ranges calibrated at start-up, nothing
+    /// recorded.
     pub fn new(rig: Rig, policy: PolicySource<'w>) -> Self {
         Self {
             rig,
+            robot: midmoe_rig::Rig::aloha_sim().clone(),
             arm: ArmDescription::aloha_follower(),
             system: SystemConfig::default(),
             policy,
@@ -170,6 +175,7 @@ impl Session {
     pub fn start(spec: RunSpec<'_>) -> Result<Self, SessionError> {
         let RunSpec {
             rig,
+            robot,
             arm,
             mut system,
             policy,
@@ -181,9 +187,13 @@ impl Session {
             allow_untrained,
             record,
         } = spec;
-        let mut notes = Vec::new();
+        let mut notes = vec![robot.describe()];
         let (world_cfg, devices) = match rig {
-            Rig::World(cfg) => (Some(cfg), None),
+            Rig::World(mut cfg) => {
+                // The world simulates the run's rig.
+                cfg.rig = robot;
+                (Some(cfg), None)
+            }
             Rig::Devices {
                 buses,
                 cameras,

@@ -117,6 +117,14 @@ impl ArmArgs {
             None => Ok(ArmDescription::aloha_follower()),
         }
     }
+
+    /// `--arm FILE`, else the arm `rig` describes.
+    fn load_on(&self, rig: &midmoe_rig::Rig) -> Result<ArmDescription, CliError> {
+        match &self.arm {
+            Some(path) => ArmDescription::from_path(path).map_err(CliError::Arm),
+            None => Ok(ArmDescription::from_rig(rig)?),
+        }
+    }
 }
 
 /// When a `--duration-s` that long from now ends (`None`: never); refused unless ≥ 0 and

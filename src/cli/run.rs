@@ -38,13 +38,18 @@ pub struct RunArgs {
     /// One per arm, left then right: `sim`, `serial:PATH` or `can:IFACE[:BUS]` [default: sim sim].
     #[arg(long, value_name = "SPEC")]
     bus: Vec<String>,
-    /// Arm description TOML for every arm (default: the built-in ALOHA follower).
+    /// Arm description TOML for every arm [default: the rig's arm].
     #[arg(long, value_name = "FILE")]
     arm: Option<PathBuf>,
+    /// The rig the run is on: aloha-sim (gym-aloha's scene), aloha-bench (the real ALOHA
+    /// bench) or a rig file (.toml); its arm, control rate and step bound are the defaults,
+    /// a world simulates it [default: aloha-bench on a serial or CAN bus, else aloha-sim].
+    #[arg(long, value_name = "NAME|FILE")]
+    rig: Option<String>,
     /// Seconds to run [default: 10].
     #[arg(long)]
     duration: Option<f64>,
-    /// Control rate, Hz [default: 50].
+    /// Control rate, Hz [default: the rig's, 50].
     #[arg(long)]
     rate: Option<f64>,
     #[arg(long, value_enum)]
@@ -136,6 +141,7 @@ struct RunFile {
     calibration: Option<PathBuf>,
     bus: Option<Vec<String>>,
     arm: Option<PathBuf>,
+    rig: Option<String>,
     backend: Option<String>,
     report: Option<PathBuf>,
     camera: Option<String>,
@@ -200,19 +206,76 @@ fn with_world_default(mut args: RunArgs) -> RunArgs {
     args
 }
 
-/// Reads `--config FILE`.
-fn read_run_file(path: Option<&Path>) -> Result<RunFile, CliError> {
+/// Reads `--config FILE`; also the keys its `[run]` table sets.
+fn read_run_file(path: Option<&Path>) -> Result<(RunFile, Vec<String>), CliError> {
     let Some(p) = path else {
-        return Ok(RunFile::default());
+        return Ok((RunFile::default(), Vec::new()));
     };
     let text = std::fs::read_to_string(p)
         .map_err(|e| CliError::Argument(format!("--config {}: {e}", p.display())))?;
-    toml::from_str(&text).map_err(|e| CliError::Argument(format!("--config {}: {e}", p.display())))
+    let file: RunFile = toml::from_str(&text)
+        .map_err(|e| CliError::Argument(format!("--config {}: {e}", p.display())))?;
+    let set = match toml::from_str::<toml::Table>(&text) {
+        Ok(t) => match t.get("run") {
+            Some(toml::Value::Table(run)) => run.keys().cloned().collect(),
+            _ => Vec::new(),
+        },
+        Err(e) => return Err(CliError::Argument(format!("--config {}: {e}", p.display()))),
+    };
+    Ok((file, set))
 }
 
-/// The `[run]` table with the flags given on the command line applied over it.
-fn system_config(args: &RunArgs, file: Option<SystemConfig>) -> Result<SystemConfig, CliError> {
-    let mut sys = file.unwrap_or_default();
+/// The rig of the run: `--rig` (or the file's `rig`), else aloha-bench when a bus is a
+/// real one (serial or CAN), else aloha-sim.
+fn run_rig(args: &RunArgs, file: &RunFile) -> Result<midmoe_rig::Rig, CliError> {
+    if let Some(spec) = args.rig.as_ref().or(file.rig.as_ref()) {
+        return Ok(midmoe_rig::Rig::load(spec)?);
+    }
+    let words = if args.bus.is_empty() {
+        file.bus.as_deref().unwrap_or_default()
+    } else {
+        &args.bus[..]
+    };
+    let real = words.iter().any(|w| {
+        matches!(
+            w.parse::<BusSpec>(),
+            Ok(BusSpec::Serial(_) | BusSpec::Can { .. })
+        )
+    });
+    Ok(if real {
+        midmoe_rig::Rig::aloha_bench()
+    } else {
+        midmoe_rig::Rig::aloha_sim()
+    }
+    .clone())
+}
+
+/// The `[run]` table (whose keys are `set`) on `rig`'s defaults, with the flags given on
+/// the command line applied over it.
+fn system_config(
+    args: &RunArgs,
+    file: Option<SystemConfig>,
+    set: &[String],
+    rig: &midmoe_rig::Rig,
+) -> Result<SystemConfig, CliError> {
+    let on_rig = SystemConfig::for_rig(rig);
+    let mut sys = match file {
+        Some(mut sys) => {
+            // What the table leaves out is the rig's, not aloha-sim's.
+            let unset = |key: &str| !set.iter().any(|k| k == key);
+            if unset("rate_hz") {
+                sys.rate_hz = on_rig.rate_hz;
+            }
+            if unset("max_step_deg") {
+                sys.max_step_deg = on_rig.max_step_deg;
+            }
+            if unset("gripper_max_step") {
+                sys.gripper_max_step = on_rig.gripper_max_step;
+            }
+            sys
+        }
+        None => on_rig,
+    };
     if let Some(v) = args.duration {
         sys.duration_s = v;
     }
@@ -277,11 +340,11 @@ fn system_config(args: &RunArgs, file: Option<SystemConfig>) -> Result<SystemCon
 /// also where `--report` asked the JSON to go.
 pub(super) fn run_report(args: RunArgs) -> Result<(SessionEnd, Option<PathBuf>), CliError> {
     let args = with_world_default(args);
-    let file = read_run_file(args.config.as_deref())?;
+    let (file, set) = read_run_file(args.config.as_deref())?;
     let model = args.model.clone().or_else(|| file.model.clone());
     let weights = args.weights.clone().or_else(|| file.weights.clone());
     let loaded = super::load_model(model.as_deref(), weights.as_deref())?;
-    let (spec, report_path) = run_spec(args, file, weights, &loaded)?;
+    let (spec, report_path) = run_spec(args, file, &set, weights, &loaded)?;
     let session = Session::start(spec)?;
     for line in session.notes() {
         println!("{line}");
@@ -297,13 +360,15 @@ pub(super) fn run_report(args: RunArgs) -> Result<(SessionEnd, Option<PathBuf>),
 
 /// The run the flags and `--config` declare for the model `loaded` (from `weights`), and
 /// where `--report` goes.
-fn run_spec(
+fn run_spec<'w>(
     args: RunArgs,
     file: RunFile,
+    set: &[String],
     weights: Option<PathBuf>,
-    loaded: &Loaded,
-) -> Result<(RunSpec<'_>, Option<PathBuf>), CliError> {
-    let system = system_config(&args, file.run)?;
+    loaded: &'w Loaded,
+) -> Result<(RunSpec<'w>, Option<PathBuf>), CliError> {
+    let robot = run_rig(&args, &file)?;
+    let system = system_config(&args, file.run, set, &robot)?;
     let calibration_file = args.calibration.clone().or(file.calibration);
     let backend = match (args.backend, &file.backend) {
         (Some(b), _) => b,
@@ -323,7 +388,7 @@ fn run_spec(
     };
     let arm = match args.arm.as_ref().or(file.arm.as_ref()) {
         Some(p) => ArmDescription::from_path(p).map_err(CliError::Arm)?,
-        None => ArmDescription::aloha_follower(),
+        None => ArmDescription::from_rig(&robot)?,
     };
     let camera_word = args.camera.clone().or(file.camera);
     let bus_words = match (&args.bus[..], file.bus) {
@@ -379,6 +444,7 @@ fn run_spec(
         None => None,
     };
     let spec = RunSpec {
+        robot,
         arm,
         system,
         calibration,

@@ -12,6 +12,7 @@ use midmoe_world::task::Task;
 use runtime::launch::signal;
 use runtime::observe::parse_camera_size;
 
+use super::rig::RigChoice;
 use super::{ArmArgs, CliError, FaultRateArgs};
 
 /// Rendered frame size when none is given: rendering, not resolution, is the cost.
@@ -55,6 +56,8 @@ pub struct WorldArgs {
     /// Stop after this many seconds of wall time.
     #[arg(long)]
     duration_s: Option<f64>,
+    #[command(flatten)]
+    rig: RigChoice,
     #[command(flatten)]
     arm: ArmArgs,
     #[command(flatten)]
@@ -162,6 +165,8 @@ pub fn run(args: WorldArgs) -> Result<(), CliError> {
         ));
     }
 
+    let (rig, _) = args.rig.load()?;
+    let arm = args.arm.load_on(&rig)?;
     let cfg = WorldConfig {
         task,
         seed: args.seed,
@@ -169,7 +174,8 @@ pub fn run(args: WorldArgs) -> Result<(), CliError> {
         python: choose_python(args.python.as_deref()),
         camera_size,
         clock,
-        arm: args.arm.load()?,
+        arm,
+        rig,
         bus_links: [args.link_left, args.link_right],
         socket: args
             .socket
@@ -180,6 +186,7 @@ pub fn run(args: WorldArgs) -> Result<(), CliError> {
         return_delay: 0,
         snapshot_every_ns: None,
     };
+    let rig_line = cfg.rig.describe();
     signal::install();
     let world = World::start(cfg)?;
     let until = super::deadline_after(args.duration_s)?;
@@ -188,12 +195,13 @@ pub fn run(args: WorldArgs) -> Result<(), CliError> {
     println!("right bus: {}", world.bus_paths()[1].display());
     println!("cameras: world:{}", world.socket().display());
     eprintln!(
-        "{} seed {}, {:?} clock, {}x{} frames; mujoco {}, gym-aloha {}, assets {}; Ctrl-C stops",
+        "{} seed {}, {:?} clock, {}x{} frames, {}; mujoco {}, gym-aloha {}, assets {}; Ctrl-C stops",
         hello.task,
         hello.seed,
         hello.clock,
         hello.height,
         hello.width,
+        rig_line,
         hello.versions.mujoco,
         hello.versions.gym_aloha,
         &hello.versions.assets_sha256[..12.min(hello.versions.assets_sha256.len())]

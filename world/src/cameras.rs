@@ -1,24 +1,32 @@
-//! The four cameras the world renders: the scene's cameras under ALOHA's names, in the order
-//! the policy takes them (`midmoe_episode::CAMERA_NAMES`).
+//! The cameras the world renders: the scene's cameras under the rig's names, in the order
+//! the policy takes them (the rig's `[[cameras]]`, each naming the `scene` camera it is).
 
-use midmoe_episode::CAMERA_NAMES;
-
-/// (scene camera, ALOHA name), in the policy's order.
-pub const CAMERAS: [(&str, &str); 4] = [
-    ("top", CAMERA_NAMES[0]),
-    ("angle", CAMERA_NAMES[1]),
-    ("left_wrist", CAMERA_NAMES[2]),
-    ("right_wrist", CAMERA_NAMES[3]),
-];
-
-/// The scene cameras, in the policy's order.
-pub fn scene_names() -> [&'static str; 4] {
-    CAMERAS.map(|(scene, _)| scene)
+/// One camera the world renders: the scene's camera and the rig's name for it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SceneCamera {
+    /// The scene's camera (`top`, …).
+    pub scene: String,
+    /// The rig's name for it (`cam_high`, …).
+    pub name: String,
 }
 
-/// The ALOHA names, in the policy's order.
-pub fn aloha_names() -> [&'static str; 4] {
-    CAMERAS.map(|(_, aloha)| aloha)
+/// The cameras of `rig` the world renders, in the policy's order; a rig camera without a
+/// `scene` (a real bench's) cannot be simulated.
+pub fn scene_cameras(rig: &midmoe_rig::Rig) -> Result<Vec<SceneCamera>, crate::WorldError> {
+    rig.cameras()
+        .iter()
+        .map(|c| match &c.scene {
+            Some(scene) => Ok(SceneCamera {
+                scene: scene.clone(),
+                name: c.name.clone(),
+            }),
+            None => Err(crate::WorldError::Rig(format!(
+                "rig {}: camera {:?} names no scene camera to render (the world simulates a rig such as aloha-sim, whose cameras do)",
+                rig.name(),
+                c.name
+            ))),
+        })
+        .collect()
 }
 
 // Pixel convention (dm_control's `Camera.matrix`, which matches MuJoCo's rendering): u to

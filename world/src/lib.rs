@@ -65,6 +65,10 @@ pub enum WorldError {
         /// What does not fit.
         what: String,
     },
+    /// The rig cannot be simulated (a camera without a scene camera, a task without a time
+    /// limit).
+    #[error("{0}")]
+    Rig(String),
     /// A simulated bus could not be set up.
     #[error("world bus")]
     Bus(#[from] firmware_bridge::sim::SimError),

@@ -18,7 +18,7 @@ use midmoe_episode::{Attributes, CameraSeries, EpisodeWriter, WorldSeries};
 use nalgebra::Isometry3;
 
 use crate::WorldError;
-use crate::cameras::{CAMERAS, cuboid_box, intrinsics};
+use crate::cameras::{cuboid_box, intrinsics, scene_cameras};
 use crate::physics::{ACTUATORS, CameraPose, Physics, PhysicsState, STEPS_PER_CONTROL};
 use crate::plant::ArmPlant;
 use crate::scripted::{left_base, right_base, rollout};
@@ -202,6 +202,9 @@ struct Recorder<'a> {
     demo_steps: usize,
 }
 
+/// The cameras a demonstration records (the series below hold one entry each).
+const CAMERAS: usize = 4;
+
 /// Per-step series kept in memory until the end (small next to the frames, which are
 /// written as they come).
 #[derive(Default)]
@@ -210,15 +213,15 @@ struct Series {
     qvel: Vec<f64>,
     action: Vec<f64>,
     /// Per camera: positions (3 a step) and xmats (9 a step).
-    cam_pos: [Vec<f64>; 4],
-    cam_xmat: [Vec<f64>; 4],
+    cam_pos: [Vec<f64>; CAMERAS],
+    cam_xmat: [Vec<f64>; CAMERAS],
     /// Per camera: the OpenCV pose (7 a step), as `models::geometry` reads it.
-    cam_opencv: [Vec<f64>; 4],
-    fovy: [f64; 4],
+    cam_opencv: [Vec<f64>; CAMERAS],
+    fovy: [f64; CAMERAS],
     /// Per object (the reset state's bodies, in its order): 7 a step.
     objects: Vec<(String, Vec<f64>)>,
     /// Per camera: 4 a step.
-    boxes: [Vec<f64>; 4],
+    boxes: [Vec<f64>; CAMERAS],
     contacts: Vec<u8>,
 }
 
@@ -226,10 +229,18 @@ impl Recorder<'_> {
     fn write(&self, physics: &mut Physics, path: &Path) -> Result<(), WorldError> {
         let (h, w) = (self.height, self.width);
         let t_len = self.ctrls.len();
-        let names = CAMERAS.map(|(_, aloha)| aloha);
+        // The scripted demonstrations are gym-aloha's scene's: the aloha-sim rig's cameras.
+        let rig_cameras = scene_cameras(midmoe_rig::Rig::aloha_sim())?;
+        if rig_cameras.len() != CAMERAS {
+            return Err(WorldError::Rig(format!(
+                "a demonstration records {CAMERAS} cameras, the rig has {}",
+                rig_cameras.len()
+            )));
+        }
+        let names: Vec<&str> = rig_cameras.iter().map(|c| c.name.as_str()).collect();
         let writer = EpisodeWriter::create(path, &names, t_len, h, w)?;
 
-        let scene = crate::cameras::scene_names();
+        let scene: Vec<&str> = rig_cameras.iter().map(|c| c.scene.as_str()).collect();
         let (mut state, _) = physics.reset(self.task, self.seed)?;
         let mut series = Series {
             objects: state
@@ -244,7 +255,7 @@ impl Recorder<'_> {
         let frame = h * w * 3;
         for (t, ctrl) in self.ctrls.iter().enumerate() {
             let rendered = physics.render(h, w, &scene, &mut pixels)?;
-            for c in 0..CAMERAS.len() {
+            for c in 0..CAMERAS {
                 let rgb = pixels.get(c * frame..(c + 1) * frame).ok_or_else(|| {
                     WorldError::Protocol(format!("{} bytes rendered for 4 frames", pixels.len()))
                 })?;
@@ -257,7 +268,7 @@ impl Recorder<'_> {
             }
         }
         let s = &series;
-        let cameras: Vec<CameraSeries<'_>> = (0..CAMERAS.len())
+        let cameras: Vec<CameraSeries<'_>> = (0..CAMERAS)
             .map(|c| CameraSeries {
                 position: &s.cam_pos[c],
                 xmat: &s.cam_xmat[c],
@@ -310,11 +321,11 @@ impl Recorder<'_> {
             s.qvel.extend(v);
             s.action.extend(plant.commanded(ctrl));
         }
-        if cameras.len() != CAMERAS.len() {
+        if cameras.len() != CAMERAS {
             return Err(WorldError::Protocol(format!(
                 "{} camera poses for {} cameras",
                 cameras.len(),
-                CAMERAS.len()
+                CAMERAS
             )));
         }
         for (c, pose) in cameras.iter().enumerate() {

@@ -31,7 +31,7 @@ use firmware_bridge::sim::{FaultRates, PtySim, SimConfig, SimControl, serve_pty}
 use serde::{Deserialize, Serialize};
 
 use crate::WorldError;
-use crate::cameras::{CAMERAS, scene_names};
+use crate::cameras::{SceneCamera, scene_cameras};
 use crate::episode::{EPISODE_FORMAT, EpisodeEnd, EpisodeRecord};
 use crate::physics::{ACTUATORS, CONTROL_PERIOD_NS, Physics, PhysicsState, STEPS_PER_CONTROL};
 use crate::plant::{ArmPlant, PER_ARM};
@@ -85,6 +85,9 @@ pub struct WorldConfig {
     pub clock: ClockMode,
     /// Both arms' description (the ALOHA follower).
     pub arm: ArmDescription,
+    /// The rig simulated: its cameras (each naming the scene camera rendered under its
+    /// name) and its episode time limits (`aloha-sim`, gym-aloha's scene).
+    pub rig: midmoe_rig::Rig,
     /// Symlinks to the left and right buses' ptys, if wanted.
     pub bus_links: [Option<PathBuf>; 2],
     /// The socket's path (replaced if a stale socket is there).
@@ -126,6 +129,7 @@ impl WorldConfig {
             camera_size,
             clock,
             arm: arm.clone(),
+            rig: midmoe_rig::Rig::aloha_sim().clone(),
             bus_links: [None, None],
             socket,
             records: None,
@@ -294,6 +298,12 @@ impl World {
                 }),
             });
         }
+        // The rig before any child starts: what it renders, how long an episode may last.
+        let cameras: Arc<[SceneCamera]> = scene_cameras(&cfg.rig)?.into();
+        let time_limit_steps = cfg
+            .task
+            .time_limit_steps_in(&cfg.rig)
+            .map_err(|e| WorldError::Rig(e.to_string()))?;
         let plants = [
             ArmPlant::new(&cfg.arm, 0)?,
             ArmPlant::new(&cfg.arm, PER_ARM)?,
@@ -321,7 +331,7 @@ impl World {
             time_ns: 0,
             height: cfg.camera_size.0,
             width: cfg.camera_size.1,
-            cameras: CAMERAS.iter().map(|(_, a)| (*a).to_owned()).collect(),
+            cameras: cameras.iter().map(|c| c.name.clone()).collect(),
             buses: bus_paths.clone(),
             versions: physics.versions().clone(),
         };
@@ -334,10 +344,15 @@ impl World {
             buses.clone(),
             state,
             hello.clone(),
+            SimRig {
+                cameras: Arc::clone(&cameras),
+                time_limit_steps,
+            },
         );
         let renderer = match cfg.clock {
             ClockMode::RealTime => {
-                let (jobs, handle) = spawn_renderer(&cfg, Arc::clone(&sim.render_ns))?;
+                let (jobs, handle) =
+                    spawn_renderer(&cfg, Arc::clone(&cameras), Arc::clone(&sim.render_ns))?;
                 sim.renderer = Some(jobs);
                 Some(handle)
             }
@@ -590,11 +605,21 @@ struct Sim {
     render_ns: Arc<AtomicU64>,
     slipped: u64,
     hello: Hello,
+    /// The rig's cameras, rendered in this order.
+    cameras: Arc<[SceneCamera]>,
+    /// The rig's time limit for the task, control ticks.
+    time_limit_steps: u32,
     /// The current episode's kept frame sets, and when the next is due (world time).
     snapshots: Vec<FrameSnapshot>,
     next_snapshot_ns: u64,
     /// Set once the episodes are done: [`World::finished_flag`].
     done: Arc<AtomicBool>,
+}
+
+/// What the simulation takes from the rig.
+struct SimRig {
+    cameras: Arc<[SceneCamera]>,
+    time_limit_steps: u32,
 }
 
 impl Sim {
@@ -605,6 +630,7 @@ impl Sim {
         buses: Vec<Arc<PtySim>>,
         state: PhysicsState,
         hello: Hello,
+        rig: SimRig,
     ) -> Self {
         let mut ctrl = [0.0; ACTUATORS];
         ctrl.copy_from_slice(&state.qpos[..ACTUATORS]);
@@ -629,6 +655,8 @@ impl Sim {
             render_ns: Arc::new(AtomicU64::new(0)),
             slipped: 0,
             hello,
+            cameras: rig.cameras,
+            time_limit_steps: rig.time_limit_steps,
             snapshots: Vec::new(),
             next_snapshot_ns: 0,
             done: Arc::new(AtomicBool::new(false)),
@@ -823,7 +851,7 @@ impl Sim {
         ep.steps += 1;
         if ep.max_reward >= self.cfg.task.success_reward() {
             self.end_episode(EpisodeEnd::Success)?;
-        } else if ep.steps >= self.cfg.task.time_limit_steps() {
+        } else if ep.steps >= self.time_limit_steps {
             self.end_episode(EpisodeEnd::TimeLimit)?;
         }
         Ok(())
@@ -885,6 +913,7 @@ impl Sim {
         self.frame_seq += 1;
         let (frames, took) = render_set(
             &mut self.physics,
+            &self.cameras,
             self.cfg.camera_size,
             self.time_ns,
             seq,
@@ -907,20 +936,22 @@ impl Sim {
 /// Renders the four cameras from `physics`'s state: the frame set and how long it took, s.
 fn render_set(
     physics: &mut Physics,
+    scene_cameras: &[SceneCamera],
     (h, w): (usize, usize),
     time_ns: u64,
     seq: u64,
     pixels: &mut Vec<u8>,
 ) -> Result<((FramesHeader, Vec<u8>), f64), WorldError> {
     let t = Instant::now();
-    let rendered = physics.render(h, w, &scene_names(), pixels)?;
+    let scene: Vec<&str> = scene_cameras.iter().map(|c| c.scene.as_str()).collect();
+    let rendered = physics.render(h, w, &scene, pixels)?;
     let took = t.elapsed().as_secs_f64();
     let cameras = rendered
         .cameras
         .into_iter()
-        .zip(CAMERAS)
-        .map(|(pose, (_, aloha))| FrameCamera {
-            name: aloha.to_owned(),
+        .zip(scene_cameras)
+        .map(|(pose, camera)| FrameCamera {
+            name: camera.name.clone(),
             scene: pose.name,
             fovy_deg: pose.fovy_deg,
             pos: pose.pos,
@@ -951,6 +982,7 @@ struct RenderJob {
 /// world drops the job sender.
 fn spawn_renderer(
     cfg: &WorldConfig,
+    cameras: Arc<[SceneCamera]>,
     render_ns: Arc<AtomicU64>,
 ) -> Result<(Sender<RenderJob>, JoinHandle<()>), WorldError> {
     let mut physics = Physics::spawn(&cfg.python)?;
@@ -965,7 +997,14 @@ fn spawn_renderer(
                 let result = physics
                     .show(&job.qpos_all, job.time_ns as f64 * 1e-9)
                     .and_then(|()| {
-                        render_set(&mut physics, size, job.time_ns, job.seq, &mut pixels)
+                        render_set(
+                            &mut physics,
+                            &cameras,
+                            size,
+                            job.time_ns,
+                            job.seq,
+                            &mut pixels,
+                        )
                     });
                 let answer = result.map(|(frames, took)| {
                     render_ns.fetch_add((took * 1e9) as u64, Ordering::Relaxed);

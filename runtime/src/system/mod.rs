@@ -137,8 +137,16 @@ impl EmulatedLatency {
 }
 
 impl Default for SystemConfig {
+    /// The defaults on the `aloha-sim` rig ([`SystemConfig::for_rig`]).
     fn default() -> Self {
-        let rig = midmoe_rig::Rig::aloha_sim();
+        Self::for_rig(midmoe_rig::Rig::aloha_sim())
+    }
+}
+
+impl SystemConfig {
+    /// The defaults on `rig`: its control rate and per-tick step bound, the rest the same
+    /// on every rig.
+    pub fn for_rig(rig: &midmoe_rig::Rig) -> Self {
         Self {
             rate_hz: rig.control_rate_hz(),
             duration_s: 10.0,

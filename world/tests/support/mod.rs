@@ -50,6 +50,7 @@ pub fn config(python: PathBuf, clock: ClockMode, dir: &std::path::Path, seed: u6
         camera_size: (48, 64),
         clock,
         arm: ArmDescription::aloha_follower(),
+        rig: midmoe_rig::Rig::aloha_sim().clone(),
         bus_links: [None, None],
         socket: dir.join("world.sock"),
         records: Some(dir.to_owned()),
