@@ -5,8 +5,8 @@ use std::f64::consts::{FRAC_PI_2, PI};
 
 use glam::{Quat, Vec2};
 use models::geometry::{
-    ALOHA_RIG_TOML, ArmSide, Bimanual, GeometryError, Horizon, PinholeCamera, PoeArm, RigConfig,
-    ScrewAxis, TracePoint, achieved_trace, exp_twist,
+    ArmSide, Bimanual, GeometryError, Horizon, PinholeCamera, PoeArm, RigConfig, ScrewAxis,
+    TracePoint, achieved_trace, exp_twist,
 };
 use nalgebra::{Isometry3, Matrix4, Point3, Translation3, UnitQuaternion, Vector3};
 

@@ -3,7 +3,7 @@
 //! "Metrics") and the self-consistency weight. Deliberately shares no code with the
 //! command.
 
-// cam_high of models/configs/aloha_rig.toml (the oracle's rig).
+// cam_high of rig/aloha-bench.toml (the oracle's rig).
 pub const FX: f32 = 296.3753;
 pub const CX: f32 = 320.0;
 pub const CY: f32 = 240.0;

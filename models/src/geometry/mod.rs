@@ -29,7 +29,7 @@ mod trace;
 pub use camera::{ImagePoint, PinholeCamera};
 pub use fk::{ArmSide, Bimanual, PoeArm, QPOS_LEN, ScrewAxis, exp_twist};
 pub use recorded::{CameraModels, RecordedCamera, RecordedCameras};
-pub use rig::{ALOHA_RIG_TOML, BasePose, CameraConfig, CameraMount, RigConfig};
+pub use rig::{BasePose, CameraConfig, CameraMount, RigConfig};
 pub use trace::{Horizon, TracePoint, achieved_trace};
 
 /// Why a geometric quantity could not be computed.

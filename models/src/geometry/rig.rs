@@ -1,6 +1,6 @@
-//! The rig: where the arms' bases and the cameras are. TOML with the ALOHA layout as
-//! defaults (`models/configs/aloha_rig.toml` is the same layout written out, with the
-//! source of every number).
+//! The rig: where the arms' bases and the cameras are. The ALOHA layout is the `aloha-bench`
+//! rig's (`rig/aloha-bench.toml`, with the source of every number; [`RigConfig::from_rig`]);
+//! a TOML file of this module's own format overrides it field by field.
 //!
 //! Camera poses are given as a position, a point the optical axis passes through
 //! (`look_at`) and an `up` hint: the camera's `z` = `look_at − position` normalised, `x` =
@@ -12,10 +12,6 @@ use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vect
 use serde::{Deserialize, Serialize};
 
 use super::{ArmSide, Bimanual, GeometryError, PinholeCamera, PoeArm};
-
-/// The default rig, written out with the source of every number; [`RigConfig::aloha`]
-/// equals it parsed (a test checks).
-pub const ALOHA_RIG_TOML: &str = include_str!("../../configs/aloha_rig.toml");
 
 /// An arm base on the table: a position and a rotation about the world's z.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -130,7 +126,7 @@ pub struct RigConfig {
     pub left_base: BasePose,
     /// Right arm base.
     pub right_base: BasePose,
-    /// In `runtime::observe::ALOHA_CAMERA_NAMES` order for the defaults.
+    /// In the rig's camera order for the defaults.
     pub cameras: Vec<CameraConfig>,
 }
 
@@ -140,82 +136,69 @@ impl Default for RigConfig {
     }
 }
 
-/// policy.md: gym-aloha's cameras have fovy 78°, so at 480 px height
-/// fy = 240 / tan(39°) = 296.3753 px; square pixels give fx = fy.
-const ALOHA_FOCAL_PX: f64 = 296.3753;
-
-fn aloha_camera(
-    name: &str,
-    mount: CameraMount,
-    position: [f64; 3],
-    look_at: [f64; 3],
-    up: [f64; 3],
-) -> CameraConfig {
-    CameraConfig {
-        name: name.to_owned(),
-        width: 640,
-        height: 480,
-        fx: ALOHA_FOCAL_PX,
-        fy: ALOHA_FOCAL_PX,
-        cx: 320.0,
-        cy: 240.0,
-        mount,
-        position,
-        look_at,
-        up,
-    }
-}
-
 impl RigConfig {
-    /// The ALOHA bench at 640×480. Every number and its source is in
-    /// `models/configs/aloha_rig.toml` ([`ALOHA_RIG_TOML`]); in short: bases 0.70 m apart
+    /// The ALOHA bench at 640×480: the compiled-in `aloha-bench` rig's bases and cameras
+    /// (`rig/aloha-bench.toml` gives every number's source; in short: bases 0.70 m apart
     /// facing each other along x, `cam_high` 1 m above the table centre looking down,
-    /// `cam_low` in front at 0.10 m, wrist cameras above and behind each gripper looking
-    /// at the fingertips; all with the gym-aloha intrinsics (fovy 78°).
+    /// `cam_low` in front at 0.10 m, wrist cameras above and behind each gripper looking at
+    /// the fingertips; all with the gym-aloha intrinsics, fovy 78°).
     pub fn aloha() -> Self {
-        use CameraMount::{LeftWrist, RightWrist, World};
-        let wrist_position = [-0.10, 0.0, 0.07];
-        let wrist_look_at = [0.0, 0.0, 0.0];
-        Self {
-            left_base: BasePose {
-                position: [-0.35, 0.0, 0.0],
-                yaw_deg: 0.0,
-            },
-            right_base: BasePose {
-                position: [0.35, 0.0, 0.0],
-                yaw_deg: 180.0,
-            },
-            cameras: vec![
-                aloha_camera(
-                    "cam_high",
-                    World,
-                    [0.0, 0.0, 1.0],
-                    [0.0, 0.0, 0.0],
-                    [0.0, 1.0, 0.0],
-                ),
-                aloha_camera(
-                    "cam_low",
-                    World,
-                    [0.0, -0.45, 0.10],
-                    [0.0, 0.0, 0.25],
-                    [0.0, 0.0, 1.0],
-                ),
-                aloha_camera(
-                    "cam_left_wrist",
-                    LeftWrist,
-                    wrist_position,
-                    wrist_look_at,
-                    [0.0, 0.0, 1.0],
-                ),
-                aloha_camera(
-                    "cam_right_wrist",
-                    RightWrist,
-                    wrist_position,
-                    wrist_look_at,
-                    [0.0, 0.0, 1.0],
-                ),
-            ],
+        static ALOHA: std::sync::LazyLock<RigConfig> = std::sync::LazyLock::new(|| {
+            RigConfig::from_rig(midmoe_rig::Rig::aloha_bench())
+                .expect("the compiled-in aloha-bench rig has the geometry (tested)")
+        });
+        ALOHA.clone()
+    }
+
+    /// The geometry of `rig`: its arms `left` and `right` and its cameras, each with a
+    /// `geometry` table (intrinsics and a look-at pose in the frame of what carries it).
+    pub fn from_rig(rig: &midmoe_rig::Rig) -> Result<Self, GeometryError> {
+        let bad = |what: String| GeometryError::BadConfig(format!("rig {}: {what}", rig.name()));
+        let base = |name: &str| -> Result<BasePose, GeometryError> {
+            let arm = rig
+                .arm(name)
+                .map_err(|e| GeometryError::BadConfig(e.to_string()))?;
+            Ok(BasePose {
+                position: arm.base.position,
+                yaw_deg: match arm.base.yaw {
+                    midmoe_rig::Yaw::Degrees(d) => d,
+                    midmoe_rig::Yaw::Radians(r) => r.to_degrees(),
+                },
+            })
+        };
+        let mut cameras = Vec::with_capacity(rig.cameras().len());
+        for camera in rig.cameras() {
+            let mount = match &camera.carried_by {
+                midmoe_rig::CarriedBy::World => "world",
+                midmoe_rig::CarriedBy::Arm(i) => match rig.arms()[*i].name.as_str() {
+                    "left" => "left_wrist",
+                    "right" => "right_wrist",
+                    other => {
+                        return Err(bad(format!(
+                            "camera {}: carried by arm {other:?}, neither left nor right",
+                            camera.name
+                        )));
+                    }
+                },
+            };
+            let mut table = camera
+                .geometry
+                .clone()
+                .ok_or_else(|| bad(format!("camera {} has no geometry", camera.name)))?;
+            table.insert("name".into(), toml::Value::String(camera.name.clone()));
+            table.insert("mount".into(), toml::Value::String(mount.into()));
+            let config: CameraConfig = table
+                .try_into()
+                .map_err(|e| bad(format!("camera {}: {e}", camera.name)))?;
+            cameras.push(config);
         }
+        let config = Self {
+            left_base: base("left")?,
+            right_base: base("right")?,
+            cameras,
+        };
+        config.validate()?;
+        Ok(config)
     }
 
     /// Parses and validates a rig (every camera's intrinsics and pose, unique names).
@@ -256,7 +239,7 @@ impl RigConfig {
     }
 
     /// The name of the camera at `index` (an expert config's `camera`; the defaults follow
-    /// `runtime::observe::ALOHA_CAMERA_NAMES`).
+    /// the rig's order).
     pub fn camera_name(&self, index: usize) -> Result<&str, GeometryError> {
         self.cameras
             .get(index)

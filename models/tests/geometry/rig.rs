@@ -1,18 +1,36 @@
 //! The ALOHA rig: config file, cameras, where the hands appear.
 
 use super::*;
+use models::geometry::CameraMount;
 
 #[test]
-fn rig_file_and_built_in_agree() {
-    let parsed = RigConfig::from_toml_str(ALOHA_RIG_TOML).unwrap();
-    assert_eq!(parsed, RigConfig::aloha());
-    let on_disk = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/configs/aloha_rig.toml"
-    ))
-    .unwrap();
-    assert_eq!(on_disk, ALOHA_RIG_TOML);
-    // Omitted fields keep the defaults.
+fn the_bench_rig_file_gives_the_built_in_layout() {
+    let rig = RigConfig::aloha();
+    assert_eq!(
+        rig,
+        RigConfig::from_rig(midmoe_rig::Rig::aloha_bench()).unwrap()
+    );
+    // The numbers the fixtures' oracle was made with (rig/aloha-bench.toml).
+    assert_eq!(rig.left_base.position, [-0.35, 0.0, 0.0]);
+    assert_eq!(rig.left_base.yaw_deg, 0.0);
+    assert_eq!(rig.right_base.position, [0.35, 0.0, 0.0]);
+    assert_eq!(rig.right_base.yaw_deg, 180.0);
+    let low = rig.camera_config("cam_low").unwrap();
+    assert_eq!(low.mount, CameraMount::World);
+    assert_eq!(
+        (low.position, low.look_at, low.up),
+        ([0.0, -0.45, 0.10], [0.0, 0.0, 0.25], [0.0, 0.0, 1.0])
+    );
+    let wrist = rig.camera_config("cam_right_wrist").unwrap();
+    assert_eq!(wrist.mount, CameraMount::RightWrist);
+    assert_eq!(
+        (wrist.position, wrist.look_at, wrist.up),
+        ([-0.10, 0.0, 0.07], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0])
+    );
+    // The simulated rig has no camera geometry: refused by name.
+    let error = RigConfig::from_rig(midmoe_rig::Rig::aloha_sim()).unwrap_err();
+    assert!(error.to_string().contains("no geometry"), "{error}");
+    // A path override keeps what it leaves out.
     assert_eq!(RigConfig::from_toml_str("").unwrap(), RigConfig::aloha());
     let moved =
         RigConfig::from_toml_str("[left_base]\nposition = [-0.4, 0.0, 0.0]\nyaw_deg = 0.0\n")
@@ -25,7 +43,7 @@ fn rig_file_and_built_in_agree() {
 #[test]
 fn aloha_cameras_in_policy_order_with_gym_aloha_intrinsics() {
     let rig = RigConfig::aloha();
-    // runtime::observe::ALOHA_CAMERA_NAMES (models cannot depend on runtime).
+    // The rig's camera order.
     let names: Vec<&str> = rig.cameras.iter().map(|c| c.name.as_str()).collect();
     assert_eq!(
         names,

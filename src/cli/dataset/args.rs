@@ -14,7 +14,7 @@ pub struct RelabelArgs {
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// Rig TOML (arm bases, cameras); default: the built-in ALOHA layout at 640×480
-    /// (models/configs/aloha_rig.toml).
+    /// (the aloha-bench rig's, rig/aloha-bench.toml).
     #[arg(long, value_name = "FILE")]
     pub rig: Option<PathBuf>,
     /// Points per trace.
