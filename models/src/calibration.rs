@@ -183,18 +183,14 @@ fn selected_convs<'p>(
 
 /// FNV-1a over the f32 bits of the selected convolutions' weights, hex.
 fn fingerprint(plan: &Plan, select: &dyn Fn(&TensorDesc) -> bool) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut h = crate::weights::Fnv1a64::new();
     for (_, desc) in selected_convs(plan, select) {
         let Storage::Weight { offset } = desc.storage else {
             continue;
         };
-        for v in &plan.weights[offset..offset + desc.len()] {
-            for b in v.to_bits().to_le_bytes() {
-                h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
-            }
-        }
+        h = h.write_f32s(&plan.weights[offset..offset + desc.len()]);
     }
-    format!("{h:016x}")
+    format!("{:016x}", h.finish())
 }
 
 impl PlanCalibration {

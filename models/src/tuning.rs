@@ -449,11 +449,7 @@ impl TuningKey {
 
 /// FNV-1a of `text`, as hex (a plan fingerprint from the text of its configuration).
 pub fn fingerprint(text: &str) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in text.bytes() {
-        h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
-    }
-    format!("{h:016x}")
+    format!("{:016x}", crate::weights::fnv1a64(text.as_bytes()))
 }
 
 #[derive(Debug, Serialize, Deserialize)]

@@ -528,11 +528,54 @@ impl Manifest {
 
 // ---- deterministic test weights (ARCHITECTURE.md; python/midmoe_ref/init.py) ----
 
-/// FNV-1a 64-bit.
+/// FNV-1a 64-bit of `bytes`: the one hash of names (deterministic weights), plans, files
+/// and trajectories.
 pub fn fnv1a64(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
-        (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
-    })
+    Fnv1a64::new().write(bytes).finish()
+}
+
+/// FNV-1a 64-bit, fed in pieces (the bits of many floats, a file's chunks).
+#[derive(Debug, Clone, Copy)]
+pub struct Fnv1a64(u64);
+
+impl Default for Fnv1a64 {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Fnv1a64 {
+    /// The hash of nothing (the offset basis).
+    pub const fn new() -> Self {
+        Self(0xcbf2_9ce4_8422_2325)
+    }
+
+    /// Feeds `bytes`.
+    pub fn write(mut self, bytes: &[u8]) -> Self {
+        for &b in bytes {
+            self.0 = (self.0 ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        self
+    }
+
+    /// Feeds the bits of `values`, little-endian, in order.
+    pub fn write_f32s(self, values: &[f32]) -> Self {
+        values
+            .iter()
+            .fold(self, |h, v| h.write(&v.to_bits().to_le_bytes()))
+    }
+
+    /// Feeds the bits of `values`, little-endian, in order.
+    pub fn write_f64s(self, values: &[f64]) -> Self {
+        values
+            .iter()
+            .fold(self, |h, v| h.write(&v.to_bits().to_le_bytes()))
+    }
+
+    /// The hash.
+    pub const fn finish(self) -> u64 {
+        self.0
+    }
 }
 
 /// SplitMix64 (Vigna): the state is incremented, the output is a mix of the new state.

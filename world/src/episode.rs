@@ -62,13 +62,11 @@ pub const EPISODE_FORMAT: &str = "midmoe-world-episode/1";
 impl EpisodeRecord {
     /// FNV-1a over the bits of the commanded, then the measured trajectory.
     pub fn trajectory_digest(&self) -> u64 {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for v in self.commanded.iter().chain(&self.measured).flatten() {
-            for b in v.to_bits().to_le_bytes() {
-                h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
-            }
-        }
-        h
+        self.commanded
+            .iter()
+            .chain(&self.measured)
+            .fold(models::weights::Fnv1a64::new(), |h, row| h.write_f64s(row))
+            .finish()
     }
 
     /// Writes the record to `dir/<task>_seed<seed>.json` through a temporary file, so a
