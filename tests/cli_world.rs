@@ -285,6 +285,46 @@ fn the_trained_policy_lifts_the_cube_in_closed_loop_and_untrained_weights_do_not
         &["--weights", &moe, "--label", "moe", "--blend", "none"],
     );
     support::assert_clean_failure(&other, "other settings");
+    // Weights are known by content: the same checkpoint (and int8 ranges) under another
+    // path reads the results back; other weights under the first path are refused by name.
+    let copy = dir.join("copy.safetensors");
+    std::fs::copy(&moe, &copy).unwrap();
+    std::fs::copy(
+        std::path::Path::new(&moe).with_extension("calibration.json"),
+        copy.with_extension("calibration.json"),
+    )
+    .unwrap();
+    let by_copy = dir.join("by-copy.json");
+    let run = eval(
+        "2",
+        &[
+            "--weights",
+            copy.to_str().unwrap(),
+            "--label",
+            "moe",
+            "--json",
+            by_copy.to_str().unwrap(),
+        ],
+    );
+    assert!(run.status.success(), "{}", support::stderr(&run));
+    assert_eq!(
+        std::fs::metadata(&first).unwrap().modified().unwrap(),
+        written,
+        "the same weights by another path ran the episodes again"
+    );
+    let baseline = format!("{root}/checkpoints/sim-lift/no-experts/policy.safetensors");
+    std::fs::copy(&baseline, &copy).unwrap();
+    std::fs::remove_file(copy.with_extension("calibration.json")).unwrap();
+    let other = eval(
+        "1",
+        &["--weights", copy.to_str().unwrap(), "--label", "moe"],
+    );
+    support::assert_clean_failure(&other, "weights:");
+    // A result file is counted only for the seed it is of.
+    let second = out.join("moe/clean/seed_1000007.json");
+    std::fs::copy(&second, &first).unwrap();
+    let swapped = trained(&dir.join("swapped.json"));
+    support::assert_clean_failure(&swapped, "holds the result of world seed 1000007");
 
     // Seeded untrained weights on the same seed: the arms never lift it.
     let untrained = dir.join("untrained.json");

@@ -34,6 +34,7 @@ use models::geometry::{Bimanual, PoeArm, RecordedCamera, RecordedCameras};
 use models::metrics::robustness_index;
 use models::tuning::{KernelPolicy, Selection};
 use runtime::chunk::Blend;
+use runtime::launch::WeightsOrigin;
 use runtime::session::{PolicySource, Rig, RunSpec, Session, SessionError};
 use runtime::system::SystemConfig;
 use runtime::system::policy_thread::ExpertSchedule;
@@ -100,6 +101,9 @@ struct RunSettings {
     blend: String,
     policy_latency_ms: Option<f64>,
     camera_size: (usize, usize),
+    /// The int8 ranges file by content (`None`: calibrated on each episode's frames).
+    #[serde(default)]
+    calibration: Option<String>,
     #[serde(default)]
     f32: bool,
     #[serde(default = "default_expert_hz")]
@@ -122,15 +126,26 @@ pub(crate) fn evaluate(
     let camera_size = w
         .camera_size
         .unwrap_or((setup.cfg.cameras.height, setup.cfg.cameras.width));
-    let calibration = match w.calibration.get(index).cloned().flatten() {
-        Some(path) => Some(load_calibration(&path, &setup.cfg.name)?),
+    let calibration_path = w.calibration.get(index).cloned().flatten();
+    let calibration = match &calibration_path {
+        Some(path) => Some(load_calibration(path, &setup.cfg.name)?),
         None => None,
     };
+    // Weights and int8 ranges by content: the same checkpoint by another path is the same
+    // run; other weights at the same path are not.
+    let weights_id = match &setup.weights_origin {
+        WeightsOrigin::Checkpoint(p) => format!("checkpoint {}", content_id(p)?),
+        WeightsOrigin::Untrained(p) => format!("untrained checkpoint {}", content_id(p)?),
+        WeightsOrigin::Seeded => "seeded".to_owned(),
+    };
+    let calibration_id = calibration_path.as_deref().map(content_id).transpose()?;
     let ctx = Context {
         setup,
         w,
         camera_size,
         calibration: calibration.as_ref(),
+        weights_id,
+        calibration_id,
     };
     let label_dir = w.out.join(sanitise(&setup.label));
     let seeds: Vec<u64> = (0..w.episodes as u64).map(|i| w.first_seed + i).collect();
@@ -291,6 +306,43 @@ struct Context<'a> {
     w: &'a WorldEval,
     camera_size: (usize, usize),
     calibration: Option<&'a models::calibration::CalibrationFile>,
+    /// What the weights are, by content ([`content_id`]).
+    weights_id: String,
+    /// What the int8 ranges file is, by content (`None`: calibrated per episode).
+    calibration_id: Option<String>,
+}
+
+/// A file by its content: `fnv1a64 <hex>, <n> bytes`.
+fn content_id(path: &Path) -> Result<String, EvalError> {
+    let bytes = std::fs::read(path).map_err(|e| EvalError::Output {
+        what: "weights or calibration",
+        path: path.to_owned(),
+        why: e.to_string(),
+    })?;
+    Ok(format!(
+        "fnv1a64 {:016x}, {} bytes",
+        models::weights::fnv1a64(&bytes),
+        bytes.len()
+    ))
+}
+
+/// The settings whose values differ, `name: theirs (now ours)`, for a refusal to name.
+fn differing(theirs: &RunSettings, ours: &RunSettings) -> String {
+    let (a, b) = (
+        serde_json::to_value(theirs).unwrap_or_default(),
+        serde_json::to_value(ours).unwrap_or_default(),
+    );
+    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
+        return String::new();
+    };
+    b.iter()
+        .filter(|(k, v)| a.get(*k) != Some(*v))
+        .map(|(k, v)| {
+            let was = a.get(k).map_or("absent".to_owned(), |w| w.to_string());
+            format!("{k}: {was} (now {v})")
+        })
+        .collect::<Vec<_>>()
+        .join("; ")
 }
 
 impl Context<'_> {
@@ -339,7 +391,8 @@ impl Context<'_> {
         RunSettings {
             task: self.w.task,
             model: self.setup.cfg.name.clone(),
-            weights: format!("{:?}", self.setup.weights_origin),
+            weights: self.weights_id.clone(),
+            calibration: self.calibration_id.clone(),
             clock: self.clock_name().to_owned(),
             blend: self.blend_name(),
             policy_latency_ms: self.policy_latency_ms(),
@@ -381,7 +434,8 @@ impl Context<'_> {
                     return Err(out_err(
                         &settings_path,
                         format!(
-                            "holds episodes of other settings ({theirs:?}, now {settings:?}): give another --out or remove it"
+                            "holds episodes of other settings ({}): give another --out or remove it",
+                            differing(&theirs, &settings)
                         ),
                     ));
                 }
@@ -396,12 +450,26 @@ impl Context<'_> {
             let run_seed = seed;
             let probe_seed = (run > 0).then(|| stream_seed(seed, run, 0));
             let result = match std::fs::read_to_string(&path) {
-                Ok(text) => serde_json::from_str::<EpisodeResult>(&text).map_err(|e| {
-                    out_err(
-                        &path,
-                        format!("unreadable result ({e}): remove it to run the episode again"),
-                    )
-                })?,
+                Ok(text) => {
+                    let r = serde_json::from_str::<EpisodeResult>(&text).map_err(|e| {
+                        out_err(
+                            &path,
+                            format!("unreadable result ({e}): remove it to run the episode again"),
+                        )
+                    })?;
+                    // A result is counted only for the episode it is of.
+                    let found = (r.seed, r.run_seed, r.probe_seed, r.sigma.to_bits());
+                    if found != (seed, run_seed, probe_seed, sigma.to_bits()) {
+                        return Err(out_err(
+                            &path,
+                            format!(
+                                "holds the result of world seed {} (run seed {}, probe {:?}, σ {}), read for world seed {seed} (run seed {run_seed}, probe {probe_seed:?}, σ {sigma}): remove it to run the episode again",
+                                r.seed, r.run_seed, r.probe_seed, r.sigma
+                            ),
+                        ));
+                    }
+                    r
+                }
                 Err(_) => {
                     let r = self.episode(&dir, seed, run_seed, probe_seed, sigma, run == 0)?;
                     write_atomic(&path, &r)?;
