@@ -13,6 +13,21 @@ use crate::wire::{read_message, write_message};
 /// Bytes reserved for a reply's JSON (a frames header is under 2 KB).
 const REPLY_CAPACITY: usize = 64 << 10;
 
+/// The longest the world may take to answer one request (a lockstep advance, a frame set:
+/// well under a second even rendering 480×640 on a loaded 2-core machine). A world that
+/// stops answering becomes an error after this, never a wait without end.
+pub const REPLY_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// An I/O error of the connection, a timeout said as one.
+fn io(e: std::io::Error) -> WorldError {
+    match e.kind() {
+        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut => {
+            WorldError::Protocol("the world did not answer in time (it hangs or is gone)".into())
+        }
+        _ => WorldError::Io(e),
+    }
+}
+
 /// One connection to a world.
 #[derive(Debug)]
 pub struct WorldClient {
@@ -21,12 +36,25 @@ pub struct WorldClient {
 }
 
 impl WorldClient {
-    /// Connects to the world listening on `socket`.
+    /// Connects to the world listening on `socket`; a request it does not answer within
+    /// [`REPLY_TIMEOUT`] is an error.
     pub fn connect(socket: &Path) -> Result<Self, WorldError> {
+        Self::connect_with_timeout(socket, REPLY_TIMEOUT)
+    }
+
+    /// [`connect`](Self::connect) with another bound on each reply.
+    pub fn connect_with_timeout(
+        socket: &Path,
+        timeout: std::time::Duration,
+    ) -> Result<Self, WorldError> {
         let stream = UnixStream::connect(socket).map_err(|source| WorldError::File {
             what: format!("cannot reach the world at {}", socket.display()),
             source,
         })?;
+        let timeouts = stream
+            .set_read_timeout(Some(timeout))
+            .and_then(|()| stream.set_write_timeout(Some(timeout)));
+        timeouts.map_err(WorldError::Io)?;
         Ok(Self {
             stream,
             // Replies vary by a few bytes (number formatting): room for any header up front,
@@ -40,8 +68,8 @@ impl WorldClient {
         req: serde_json::Value,
     ) -> Result<T, WorldError> {
         let bytes = serde_json::to_vec(&req).map_err(|e| WorldError::Protocol(e.to_string()))?;
-        write_message(&mut self.stream, &bytes).map_err(WorldError::Io)?;
-        if !read_message(&mut self.stream, &mut self.buf).map_err(WorldError::Io)? {
+        write_message(&mut self.stream, &bytes).map_err(io)?;
+        if !read_message(&mut self.stream, &mut self.buf).map_err(io)? {
             return Err(WorldError::Protocol(
                 "the world closed the connection".into(),
             ));
@@ -58,7 +86,7 @@ impl WorldClient {
     /// to `pixels`.
     pub fn frames(&mut self, pixels: &mut Vec<u8>) -> Result<FramesHeader, WorldError> {
         let header: FramesHeader = self.call(serde_json::json!({"op": "frames"}))?;
-        if !read_message(&mut self.stream, pixels).map_err(WorldError::Io)? {
+        if !read_message(&mut self.stream, pixels).map_err(io)? {
             return Err(WorldError::Protocol(
                 "the world closed the connection".into(),
             ));
@@ -76,8 +104,8 @@ impl WorldClient {
     /// Like [`frames`](Self::frames), without allocating once `pixels` has its size: what
     /// a camera thread calls every frame. Returns the set's world time and number.
     pub fn frames_stamp(&mut self, pixels: &mut Vec<u8>) -> Result<(u64, u64), WorldError> {
-        write_message(&mut self.stream, br#"{"op":"frames"}"#).map_err(WorldError::Io)?;
-        if !read_message(&mut self.stream, &mut self.buf).map_err(WorldError::Io)? {
+        write_message(&mut self.stream, br#"{"op":"frames"}"#).map_err(io)?;
+        if !read_message(&mut self.stream, &mut self.buf).map_err(io)? {
             return Err(WorldError::Protocol(
                 "the world closed the connection".into(),
             ));
@@ -96,7 +124,7 @@ impl WorldClient {
                 (h.time_ns, h.seq, h.bytes)
             }
         };
-        if !read_message(&mut self.stream, pixels).map_err(WorldError::Io)? {
+        if !read_message(&mut self.stream, pixels).map_err(io)? {
             return Err(WorldError::Protocol(
                 "the world closed the connection".into(),
             ));
@@ -117,10 +145,10 @@ impl WorldClient {
         use std::io::Write as _;
         let mut request = [0u8; 64];
         let mut w = &mut request[..];
-        write!(w, r#"{{"op":"advance","to_ns":{to_ns}}}"#).map_err(WorldError::Io)?;
+        write!(w, r#"{{"op":"advance","to_ns":{to_ns}}}"#).map_err(io)?;
         let len = 64 - w.len();
-        write_message(&mut self.stream, &request[..len]).map_err(WorldError::Io)?;
-        if !read_message(&mut self.stream, &mut self.buf).map_err(WorldError::Io)? {
+        write_message(&mut self.stream, &request[..len]).map_err(io)?;
+        if !read_message(&mut self.stream, &mut self.buf).map_err(io)? {
             return Err(WorldError::Protocol(
                 "the world closed the connection".into(),
             ));
@@ -247,5 +275,34 @@ mod tests {
                 .unwrap();
         assert!(plain.error.is_none());
         assert_eq!(plain.time_ns, Some(1));
+    }
+
+    /// A world that accepts and then never answers is an error within the reply bound,
+    /// for every request a run makes (hello, frames, advance): no wait without end.
+    #[test]
+    fn a_world_that_stops_answering_is_an_error_not_a_hang() {
+        let dir = std::env::temp_dir().join(format!("midmoe-mute-world-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let socket = dir.join("world.sock");
+        let _ = std::fs::remove_file(&socket);
+        let listener = std::os::unix::net::UnixListener::bind(&socket).unwrap();
+        let held = std::thread::spawn(move || {
+            // Accept every connection and hold it open, answering nothing.
+            let mut held = Vec::new();
+            for _ in 0..3 {
+                held.push(listener.accept().unwrap());
+            }
+            std::thread::sleep(std::time::Duration::from_secs(2));
+        });
+        let bound = std::time::Duration::from_millis(200);
+        let mute = |e: WorldError| assert!(e.to_string().contains("did not answer"), "{e}");
+        let mut c = WorldClient::connect_with_timeout(&socket, bound).unwrap();
+        mute(c.hello().unwrap_err());
+        let mut c = WorldClient::connect_with_timeout(&socket, bound).unwrap();
+        mute(c.frames(&mut Vec::new()).unwrap_err());
+        let mut c = WorldClient::connect_with_timeout(&socket, bound).unwrap();
+        mute(c.advance(20_000_000).unwrap_err());
+        held.join().unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
