@@ -133,6 +133,11 @@ impl ServedArms {
 
     /// `midmoe run` on these arms, untrained weights allowed, for `duration` seconds.
     fn run_command(&self, duration: &str, extra: &[&str]) -> Command {
+        self.run_command_on(self.sims.len(), duration, extra)
+    }
+
+    /// [`run_command`](Self::run_command) on the first `buses` arms only.
+    fn run_command_on(&self, buses: usize, duration: &str, extra: &[&str]) -> Command {
         let mut command = Command::new(env!("CARGO_BIN_EXE_midmoe"));
         command.args([
             "run",
@@ -145,7 +150,7 @@ impl ServedArms {
             duration,
             "--allow-untrained",
         ]);
-        for sim in &self.sims {
+        for sim in &self.sims[..buses] {
             command
                 .arg("--bus")
                 .arg(format!("serial:{}", sim.client_path().display()));
@@ -256,25 +261,7 @@ fn a_refused_configuration_never_torques_an_arm() {
     for (config, buses, needle) in cases {
         let arms = ServedArms::new();
         let path = temp_file("refused.toml", config);
-        let mut command = Command::new(env!("CARGO_BIN_EXE_midmoe"));
-        command.args([
-            "run",
-            "--no-realtime",
-            "--model",
-            "tiny",
-            "--camera-size",
-            "48x64",
-            "--duration",
-            "2",
-            "--allow-untrained",
-            "--config",
-            path.to_str().unwrap(),
-        ]);
-        for sim in &arms.sims[..buses] {
-            command
-                .arg("--bus")
-                .arg(format!("serial:{}", sim.client_path().display()));
-        }
+        let mut command = arms.run_command_on(buses, "2", &["--config", path.to_str().unwrap()]);
         let out = command.output().unwrap();
         assert_clean_failure(&out, needle);
         arms.settle();

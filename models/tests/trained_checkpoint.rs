@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use models::checkpoint::{self, Loaded};
 use models::config::ModelConfig;
+use models::frame::frame_views;
 use models::npy::NpyArray;
 use models::policy::{Frame, Policy};
 use models::quant::measure_int8_expert;
@@ -38,16 +39,6 @@ fn frame_sets(a: &NpyArray) -> Vec<Vec<(Vec<u8>, usize, usize)>> {
             set.chunks_exact(h * w * 3)
                 .map(|f| (f.to_vec(), h, w))
                 .collect()
-        })
-        .collect()
-}
-
-fn views(set: &[(Vec<u8>, usize, usize)]) -> Vec<Frame<'_>> {
-    set.iter()
-        .map(|(data, height, width)| Frame {
-            data,
-            height: *height,
-            width: *width,
         })
         .collect()
 }
@@ -110,7 +101,7 @@ fn denormalised_actions_equal_pytorch_on_held_out_recorded_frames() {
     let mut worst = 0f32;
     for (k, set) in sets.iter().enumerate() {
         policy
-            .observe(&views(set), &qpos[k * q..(k + 1) * q])
+            .observe(&frame_views(set), &qpos[k * q..(k + 1) * q])
             .unwrap();
         let mut actions = noise[k * n..(k + 1) * n].to_vec();
         policy.sample(&mut actions).unwrap();
@@ -154,8 +145,8 @@ fn int8_experts_stay_close_to_f32_on_held_out_recorded_frames() {
     };
     let (train, held) = (read("train_"), read("held_"));
     assert_eq!((train.len(), held.len()), (8, 3));
-    let train_v: Vec<Vec<Frame<'_>>> = train.iter().map(|s| views(s)).collect();
-    let held_v: Vec<Vec<Frame<'_>>> = held.iter().map(|s| views(s)).collect();
+    let train_v: Vec<Vec<Frame<'_>>> = train.iter().map(|s| frame_views(s)).collect();
+    let held_v: Vec<Vec<Frame<'_>>> = held.iter().map(|s| frame_views(s)).collect();
     for (j, e) in l.config.experts.iter().enumerate() {
         let (kind, min_cosine, max_error) = INT8_BOUNDS[j];
         assert_eq!(e.kind.name(), kind);
@@ -193,7 +184,7 @@ fn the_trained_policy_on_wgpu_equals_the_cpu() {
     let set = &sets[1];
     let (mut a, mut b) = (noise[n..2 * n].to_vec(), noise[n..2 * n].to_vec());
     for (p, out) in [(&mut cpu, &mut a), (&mut gpu, &mut b)] {
-        p.observe(&views(set), &qpos[q..2 * q]).unwrap();
+        p.observe(&frame_views(set), &qpos[q..2 * q]).unwrap();
         p.sample(out).unwrap();
     }
     let worst = a
