@@ -841,6 +841,19 @@ fn run_refuses_bad_options() {
         ]),
         "ticks ≥ 1",
     );
+    // A report that could not be written is refused before the run, not after it.
+    let dir = std::env::temp_dir();
+    assert_clean_failure(
+        &midmoe(&[
+            "run",
+            "--model",
+            "tiny",
+            "--sim-bus",
+            "--report",
+            dir.to_str().unwrap(),
+        ]),
+        "is a directory",
+    );
     // A world of no episodes, records into a file.
     assert_clean_failure(&midmoe(&["world", "--episodes", "0"]), "--episodes 0");
     let file = temp_file("records-file", "");

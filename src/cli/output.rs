@@ -66,3 +66,22 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
+
+/// Refuses, before anything runs, an output path that cannot be written: a missing
+/// directory or a directory in the file's place.
+pub fn check_output(flag: &str, path: &Path) -> Result<(), CliError> {
+    if path.is_dir() {
+        return Err(CliError::Argument(format!(
+            "{flag} {}: is a directory",
+            path.display()
+        )));
+    }
+    match path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        Some(dir) if !dir.is_dir() => Err(CliError::Argument(format!(
+            "{flag} {}: directory {} does not exist",
+            path.display(),
+            dir.display()
+        ))),
+        _ => Ok(()),
+    }
+}

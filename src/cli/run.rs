@@ -421,15 +421,9 @@ fn run_spec<'w>(
             camera_size,
         },
     };
-    if let Some(p) = &report_path
-        && let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty())
-        && !dir.is_dir()
-    {
-        return Err(CliError::Argument(format!(
-            "--report {}: directory {} does not exist",
-            p.display(),
-            dir.display()
-        )));
+    // Before the run, not after it: a directory in the report's place, or none to hold it.
+    if let Some(p) = &report_path {
+        super::output::check_output("--report", p)?;
     }
     let origin = match &weights {
         Some(path) if loaded.provenance.policy_trained() => WeightsOrigin::Checkpoint(path.clone()),

@@ -10,11 +10,11 @@ use midmoe_plot::{LatencyRow, latency_chart_png};
 use models::bench::{BenchOptions, BenchReport};
 use models::tuning::Selection;
 
-use super::bench_system::{DEFAULT_DURATION_S, SystemBench, bench_system, check_output};
+use super::bench_system::{DEFAULT_DURATION_S, SystemBench, bench_system};
 use super::{Backend, ModelArgs};
 use crate::cli::CliError;
 use crate::cli::kernel_choice::KernelArgs;
-use crate::cli::output::{png_result, write_json};
+use crate::cli::output::{check_output, png_result, write_json};
 
 #[derive(Debug, Args)]
 pub struct BenchArgs {

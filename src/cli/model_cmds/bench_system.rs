@@ -19,7 +19,7 @@ use runtime::telemetry::Component;
 
 use crate::cli::Backend;
 use crate::cli::CliError;
-use crate::cli::output::{png_result, write_json};
+use crate::cli::output::{check_output, png_result, write_json};
 use crate::cli::run::SYNTHETIC_CAMERA_SIZE;
 
 /// The default length of a system run, seconds.
@@ -44,25 +44,6 @@ pub fn check_duration(duration_s: f64) -> Result<(), CliError> {
         Err(CliError::Argument(format!(
             "--duration must be a positive number of seconds, got {duration_s}"
         )))
-    }
-}
-
-/// Refuses, before anything runs, an output path that cannot be written: a missing
-/// directory or a directory in the file's place.
-pub fn check_output(flag: &str, path: &Path) -> Result<(), CliError> {
-    if path.is_dir() {
-        return Err(CliError::Argument(format!(
-            "{flag} {}: is a directory",
-            path.display()
-        )));
-    }
-    match path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        Some(dir) if !dir.is_dir() => Err(CliError::Argument(format!(
-            "{flag} {}: directory {} does not exist",
-            path.display(),
-            dir.display()
-        ))),
-        _ => Ok(()),
     }
 }
 
