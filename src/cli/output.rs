@@ -42,6 +42,25 @@ pub fn png_result(
     r.map_err(WriteError::from).map_err(write_err(flag, path))
 }
 
+/// Refuses, before anything runs, an output path that cannot be written: a missing
+/// directory or a directory in the file's place.
+pub fn check_output(flag: &str, path: &Path) -> Result<(), CliError> {
+    if path.is_dir() {
+        return Err(CliError::Argument(format!(
+            "{flag} {}: is a directory",
+            path.display()
+        )));
+    }
+    match path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        Some(dir) if !dir.is_dir() => Err(CliError::Argument(format!(
+            "{flag} {}: directory {} does not exist",
+            path.display(),
+            dir.display()
+        ))),
+        _ => Ok(()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -64,24 +83,5 @@ mod tests {
         assert!(e.to_string().contains("--json"), "{e}");
         assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1, "only a.json");
         std::fs::remove_dir_all(&dir).unwrap();
-    }
-}
-
-/// Refuses, before anything runs, an output path that cannot be written: a missing
-/// directory or a directory in the file's place.
-pub fn check_output(flag: &str, path: &Path) -> Result<(), CliError> {
-    if path.is_dir() {
-        return Err(CliError::Argument(format!(
-            "{flag} {}: is a directory",
-            path.display()
-        )));
-    }
-    match path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        Some(dir) if !dir.is_dir() => Err(CliError::Argument(format!(
-            "{flag} {}: directory {} does not exist",
-            path.display(),
-            dir.display()
-        ))),
-        _ => Ok(()),
     }
 }
