@@ -80,8 +80,6 @@ mod with_hdf5 {
     const EPISODES: [&str; 3] = ["episode_0", "episode_1", "episode_2"];
     const CORRUPT: &str = "episode_3_truncated.hdf5";
     const FIVE_EXPERTS: &str = "tests/fixtures/models/tiny_five_experts.toml";
-    const CAMERAS: [&str; 4] = ["cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"];
-    const ARMS: [&str; 2] = ["left", "right"];
 
     fn fixture() -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/aloha_small")
@@ -123,8 +121,10 @@ mod with_hdf5 {
         let (mut compared, mut undefined) = (0usize, 0usize);
         for ep in EPISODES {
             let expected = fixture().join("expected").join(ep);
-            for cam in CAMERAS {
-                for arm in ARMS {
+            // The fixture's rig (its oracle reads rig/aloha-bench.toml).
+            let rig = midmoe_rig::Rig::aloha_bench();
+            for cam in rig.camera_names() {
+                for arm in rig.arms().iter().map(|a| &a.name) {
                     let base = format!("{cam}_{arm}");
                     let (shape, oracle) = npy(&expected.join(format!("{base}_trace_depth.npy")));
                     let (dshape, depth) =
@@ -212,8 +212,10 @@ mod with_hdf5 {
             let episode = Episode::open(&fixture().join(format!("{ep}.hdf5"))).unwrap();
             let (h, w) = episode.image_shape();
             let expected = fixture().join("expected").join(ep);
-            let taus: Vec<(Vec<f32>, Vec<f32>)> = ARMS
+            let taus: Vec<(Vec<f32>, Vec<f32>)> = midmoe_rig::Rig::aloha_bench()
+                .arms()
                 .iter()
+                .map(|arm| &arm.name)
                 .map(|arm| {
                     (
                         npy(&expected.join(format!("cam_high_{arm}_trace_depth.npy"))).1,

@@ -27,10 +27,10 @@
 //! `demo_steps`, `control_period_s`, `mujoco`, `gym_aloha`, `assets_sha256`,
 //! [`CAMERA_CONVENTION`] and [`TIME_CONVENTION`].
 //!
-//! `<cam>` are ALOHA's camera names ([`CAMERA_NAMES`]). A real robot's episode has the ALOHA
-//! part only; [`Episode`](read::Episode) reads that part (`/observations/qvel` and
-//! `/observations/effort` may be there and are ignored) and refuses ALOHA's
-//! `compress=True` episodes (JPEG frames stored 1-D per time step, root attribute
+//! `<cam>` are the rig's camera names (ALOHA's, in the policy's order: [`camera_names`]). A
+//! real robot's episode has the ALOHA part only; [`Episode`](read::Episode) reads that part
+//! (`/observations/qvel` and `/observations/effort` may be there and are ignored) and refuses
+//! ALOHA's `compress=True` episodes (JPEG frames stored 1-D per time step, root attribute
 //! `compress`); [`read::world_cameras`] reads the camera models under `/world` where a
 //! simulator wrote them.
 //!
@@ -54,8 +54,11 @@ pub use read::{Episode, ReplayError, WorldCamera, WorldCameras, world_cameras};
 #[cfg(feature = "hdf5")]
 pub use write::{Attributes, CameraSeries, EpisodeWriter, WorldSeries, WriteError};
 
-/// The four ALOHA cameras, in the order the policy takes them.
-pub const CAMERA_NAMES: [&str; 4] = ["cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"];
+/// The cameras an ALOHA episode holds, in the order the policy takes them: the `aloha-sim`
+/// rig's (the bench's are the same names in the same order; midmoe-rig's tests check it).
+pub fn camera_names() -> Vec<&'static str> {
+    midmoe_rig::Rig::aloha_sim().camera_names()
+}
 
 /// ALOHA records at 50 Hz: one time step, ns.
 pub const FRAME_PERIOD_NS: u64 = 20_000_000;

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use hdf5::types::{FloatSize, IntSize, TypeDescriptor};
 
 use crate::frame_reader::FrameReader;
-use crate::{ACTION, ARM_BASES, CAMERA_NAMES, QPOS, world_camera};
+use crate::{ACTION, ARM_BASES, QPOS, camera_names, world_camera};
 
 /// Why an episode cannot be opened or read. Dataset names are HDF5 paths without the
 /// leading `/`.
@@ -133,9 +133,10 @@ pub struct Episode {
 }
 
 impl Episode {
-    /// Opens an episode with the four ALOHA cameras, validating the whole layout.
+    /// Opens an episode with the rig's cameras ([`camera_names`]), validating the whole
+    /// layout.
     pub fn open(path: &Path) -> Result<Self, ReplayError> {
-        Self::open_with_cameras(path, &CAMERA_NAMES)
+        Self::open_with_cameras(path, &camera_names())
     }
 
     /// Opens an episode with the named cameras under `/observations/images` (e.g.

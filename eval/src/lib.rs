@@ -219,7 +219,7 @@ fn model_setup(
     } else {
         loaded.config
     };
-    let cameras = runtime::observe::ALOHA_CAMERA_NAMES.len();
+    let cameras = midmoe_rig::Rig::aloha_sim().cameras().len();
     if let Some((j, e)) = cfg
         .experts
         .iter()

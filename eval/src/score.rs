@@ -17,7 +17,6 @@ use models::metrics::{
     AdherenceTally, ArmTraces, Unmeasurable, bimanual_adherence, defines_adherence,
 };
 use models::representation::Representation;
-use runtime::observe::ALOHA_CAMERA_NAMES;
 use runtime::system::record::{Recording, TickRecorder};
 
 use super::error::EvalError;
@@ -76,9 +75,10 @@ impl<'r> Scorer<'r> {
     }
 }
 
-/// The camera name an expert looks at (its index in the ALOHA order).
+/// The camera name an expert looks at (its index in the rig's order; `aloha-sim`'s, which
+/// the bench's equals).
 pub(crate) fn camera_name(expert: &ExpertConfig) -> &'static str {
-    ALOHA_CAMERA_NAMES[expert.camera]
+    &midmoe_rig::Rig::aloha_sim().cameras()[expert.camera].name
 }
 
 /// One expert's running Sensitivity Score, with the expert it is of.

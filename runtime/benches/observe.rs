@@ -57,13 +57,13 @@ fn replay(
     group: &mut criterion::BenchmarkGroup<'_, criterion::measurement::WallTime>,
     out: &mut [u8],
 ) {
-    use runtime::observe::{ALOHA_CAMERA_NAMES, Episode};
+    use runtime::observe::Episode;
     const T: usize = 8;
     let dir = std::env::temp_dir().join(format!("midmoe-observe-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     for (label, gzip) in [("contiguous", false), ("gzip_chunked", true)] {
         let path = dir.join(format!("{label}.hdf5"));
-        write_episode(&path, T, gzip, &ALOHA_CAMERA_NAMES);
+        write_episode(&path, T, gzip, &midmoe_rig::Rig::aloha_sim().camera_names());
         let ep = Episode::open(&path).unwrap();
         let mut t = 0;
         group.bench_function(format!("replay_read_frame_{label}"), |b| {

@@ -2,10 +2,9 @@
 //! `hdf5`, against the files scripts/golden/make_episode.py writes into tests/data).
 
 use midmoe_alloc_count::allocations_in;
+use midmoe_rig::Rig;
 use runtime::observe::synthetic::{SHAPE_COUNT, Shape, ShapeKind};
-use runtime::observe::{
-    ALOHA_CAMERA_NAMES, Camera, CameraError, SyntheticCamera, aloha_synthetic_cameras,
-};
+use runtime::observe::{Camera, CameraError, SyntheticCamera, aloha_synthetic_cameras};
 
 // Counts only the threads that opt in, so libtest's other threads (running other tests at
 // the same time) do not count.
@@ -151,7 +150,7 @@ fn wrong_buffer_is_an_error_not_a_panic() {
 fn aloha_cameras_are_four_distinct_named_views() {
     let mut cams = aloha_synthetic_cameras(48, 64, 3);
     let names: Vec<&str> = cams.iter().map(|c| c.name()).collect();
-    assert_eq!(names, ALOHA_CAMERA_NAMES);
+    assert_eq!(names, Rig::aloha_sim().camera_names());
     let frames: Vec<Vec<u8>> = cams.iter_mut().map(|c| frame(c, 100 * MS)).collect();
     // The run time holds cameras of mixed kinds as trait objects.
     let mut boxed: Vec<Box<dyn Camera>> = cams.into_iter().map(|c| Box::new(c) as _).collect();
@@ -224,7 +223,7 @@ mod replay {
 
     fn check_episode(ep: &Episode) {
         assert_eq!(ep.len(), T);
-        assert_eq!(ep.camera_names(), ALOHA_CAMERA_NAMES);
+        assert_eq!(ep.camera_names(), Rig::aloha_sim().camera_names());
         assert_eq!(ep.image_shape(), (H, W));
         assert_eq!(ep.dim(), 14);
         let mut out = vec![0u8; H * W * 3];

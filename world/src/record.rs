@@ -202,26 +202,23 @@ struct Recorder<'a> {
     demo_steps: usize,
 }
 
-/// The cameras a demonstration records (the series below hold one entry each).
-const CAMERAS: usize = 4;
-
 /// Per-step series kept in memory until the end (small next to the frames, which are
-/// written as they come).
-#[derive(Default)]
+/// written as they come). The per-camera series hold one entry per camera of the rig, in
+/// its order.
 struct Series {
     qpos: Vec<f64>,
     qvel: Vec<f64>,
     action: Vec<f64>,
     /// Per camera: positions (3 a step) and xmats (9 a step).
-    cam_pos: [Vec<f64>; CAMERAS],
-    cam_xmat: [Vec<f64>; CAMERAS],
+    cam_pos: Vec<Vec<f64>>,
+    cam_xmat: Vec<Vec<f64>>,
     /// Per camera: the OpenCV pose (7 a step), as `models::geometry` reads it.
-    cam_opencv: [Vec<f64>; CAMERAS],
-    fovy: [f64; CAMERAS],
+    cam_opencv: Vec<Vec<f64>>,
+    fovy: Vec<f64>,
     /// Per object (the reset state's bodies, in its order): 7 a step.
     objects: Vec<(String, Vec<f64>)>,
     /// Per camera: 4 a step.
-    boxes: [Vec<f64>; CAMERAS],
+    boxes: Vec<Vec<f64>>,
     contacts: Vec<u8>,
 }
 
@@ -231,33 +228,36 @@ impl Recorder<'_> {
         let t_len = self.ctrls.len();
         // The scripted demonstrations are gym-aloha's scene's: the aloha-sim rig's cameras.
         let rig_cameras = scene_cameras(midmoe_rig::Rig::aloha_sim())?;
-        if rig_cameras.len() != CAMERAS {
-            return Err(WorldError::Rig(format!(
-                "a demonstration records {CAMERAS} cameras, the rig has {}",
-                rig_cameras.len()
-            )));
-        }
+        let n = rig_cameras.len();
         let names: Vec<&str> = rig_cameras.iter().map(|c| c.name.as_str()).collect();
         let writer = EpisodeWriter::create(path, &names, t_len, h, w)?;
 
         let scene: Vec<&str> = rig_cameras.iter().map(|c| c.scene.as_str()).collect();
         let (mut state, _) = physics.reset(self.task, self.seed)?;
         let mut series = Series {
+            qpos: Vec::new(),
+            qvel: Vec::new(),
+            action: Vec::new(),
+            cam_pos: vec![Vec::new(); n],
+            cam_xmat: vec![Vec::new(); n],
+            cam_opencv: vec![Vec::new(); n],
+            fovy: vec![0.0; n],
             objects: state
                 .objects
                 .keys()
                 .map(|k| (k.clone(), Vec::with_capacity(7 * t_len)))
                 .collect(),
-            ..Series::default()
+            boxes: vec![Vec::new(); n],
+            contacts: Vec::new(),
         };
         let boxed = boxed_objects(self.task);
-        let mut pixels = Vec::with_capacity(4 * h * w * 3);
+        let mut pixels = Vec::with_capacity(n * h * w * 3);
         let frame = h * w * 3;
         for (t, ctrl) in self.ctrls.iter().enumerate() {
             let rendered = physics.render(h, w, &scene, &mut pixels)?;
-            for c in 0..CAMERAS {
+            for c in 0..n {
                 let rgb = pixels.get(c * frame..(c + 1) * frame).ok_or_else(|| {
-                    WorldError::Protocol(format!("{} bytes rendered for 4 frames", pixels.len()))
+                    WorldError::Protocol(format!("{} bytes rendered for {n} frames", pixels.len()))
                 })?;
                 writer.write_frame(c, t, rgb)?;
             }
@@ -268,7 +268,7 @@ impl Recorder<'_> {
             }
         }
         let s = &series;
-        let cameras: Vec<CameraSeries<'_>> = (0..CAMERAS)
+        let cameras: Vec<CameraSeries<'_>> = (0..n)
             .map(|c| CameraSeries {
                 position: &s.cam_pos[c],
                 xmat: &s.cam_xmat[c],
@@ -321,11 +321,11 @@ impl Recorder<'_> {
             s.qvel.extend(v);
             s.action.extend(plant.commanded(ctrl));
         }
-        if cameras.len() != CAMERAS {
+        if cameras.len() != s.cam_pos.len() {
             return Err(WorldError::Protocol(format!(
                 "{} camera poses for {} cameras",
                 cameras.len(),
-                CAMERAS
+                s.cam_pos.len()
             )));
         }
         for (c, pose) in cameras.iter().enumerate() {

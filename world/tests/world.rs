@@ -57,10 +57,7 @@ fn a_lockstep_world_serves_its_buses_cameras_and_episodes() {
     let mut clock = WorldClient::connect(world.socket()).expect("clock client");
     let hello = clock.hello().expect("hello");
     assert_eq!(hello.time_ns, 0);
-    assert_eq!(
-        hello.cameras,
-        ["cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"]
-    );
+    assert_eq!(hello.cameras, midmoe_rig::Rig::aloha_sim().camera_names());
 
     // Both arms report gym-aloha's start pose, shadows as their joints.
     for bus in &mut buses {

@@ -45,10 +45,7 @@ fn aloha_cameras_in_policy_order_with_gym_aloha_intrinsics() {
     let rig = RigConfig::aloha();
     // The rig's camera order.
     let names: Vec<&str> = rig.cameras.iter().map(|c| c.name.as_str()).collect();
-    assert_eq!(
-        names,
-        ["cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"]
-    );
+    assert_eq!(names, midmoe_rig::Rig::aloha_bench().camera_names());
     let want_f = 240.0 / 39f64.to_radians().tan(); // fovy 78° at 480 px
     for c in &rig.cameras {
         assert_eq!((c.width, c.height, c.cx, c.cy), (640, 480, 320.0, 240.0));

@@ -16,8 +16,6 @@ pub mod world;
 pub use replay::{Episode, ReplayCamera, ReplayError};
 pub use synthetic::{SyntheticCamera, aloha_synthetic_cameras};
 
-/// The four ALOHA cameras, in the order the policy takes them (the episode layout's).
-pub const ALOHA_CAMERA_NAMES: [&str; 4] = midmoe_episode::CAMERA_NAMES;
 /// ALOHA's camera frame size (rows, columns).
 pub const ALOHA_HEIGHT: usize = 480;
 /// ALOHA's camera frame width, columns (see [`ALOHA_HEIGHT`]).
@@ -98,7 +96,7 @@ pub enum CameraError {
 
 /// A source of RGB frames (HWC, 8 bits a channel).
 pub trait Camera: Send {
-    /// The camera's name, e.g. "cam_high" (one of [`ALOHA_CAMERA_NAMES`] for ALOHA).
+    /// The camera's name, e.g. "cam_high" (one of the rig's, `midmoe_rig::Rig::camera_names`).
     fn name(&self) -> &str;
     /// Rows of a frame.
     fn height(&self) -> usize;

@@ -6,7 +6,7 @@
 //! The background is grey (r = g = b) and every shape colour is saturated, so a test (or a
 //! viewer) can tell shapes from background by colour alone.
 
-use super::{ALOHA_CAMERA_NAMES, Camera, CameraError, FrameMeta, check_buffer};
+use super::{Camera, CameraError, FrameMeta, check_buffer};
 
 /// Shapes a synthetic camera draws, in drawing order (a later shape covers an earlier one).
 pub const SHAPE_COUNT: usize = 3;
@@ -212,9 +212,11 @@ impl Camera for SyntheticCamera {
     }
 }
 
-/// The four ALOHA cameras (cam_high, cam_low, cam_left_wrist, cam_right_wrist), indices 0–3.
+/// The `aloha-sim` rig's cameras (cam_high, cam_low, cam_left_wrist, cam_right_wrist), in
+/// its order, indices 0–3.
 pub fn aloha_synthetic_cameras(height: usize, width: usize, seed: u64) -> Vec<SyntheticCamera> {
-    ALOHA_CAMERA_NAMES
+    midmoe_rig::Rig::aloha_sim()
+        .camera_names()
         .iter()
         .enumerate()
         .map(|(index, name)| SyntheticCamera::new(*name, index, height, width, seed))
