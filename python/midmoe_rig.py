@@ -1,6 +1,7 @@
 """The rig description, read from the same TOML files the Rust side compiles in (crate
 midmoe-rig, `rig/<name>.toml`): arms, their joints and servos (the `[arm]` table), bases,
-cameras and which arm carries each, control rate, per-tick step bound, episode time limits.
+cameras and which arm carries each, control rate, per-tick step bound, episode time limits,
+a simulated rig's fingers.
 
 `load("aloha-sim")` or `load("aloha-bench")` takes a built-in rig by name, `load(path)` a
 file. Nothing here restates a number of the rig; `midmoe rig` prints what the Rust
@@ -35,6 +36,14 @@ class Rig:
     cameras: tuple[dict[str, Any], ...]
     #: The arm each arm is, in firmware_bridge's format ("joint", "shadow" lists).
     arm: dict[str, Any]
+    #: A simulated rig's fingers ({"closed_m", "open_m"}: the normalised gripper's 0 and 1 as
+    #: the left finger's position, m); None on a real rig.
+    finger: dict[str, float] | None = None
+
+    @property
+    def joint_vector_width(self) -> int:
+        """The policy's joint vector: each arm's joints, arm after arm (ALOHA: 14)."""
+        return len(self.arms) * len(self.arm["joint"])
 
     @property
     def arm_names(self) -> tuple[str, ...]:
@@ -67,4 +76,4 @@ def load(spec: str = ALOHA_SIM) -> Rig:
                step_bound_joint_deg=float(d["step_bound"]["joint_deg"]),
                step_bound_gripper=float(d["step_bound"]["gripper"]),
                episode_steps=dict(d["episode_steps"]), arms=tuple(d["arms"]),
-               cameras=tuple(d["cameras"]), arm=d["arm"])
+               cameras=tuple(d["cameras"]), arm=d["arm"], finger=d.get("finger"))

@@ -55,10 +55,11 @@ class GripperMapping:
 
 @dataclass(frozen=True)
 class FingerMapping:
-    """gym-aloha's normalised gripper <-> left-finger position, m (`FingerMapping::GYM_ALOHA`)."""
+    """gym-aloha's normalised gripper <-> left-finger position, m (the simulated rig's
+    `[finger]`, as `FingerMapping::gym_aloha` reads it)."""
 
-    closed_m: float = 0.01844
-    open_m: float = 0.058
+    closed_m: float
+    open_m: float
 
     def normalized_to_finger(self, normalized: float) -> float:
         return self.closed_m + normalized * (self.open_m - self.closed_m)
@@ -67,7 +68,6 @@ class FingerMapping:
         return (finger_m - self.closed_m) / (self.open_m - self.closed_m)
 
 
-GYM_ALOHA_FINGER = FingerMapping()
 
 
 @dataclass(frozen=True)
@@ -112,6 +112,7 @@ def round_half_away(x: float) -> int:
 
 
 RIG = midmoe_rig.load(midmoe_rig.ALOHA_SIM)
+GYM_ALOHA_FINGER = FingerMapping(RIG.finger["closed_m"], RIG.finger["open_m"])
 
 
 def _joint(j: dict) -> Joint:

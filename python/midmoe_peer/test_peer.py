@@ -87,12 +87,6 @@ def test_wilson_interval_matches_the_textbook_values():
 
 
 # -- joints and gripper ------------------------------------------------------------------------
-def test_finger_constants_are_the_rust_ones():
-    grip = rust("world/src/gripper.rs")
-    assert f"closed_m: {GYM_ALOHA_FINGER.closed_m}," in grip
-    assert f"open_m: {GYM_ALOHA_FINGER.open_m}," in grip
-
-
 def servo_to_finger(radians: float) -> float:
     return GYM_ALOHA_FINGER.normalized_to_finger(ALOHA_GRIPPER.radians_to_normalized(radians))
 
@@ -134,6 +128,15 @@ def test_python_reads_each_rig_as_the_rust_side_does(spec):
     bound = rust_rig["step_bound"]
     assert (bound["joint_deg"], bound["gripper"]) == (rig.step_bound_joint_deg,
                                                        F32(rig.step_bound_gripper))
+    assert rust_rig["finger"] == rig.finger
+    assert rust_rig["joint_vector_width"] == rig.joint_vector_width
+
+
+def test_the_simulated_rig_has_fingers_and_the_bench_none():
+    assert midmoe_rig.load(midmoe_rig.ALOHA_BENCH).finger is None
+    assert (GYM_ALOHA_FINGER.closed_m, GYM_ALOHA_FINGER.open_m) == (
+        midmoe_rig_json(midmoe_rig.ALOHA_SIM)["finger"]["closed_m"],
+        midmoe_rig_json(midmoe_rig.ALOHA_SIM)["finger"]["open_m"])
 
 
 def test_the_peer_s_arm_is_the_rust_side_s():

@@ -26,7 +26,7 @@ optional, defaults = tiny):
     decoder_layers = 2
     [action]
     chunk = 10
-    dim = 14
+    dim = 14                       # default: the rig's joint vector (rig/aloha-sim.toml)
     qpos_dim = 14
     [preprocess]
     mean = [0.485, 0.456, 0.406]
@@ -50,6 +50,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
+
+import midmoe_rig
+
+#: The policy's action and qpos width by default: the simulated rig's joint vector.
+JOINT_VECTOR_WIDTH = midmoe_rig.load(midmoe_rig.ALOHA_SIM).joint_vector_width
 
 # out_dim per expert kind (ARCHITECTURE.md table); K keypoints = 8, P trace points = 10.
 KEYPOINTS_K = 8
@@ -134,8 +139,8 @@ class PolicyConfig:
     encoder_layers: int = 2
     decoder_layers: int = 2
     chunk: int = 10
-    action_dim: int = 14
-    qpos_dim: int = 14
+    action_dim: int = JOINT_VECTOR_WIDTH
+    qpos_dim: int = JOINT_VECTOR_WIDTH
     fusion: str = "moe"
     mean: list[float] = field(default_factory=lambda: [0.485, 0.456, 0.406])
     std: list[float] = field(default_factory=lambda: [0.229, 0.224, 0.225])

@@ -1,6 +1,7 @@
 //! One robot description per rig: the arms (and the arm each is, in firmware_bridge's arm
 //! format), their bases, the cameras and which arm carries each, the control rate, the
-//! safety layer's per-tick step bound and the episode time limits per task.
+//! safety layer's per-tick step bound, the episode time limits per task and, on a simulated
+//! rig, the scene's gripper fingers.
 //!
 //! Each rig is a TOML file in this directory (`aloha-sim.toml`: gym-aloha's scene as the
 //! world simulates it; `aloha-bench.toml`: the real ALOHA bench), compiled in by name and
@@ -115,6 +116,16 @@ pub struct StepBound {
     pub gripper: f32,
 }
 
+/// A simulated rig's gripper fingers: the normalised gripper (0 closed … 1 open) ⇄ the left
+/// finger's slide position (the right finger is its negative).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Finger {
+    /// Finger position at normalised 0 (closed), m.
+    pub closed_m: f64,
+    /// Finger position at normalised 1 (open), m.
+    pub open_m: f64,
+}
+
 /// A validated rig description.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Rig {
@@ -124,6 +135,8 @@ pub struct Rig {
     control_rate_hz: f64,
     step_bound: StepBound,
     episode_steps: BTreeMap<String, u32>,
+    finger: Option<Finger>,
+    joints_per_arm: usize,
     arms: Vec<RigArm>,
     cameras: Vec<RigCamera>,
 }
@@ -229,6 +242,17 @@ impl Rig {
             })
     }
 
+    /// The simulated scene's fingers (a simulated rig's; `None` on a real one).
+    pub fn finger(&self) -> Option<Finger> {
+        self.finger
+    }
+
+    /// The width of the policy's joint vector: each arm's joints (the `[arm]` table's), arm
+    /// after arm.
+    pub fn joint_vector_width(&self) -> usize {
+        self.arms.len() * self.joints_per_arm
+    }
+
     /// The arms in the policy's order.
     pub fn arms(&self) -> &[RigArm] {
         &self.arms
@@ -329,11 +353,18 @@ struct RigFile {
     control_rate_hz: f64,
     step_bound: StepBoundFile,
     episode_steps: BTreeMap<String, u32>,
+    finger: Option<FingerFile>,
     arms: Vec<ArmFile>,
     cameras: Vec<CameraFile>,
-    /// firmware_bridge's to read.
-    #[allow(dead_code)]
+    /// firmware_bridge's to read (this crate counts its joints only).
     arm: toml::Table,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FingerFile {
+    closed_m: f64,
+    open_m: f64,
 }
 
 #[derive(Debug, Deserialize)]
@@ -391,6 +422,19 @@ impl RigFile {
         if let Some((task, _)) = self.episode_steps.iter().find(|(_, s)| **s == 0) {
             return Err(invalid(format!("episode_steps.{task} must be at least 1")));
         }
+        if let Some(f) = &self.finger {
+            let finite = f.closed_m.is_finite() && f.open_m.is_finite();
+            if !finite || f.closed_m == f.open_m {
+                return Err(invalid(format!(
+                    "finger closed_m {} and open_m {} must be finite and differ",
+                    f.closed_m, f.open_m
+                )));
+            }
+        }
+        let joints_per_arm = match self.arm.get("joint") {
+            Some(toml::Value::Array(joints)) if !joints.is_empty() => joints.len(),
+            _ => return Err(invalid("the [arm] table lists no [[arm.joint]]".to_owned())),
+        };
         if self.arms.is_empty() {
             return Err(invalid("no arms".to_owned()));
         }
@@ -464,6 +508,11 @@ impl RigFile {
                 gripper: self.step_bound.gripper,
             },
             episode_steps: self.episode_steps,
+            finger: self.finger.map(|f| Finger {
+                closed_m: f.closed_m,
+                open_m: f.open_m,
+            }),
+            joints_per_arm,
             arms,
             cameras,
         })
@@ -499,6 +548,14 @@ mod tests {
             rig.episode_steps_of("stack"),
             Err(RigError::NoTimeLimit { .. })
         ));
+        assert_eq!(
+            rig.finger(),
+            Some(Finger {
+                closed_m: 0.01844,
+                open_m: 0.058
+            })
+        );
+        assert_eq!(rig.joint_vector_width(), 14);
         let right = rig.arm("right").unwrap().base;
         assert_eq!(right.position, [0.469, 0.5, 0.0]);
         assert_eq!(right.yaw, Yaw::Radians(3.1416));
@@ -524,6 +581,8 @@ mod tests {
         assert_eq!(rig.arm("right").unwrap().base.yaw, Yaw::Degrees(180.0));
         assert_eq!(rig.arm("left").unwrap().base.position, [-0.35, 0.0, 0.0]);
         assert!(rig.episode_steps().is_empty());
+        assert_eq!(rig.finger(), None);
+        assert_eq!(rig.joint_vector_width(), 14);
         assert!(rig.cameras().iter().all(|c| c.geometry.is_some()));
         assert_eq!(rig.camera_names(), Rig::aloha_sim().camera_names());
     }
@@ -552,6 +611,7 @@ mod tests {
                 "yaw",
             ),
             ("name = \"right\"", "name = \"left\"", "left"),
+            ("open_m = 0.058", "open_m = 0.01844", "finger"),
         ];
         for (from, to, named) in cases {
             let error =

@@ -35,8 +35,13 @@ import sys
 import h5py
 import numpy as np
 
-T, H, W, J = 20, 48, 64, 14
-CAMERAS = ["cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist"]
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "python"))
+import midmoe_rig  # noqa: E402  (python/: the rig files' reader)
+
+_RIG = midmoe_rig.load(midmoe_rig.ALOHA_SIM)
+# The rig's cameras in its order, and its joint vector's width (each arm's joints).
+CAMERAS = list(_RIG.camera_names)
+T, H, W, J = 20, 48, 64, _RIG.joint_vector_width
 
 
 def frames(c):

@@ -106,6 +106,8 @@ fn rig_json(rig: &Rig, arm: &ArmDescription) -> Value {
             "gripper": bound.gripper,
         },
         "episode_steps": rig.episode_steps(),
+        "finger": rig.finger().map(|f| json!({"closed_m": f.closed_m, "open_m": f.open_m})),
+        "joint_vector_width": rig.joint_vector_width(),
         "arms": arms,
         "cameras": cameras,
         "arm": {

@@ -5,7 +5,8 @@
 use firmware_bridge::arm::GripperMapping;
 
 /// gym-aloha's normalised gripper ⇄ finger position (`gym_aloha/constants.py`:
-/// PUPPET_GRIPPER_POSITION_CLOSE / _OPEN, and its `normalize_puppet_gripper_position`).
+/// PUPPET_GRIPPER_POSITION_CLOSE / _OPEN, and its `normalize_puppet_gripper_position`), as the
+/// `aloha-sim` rig's `[finger]` table gives it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FingerMapping {
     /// Finger position at normalised 0 (closed), m.
@@ -15,11 +16,16 @@ pub struct FingerMapping {
 }
 
 impl FingerMapping {
-    /// gym-aloha's puppet (follower) gripper.
-    pub const GYM_ALOHA: Self = Self {
-        closed_m: 0.01844,
-        open_m: 0.058,
-    };
+    /// gym-aloha's puppet (follower) gripper: the `aloha-sim` rig's fingers.
+    pub fn gym_aloha() -> Self {
+        let finger = midmoe_rig::Rig::aloha_sim()
+            .finger()
+            .expect("the compiled-in aloha-sim rig has its fingers (midmoe-rig tests it)");
+        Self {
+            closed_m: finger.closed_m,
+            open_m: finger.open_m,
+        }
+    }
 
     /// The finger position of a normalised gripper (not clamped: the scene's actuator range
     /// bounds it).
@@ -45,10 +51,10 @@ pub struct GripperChain {
 
 impl GripperChain {
     /// `servo` (an arm description's gripper mapping) on gym-aloha's fingers.
-    pub const fn on_gym_aloha(servo: GripperMapping) -> Self {
+    pub fn on_gym_aloha(servo: GripperMapping) -> Self {
         Self {
             servo,
-            finger: FingerMapping::GYM_ALOHA,
+            finger: FingerMapping::gym_aloha(),
         }
     }
 

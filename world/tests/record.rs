@@ -117,7 +117,7 @@ fn a_truncated_lift_demo_reads_back_in_the_aloha_layout_with_consistent_ground_t
     // The replay reader opens it (gzip chunks read transparently).
     let ep = Episode::open(&out).expect("replay opens the episode");
     assert_eq!((ep.len(), ep.image_shape(), ep.dim()), (steps, (H, W), 14));
-    let g = FingerMapping::GYM_ALOHA.finger_to_normalized(START_FINGER_M);
+    let g = FingerMapping::gym_aloha().finger_to_normalized(START_FINGER_M);
     assert!(
         (g - 0.0999).abs() < 1e-3,
         "gym-aloha's normalised start gripper, {g}"
