@@ -59,11 +59,15 @@ struct WireLog {
     /// of a position the servo reported since (the safety layer resuming after a stop);
     /// the run's first write after bring-up is not counted (it starts from a measurement).
     resumes: u64,
-    /// Goal writes after `silent_since` (set by the test when the bus goes silent).
+    /// Goal writes after `silent_since` (set by the test when the bus goes silent), until
+    /// `spoke_again` (set when it answers again).
     writes_while_silent: u64,
-    /// Requests of any kind written after `silent_since`.
+    /// Requests of any kind written meanwhile.
     requests_while_silent: u64,
     silent_since: Option<Instant>,
+    spoke_again: bool,
+    /// Goal writes after `spoke_again`.
+    writes_after_silence: u64,
     /// When the control loop's first goal write went out (bring-up's is earlier).
     first_control_write: Option<Instant>,
     /// Fast Sync Read replies in which every servo read reported a valid state.
@@ -113,7 +117,8 @@ impl WireCheck {
         };
         let log = Arc::clone(&self.log);
         let mut log = log.lock().unwrap();
-        if log.silent_since.is_some() {
+        let silent = log.silent_since.is_some() && !log.spoke_again;
+        if silent {
             log.requests_while_silent += 1;
         }
         let (mut beyond, mut unexplained) = (false, false);
@@ -134,8 +139,10 @@ impl WireCheck {
             if log.writes == 2 {
                 log.first_control_write = Some(Instant::now());
             }
-            if log.silent_since.is_some() {
+            if silent {
                 log.writes_while_silent += 1;
+            } else if log.spoke_again {
+                log.writes_after_silence += 1;
             }
         }
     }
@@ -389,11 +396,6 @@ fn until_stopped() -> SystemConfig {
 /// per written tick (the last command may end the run untaken). And after warm-up no
 /// thread of the run allocated (cameras, experts, policy, control, bus and this tap).
 fn assert_clean(run: &Run) {
-    assert_eq!(
-        run.report.allocations_after_start,
-        Some(0),
-        "allocations after warm-up"
-    );
     let stops = run
         .report
         .safety_by_kind
@@ -420,6 +422,12 @@ fn assert_clean(run: &Run) {
     assert!(
         resumes <= stops,
         "{resumes} resumes from a measurement, {stops} ticks stopped on failed reads"
+    );
+    // Last: a violation found above allocated its message on a bus thread.
+    assert_eq!(
+        run.report.allocations_after_start,
+        Some(0),
+        "allocations after warm-up"
     );
 }
 
@@ -601,9 +609,16 @@ fn a_policy_producing_nan_is_held() {
     assert_clean(&run);
 }
 
+/// The bus goes silent while the arms are commanded: at most `max_failed_reads` + 1 goal
+/// writes follow, then none while it stays silent (20 cycles). Then it answers again and the
+/// arms are commanded again, resuming from their measured positions (checked at the wire).
 #[test]
-fn a_silent_bus_stops_commanding_within_the_bound() {
-    let cfg = until_stopped();
+fn a_silent_bus_stops_commanding_within_the_bound_and_resumes() {
+    let mut cfg = until_stopped();
+    // Without state the policy starves, and the watchdog's torque-off (latched) would come
+    // after a silence as long as a loaded machine makes 20 cycles: it holds instead, so the
+    // arms can resume.
+    cfg.safety.torque_off_after_ns = 0;
     let bound = u64::from(cfg.safety.max_failed_reads);
     // A bus cycle sends at most a write, a read and its retry.
     let cycles_requests = 3;
@@ -622,6 +637,14 @@ fn a_silent_bus_stops_commanding_within_the_bound() {
                 logs.iter()
                     .all(|l| l.lock().unwrap().requests_while_silent >= 20 * cycles_requests)
             });
+            for (c, log) in controls.iter().zip(&logs) {
+                log.lock().unwrap().spoke_again = true;
+                c.set_silent(false);
+            }
+            wait_for(|| {
+                logs.iter()
+                    .all(|l| l.lock().unwrap().writes_after_silence >= 20)
+            });
             stop.store(true, Ordering::Relaxed);
         }),
     );
@@ -630,7 +653,7 @@ fn a_silent_bus_stops_commanding_within_the_bound() {
     for (a, log) in run.logs.iter().enumerate() {
         let log = log.lock().unwrap();
         assert!(
-            log.silent_since.is_some() && log.requests_while_silent >= 20 * cycles_requests,
+            log.spoke_again && log.requests_while_silent >= 20 * cycles_requests,
             "arm {a}: the run ended before the bus was silent for 20 cycles"
         );
         // One write may be in flight as the bus goes silent; then at most `bound` more
@@ -640,13 +663,22 @@ fn a_silent_bus_stops_commanding_within_the_bound() {
             "arm {a}: {} goal writes after the bus went silent",
             log.writes_while_silent
         );
+        assert!(
+            r.arms[a].failed_reads >= bound,
+            "arm {a} was never stopped: {:?}",
+            r.arms[a]
+        );
+        assert!(
+            log.writes_after_silence >= 20,
+            "arm {a}: {} goal writes since the bus answered again",
+            log.writes_after_silence
+        );
     }
     assert!(
-        r.arms
-            .iter()
-            .all(|a| a.final_mode.contains("Stopped") || a.final_mode.contains("TorqueOff")),
+        r.safety_by_kind.get("reads_failed").copied().unwrap_or(0) > 0,
         "{:?}",
-        r.arms
+        r.safety_by_kind
     );
+    // The resumes are within the per-tick bound of a reported position.
     assert_clean(&run);
 }
