@@ -30,7 +30,10 @@ the world waits for the buses to drain before stepping, so the physics is the sa
 """
 from __future__ import annotations
 
+import functools
 import heapq
+import json
+import subprocess
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Generator
@@ -44,17 +47,35 @@ from .playback import ArmSafety, ChunkPlayer
 MS = 1_000_000
 
 
+@functools.cache
+def run_defaults() -> dict:
+    """The runtime's defaults on the simulated rig as the Rust side has them (`midmoe rig`'s
+    `run_defaults`, from `$MIDMOE_BIN`, else the repository's release build)."""
+    from .world import DEFAULT_WORLD_BIN
+    out = subprocess.run([DEFAULT_WORLD_BIN, "rig", "--rig", RIG.name], check=True,
+                         capture_output=True, text=True)
+    return json.loads(out.stdout)["run_defaults"]
+
+
+def _default(read: Callable[[dict], float | int]):
+    return field(default_factory=lambda: read(run_defaults()))
+
+
+def _ms_to_ns(ms: float) -> int:
+    return int(ms * MS)
+
+
 @dataclass
 class RunConfig:
     """The runtime's `SystemConfig` defaults that a lockstep world evaluation runs with."""
 
     rate_hz: float = RIG.control_rate_hz
-    camera_hz: float = 50.0
-    expert_hz: float = 5.0
-    camera_latency_ns: int = 5 * MS
-    expert_latency_ns: int = 10 * MS
-    policy_latency_ns: int = 90 * MS
-    max_age_ns: int = 500 * MS
+    camera_hz: float = _default(lambda d: d["camera_hz"])
+    expert_hz: float = _default(lambda d: d["expert_hz"])
+    camera_latency_ns: int = _default(lambda d: _ms_to_ns(d["emulated_latency_ms"]["camera"]))
+    expert_latency_ns: int = _default(lambda d: _ms_to_ns(d["emulated_latency_ms"]["expert"]))
+    policy_latency_ns: int = _default(lambda d: _ms_to_ns(d["emulated_latency_ms"]["policy"]))
+    max_age_ns: int = _default(lambda d: _ms_to_ns(d["max_age_ms"]))
     blend: str = "ensemble"
     ensemble_m: float = 0.01
     #: The control loop's first tick comes this long after start (`EPOCH_DELAY_NS`).

@@ -132,6 +132,17 @@ def test_python_reads_each_rig_as_the_rust_side_does(spec):
     assert rust_rig["joint_vector_width"] == rig.joint_vector_width
 
 
+def test_the_run_s_defaults_are_the_runtime_s_in_nanoseconds():
+    d = midmoe_rig_json(midmoe_rig.ALOHA_SIM)["run_defaults"]
+    c = RunConfig()
+    assert (c.camera_hz, c.expert_hz) == (d["camera_hz"], d["expert_hz"])
+    latency = d["emulated_latency_ms"]
+    assert (c.camera_latency_ns, c.expert_latency_ns, c.policy_latency_ns) == (
+        latency["camera"] * MS, latency["expert"] * MS, latency["policy"] * MS)
+    assert c.max_age_ns == d["max_age_ms"] * MS
+    assert c.period_ns == midmoe_rig.load(midmoe_rig.ALOHA_SIM).period_ns
+
+
 def test_the_simulated_rig_has_fingers_and_the_bench_none():
     assert midmoe_rig.load(midmoe_rig.ALOHA_BENCH).finger is None
     assert (GYM_ALOHA_FINGER.closed_m, GYM_ALOHA_FINGER.open_m) == (

@@ -44,6 +44,24 @@ pub fn run(args: RigArgs) -> Result<(), CliError> {
         .map_err(|e| CliError::Argument(format!("cannot print the rig: {e}")))
 }
 
+/// What a run on `rig` defaults to beyond the rig's own numbers (the runtime's
+/// `SystemConfig::for_rig` and the lockstep clock's emulated latencies): the peer reads them
+/// from here rather than restating them.
+fn run_defaults(rig: &Rig) -> Value {
+    let run = runtime::system::SystemConfig::for_rig(rig);
+    let latency = runtime::system::EmulatedLatency::default();
+    json!({
+        "camera_hz": run.camera_hz,
+        "expert_hz": run.expert_hz,
+        "max_age_ms": run.staleness.max_age_ms,
+        "emulated_latency_ms": {
+            "camera": latency.camera_ms,
+            "expert": latency.expert_ms,
+            "policy": latency.policy_ms,
+        },
+    })
+}
+
 fn rig_json(rig: &Rig, arm: &ArmDescription) -> Value {
     let bound = rig.step_bound();
     let arms: Vec<Value> = rig
@@ -106,6 +124,7 @@ fn rig_json(rig: &Rig, arm: &ArmDescription) -> Value {
             "gripper": bound.gripper,
         },
         "episode_steps": rig.episode_steps(),
+        "run_defaults": run_defaults(rig),
         "finger": rig.finger().map(|f| json!({"closed_m": f.closed_m, "open_m": f.open_m})),
         "joint_vector_width": rig.joint_vector_width(),
         "arms": arms,
