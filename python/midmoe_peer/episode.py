@@ -77,11 +77,11 @@ class RunConfig:
     policy_latency_ns: int = _default(lambda d: _ms_to_ns(d["emulated_latency_ms"]["policy"]))
     max_age_ns: int = _default(lambda d: _ms_to_ns(d["max_age_ms"]))
     blend: str = "ensemble"
-    ensemble_m: float = 0.01
+    ensemble_m: float = _default(lambda d: d["ensemble_m"])
     #: The control loop's first tick comes this long after start (`EPOCH_DELAY_NS`).
-    epoch_delay_ns: int = 50 * MS
+    epoch_delay_ns: int = _default(lambda d: d["epoch_delay_ns"])
     #: A bus thread looks for its command this long after each control tick.
-    bus_offset_ns: int = 100_000
+    bus_offset_ns: int = _default(lambda d: d["bus_offset_ns"])
     #: How long the run may last: the task's limit (8 s for lift) + 2 s, as the evaluator.
     duration_ns: int = 10_000 * MS
 

@@ -140,6 +140,8 @@ def test_the_run_s_defaults_are_the_runtime_s_in_nanoseconds():
     assert (c.camera_latency_ns, c.expert_latency_ns, c.policy_latency_ns) == (
         latency["camera"] * MS, latency["expert"] * MS, latency["policy"] * MS)
     assert c.max_age_ns == d["max_age_ms"] * MS
+    assert F32(c.ensemble_m) == F32(0.01) and c.ensemble_m == d["ensemble_m"]
+    assert (c.epoch_delay_ns, c.bus_offset_ns) == (d["epoch_delay_ns"], d["bus_offset_ns"])
     assert c.period_ns == midmoe_rig.load(midmoe_rig.ALOHA_SIM).period_ns
 
 

@@ -45,7 +45,8 @@ pub fn run(args: RigArgs) -> Result<(), CliError> {
 }
 
 /// What a run on `rig` defaults to beyond the rig's own numbers (the runtime's
-/// `SystemConfig::for_rig` and the lockstep clock's emulated latencies): the peer reads them
+/// `SystemConfig::for_rig`, the lockstep clock's emulated latencies, the blend's and the
+/// threads' start-up constants): the peer reads them
 /// from here rather than restating them.
 fn run_defaults(rig: &Rig) -> Value {
     let run = runtime::system::SystemConfig::for_rig(rig);
@@ -54,6 +55,10 @@ fn run_defaults(rig: &Rig) -> Value {
         "camera_hz": run.camera_hz,
         "expert_hz": run.expert_hz,
         "max_age_ms": run.staleness.max_age_ms,
+        // The ensemble's weight rate, as the blend holds it (f32).
+        "ensemble_m": runtime::chunk::DEFAULT_ENSEMBLE_M,
+        "epoch_delay_ns": runtime::system::EPOCH_DELAY_NS,
+        "bus_offset_ns": runtime::system::BUS_OFFSET_NS,
         "emulated_latency_ms": {
             "camera": latency.camera_ms,
             "expert": latency.expert_ms,

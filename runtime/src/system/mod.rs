@@ -22,6 +22,7 @@ mod report;
 mod tests;
 mod threads;
 pub(crate) use threads::EXPERT_NICE;
+pub use threads::{BUS_OFFSET_NS, EPOCH_DELAY_NS};
 mod wire;
 pub use wire::preflight;
 pub mod workers;

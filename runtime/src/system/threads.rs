@@ -29,10 +29,10 @@ pub(crate) const EXPERT_NICE: i32 = 5;
 
 /// How long after start-up the control loop's first tick comes: late enough for every
 /// thread to have started. The bus threads run their own tickers from it.
-const EPOCH_DELAY_NS: u64 = 50_000_000;
+pub const EPOCH_DELAY_NS: u64 = 50_000_000;
 
 /// How far after each control tick a bus thread looks for its command.
-const BUS_OFFSET_NS: u64 = 100_000;
+pub const BUS_OFFSET_NS: u64 = 100_000;
 
 /// What every thread handed back, and the run's clock marks.
 pub(super) struct Joined {
