@@ -31,6 +31,11 @@ pub fn expert_entry(j: usize) -> String {
     format!("expert{j}")
 }
 
+/// The widest input range a file may give a quantised convolution: no activation of a
+/// normalised image comes near it (the trained sim policy's widest is ≈ 15), and a range
+/// far wider quantises every real input to its zero point — a corrupt file, not a model.
+pub const MAX_RANGE: f32 = 1.0e6;
+
 /// Why a calibration file cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrationFileError {
@@ -109,7 +114,9 @@ pub enum CalibrationFileError {
         op: usize,
     },
     /// A range is not finite or has min above max.
-    #[error("calibration {plan}: op {op} has range [{min}, {max}] (must be finite, min <= max)")]
+    #[error(
+        "calibration {plan}: op {op} has range [{min}, {max}] (must be finite, min <= max, within ±{MAX_RANGE})"
+    )]
     BadRange {
         /// The plan.
         plan: String,
@@ -252,7 +259,8 @@ impl PlanCalibration {
                     op: r.op,
                 });
             }
-            if !(r.min.is_finite() && r.max.is_finite() && r.min <= r.max) {
+            let within = |v: f32| v.is_finite() && v.abs() <= MAX_RANGE;
+            if !(within(r.min) && within(r.max) && r.min <= r.max) {
                 return Err(CalibrationFileError::BadRange {
                     plan: plan_name(),
                     op: r.op,

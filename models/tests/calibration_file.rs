@@ -141,6 +141,12 @@ fn a_file_for_other_weights_a_model_or_a_plan_is_refused() {
     (r.min, r.max) = (1.0, -1.0);
     let e = file_error(Policy::with_calibration_file(&cfg, &ws, &bad, 1));
     assert!(matches!(e, CalibrationFileError::BadRange { .. }), "{e}");
+    // … or blown up to a width that would quantise every real input to one value.
+    let mut wide = file.clone();
+    let r = &mut wide.plans[0].ranges[0];
+    (r.min, r.max) = (-1e38, 1e38);
+    let e = file_error(Policy::with_calibration_file(&cfg, &ws, &wide, 1));
+    assert!(matches!(e, CalibrationFileError::BadRange { .. }), "{e}");
 
     // A convolution left out, one listed twice, an op that is not a convolution.
     let mut missing = file.clone();
