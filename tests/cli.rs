@@ -212,6 +212,25 @@ impl ServedArms {
         }
     }
 
+    /// Runs `command`, sends it Ctrl-C once it moves the arms, and returns its output; a
+    /// run still going 5 min after Ctrl-C ignored it (a hang, not a slow machine).
+    fn interrupt_once_moving(&mut self, mut command: Command) -> std::process::Output {
+        let child = command
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let pid = child.id();
+        let running = Running(Some(child));
+        self.wait_until_moving();
+        // SAFETY: signalling our own child by its pid.
+        unsafe { libc::kill(pid as libc::pid_t, libc::SIGINT) };
+        running.wait(
+            std::time::Duration::from_secs(300),
+            "midmoe run still running 5 min after Ctrl-C",
+        )
+    }
+
     /// Torque Enable of every servo of every arm, as the simulators hold it.
     fn torque(&self) -> Vec<Vec<(u8, bool)>> {
         self.sims
@@ -337,22 +356,8 @@ fn run_drives_the_simulated_arm() {
 fn sigint_while_moving(keep_torque: bool) {
     let mut arms = ServedArms::new();
     let extra: &[&str] = if keep_torque { &["--keep-torque"] } else { &[] };
-    let child = arms
-        .run_command("600", extra)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let pid = child.id();
-    let running = Running(Some(child));
-    arms.wait_until_moving();
-    // SAFETY: signalling our own child by its pid.
-    unsafe { libc::kill(pid as libc::pid_t, libc::SIGINT) };
     // The run is 10 min long: still running 5 min after Ctrl-C, it ignored it.
-    let out = running.wait(
-        std::time::Duration::from_secs(300),
-        "midmoe run still running 5 min after Ctrl-C",
-    );
+    let out = arms.interrupt_once_moving(arms.run_command("600", extra));
     assert!(out.status.success(), "{}", stderr(&out));
     arms.settle();
     arms.drain();
@@ -897,21 +902,8 @@ fn run_refuses_bad_options() {
 fn run_stops_cleanly_on_sigint() {
     let mut arms = ServedArms::new();
     let report = std::env::temp_dir().join(format!("midmoe-sigint-{}.json", std::process::id()));
-    let child = arms
-        .run_command("60", &["--report", report.to_str().unwrap()])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let pid = child.id();
-    let running = Running(Some(child));
-    arms.wait_until_moving();
-    // SAFETY: signalling our own child by its pid.
-    unsafe { libc::kill(pid as libc::pid_t, libc::SIGINT) };
-    let out = running.wait(
-        std::time::Duration::from_secs(300),
-        "midmoe run still running 5 min after Ctrl-C",
-    );
+    let out =
+        arms.interrupt_once_moving(arms.run_command("60", &["--report", report.to_str().unwrap()]));
     assert!(out.status.success(), "{}", stderr(&out));
     assert!(String::from_utf8_lossy(&out.stdout).contains("ticks "));
     let r = report_of(&report);

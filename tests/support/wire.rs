@@ -9,42 +9,45 @@ use firmware_bridge::arm::ArmDescription;
 use firmware_bridge::control_table::{GOAL_POSITION, TORQUE_ENABLE};
 use firmware_bridge::protocol::{Command, Instruction};
 
-/// Calls `each(servo ID, goal in pulses)` for every goal of a Goal Position sync write;
-/// false (and no call) for any other packet.
-pub fn each_goal(instruction: u8, params: &[u8], mut each: impl FnMut(u8, i32)) -> bool {
+/// Calls `each(servo ID, data)` for every servo of a sync write to `address`; false (and no
+/// call) for any other packet.
+fn each_sync_write(
+    instruction: u8,
+    params: &[u8],
+    address: u16,
+    mut each: impl FnMut(u8, &[u8]),
+) -> bool {
     if instruction != Instruction::SyncWrite as u8 {
         return false;
     }
-    let Ok(Command::SyncWrite { address, data }) = Command::decode(instruction, params) else {
+    let Ok(Command::SyncWrite { address: at, data }) = Command::decode(instruction, params) else {
         return false;
     };
-    if address != GOAL_POSITION.address {
+    if at != address {
         return false;
     }
     for (id, value) in data.iter() {
-        let bytes: [u8; 4] = value.try_into().expect("Goal Position is 4 bytes");
-        each(id, i32::from_le_bytes(bytes));
+        each(id, value);
     }
     true
+}
+
+/// Calls `each(servo ID, goal in pulses)` for every goal of a Goal Position sync write;
+/// false (and no call) for any other packet.
+pub fn each_goal(instruction: u8, params: &[u8], mut each: impl FnMut(u8, i32)) -> bool {
+    each_sync_write(instruction, params, GOAL_POSITION.address, |id, value| {
+        let bytes: [u8; 4] = value.try_into().expect("Goal Position is 4 bytes");
+        each(id, i32::from_le_bytes(bytes));
+    })
 }
 
 /// Calls `each(servo ID, on)` for every servo of a Torque Enable sync write; false (and no
 /// call) for any other packet.
 #[allow(dead_code)] // Not every test file that shares this module reads torque.
 pub fn each_torque_enable(instruction: u8, params: &[u8], mut each: impl FnMut(u8, bool)) -> bool {
-    if instruction != Instruction::SyncWrite as u8 {
-        return false;
-    }
-    let Ok(Command::SyncWrite { address, data }) = Command::decode(instruction, params) else {
-        return false;
-    };
-    if address != TORQUE_ENABLE.address {
-        return false;
-    }
-    for (id, value) in data.iter() {
+    each_sync_write(instruction, params, TORQUE_ENABLE.address, |id, value| {
         each(id, value.first().is_some_and(|v| *v != 0));
-    }
-    true
+    })
 }
 
 /// What is wrong with goal `pulses` for servo `id` of `arm`: a servo that drives no joint,

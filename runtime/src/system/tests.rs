@@ -44,16 +44,21 @@ fn tiny() -> (PolicyParts, Vec<Box<dyn Camera>>) {
     (policy.into_parts(), cameras)
 }
 
-/// Two simulated ALOHA followers, up, and the tiny run's labels.
-fn sim_arms() -> (crate::launch::arms::Arms, RunLabels) {
-    let arms = bring_up_arms(
+/// Two simulated ALOHA followers, up (torque off at exit as `torque_off_at_exit` says).
+fn two_sim_arms(torque_off_at_exit: bool) -> crate::launch::arms::Arms {
+    bring_up_arms(
         &[BusSpec::Sim, BusSpec::Sim],
         &ArmDescription::aloha_follower(),
         &SimOptions::default(),
-        true,
+        torque_off_at_exit,
         None,
     )
-    .unwrap();
+    .unwrap()
+}
+
+/// Two simulated ALOHA followers, up, and the tiny run's labels.
+fn sim_arms() -> (crate::launch::arms::Arms, RunLabels) {
+    let arms = two_sim_arms(true);
     let labels = RunLabels {
         model: "tiny".into(),
         backend: "cpu".into(),
@@ -212,14 +217,7 @@ fn the_rehearsal_measures_and_chooses() {
 #[test]
 fn arms_dropped_before_their_run_ended_turn_torque_off() {
     for torque_off_at_exit in [true, false] {
-        let arms = bring_up_arms(
-            &[BusSpec::Sim, BusSpec::Sim],
-            &ArmDescription::aloha_follower(),
-            &SimOptions::default(),
-            torque_off_at_exit,
-            None,
-        )
-        .unwrap();
+        let arms = two_sim_arms(torque_off_at_exit);
         let torque = |arms: &crate::launch::arms::Arms| -> Vec<bool> {
             arms.sims
                 .iter()
